@@ -1,0 +1,34 @@
+"""tlismni_jax: a differentiable JAX implementation of the two-loop implicit sparse matrix
+numerical integration (TLISMNI) method for constrained multibody systems.
+
+The solver runs in float64 by default: importing this package enables JAX's x64 mode (set
+the environment variable ``TLISMNI_JAX_X64=0`` before importing to leave JAX's setting as it
+is). A model built with ``dtype=jnp.float32`` runs in float32.
+"""
+
+import os as _os
+
+import jax as _jax
+
+if _os.environ.get("TLISMNI_JAX_X64", "1") != "0":
+    _jax.config.update("jax_enable_x64", True)
+
+from . import scenes as scenes
+from ._analysis import constraint_residuals as constraint_residuals
+from ._analysis import energies as energies
+from ._integrator.newmark import HHT as HHT
+from ._integrator.newmark import AbstractNewmarkFamily as AbstractNewmarkFamily
+from ._integrator.newmark import Newmark as Newmark
+from ._integrator.tlismni import TLISMNI as TLISMNI
+from ._integrator.tlismni import State as State
+from ._integrator.tlismni import StepStats as StepStats
+from ._model.builder import ModelBuilder as ModelBuilder
+from ._model.builder import make_consistent as make_consistent
+from ._model.model import Model as Model
+from ._results import RESULTS as RESULTS
+from ._saveat import SaveAt as SaveAt
+from ._simulate import SimulationError as SimulationError
+from ._simulate import simulate as simulate
+from ._solution import Solution as Solution
+
+__version__ = "0.1.0"

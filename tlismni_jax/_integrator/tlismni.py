@@ -1,0 +1,340 @@
+"""The two-loop implicit sparse matrix numerical integration (TLISMNI) method, section 4.
+
+One step from t_n to t_{n+1} = t_n + h solves the nonlinear system of eq. 8 (see
+`../shared/paper/NOTES.md`) by two nested loops, without ever forming its Jacobian:
+
+    Step 1  partition q = [q_i, q_d] by Gaussian elimination with full pivoting of C_q
+            (kept from step to step; re-chosen when the dependent block becomes ill-conditioned)
+    outer loop (lax.while_loop) on the accelerations and multipliers (q̈_k, λ_k):
+      Step 3  Newmark/HHT formulas (eqs. 6–7) give q_i, q̇_i at t_{n+1} from q̈_i,k
+      Step 4  inner loop (lax.while_loop): Newton–Raphson on C(q_i, q_d, t_{n+1}) = 0 for q_d
+              (eq. 9); q_d starts from the Newmark prediction (section 5, item 5)
+      Step 5  dependent velocities from C_q q̇ = −C_t (eq. 10)
+      Step 2/6 eq. 5 (eq. 11 with HHT) at (q, q̇) gives q̈_{k+1}, λ_{k+1}; stop when
+              ‖q̈_{k+1} − q̈_k‖ and ‖λ_{k+1} − λ_k‖ are below tolerance
+
+A converged step satisfies eqs. 1 (or 11), 2, 3, 4, 6, 7 for the independent coordinates —
+the system of eq. 8 — up to the tolerances, and the constraints at all three levels to the
+inner tolerance and round-off. `TLISMNI.step` is a pure function of (model, state, dt).
+
+Equations 9 and 10 are written in the paper as n × n systems [C_q; I_in] x = [rhs; 0]. The
+identity rows fix the independent components, so the systems are solved in their exactly
+equivalent reduced form C_qd x_d = rhs − C_qi x_i (with x_i = 0 in eq. 9).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jaxtyping import Array, Bool, Float, Int
+
+from .._linalg import dense
+from .._misc import tol_floor
+from .._results import RESULTS
+from .._system import kinematics as kin
+from .newmark import AbstractNewmarkFamily, Newmark
+
+
+class State(eqx.Module):
+    """The integrator state at one time: everything a step needs, nothing derived twice.
+
+    `history` is what HHT-α carries to the next step: the eq.-5 accelerations q̄̈ at this time
+    (state-space form), or (C_qᵀλ − Q) here (the literal eq. 11).
+    `dep`/`ind` are the current coordinate partition and `rcond_ref` the conditioning of the
+    dependent block when the partition was chosen.
+    """
+
+    t: Float[Array, ""]
+    q: Float[Array, " n"]
+    qd: Float[Array, " n"]
+    qdd: Float[Array, " n"]
+    lam: Float[Array, " m"]
+    history: Float[Array, " n"]
+    dep: Int[Array, " m"]
+    ind: Int[Array, " n_m"]
+    rcond_ref: Float[Array, ""]
+
+
+class StepStats(eqx.Module):
+    """What one step cost and how it ended."""
+
+    outer_iterations: Int[Array, ""]
+    inner_iterations: Int[Array, ""]
+    repartitioned: Bool[Array, ""]
+    result: RESULTS
+    outer_error: Float[Array, ""]
+
+
+def _inf_norm(x):
+    return jnp.max(jnp.abs(x), initial=0.0)
+
+
+def _solve_eq5(model, alpha, t, q, qd, Cq, history):
+    """Eq. 5, or the literal eq. 11 of HHT: with μ = (1+α)λ,
+    [[M, C_qᵀ], [C_q, 0]] [q̈; μ] = [(1+α)Q + α(C_qᵀλ − Q)_n ; Q_d].
+    Returns q̈, λ and the force residual C_qᵀλ − Q (eq. 11's history term)."""
+    M = model.mass_matrix(q)
+    Q = model.generalized_forces(t, q, qd)
+    Qd = kin.acceleration_rhs(model, q, qd, t)
+    qdd, mu = dense.solve_augmented(M, Cq, (1 + alpha) * Q + alpha * history, Qd)
+    lam = mu / (1 + alpha)
+    return qdd, lam, Cq.T @ lam - Q
+
+
+def _accelerations(model, integrator, t, q, qd, Cq, dep, ind, history):
+    """Step 6: the accelerations and multipliers at (q, q̇), and the new HHT history.
+
+    Newmark: eq. 5. HHT, state-space form (default): the eq.-5 accelerations q̄̈ with the
+    HHT weighting applied to the independent ones,
+        q̈_i = (1 + α) q̄̈_i,{n+1} − α q̄̈_i,n,
+    and q̈_d from C_q q̈ = Q_d — HHT-α applied to the ODE the independent coordinates obey.
+    HHT, form "eq11": the paper's eq. 11 literally (see `HHT`)."""
+    alpha = integrator.alpha
+    if alpha != 0 and integrator.form == "eq11":
+        return _solve_eq5(model, alpha, t, q, qd, Cq, history)
+    qbar, lam, _ = _solve_eq5(model, 0.0, t, q, qd, Cq, history)
+    if alpha == 0:
+        return qbar, lam, qbar
+    # α P (q̄̈ − q̄̈_n), with P the projection onto C_q x = 0 that keeps the independent part.
+    b = alpha * (qbar - history)
+    b = b.at[dep].set(dense.solve_dependent(Cq[:, dep], -Cq[:, ind] @ b[ind]))
+    return qbar + b, lam, qbar
+
+
+class TLISMNI(eqx.Module):
+    """The TLISMNI solver.
+
+    **Arguments:**
+
+    - `integrator`: [`Newmark`][] (default: trapezoidal) or [`HHT`][].
+    - `rtol`, `atol`: outer-loop tolerances; a step has converged when
+      ‖Δq̈‖∞ ≤ atol + rtol‖q̈‖∞ and ‖Δλ‖∞ ≤ atol + rtol‖λ‖∞. An iteration that no longer
+      reduces the increment while within 100× of the tolerance has reached the round-off
+      floor and is accepted.
+    - `max_outer_iterations`: cap on the outer loop.
+    - `inner_tol`: the inner Newton loop stops when ‖C(q, t)‖∞ ≤ inner_tol.
+    - `max_inner_iterations`: cap on each inner loop.
+    - `predict_dependent`: start the inner loop from the Newmark prediction of the dependent
+      coordinates (section 5, item 5); otherwise from their latest values.
+    - `repartition`: when to choose the partition (step 1).
+        - `"every_step"` (default): at the start of every step, as section 4 states it. The
+          partition is then a function of the configuration alone, which keeps the
+          trapezoidal rule time-reversible: on the seed's 3-D pendulum (whose Euler
+          parameters force a switch twice per period) the energy error stays bounded
+          (1e-5 J at h = 1e-3), where any history-dependent switching drifts (≈1e-4 J per
+          period).
+        - `"on_ill_conditioning"`: keep the partition (and with it the sparsity pattern of
+          eqs. 9–10, section 5 item 1) until the dependent block's conditioning
+          (`dense.dependent_block_rcond`) falls below `repartition_ratio` times its value
+          when the partition was chosen.
+        - `"never"`: the initial partition throughout (fails where it becomes singular).
+    - `rank_tol`: relative pivot below which C_q counts as rank deficient (initialization).
+
+    Tolerances are floored at a few ulps of the model's dtype, so float32 runs never ask for
+    convergence below round-off.
+    """
+
+    integrator: AbstractNewmarkFamily = Newmark()
+    rtol: float = eqx.field(default=1e-8, static=True)
+    atol: float = eqx.field(default=1e-8, static=True)
+    max_outer_iterations: int = eqx.field(default=50, static=True)
+    inner_tol: float = eqx.field(default=1e-12, static=True)
+    max_inner_iterations: int = eqx.field(default=25, static=True)
+    predict_dependent: bool = eqx.field(default=True, static=True)
+    repartition: str = eqx.field(default="every_step", static=True)
+    repartition_ratio: float = eqx.field(default=0.1, static=True)
+    rank_tol: float = eqx.field(default=1e-9, static=True)
+
+    def __check_init__(self):
+        if not (self.rtol >= 0 and self.atol >= 0 and self.rtol + self.atol > 0):
+            raise ValueError("TLISMNI needs rtol >= 0, atol >= 0, not both zero.")
+        if self.inner_tol <= 0:
+            raise ValueError("TLISMNI needs inner_tol > 0.")
+        if self.max_outer_iterations < 1 or self.max_inner_iterations < 1:
+            raise ValueError("TLISMNI needs iteration caps >= 1.")
+        if self.repartition not in ("every_step", "on_ill_conditioning", "never"):
+            raise ValueError(
+                "TLISMNI(repartition=...) must be 'every_step', 'on_ill_conditioning' or "
+                f"'never'; got {self.repartition!r}."
+            )
+        if not (0 < self.repartition_ratio < 1):
+            raise ValueError("TLISMNI needs 0 < repartition_ratio < 1.")
+
+    # ---- tolerances scaled to the dtype --------------------------------------------------------
+    def _constraint_tol(self, q):
+        eps = jnp.finfo(q.dtype).eps
+        return jnp.maximum(self.inner_tol, 100 * eps * (1 + _inf_norm(q)))
+
+    # ---- Step 1: coordinate partitioning ------------------------------------------------------
+    def _partition(self, Cq):
+        dep, ind, _ = dense.full_pivot_partition(Cq)
+        return dep, ind, dense.dependent_block_rcond(Cq[:, dep])
+
+    def _maybe_repartition(self, model, state, h):
+        mode = self.repartition
+        if mode == "never" or model.n_constraints == 0:
+            return state.dep, state.ind, state.rcond_ref, jnp.array(False)
+        Cq = kin.constraint_jacobian(model, state.q, state.t)
+        if mode == "every_step":
+            # Chosen at the predicted mid-step configuration, so that a step and its time
+            # reverse see the same partition up to O(h²).
+            q_mid = state.q + 0.5 * h * state.qd + 0.125 * h**2 * state.qdd
+            dep, ind, rcond = self._partition(kin.constraint_jacobian(model, q_mid, state.t + h / 2))
+            changed = jnp.any(jnp.sort(dep) != jnp.sort(state.dep))
+            return dep, ind, rcond, changed
+        # "on_ill_conditioning": keep the partition until its dependent block degrades.
+        rcond = dense.dependent_block_rcond(Cq[:, state.dep])
+        need = rcond < self.repartition_ratio * state.rcond_ref
+        dep, ind, ref = lax.cond(
+            need,
+            lambda: self._partition(Cq),
+            lambda: (state.dep, state.ind, state.rcond_ref),
+        )
+        return dep, ind, ref, need
+
+    # ---- Step 4: inner Newton loop (eq. 9) -----------------------------------------------------
+    def _inner_loop(self, model, q, t, dep):
+        tol = self._constraint_tol(q)
+        C, Cq = kin.constraints_and_jacobian(model, q, t)
+
+        def cond(carry):
+            q, C, Cq, it = carry
+            bad = _inf_norm(C) > tol
+            return bad & (it < self.max_inner_iterations) & jnp.all(jnp.isfinite(C))
+
+        def body(carry):
+            q, C, Cq, it = carry
+            dq = dense.solve_dependent(Cq[:, dep], -C)
+            q = q.at[dep].add(dq)
+            C, Cq = kin.constraints_and_jacobian(model, q, t)
+            return q, C, Cq, it + 1
+
+        q, C, Cq, it = lax.while_loop(cond, body, (q, C, Cq, jnp.array(0)))
+        return q, Cq, it, _inf_norm(C) <= tol
+
+    # ---- Step 5: dependent velocities (eq. 10) -------------------------------------------------
+    @staticmethod
+    def _dependent_velocities(model, q, qd, t, Cq, dep, ind):
+        Ct = kin.constraint_time_derivative(model, q, t)
+        rhs = -Ct - Cq[:, ind] @ qd[ind]
+        return qd.at[dep].set(dense.solve_dependent(Cq[:, dep], rhs))
+
+    # ---- one step -----------------------------------------------------------------------------
+    def step(self, model, state: State, dt) -> tuple[State, StepStats]:
+        """Advance `state` by `dt`. Pure: the same inputs give the same outputs, and a
+        converged result satisfies eq. 8 to the tolerances."""
+        dtype = state.q.dtype
+        h = jnp.asarray(dt, dtype)
+        t1 = state.t + h
+        rtol, atol = tol_floor(dtype, self.rtol), tol_floor(dtype, self.atol)
+
+        dep, ind, rcond_ref, repartitioned = self._maybe_repartition(model, state, h)
+        dep_mask = jnp.zeros(state.q.shape, bool).at[dep].set(True)
+
+        def iterate(qdd_k, q_prev):
+            # Step 3: independent coordinates and velocities from eqs. 6–7; the same formulas
+            # predict the dependent ones (section 5, item 5).
+            q_pred, qd_pred = self.integrator(h, state.q, state.qd, state.qdd, qdd_k)
+            q_start = q_pred if self.predict_dependent else jnp.where(dep_mask, q_prev, q_pred)
+            # Step 4: inner loop.
+            q, Cq, n_inner, inner_ok = self._inner_loop(model, q_start, t1, dep)
+            # Step 5: dependent velocities.
+            qd = self._dependent_velocities(model, q, qd_pred, t1, Cq, dep, ind)
+            # Step 6 (eq. 5 / 11).
+            qdd, lam, history = _accelerations(model, self.integrator, t1, q, qd, Cq, dep, ind,
+                                               state.history)  # fmt: skip
+            return q, qd, qdd, lam, history, n_inner, inner_ok
+
+        def error(qdd_new, lam_new, qdd_old, lam_old):
+            e_a = _inf_norm(qdd_new - qdd_old) / (atol + rtol * _inf_norm(qdd_new))
+            e_l = _inf_norm(lam_new - lam_old) / (atol + rtol * _inf_norm(lam_new))
+            return jnp.maximum(e_a, e_l)
+
+        def converged(c):
+            # Within tolerance, or no longer decreasing while near it (the round-off floor).
+            stalled = (c["k"] >= 3) & (c["err"] >= c["err_prev"]) & (c["err"] <= 100)
+            return (c["err"] <= 1) | stalled
+
+        def cond(c):
+            ok = c["inner_ok"] & c["finite"]
+            return (~converged(c)) & (c["k"] < self.max_outer_iterations) & ok
+
+        def body(c):
+            q, qd, qdd, lam, residual, n_inner, inner_ok = iterate(c["qdd"], c["q"])
+            finite = jnp.all(jnp.isfinite(qdd)) & jnp.all(jnp.isfinite(lam))
+            return dict(
+                qdd=qdd, lam=lam, q=q, qd=qd, residual=residual, k=c["k"] + 1,
+                n_inner=c["n_inner"] + n_inner, err=error(qdd, lam, c["qdd"], c["lam"]),
+                err_prev=c["err"], inner_ok=inner_ok, finite=finite,
+            )  # fmt: skip
+
+        inf = jnp.array(jnp.inf, dtype)
+        init = dict(
+            qdd=state.qdd, lam=state.lam, q=state.q, qd=state.qd,
+            residual=state.history, k=jnp.array(0), n_inner=jnp.array(0), err=inf,
+            err_prev=inf, inner_ok=jnp.array(True), finite=jnp.array(True),
+        )  # fmt: skip
+        c = lax.while_loop(cond, body, init)
+
+        result = RESULTS.where(converged(c), RESULTS.successful, RESULTS.outer_max_iterations)
+        result = RESULTS.where(c["inner_ok"], result, RESULTS.inner_max_iterations)
+        finite = c["finite"] & jnp.all(jnp.isfinite(c["q"])) & jnp.all(jnp.isfinite(c["qd"]))
+        result = RESULTS.where(finite, result, RESULTS.nonfinite)
+
+        new_state = State(t1, c["q"], c["qd"], c["qdd"], c["lam"], c["residual"], dep, ind,
+                          rcond_ref)  # fmt: skip
+        stats = StepStats(c["k"], c["n_inner"], repartitioned, result, c["err"])
+        return new_state, stats
+
+    # ---- consistent initial conditions --------------------------------------------------------
+    def init(self, model, t0, q0=None, qd0=None) -> tuple[State, RESULTS]:
+        """A consistent initial state from approximate q0, q̇0 (default: the model's).
+
+        Positions are projected onto C(q, t0) = 0 by minimum-norm Gauss–Newton steps,
+        velocities orthogonally onto C_q q̇ + C_t = 0, and q̈0, λ0 follow from eq. 5.
+        The partition is chosen here. Returns the state and a result code
+        (`rank_deficient`, `inconsistent_initial_state` or `successful`).
+        """
+        q = model.q0 if q0 is None else jnp.asarray(q0, model.dtype)
+        qd = model.qd0 if qd0 is None else jnp.asarray(qd0, model.dtype)
+        t0 = jnp.asarray(t0, q.dtype)
+        m = model.n_constraints
+        rank_tol = max(self.rank_tol, 100 * float(jnp.finfo(q.dtype).eps))
+
+        def full_rank(Cq):
+            if m == 0:
+                return jnp.array(True)
+            piv = dense.full_pivot_partition(Cq)[2]
+            return piv[-1] > rank_tol * piv[0]
+
+        rank_ok = full_rank(kin.constraint_jacobian(model, q, t0))
+        tol = self._constraint_tol(q)
+
+        def cond(carry):
+            q, C, it = carry
+            return (_inf_norm(C) > tol) & (it < 50) & jnp.all(jnp.isfinite(q)) & rank_ok
+
+        def body(carry):
+            q, C, it = carry
+            _, Cq = kin.constraints_and_jacobian(model, q, t0)
+            dq = -Cq.T @ dense.solve_dependent(Cq @ Cq.T, C)
+            q = q + dq
+            return q, model.constraints(q, t0), it + 1
+
+        q, C, _ = lax.while_loop(cond, body, (q, model.constraints(q, t0), jnp.array(0)))
+        position_ok = (_inf_norm(C) <= tol) & jnp.all(jnp.isfinite(q))
+        Cq = kin.constraint_jacobian(model, q, t0)
+        rank_ok = rank_ok & full_rank(Cq)
+
+        v = kin.velocity_residual(model, q, qd, t0)
+        qd = qd - Cq.T @ dense.solve_dependent(Cq @ Cq.T, v)
+        qdd, lam, residual = _solve_eq5(model, 0.0, t0, q, qd, Cq, jnp.zeros_like(q))
+        dep, ind, rcond = self._partition(Cq)
+        if self.integrator.alpha == 0 or self.integrator.form != "eq11":
+            residual = qdd
+
+        result = RESULTS.where(position_ok, RESULTS.successful, RESULTS.inconsistent_initial_state)
+        result = RESULTS.where(rank_ok, result, RESULTS.rank_deficient)
+        return State(t0, q, qd, qdd, lam, residual, dep, ind, rcond), result

@@ -1,0 +1,72 @@
+"""Dense linear algebra for the two loops (small systems).
+
+- `full_pivot_partition`: Gaussian elimination with full pivoting on C_q (section 4, step 1).
+  Our own kernel because the partition is the point of it: the columns chosen as pivots are
+  the dependent coordinates, the rest the independent ones; LAPACK's getrf pivots rows only.
+- `solve_augmented`: eq. 5 (and eq. 11 with HHT) by a dense LU of the augmented matrix.
+- `dependent_block_rcond`: a cheap conditioning indicator of the dependent block C_qd, used to
+  decide when to re-partition.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+
+def full_pivot_partition(Cq):
+    """Partition the columns of C_q (m × n, m ≤ n) by Gaussian elimination with full pivoting.
+
+    **Returns:** `(dep, ind, pivots)`: the m dependent column indices in pivot order, the
+    n − m independent ones (ascending), and the absolute pivots (non-increasing for a
+    well-posed problem; a pivot ≈ 0 means C_q is rank deficient).
+    """
+    m, n = Cq.shape
+    rows = jnp.arange(m)
+    cols = jnp.arange(n)
+
+    def eliminate(k, carry):
+        A, colperm, pivots = carry
+        active = (rows >= k)[:, None] & (cols >= k)[None, :]
+        flat = jnp.argmax(jnp.where(active, jnp.abs(A), -1.0))
+        i, j = flat // n, flat % n
+        # swap row k <-> i and column k <-> j
+        A = A.at[jnp.stack([k, i])].set(A[jnp.stack([i, k])])
+        A = A.at[:, jnp.stack([k, j])].set(A[:, jnp.stack([j, k])])
+        colperm = colperm.at[jnp.stack([k, j])].set(colperm[jnp.stack([j, k])])
+        pivot = A[k, k]
+        safe = jnp.where(pivot == 0, 1.0, pivot)
+        factors = jnp.where(rows > k, A[:, k] / safe, 0.0)
+        A = A - factors[:, None] * A[k][None, :]
+        return A, colperm, pivots.at[k].set(jnp.abs(pivot))
+
+    init = (Cq, cols, jnp.zeros(m, Cq.dtype))
+    _, colperm, pivots = lax.fori_loop(0, m, eliminate, init)
+    dep = colperm[:m]
+    ind = jnp.sort(colperm[m:])
+    return dep, ind, pivots
+
+
+def dependent_block_rcond(B):
+    """min |u_kk| / max |u_kk| of the partially pivoted LU of B (m × m): ≈ 0 when singular."""
+    if B.shape[0] == 0:
+        return jnp.ones((), B.dtype)
+    lu, _ = jax.scipy.linalg.lu_factor(B)
+    d = jnp.abs(jnp.diag(lu))
+    return jnp.min(d) / jnp.maximum(jnp.max(d), jnp.finfo(B.dtype).tiny)
+
+
+def solve_augmented(M, Cq, rhs_q, rhs_c):
+    """Solve  [[M, C_qᵀ], [C_q, 0]] [q̈; μ] = [rhs_q; rhs_c]  (eq. 5) densely."""
+    n, m = M.shape[0], Cq.shape[0]
+    A = jnp.block([[M, Cq.T], [Cq, jnp.zeros((m, m), M.dtype)]])
+    x = jnp.linalg.solve(A, jnp.concatenate([rhs_q, rhs_c]))
+    return x[:n], x[n:]
+
+
+def solve_dependent(B, rhs):
+    """Solve C_qd x = rhs for the dependent components (eqs. 9 and 10 with I_in eliminated)."""
+    if B.shape[0] == 0:
+        return rhs
+    return jnp.linalg.solve(B, rhs)

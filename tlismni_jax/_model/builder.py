@@ -1,0 +1,456 @@
+"""`ModelBuilder`: write a mechanism in a few lines.
+
+    b = ModelBuilder(dim=3, gravity=(0, 0, -9.81))
+    bar = b.add_box("bar", size=(0.4, 0.02, 0.02), density=7800, position=(0.2, 0, 0))
+    b.add_spherical(b.ground, bar, point=(0, 0, 0))
+    model = b.build()          # q0, q̇0 projected onto the constraints
+
+Joint and force geometry is given in *global* coordinates at the initial configuration (a
+point, an axis) and converted to body-fixed data here. Numbers may be JAX arrays (so a whole
+scene can be built inside `jax.vmap` or `jax.grad`); checks on values run when they are
+concrete. Topology is checked always.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from .._misc import Index, default_float, is_concrete
+from . import forces as F
+from . import joints as J
+from .bodies import RigidBodies
+from .frames import FRAMES, euler_E, euler_from_rotation
+from .model import Model
+
+GROUND = -1
+
+
+def _perp_frame(axis):
+    """An orthonormal frame (u, v, w) with w along `axis` (columns)."""
+    w = axis / jnp.linalg.norm(axis)
+    helper = jnp.where(jnp.abs(w[0]) < 0.9, jnp.array([1.0, 0, 0]), jnp.array([0, 1.0, 0]))
+    u = jnp.cross(helper, w)
+    u = u / jnp.linalg.norm(u)
+    v = jnp.cross(w, u)
+    return jnp.stack([u, v, w], axis=1)
+
+
+class ModelBuilder:
+    """Collects bodies, joints and forces; `build()` returns a [`Model`][] with a consistent
+    initial state.
+
+    **Arguments:**
+
+    - `dim`: 3 for spatial scenes (Euler-parameter bodies), 2 for planar scenes (x, y, φ).
+    - `gravity`: the gravity vector (length `dim`).
+    - `dtype`: floating dtype of the model (default float64 when x64 is enabled).
+    """
+
+    ground = GROUND
+
+    def __init__(self, dim: int = 3, gravity=None, dtype=None):
+        if dim not in (2, 3):
+            raise ValueError(f"dim must be 2 (planar) or 3 (spatial); got {dim!r}.")
+        self.dim = dim
+        self.frame = FRAMES[dim]
+        self.dtype = dtype or default_float()
+        if gravity is None:
+            gravity = (0.0, 0.0, -9.81) if dim == 3 else (0.0, -9.81)
+        self.gravity = self._vec(gravity, "gravity")
+        self._bodies: list[dict] = []
+        self._joints: list[tuple[type, str, dict]] = []
+        self._forces: list[tuple[type, str, dict]] = []
+
+    # ---- helpers -----------------------------------------------------------------------------
+    def _vec(self, x, what, n=None):
+        x = jnp.asarray(x, dtype=self.dtype)
+        n = self.dim if n is None else n
+        if x.shape != (n,):
+            raise ValueError(f"{what} must have shape ({n},); got {x.shape}.")
+        return x
+
+    def _check_body(self, body, what="body") -> int:
+        if not isinstance(body, (int, np.integer)) or isinstance(body, bool):
+            raise ValueError(f"{what} must be a body handle returned by add_body (an int).")
+        if body != GROUND and not (0 <= body < len(self._bodies)):
+            raise ValueError(
+                f"{what}={body} refers to a body that is not in the model (it has "
+                f"{len(self._bodies)} bodies; use builder.ground for the ground)."
+            )
+        return int(body)
+
+    def _pose(self, body):
+        if body == GROUND:
+            R = jnp.zeros(self.dim, self.dtype)
+            A = jnp.eye(self.dim, dtype=self.dtype)
+            return R, A
+        b = self._bodies[body]
+        return b["position"], b["rotation"]
+
+    def _local_point(self, body, point):
+        R, A = self._pose(body)
+        return A.T @ (self._vec(point, "point") - R)
+
+    def _local_frame(self, body, Fglobal):
+        return self._pose(body)[1].T @ Fglobal
+
+    def _name(self, kind, name):
+        return name or f"{kind}{len(self._joints) + len(self._forces)}"
+
+    # ---- bodies ------------------------------------------------------------------------------
+    def add_body(self, name: str, *, mass, inertia, position, orientation=None, velocity=None,
+                 angular_velocity=None) -> int:  # fmt: skip
+        """Add a rigid body; returns its handle.
+
+        **Arguments:**
+
+        - `mass`: mass (> 0).
+        - `inertia`: inertia tensor about the centre of mass in body axes (3×3, symmetric
+          positive definite) in 3-D; the polar moment (> 0) in the plane.
+        - `position`: global position of the centre of mass.
+        - `orientation`: body-to-global rotation matrix (3-D) or angle φ (planar); identity.
+        - `velocity`, `angular_velocity`: initial velocity of the centre of mass and global
+          angular velocity (zero by default).
+        """
+        if any(b["name"] == name for b in self._bodies):
+            raise ValueError(f"A body named {name!r} already exists.")
+        d = self.dim
+        mass = jnp.asarray(mass, self.dtype)
+        inertia = jnp.asarray(inertia, self.dtype)
+        if d == 3 and inertia.shape != (3, 3):
+            raise ValueError(f"inertia of a 3-D body must be 3×3; got shape {inertia.shape}.")
+        if d == 2 and inertia.shape != ():
+            raise ValueError(f"inertia of a planar body is a scalar; got shape {inertia.shape}.")
+        if is_concrete(mass, inertia):
+            _check_mass_properties(name, np.asarray(mass), np.asarray(inertia))
+        position = self._vec(position, "position")
+        if d == 3:
+            rot = jnp.eye(3, dtype=self.dtype) if orientation is None else orientation
+            rot = jnp.asarray(rot, self.dtype)
+            if rot.shape != (3, 3):
+                raise ValueError("orientation of a 3-D body is a 3×3 rotation matrix.")
+            p = euler_from_rotation(rot)
+            omega = self._vec(angular_velocity if angular_velocity is not None else [0, 0, 0],
+                              "angular_velocity")  # fmt: skip
+            pd = 0.5 * euler_E(p).T @ omega  # ω = 2 E ṗ and E Eᵀ = I  ⇒  ṗ = ½ Eᵀ ω
+            q = jnp.concatenate([position, p])
+        else:
+            phi = jnp.asarray(0.0 if orientation is None else orientation, self.dtype)
+            c, s = jnp.cos(phi), jnp.sin(phi)
+            rot = jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
+            omega = jnp.asarray(0.0 if angular_velocity is None else angular_velocity, self.dtype)
+            pd = omega[None]
+            q = jnp.concatenate([position, phi[None]])
+        v = self._vec(velocity if velocity is not None else [0.0] * d, "velocity")
+        qd = jnp.concatenate([v, pd])
+        self._bodies.append(dict(name=name, mass=mass, inertia=inertia, position=position,
+                                 rotation=rot, q=q, qd=qd))  # fmt: skip
+        return len(self._bodies) - 1
+
+    def add_box(self, name: str, *, size, density, position, orientation=None, **kw) -> int:
+        """A homogeneous box of edge lengths `size` (body axes) and `density`: mass and
+        inertia follow (m = ρabc, J = m/12 diag(b²+c², a²+c², a²+b²); planar: a, b)."""
+        size = jnp.asarray(size, self.dtype)
+        if size.shape != (self.dim,):
+            raise ValueError(f"size must have shape ({self.dim},); got {size.shape}.")
+        if is_concrete(size, density):
+            if np.any(np.asarray(size) <= 0) or not np.all(np.isfinite(np.asarray(size))):
+                raise ValueError(f"box {name!r}: size must be positive and finite; got {size}.")
+            if not (np.isfinite(density) and density > 0):
+                raise ValueError(f"box {name!r}: density must be positive; got {density}.")
+        if self.dim == 3:
+            a, b, c = size[0], size[1], size[2]
+            mass = density * a * b * c
+            inertia = mass / 12 * jnp.diag(jnp.stack([b**2 + c**2, a**2 + c**2, a**2 + b**2]))
+        else:
+            a, b = size[0], size[1]
+            mass = density * a * b  # per unit thickness
+            inertia = mass / 12 * (a**2 + b**2)
+        return self.add_body(name, mass=mass, inertia=inertia, position=position,
+                             orientation=orientation, **kw)  # fmt: skip
+
+    # ---- joints ------------------------------------------------------------------------------
+    def _add_joint(self, cls, kind, name, i, j, **params):
+        if self.dim not in cls.dims:
+            raise ValueError(f"A {kind} joint is not defined for dim={self.dim}.")
+        i, j = self._check_body(i, "body_i"), self._check_body(j, "body_j")
+        if i == j:
+            raise ValueError(f"A {kind} joint needs two different bodies; got {i} twice.")
+        self._joints.append((cls, self._name(kind, name), dict(i=i, j=j, **params)))
+
+    def add_spherical(self, body_i, body_j, point, name=None):
+        """Spherical joint (3-D): the bodies share the global `point`."""
+        if self.dim != 3:
+            raise ValueError("add_spherical is 3-D; use add_revolute in a planar scene.")
+        s_i, s_j = self._local_point(body_i, point), self._local_point(body_j, point)
+        self._add_joint(J.Spherical, "spherical", name, body_i, body_j, s_i=s_i, s_j=s_j)
+
+    def add_revolute(self, body_i, body_j, point, axis=None, name=None):
+        """Revolute joint at global `point`: about `axis` in 3-D; a pin joint in the plane."""
+        if self.dim == 2:
+            s_i, s_j = self._local_point(body_i, point), self._local_point(body_j, point)
+            self._add_joint(J.Spherical, "revolute", name, body_i, body_j, s_i=s_i, s_j=s_j)
+            return
+        self._framed(J.Revolute, "revolute", name, body_i, body_j, point, axis)
+
+    def _framed(self, cls, kind, name, body_i, body_j, point, axis, frame=None):
+        if axis is None and frame is None:
+            raise ValueError(f"A 3-D {kind} joint needs an axis.")
+        Fg = _perp_frame(self._vec(axis, "axis")) if frame is None else frame
+        self._add_joint(
+            cls, kind, name, body_i, body_j,
+            s_i=self._local_point(body_i, point), s_j=self._local_point(body_j, point),
+            F_i=self._local_frame(body_i, Fg), F_j=self._local_frame(body_j, Fg),
+        )  # fmt: skip
+
+    def add_prismatic(self, body_i, body_j, point, axis, name=None):
+        """Prismatic (translational) joint sliding along global `axis` through `point`."""
+        if self.dim == 2:
+            s_i, s_j = self._local_point(body_i, point), self._local_point(body_j, point)
+            a = self._vec(axis, "axis")
+            normal = jnp.stack([-a[1], a[0]]) / jnp.linalg.norm(a)
+            n_j = self._pose(body_j)[1].T @ normal
+            theta0 = self._angle(body_i) - self._angle(body_j)
+            self._add_joint(J.PlanarPrismatic, "prismatic", name, body_i, body_j,
+                            s_i=s_i, s_j=s_j, n_j=n_j, theta0=theta0)  # fmt: skip
+            return
+        self._framed(J.Prismatic, "prismatic", name, body_i, body_j, point, axis)
+
+    def add_cylindrical(self, body_i, body_j, point, axis, name=None):
+        """Cylindrical joint (3-D): rotation about and sliding along `axis`."""
+        self._framed(J.Cylindrical, "cylindrical", name, body_i, body_j, point, axis)
+
+    def add_universal(self, body_i, body_j, point, axis_i, axis_j, name=None):
+        """Universal joint (3-D) at `point`; the cross axes `axis_i` (on body i) and `axis_j`
+        (on body j) must be perpendicular."""
+        ai, aj = self._vec(axis_i, "axis_i"), self._vec(axis_j, "axis_j")
+        if is_concrete(ai, aj) and abs(float(ai @ aj)) > 1e-9 * float(
+            jnp.linalg.norm(ai) * jnp.linalg.norm(aj)
+        ):
+            raise ValueError("A universal joint's cross axes must be perpendicular.")
+        i, j = self._check_body(body_i), self._check_body(body_j)
+        Fi, Fj = _perp_frame(ai), _perp_frame(aj)
+        self._add_joint(
+            J.Universal, "universal", name, i, j,
+            s_i=self._local_point(i, point), s_j=self._local_point(j, point),
+            F_i=self._local_frame(i, Fi), F_j=self._local_frame(j, Fj),
+        )  # fmt: skip
+
+    def add_fixed(self, body_i, body_j, point=None, name=None):
+        """Fixed joint (3-D): no relative motion (a weld at `point`, default body i's CG)."""
+        i = self._check_body(body_i)
+        point = self._pose(i)[0] if point is None else point
+        self._framed(J.Fixed, "fixed", name, body_i, body_j, point, None,
+                     frame=jnp.eye(3, dtype=self.dtype))  # fmt: skip
+
+    def add_distance(self, body_i, body_j, point_i, point_j, length=None, name=None):
+        """Distance constraint between two global points (default length: their distance)."""
+        pi, pj = self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
+        length = jnp.linalg.norm(pi - pj) if length is None else jnp.asarray(length, self.dtype)
+        if is_concrete(length) and not float(length) > 0:
+            raise ValueError(f"A distance constraint needs length > 0; got {float(length)}.")
+        self._add_joint(J.Distance, "distance", name, body_i, body_j,
+                        s_i=self._local_point(body_i, pi), s_j=self._local_point(body_j, pj),
+                        length=length)  # fmt: skip
+
+    def add_drive(self, body, coordinate, fn: Callable, params=(), relative_to=GROUND,
+                  name=None):  # fmt: skip
+        """Driving constraint q_body[c] − q_rel[c] = fn(t, params) on one coordinate, named by
+        index or by name ('x', 'y', 'z', 'phi', ...); `fn` is a pure JAX function of t."""
+        names = self.frame.coordinate_names
+        c = names.index(coordinate) if isinstance(coordinate, str) and coordinate in names else coordinate
+        if not isinstance(c, int) or not 0 <= c < len(names):
+            raise ValueError(f"coordinate must be one of {names} or an index; got {coordinate!r}.")
+        _check_callable(fn, "fn")
+        self._add_joint(J.DriveCoordinate, "drive", name, body, relative_to,
+                        coordinate=c, fn=fn, params=jnp.asarray(params, self.dtype))  # fmt: skip
+
+    def add_angle_drive(self, body_i, body_j, axis, fn: Callable, params=(), name=None):
+        """Driving constraint (3-D) on the rotation of body j relative to body i about the
+        global `axis`: θ(q) = fn(t, params)."""
+        Fg = _perp_frame(self._vec(axis, "axis"))
+        _check_callable(fn, "fn")
+        self._add_joint(J.DriveAngle, "angle_drive", name, body_i, body_j,
+                        F_i=self._local_frame(body_i, Fg), F_j=self._local_frame(body_j, Fg),
+                        fn=fn, params=jnp.asarray(params, self.dtype))  # fmt: skip
+
+    def _angle(self, body):
+        return jnp.zeros((), self.dtype) if body == GROUND else self._bodies[body]["q"][2]
+
+    # ---- forces ------------------------------------------------------------------------------
+    def _add_force(self, cls, kind, name, **params):
+        self._forces.append((cls, self._name(kind, name), params))
+
+    def add_spring_damper(self, body_i, body_j, point_i, point_j, stiffness, damping=0.0,
+                          rest_length=None, name=None):  # fmt: skip
+        """Linear spring-damper between two global points (rest length default: their
+        initial distance)."""
+        i, j = self._check_body(body_i, "body_i"), self._check_body(body_j, "body_j")
+        pi, pj = self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
+        rest = jnp.linalg.norm(pi - pj) if rest_length is None else rest_length
+        _check_nonnegative(stiffness=stiffness, damping=damping)
+        self._add_force(F.SpringDamper, "spring", name, i=i, j=j,
+                        s_i=self._local_point(i, pi), s_j=self._local_point(j, pj),
+                        stiffness=stiffness, damping=damping, rest=rest)  # fmt: skip
+
+    def add_rotational_spring_damper(self, body_i, body_j, stiffness, damping=0.0, axis=None,
+                                     rest_angle=0.0, name=None):  # fmt: skip
+        """Rotational spring-damper on the rotation of body j relative to body i (about the
+        global `axis` in 3-D, measured from the initial configuration + `rest_angle`)."""
+        i, j = self._check_body(body_i, "body_i"), self._check_body(body_j, "body_j")
+        _check_nonnegative(stiffness=stiffness, damping=damping)
+        if self.dim == 3:
+            if axis is None:
+                raise ValueError("A 3-D rotational spring-damper needs an axis.")
+            Fg = _perp_frame(self._vec(axis, "axis"))
+        else:
+            Fg = jnp.eye(3, dtype=self.dtype)
+            rest_angle = rest_angle + self._angle(j) - self._angle(i)
+        self._add_force(F.RotationalSpringDamper, "rotational_spring", name, i=i, j=j,
+                        F_i=self._local_frame(i, Fg) if self.dim == 3 else Fg,
+                        F_j=self._local_frame(j, Fg) if self.dim == 3 else Fg,
+                        stiffness=stiffness, damping=damping, rest=rest_angle)  # fmt: skip
+
+    def add_force(self, body, fn: Callable, point=None, params=(), name=None):
+        """Applied force fn(t, q, q̇, params) (global components) at the global `point`
+        (default: the centre of mass) of `body`."""
+        b = self._check_body(body)
+        if b == GROUND:
+            raise ValueError("A force on the ground does nothing; pick a moving body.")
+        _check_callable(fn, "fn")
+        point = self._pose(b)[0] if point is None else point
+        self._add_force(F.AppliedForce, "force", name, i=b, s=self._local_point(b, point), fn=fn,
+                        params=jnp.asarray(params, self.dtype))  # fmt: skip
+
+    def add_torque(self, body, fn: Callable, params=(), name=None):
+        """Applied torque fn(t, q, q̇, params) (global components; scalar in the plane)."""
+        b = self._check_body(body)
+        if b == GROUND:
+            raise ValueError("A torque on the ground does nothing; pick a moving body.")
+        _check_callable(fn, "fn")
+        self._add_force(F.AppliedTorque, "torque", name, i=b, fn=fn,
+                        params=jnp.asarray(params, self.dtype))  # fmt: skip
+
+    # ---- build -------------------------------------------------------------------------------
+    def _coord_index(self, body):
+        nc = self.frame.n_coordinates
+        start = len(self._bodies) * nc if body == GROUND else body * nc
+        return np.arange(start, start + nc)
+
+    def build(self, project: bool = True):
+        """Assemble the [`Model`][]. With `project=True` (default) the initial state is made
+        consistent (positions and velocities projected onto the constraints); a model whose
+        constraints are redundant or cannot be met raises `ValueError`."""
+        if not self._bodies:
+            raise ValueError("The model has no bodies; add one with add_body or add_box.")
+        dt = self.dtype
+        bodies = RigidBodies(
+            mass=jnp.stack([b["mass"] for b in self._bodies]).astype(dt),
+            inertia=jnp.stack([b["inertia"] for b in self._bodies]).astype(dt),
+            index=Index([self._coord_index(i) for i in range(len(self._bodies))]),
+            frame=self.frame,
+            names=tuple(b["name"] for b in self._bodies),
+        )
+        joints = tuple(self._group(cls, items, joint=True) for cls, items in _groups(self._joints))
+        forces = tuple(self._group(cls, items, joint=False) for cls, items in _groups(self._forces))
+        model = Model(
+            bodies=bodies, joints=joints, forces=forces, gravity=self.gravity,
+            q0=jnp.concatenate([b["q"] for b in self._bodies]).astype(dt),
+            qd0=jnp.concatenate([b["qd"] for b in self._bodies]).astype(dt),
+            frame=self.frame,
+        )  # fmt: skip
+        return make_consistent(model) if project else model
+
+    def _group(self, cls, items, joint):
+        names = tuple(name for name, _ in items)
+        first = items[0][1]
+        kw = dict(frame=self.frame, names=names)
+        if "i" in first and cls not in (F.AppliedForce, F.AppliedTorque):
+            kw["index_i"] = Index([self._coord_index(p["i"]) for _, p in items])
+            kw["index_j"] = Index([self._coord_index(p["j"]) for _, p in items])
+        static = {"coordinate", "fn"}
+        if cls in (F.AppliedForce, F.AppliedTorque):
+            (_, p), = items
+            kw.update(index=Index(self._coord_index(p["i"])), fn=p["fn"],
+                      n=len(self._bodies) * self.frame.n_coordinates, params=p["params"])  # fmt: skip
+            if cls is F.AppliedForce:
+                kw["s"] = p["s"]
+            return cls(**kw)
+        for key, value in first.items():
+            if key in ("i", "j"):
+                continue
+            if key in static:
+                kw[key] = value
+            else:
+                kw[key] = jnp.stack([jnp.asarray(p[key], self.dtype) for _, p in items])
+        return cls(**kw)
+
+
+def _groups(items):
+    """Group joint/force specs by class, in first-appearance order. Elements that carry a
+    user function (drives, applied loads) form groups of one."""
+    out: list[tuple[type, list]] = []
+    for cls, name, params in items:
+        if "fn" in params:
+            out.append((cls, [(name, params)]))
+            continue
+        for c, group in out:
+            if c is cls and "fn" not in group[0][1]:
+                group.append((name, params))
+                break
+        else:
+            out.append((cls, [(name, params)]))
+    return out
+
+
+def _check_callable(fn, what):
+    if not callable(fn):
+        raise ValueError(f"{what} must be a callable pure JAX function; got {type(fn).__name__}.")
+
+
+def _check_nonnegative(**values):
+    for k, v in values.items():
+        if is_concrete(v):
+            a = np.asarray(v, dtype=float)
+            if not np.all(np.isfinite(a)) or np.any(a < 0):
+                raise ValueError(f"{k} must be finite and >= 0; got {v}.")
+
+
+def _check_mass_properties(name, mass, inertia):
+    if not (np.isfinite(mass) and mass > 0):
+        raise ValueError(f"body {name!r}: mass must be positive and finite; got {mass}.")
+    if not np.all(np.isfinite(inertia)):
+        raise ValueError(f"body {name!r}: inertia must be finite; got {inertia}.")
+    if inertia.ndim == 0:
+        if not inertia > 0:
+            raise ValueError(f"body {name!r}: polar moment of inertia must be > 0; got {inertia}.")
+        return
+    if not np.allclose(inertia, inertia.T, rtol=1e-10, atol=1e-14 * np.abs(inertia).max()):
+        raise ValueError(f"body {name!r}: inertia tensor must be symmetric; got\n{inertia}.")
+    ev = np.linalg.eigvalsh(inertia)
+    if not np.all(ev > 0):
+        raise ValueError(
+            f"body {name!r}: inertia tensor must be positive definite; principal moments {ev}."
+        )
+    if ev[0] + ev[1] < ev[2] * (1 - 1e-12):
+        raise ValueError(
+            f"body {name!r}: principal moments {ev} violate the triangle inequality "
+            "I1 + I2 >= I3; no physical body has this inertia."
+        )
+
+
+def make_consistent(model, t0=0.0, solver=None):
+    """Return `model` with q0, q̇0 projected onto the position and velocity constraints at t0.
+    Raises `ValueError` (concrete inputs) when the constraints are redundant or cannot be met."""
+    from .._integrator.tlismni import TLISMNI
+    from .._simulate import check_init_result
+
+    solver = TLISMNI() if solver is None else solver
+    state, result = solver.init(model, t0)
+    check_init_result(result, state)
+    import equinox as eqx
+
+    return eqx.tree_at(lambda m: (m.q0, m.qd0), model, (state.q, state.qd))

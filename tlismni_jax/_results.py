@@ -1,0 +1,28 @@
+"""Result codes. Loops never throw: failure travels as a `RESULTS` item and becomes one clear
+error at the top (`simulate(..., throw=True)`), or is returned with the partial solution."""
+
+import equinox as eqx
+
+
+class RESULTS(eqx.Enumeration):
+    successful = ""
+    outer_max_iterations = (
+        "The outer loop (eq. 5 fixed point on q̈, λ) did not converge within "
+        "`max_outer_iterations`. Reduce `dt`, loosen `rtol`/`atol`, or raise the cap."
+    )
+    inner_max_iterations = (
+        "The inner Newton loop (eq. 9, dependent coordinates) did not converge within "
+        "`max_inner_iterations`. Reduce `dt`, or check for a singular configuration."
+    )
+    nonfinite = (
+        "A non-finite value (NaN or Inf) appeared in the step. Reduce `dt` or check the "
+        "model's forces and parameters."
+    )
+    rank_deficient = (
+        "The constraint Jacobian C_q is rank deficient: the model has redundant or "
+        "conflicting constraints. Remove the redundant joints or equations."
+    )
+    inconsistent_initial_state = (
+        "The initial state could not be projected onto the position constraints C(q, t0) = 0: "
+        "no nearby configuration satisfies the joints. Check the joint definitions and q0."
+    )

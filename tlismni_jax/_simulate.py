@@ -1,0 +1,230 @@
+"""`simulate`: the driver, in the spirit of diffrax's `diffeqsolve`.
+
+The time loop is a `lax.scan` (nested: chunks of `SaveAt.every` steps) inside one
+`eqx.filter_jit`; each step is `solver.step`, whose loops are `lax.while_loop`s. Failure of a
+step freezes the state, is recorded with its step index and time, and at the top becomes one
+clear error (`throw=True`) or is returned with the partial solution (`throw=False`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from ._integrator.tlismni import TLISMNI, State, StepStats
+from ._misc import is_concrete
+from ._results import RESULTS
+from ._saveat import SaveAt
+from ._solution import Solution
+
+
+class SimulationError(RuntimeError):
+    """A step failed (its loops hit their caps or produced non-finite values)."""
+
+
+# ---- input checks ---------------------------------------------------------------------------
+
+
+def _time_grid(t0, t1, dt):
+    for name, v in (("t0", t0), ("t1", t1), ("dt", dt)):
+        if not is_concrete(v) or np.ndim(v) != 0:
+            raise ValueError(
+                f"{name} must be a Python or NumPy scalar (the number of steps is static). "
+                "Under jax.jit pass it as a static argument, or use eqx.filter_jit."
+            )
+        if not math.isfinite(float(v)):
+            raise ValueError(f"{name} must be finite; got {v}.")
+    t0, t1, dt = float(t0), float(t1), float(dt)
+    if dt <= 0:
+        raise ValueError(f"dt must be > 0; got dt={dt}.")
+    if t1 <= t0:
+        raise ValueError(f"t1 must be > t0; got t0={t0}, t1={t1}.")
+    n = max(1, math.ceil((t1 - t0) / dt - 1e-9))
+    last = (t1 - t0) - (n - 1) * dt
+    return t0, dt, n, last
+
+
+def _leaf_names(tree):
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return [(jax.tree_util.keystr(p), x) for p, x in flat if eqx.is_inexact_array(x)]
+
+
+def check_values(model, q0=None, qd0=None):
+    """NaN/Inf in parameters or the initial state, and non-physical masses: `ValueError`
+    naming the leaf when the values are concrete; `eqx.error_if` checks when traced."""
+    tree = {"model": model, "q0": q0, "qd0": qd0}
+    bodies = model.bodies
+    mass_ok_fn = lambda: jnp.all(bodies.mass > 0)  # noqa: E731
+
+    def inertia_ok_fn():
+        J = bodies.inertia
+        if J.ndim == 1:
+            return jnp.all(J > 0)
+        sym = jnp.allclose(J, jnp.swapaxes(J, -1, -2))
+        return sym & jnp.all(jnp.linalg.eigvalsh(0.5 * (J + jnp.swapaxes(J, -1, -2))) > 0)
+
+    if is_concrete(tree):
+        for name, x in _leaf_names(tree):
+            if not np.all(np.isfinite(np.asarray(x))):
+                raise ValueError(f"{name} contains NaN or Inf; all parameters and the initial "
+                                 "state must be finite.")  # fmt: skip
+        if not bool(mass_ok_fn()):
+            raise ValueError(f"Body masses must be positive; got {np.asarray(bodies.mass)}.")
+        if not bool(inertia_ok_fn()):
+            raise ValueError("Body inertias must be symmetric positive definite.")
+        return model
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for _, x in _leaf_names(tree)]))
+    model = eqx.error_if(model, ~finite, "NaN or Inf in the model parameters or initial state.")
+    model = eqx.error_if(model, ~mass_ok_fn(), "Body masses must be positive.")
+    return eqx.error_if(model, ~inertia_ok_fn(), "Body inertias must be positive definite.")
+
+
+def check_init_result(result, state):
+    """Turn an initialization failure into `ValueError` (concrete) or a runtime check."""
+    if is_concrete(result._value):
+        if result != RESULTS.successful:
+            raise ValueError(RESULTS[result])
+        return state
+    return result.error_if(state, result != RESULTS.successful)
+
+
+# ---- the compiled time loop -------------------------------------------------------------------
+
+
+class _Carry(eqx.Module):
+    state: State
+    result: RESULTS
+    failed_step: jax.Array
+    t_fail: jax.Array
+    i: jax.Array
+
+
+def _step(model, solver, dt, last_dt, n_steps, carry: _Carry):
+    h = jnp.where(carry.i == n_steps - 1, last_dt, dt)
+    ok = carry.result == RESULTS.successful
+
+    def attempt(state):
+        return solver.step(model, state, h)
+
+    def skip(state):
+        zero = jnp.array(0)
+        return state, StepStats(zero, zero, jnp.array(False), RESULTS.successful,
+                                jnp.zeros((), state.q.dtype))  # fmt: skip
+
+    new_state, stats = lax.cond(ok, attempt, skip, carry.state)
+    failed_now = ok & (stats.result != RESULTS.successful)
+    state = jax.tree.map(lambda a, b: jnp.where(failed_now, a, b), carry.state, new_state)
+    result = RESULTS.where(failed_now, stats.result, carry.result)
+    new = _Carry(
+        state=state,
+        result=result,
+        failed_step=jnp.where(failed_now, carry.i, carry.failed_step),
+        t_fail=jnp.where(failed_now, carry.state.t, carry.t_fail),
+        i=carry.i + 1,
+    )
+    return new, (stats.outer_iterations, stats.inner_iterations, stats.repartitioned)
+
+
+def _snapshot(state: State):
+    return (state.t, state.q, state.qd, state.qdd, state.lam)
+
+
+@eqx.filter_jit
+def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt):
+    dtype = state0.q.dtype
+    carry = _Carry(state0, RESULTS.successful, jnp.array(-1), jnp.array(jnp.nan, dtype),
+                   jnp.array(0))  # fmt: skip
+    dt, last_dt = jnp.asarray(dt, dtype), jnp.asarray(last_dt, dtype)
+    step = lambda c, _: _step(model, solver, dt, last_dt, n_steps, c)  # noqa: E731
+
+    k = n_steps if saveat.t1_only else min(saveat.every, n_steps)
+    n_chunks, rem = divmod(n_steps, k)
+
+    def chunk(c, _):
+        c, stats = lax.scan(step, c, None, length=k)
+        return c, (_snapshot(c.state), stats)
+
+    carry, (snaps, stats) = lax.scan(chunk, carry, None, length=n_chunks)
+    stats = jax.tree.map(lambda x: x.reshape(-1), stats)
+    parts = [snaps]
+    if rem:
+        carry, rem_stats = lax.scan(step, carry, None, length=rem)
+        parts.append(jax.tree.map(lambda x: x[None], _snapshot(carry.state)))
+        stats = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), stats, rem_stats)
+    if saveat.t0:
+        parts.insert(0, jax.tree.map(lambda x: x[None], _snapshot(state0)))
+    ts, q, qd, qdd, lam = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
+    return Solution(ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, outer_iterations=stats[0],
+                    inner_iterations=stats[1], repartitioned=stats[2], result=carry.result,
+                    failed_step=carry.failed_step, t_fail=carry.t_fail,
+                    final_state=carry.state)  # fmt: skip
+
+
+@eqx.filter_jit
+def _init(model, solver, t0, q0, qd0):
+    return solver.init(model, t0, q0, qd0)
+
+
+# ---- public entry point -----------------------------------------------------------------------
+
+
+def simulate(
+    model,
+    solver: TLISMNI | None = None,
+    t0=0.0,
+    t1=1.0,
+    dt=1e-3,
+    *,
+    saveat: SaveAt = SaveAt(),
+    q0=None,
+    qd0=None,
+    throw: bool = True,
+) -> Solution:
+    """Integrate a multibody model from t0 to t1 with fixed steps dt (the last step is
+    shortened to land on t1).
+
+    **Arguments:**
+
+    - `model`: a [`Model`][] (from [`ModelBuilder`][] or `tlismni_jax.scenes`).
+    - `solver`: the integration method; default `TLISMNI()` (trapezoidal Newmark).
+    - `t0`, `t1`, `dt`: Python/NumPy scalars (they fix the number of steps, a static size).
+    - `saveat`: which steps to keep ([`SaveAt`][]).
+    - `q0`, `qd0`: initial coordinates and velocities, overriding the model's; they are made
+      consistent with the constraints at t0 first.
+    - `throw`: raise [`SimulationError`][] if a step fails; with `False`, return the partial
+      solution with `sol.result`, `sol.failed_step` and `sol.t_fail` set.
+
+    **Returns:** a [`Solution`][].
+
+    Works under `jax.jit` (pass t0, t1, dt statically), `jax.vmap` (over model parameters or
+    initial states) and `jax.grad` of the model parameters in forward mode.
+    """
+    solver = TLISMNI() if solver is None else solver
+    if not isinstance(saveat, SaveAt):
+        raise ValueError(f"saveat must be a tlismni_jax.SaveAt; got {type(saveat).__name__}.")
+    t0, dt, n_steps, last_dt = _time_grid(t0, t1, dt)
+    n = model.n_coordinates
+    for name, v in (("q0", q0), ("qd0", qd0)):
+        if v is not None and jnp.shape(v) != (n,):
+            raise ValueError(f"{name} must have shape ({n},); got {jnp.shape(v)}.")
+    model = check_values(model, q0, qd0)
+    state0, result = _init(model, solver, t0, q0, qd0)
+    state0 = check_init_result(result, state0)
+    sol = _integrate(model, solver, state0, dt, last_dt, n_steps, saveat)
+    if throw:
+        failed = sol.result != RESULTS.successful
+        if is_concrete(sol):
+            if bool(failed):
+                raise SimulationError(
+                    f"{RESULTS[sol.result]} (step {int(sol.failed_step)}, from "
+                    f"t = {float(sol.t_fail):.6g} s). Pass throw=False to get the partial "
+                    "solution."
+                )
+        else:
+            sol = sol.result.error_if(sol, failed)
+    return sol

@@ -1,0 +1,44 @@
+"""The result of `simulate`."""
+
+from __future__ import annotations
+
+import equinox as eqx
+from jaxtyping import Array, Bool, Float, Int
+
+from ._integrator.tlismni import State
+from ._results import RESULTS
+
+
+class Solution(eqx.Module):
+    """A trajectory and how it was computed.
+
+    **Fields:**
+
+    - `ts`: saved times, shape `(S,)`.
+    - `q`, `qd`, `qdd`: coordinates, velocities, accelerations at `ts`, `(S, n)`.
+    - `lam`: Lagrange multipliers at `ts`, `(S, m)`.
+    - `outer_iterations`, `inner_iterations`: per step `(N,)` (inner: summed over the step's
+      outer iterations); `repartitioned`: per step, whether the partition was re-chosen.
+    - `result`: `RESULTS.successful`, or the first failure.
+    - `failed_step`, `t_fail`: index and start time of the first failed step (−1 and NaN
+      when none failed). After a failure the state is frozen: later saved values repeat the
+      last good state.
+    - `final_state`: the integrator state at the end, to continue a run.
+    """
+
+    ts: Float[Array, " S"]
+    q: Float[Array, "S n"]
+    qd: Float[Array, "S n"]
+    qdd: Float[Array, "S n"]
+    lam: Float[Array, "S m"]
+    outer_iterations: Int[Array, " N"]
+    inner_iterations: Int[Array, " N"]
+    repartitioned: Bool[Array, " N"]
+    result: RESULTS
+    failed_step: Int[Array, ""]
+    t_fail: Float[Array, ""]
+    final_state: State
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.outer_iterations.shape[-1])

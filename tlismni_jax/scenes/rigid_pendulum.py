@@ -1,0 +1,53 @@
+"""The seed's rigid pendulum (section 6, Figs. 1–3)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import scipy.special
+
+from .._model.builder import ModelBuilder
+
+
+def rigid_pendulum(
+    length=0.4,
+    width=0.02,
+    height=0.02,
+    density=7800.0,
+    g=9.81,
+    initial_angle=0.0,
+    dtype=None,
+):
+    """A homogeneous bar (length × width × height, body axes x, y, z) hanging from ground by a
+    spherical joint at the centre of one end face, released from rest.
+
+    The pivot is the origin, gravity is −z, the bar starts in the x–z plane at
+    `initial_angle` below the horizontal +x axis (0: horizontal, the paper's case). The
+    arguments may be JAX arrays (e.g. to `jax.vmap` over the initial angle).
+    """
+    b = ModelBuilder(dim=3, gravity=(0.0, 0.0, -g), dtype=dtype)
+    c, s = jnp.cos(initial_angle), jnp.sin(initial_angle)
+    rot = jnp.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # about y: +x → (c, 0, −s)
+    half = 0.5 * jnp.asarray(length)
+    bar = b.add_box(
+        "bar",
+        size=jnp.stack([jnp.asarray(length), jnp.asarray(width), jnp.asarray(height)]),
+        density=density,
+        position=jnp.stack([half * c, 0.0 * c, -half * s]),
+        orientation=rot,
+    )
+    b.add_spherical(b.ground, bar, point=(0.0, 0.0, 0.0), name="pivot")
+    return b.build()
+
+
+def rigid_pendulum_period(length=0.4, height=0.02, g=9.81, amplitude=np.pi / 2):
+    """Exact period of the bar's plane swing: a physical pendulum with moment of inertia about
+    the pivot I_O = m (L² + h²)/12 + m (L/2)² and CG distance d = L/2,
+
+        T = 4 √(I_O / (m g d)) K(sin²(θ₀/2))
+
+    with K the complete elliptic integral of the first kind (parameter m = k²) and θ₀ the
+    amplitude from the vertical (π/2 for a release from the horizontal)."""
+    d = length / 2
+    io_over_m = (length**2 + height**2) / 12 + d**2
+    return 4 * np.sqrt(io_over_m / (g * d)) * scipy.special.ellipk(np.sin(amplitude / 2) ** 2)
