@@ -184,6 +184,7 @@ def simulate(
     q0=None,
     qd0=None,
     throw: bool = True,
+    progress: bool = False,
 ) -> Solution:
     """Integrate a multibody model from t0 to t1 with fixed steps dt (the last step is
     shortened to land on t1).
@@ -198,6 +199,9 @@ def simulate(
       consistent with the constraints at t0 first.
     - `throw`: raise [`SimulationError`][] if a step fails; with `False`, return the partial
       solution with `sol.result`, `sol.failed_step` and `sol.t_fail` set.
+    - `progress`: show a progress bar (tqdm). The run is then split into about 20 compiled
+      chunks of equal length (one compilation, two with a shorter last chunk); the result is
+      identical to an unsplit run. Needs concrete inputs (not under jit/vmap).
 
     **Returns:** a [`Solution`][].
 
@@ -215,7 +219,10 @@ def simulate(
     model = check_values(model, q0, qd0)
     state0, result = _init(model, solver, t0, q0, qd0)
     state0 = check_init_result(result, state0)
-    sol = _integrate(model, solver, state0, dt, last_dt, n_steps, saveat)
+    if progress and is_concrete(model, state0):
+        sol = _integrate_with_progress(model, solver, state0, dt, last_dt, n_steps, saveat)
+    else:
+        sol = _integrate(model, solver, state0, dt, last_dt, n_steps, saveat)
     if throw:
         failed = sol.result != RESULTS.successful
         if is_concrete(sol):
@@ -228,3 +235,54 @@ def simulate(
         else:
             sol = sol.result.error_if(sol, failed)
     return sol
+
+
+def _integrate_with_progress(model, solver, state0, dt, last_dt, n_steps, saveat, n_chunks=20):
+    """The same time loop in chunks, with a progress bar between them."""
+    from tqdm.auto import tqdm
+
+    every = n_steps if saveat.t1_only else min(saveat.every, n_steps)
+    chunk = every * math.ceil(math.ceil(n_steps / n_chunks) / every)
+    pieces, state, done = [], state0, 0
+    with tqdm(total=n_steps, unit="step", desc="simulate") as bar:
+        while done < n_steps:
+            n = min(chunk, n_steps - done)
+            final = done + n == n_steps
+            at = SaveAt(t0=False, every=n if saveat.t1_only else min(every, n))
+            piece = _integrate(model, solver, state, dt, last_dt if final else dt, n, at)
+            offset = jnp.where(piece.failed_step >= 0, piece.failed_step + done, -1)
+            piece = eqx.tree_at(lambda s: s.failed_step, piece, offset)
+            if saveat.t1_only and not final:
+                piece = _keep_saved(piece, 0)  # t1_only: nothing saved mid-run
+            pieces.append(piece)
+            state, done = piece.final_state, done + n
+            bar.update(n)
+            if piece.result != RESULTS.successful:
+                break
+    sol = _concatenate(pieces)
+    if saveat.t0:
+        saved = tuple(jnp.concatenate([a[None], b]) for a, b in
+                      zip(_snapshot(state0), _saved(sol)))  # fmt: skip
+        sol = eqx.tree_at(_saved, sol, saved)
+    return sol
+
+
+def _saved(sol):
+    return (sol.ts, sol.q, sol.qd, sol.qdd, sol.lam)
+
+
+def _keep_saved(sol, k):
+    return eqx.tree_at(_saved, sol, tuple(x[:k] for x in _saved(sol)))
+
+
+def _concatenate(pieces):
+    cat = lambda name: jnp.concatenate([getattr(p, name) for p in pieces])  # noqa: E731
+    last = pieces[-1]
+    failed = [p for p in pieces if p.result != RESULTS.successful]
+    first = failed[0] if failed else last
+    return Solution(
+        ts=cat("ts"), q=cat("q"), qd=cat("qd"), qdd=cat("qdd"), lam=cat("lam"),
+        outer_iterations=cat("outer_iterations"), inner_iterations=cat("inner_iterations"),
+        repartitioned=cat("repartitioned"), result=first.result,
+        failed_step=first.failed_step, t_fail=first.t_fail, final_state=last.final_state,
+    )  # fmt: skip
