@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from ._system import kinematics as kin
 
 
+@eqx.filter_jit
 def energies(model, sol) -> dict:
     """Kinetic, potential (gravity and springs), strain and total energy at the saved times.
 
@@ -20,6 +22,7 @@ def energies(model, sol) -> dict:
     return {"kinetic": T, "potential": V, "strain": U, "total": T + V + U}
 
 
+@eqx.filter_jit
 def constraint_residuals(model, sol) -> dict:
     """‖·‖∞ of the constraints at the saved times, at position (C), velocity (C_q q̇ + C_t)
     and acceleration (C_q q̈ − Q_d) level. **Returns:** a dict of `(S,)` arrays with keys

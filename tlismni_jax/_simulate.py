@@ -50,8 +50,21 @@ def _time_grid(t0, t1, dt):
 
 
 def _leaf_names(tree):
+    """(readable path, leaf) for the inexact array leaves, e.g. ('model.bodies.mass', ...)."""
+
+    def name(path):
+        out = ""
+        for k in path:
+            if isinstance(k, jax.tree_util.DictKey):
+                out += f".{k.key}"
+            elif isinstance(k, jax.tree_util.GetAttrKey):
+                out += f".{k.name}"
+            else:
+                out += f"[{getattr(k, 'idx', k)}]"
+        return out.lstrip(".")
+
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return [(jax.tree_util.keystr(p), x) for p, x in flat if eqx.is_inexact_array(x)]
+    return [(name(p), x) for p, x in flat if eqx.is_inexact_array(x)]
 
 
 def check_values(model, q0=None, qd0=None):
@@ -166,7 +179,8 @@ def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt)
 
 
 @eqx.filter_jit
-def _init(model, solver, t0, q0, qd0):
+def initial_state(model, solver, t0, q0, qd0):
+    """`solver.init`, compiled: a consistent initial state and its result code."""
     return solver.init(model, t0, q0, qd0)
 
 
@@ -217,7 +231,7 @@ def simulate(
         if v is not None and jnp.shape(v) != (n,):
             raise ValueError(f"{name} must have shape ({n},); got {jnp.shape(v)}.")
     model = check_values(model, q0, qd0)
-    state0, result = _init(model, solver, t0, q0, qd0)
+    state0, result = initial_state(model, solver, t0, q0, qd0)
     state0 = check_init_result(result, state0)
     if progress and is_concrete(model, state0):
         sol = _integrate_with_progress(model, solver, state0, dt, last_dt, n_steps, saveat)

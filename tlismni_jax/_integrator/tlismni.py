@@ -165,7 +165,7 @@ class TLISMNI(eqx.Module):
     # ---- tolerances scaled to the dtype --------------------------------------------------------
     def _constraint_tol(self, q):
         eps = jnp.finfo(q.dtype).eps
-        return jnp.maximum(self.inner_tol, 100 * eps * (1 + _inf_norm(q)))
+        return jnp.maximum(self.inner_tol, 8 * eps * (1 + _inf_norm(q)))
 
     # ---- Step 1: coordinate partitioning ------------------------------------------------------
     def _partition(self, Cq):
@@ -309,7 +309,8 @@ class TLISMNI(eqx.Module):
             piv = dense.full_pivot_partition(Cq)[2]
             return piv[-1] > rank_tol * piv[0]
 
-        rank_ok = full_rank(kin.constraint_jacobian(model, q, t0))
+        rank_ok_q0 = full_rank(kin.constraint_jacobian(model, q, t0))
+        rank_ok = rank_ok_q0
         tol = self._constraint_tol(q)
 
         def cond(carry):
@@ -326,7 +327,10 @@ class TLISMNI(eqx.Module):
         q, C, _ = lax.while_loop(cond, body, (q, model.constraints(q, t0), jnp.array(0)))
         position_ok = (_inf_norm(C) <= tol) & jnp.all(jnp.isfinite(q))
         Cq = kin.constraint_jacobian(model, q, t0)
-        rank_ok = rank_ok & full_rank(Cq)
+        # Rank deficient at q0, or at a projected configuration that meets the constraints:
+        # redundant constraints. (A projection that fails usually ends rank deficient too —
+        # that is an unreachable configuration, reported as such.)
+        rank_ok = rank_ok_q0 & (full_rank(Cq) | ~position_ok)
 
         v = kin.velocity_residual(model, q, qd, t0)
         qd = qd - Cq.T @ dense.solve_dependent(Cq @ Cq.T, v)

@@ -83,6 +83,7 @@ class ModelBuilder:
         return int(body)
 
     def _pose(self, body):
+        body = self._check_body(body)
         if body == GROUND:
             R = jnp.zeros(self.dim, self.dtype)
             A = jnp.eye(self.dim, dtype=self.dtype)
@@ -196,7 +197,12 @@ class ModelBuilder:
             return
         self._framed(J.Revolute, "revolute", name, body_i, body_j, point, axis)
 
+    def _require_3d(self, kind):
+        if self.dim != 3:
+            raise ValueError(f"A {kind} joint is not defined for dim={self.dim} (3-D only).")
+
     def _framed(self, cls, kind, name, body_i, body_j, point, axis, frame=None):
+        self._require_3d(kind)
         if axis is None and frame is None:
             raise ValueError(f"A 3-D {kind} joint needs an axis.")
         Fg = _perp_frame(self._vec(axis, "axis")) if frame is None else frame
@@ -226,6 +232,7 @@ class ModelBuilder:
     def add_universal(self, body_i, body_j, point, axis_i, axis_j, name=None):
         """Universal joint (3-D) at `point`; the cross axes `axis_i` (on body i) and `axis_j`
         (on body j) must be perpendicular."""
+        self._require_3d("universal")
         ai, aj = self._vec(axis_i, "axis_i"), self._vec(axis_j, "axis_j")
         if is_concrete(ai, aj) and abs(float(ai @ aj)) > 1e-9 * float(
             jnp.linalg.norm(ai) * jnp.linalg.norm(aj)
@@ -241,6 +248,7 @@ class ModelBuilder:
 
     def add_fixed(self, body_i, body_j, point=None, name=None):
         """Fixed joint (3-D): no relative motion (a weld at `point`, default body i's CG)."""
+        self._require_3d("fixed")
         i = self._check_body(body_i)
         point = self._pose(i)[0] if point is None else point
         self._framed(J.Fixed, "fixed", name, body_i, body_j, point, None,
@@ -271,6 +279,7 @@ class ModelBuilder:
     def add_angle_drive(self, body_i, body_j, axis, fn: Callable, params=(), name=None):
         """Driving constraint (3-D) on the rotation of body j relative to body i about the
         global `axis`: θ(q) = fn(t, params)."""
+        self._require_3d("angle drive")
         Fg = _perp_frame(self._vec(axis, "axis"))
         _check_callable(fn, "fn")
         self._add_joint(J.DriveAngle, "angle_drive", name, body_i, body_j,
@@ -278,6 +287,7 @@ class ModelBuilder:
                         fn=fn, params=jnp.asarray(params, self.dtype))  # fmt: skip
 
     def _angle(self, body):
+        body = self._check_body(body)
         return jnp.zeros((), self.dtype) if body == GROUND else self._bodies[body]["q"][2]
 
     # ---- forces ------------------------------------------------------------------------------
@@ -445,12 +455,12 @@ def _check_mass_properties(name, mass, inertia):
 def make_consistent(model, t0=0.0, solver=None):
     """Return `model` with q0, q̇0 projected onto the position and velocity constraints at t0.
     Raises `ValueError` (concrete inputs) when the constraints are redundant or cannot be met."""
-    from .._integrator.tlismni import TLISMNI
-    from .._simulate import check_init_result
-
-    solver = TLISMNI() if solver is None else solver
-    state, result = solver.init(model, t0)
-    check_init_result(result, state)
     import equinox as eqx
 
+    from .._integrator.tlismni import TLISMNI
+    from .._simulate import check_init_result, initial_state
+
+    solver = TLISMNI() if solver is None else solver
+    state, result = initial_state(model, solver, t0, None, None)
+    state = check_init_result(result, state)
     return eqx.tree_at(lambda m: (m.q0, m.qd0), model, (state.q, state.qd))

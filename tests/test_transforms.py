@@ -1,0 +1,70 @@
+"""simulate under jax.jit, jax.vmap and forward-mode differentiation; float32 runs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tlismni_jax as tj
+from helpers import pendulum_period
+
+T1, DT = 0.3, 5e-3
+
+
+def _final_z(model):
+    return tj.simulate(model, tj.TLISMNI(), 0.0, T1, DT).q[-1, 2]
+
+
+@pytest.fixture(scope="module")
+def model():
+    return tj.scenes.rigid_pendulum()
+
+
+def test_jit_matches_eager_call(model):
+    direct = tj.simulate(model, tj.TLISMNI(), 0.0, T1, DT)
+    jitted = jax.jit(lambda m: tj.simulate(m, tj.TLISMNI(), 0.0, T1, DT).q)(model)
+    np.testing.assert_allclose(jitted, direct.q, rtol=0, atol=1e-13)
+
+
+def test_vmap_over_initial_angle_matches_single_runs():
+    angles = jnp.array([0.0, 0.3, 0.6])
+    batched = jax.vmap(lambda a: tj.simulate(tj.scenes.rigid_pendulum(initial_angle=a),
+                                             tj.TLISMNI(), 0.0, T1, DT).q)(angles)  # fmt: skip
+    for k, a in enumerate(angles):
+        single = tj.simulate(tj.scenes.rigid_pendulum(initial_angle=float(a)), tj.TLISMNI(),
+                             0.0, T1, DT).q  # fmt: skip
+        np.testing.assert_allclose(batched[k], single, rtol=0, atol=1e-12)
+
+
+def test_vmap_over_mass_leaves_the_motion_unchanged():
+    """A pendulum's motion does not depend on its density (mass and inertia scale together)."""
+    densities = jnp.array([2000.0, 7800.0])
+    zs = jax.vmap(lambda r: _final_z(tj.scenes.rigid_pendulum(density=r)))(densities)
+    np.testing.assert_allclose(zs[0], zs[1], rtol=1e-10)
+
+
+def test_forward_mode_derivative_matches_finite_differences():
+    """d z(T1)/d L by jax.jacfwd through the loops vs a central difference of the whole
+    simulation (step 1e-6: truncation ~1e-12, round-off ~1e-10/1e-6). The loops' tolerance
+    (1e-8 relative) bounds the agreement; issue 4 replaces this by implicit differentiation."""
+    f = lambda L: _final_z(tj.scenes.rigid_pendulum(length=L))  # noqa: E731
+    d_ad = jax.jacfwd(f)(0.4)
+    eps = 1e-6
+    d_fd = (f(0.4 + eps) - f(0.4 - eps)) / (2 * eps)
+    np.testing.assert_allclose(d_ad, d_fd, rtol=1e-5)
+
+
+def test_float32_runs():
+    """float32 model: the tolerances floor at its round-off; the period is still right to
+    the integrator's O(h²) plus float32 round-off (measured ~1e-5 relative), and the
+    constraints hold to float32 precision."""
+    m32 = tj.scenes.rigid_pendulum(dtype=jnp.float32)
+    assert m32.q0.dtype == jnp.float32
+    T = tj.scenes.rigid_pendulum_period()
+    sol = tj.simulate(m32, tj.TLISMNI(), 0.0, 0.8 * T, 2e-3)
+    assert sol.q.dtype == jnp.float32
+    assert sol.result == tj.RESULTS.successful
+    assert abs(pendulum_period(sol) - T) / T < 5e-4
+    res = tj.constraint_residuals(m32, sol)
+    assert float(np.max(res["position"])) < 1e-5
+    assert float(np.max(res["velocity"])) < 1e-4
