@@ -281,13 +281,14 @@ def _rigid_pendulum_figures(cfg: PaperConfig, curves: dict, mgl2: float):
     for (key, c), ls in zip(curves.items(), styles):
         for kind, color in colors.items():
             ax.plot(c["ts"], c["E"][kind], ls, color=color, lw=1.3)
-        ax_err.plot(c["ts"], c["E"]["total"] - c["E"]["total"][0], ls, lw=1.0, label=c["label"])
+        ax_err.plot(c["ts"], c["E"]["total"] - c["E"]["total"][0], ls, color="k", lw=1.0,
+                    label=c["label"])  # fmt: skip
     ax.set_ylabel("energy (J)")
     ax.set_title(f"Fig. 3 — rigid pendulum, energy balance (h = {cfg.dt:g} s, "
                  f"m g L/2 = {mgl2:.4g} J)")  # fmt: skip
     ax.grid(alpha=0.3)
     lo, hi = ax.get_ylim()
-    ax.set_ylim(lo, hi + 0.45 * (hi - lo))  # room for the legends above the curves
+    ax.set_ylim(lo, hi + 0.2 * (hi - lo))  # room for the legends above the curves
     kinds = [Line2D([], [], color=col, lw=1.3, label=k) for k, col in colors.items()]
     meths = [Line2D([], [], color="0.3", ls=ls, lw=1.3, label=c["label"])
              for c, ls in zip(curves.values(), styles)]  # fmt: skip
@@ -297,7 +298,9 @@ def _rigid_pendulum_figures(cfg: PaperConfig, curves: dict, mgl2: float):
     ax_err.set_ylabel("total − initial (J)")
     ax_err.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
     ax_err.grid(alpha=0.3)
-    ax_err.legend(loc="best", fontsize=7)
+    lo, hi = ax_err.get_ylim()
+    ax_err.set_ylim(lo - 0.4 * (hi - lo), hi)
+    ax_err.legend(loc="lower center", fontsize=7, ncol=2)
     fig.tight_layout()
     path = cfg.out / "fig3_energy_balance.png"
     fig.savefig(path, dpi=130)

@@ -1,0 +1,120 @@
+"""The TLISMNI step itself: eq. 8 at convergence, purity, partitioning, the predictor, HHT's
+two forms, consistent initialization."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tlismni_jax as tj
+from tlismni_jax._system import kinematics as kin
+
+T_EXACT = tj.scenes.rigid_pendulum_period()
+MGD = 7800 * 0.4 * 0.02 * 0.02 * 9.81 * 0.2
+
+
+@pytest.fixture(scope="module")
+def model():
+    return tj.scenes.rigid_pendulum()
+
+
+@pytest.fixture(scope="module")
+def stepped(model):
+    """One step of h = 1e-2 from a moving state (t = 0.3 s, bar swinging)."""
+    solver = tj.TLISMNI(rtol=1e-12, atol=1e-12)
+    sol = tj.simulate(model, solver, 0.0, 0.3, 1e-2, saveat=tj.SaveAt(t1_only=True))
+    state = sol.final_state
+    step = jax.jit(lambda s: solver.step(model, s, 1e-2))
+    return solver, state, step
+
+
+def test_converged_step_satisfies_eq8(model, stepped):
+    """The step's result solves the system of eq. 8 (NOTES.md): eq. 1, 2, 3, 4 for all
+    coordinates and eqs. 6–7 for the independent ones."""
+    solver, s0, step = stepped
+    s1, stats = step(s0)
+    assert stats.result == tj.RESULTS.successful
+    h, t = 1e-2, float(s1.t)
+    M = model.mass_matrix(s1.q)
+    Cq = kin.constraint_jacobian(model, s1.q, t)
+    Q = model.generalized_forces(t, s1.q, s1.qd)
+    eq1 = M @ s1.qdd + Cq.T @ s1.lam - Q
+    assert float(jnp.max(jnp.abs(eq1))) < 1e-9  # outer tolerance 1e-12 × |Q| ~ 12 N
+    assert float(jnp.max(jnp.abs(model.constraints(s1.q, t)))) < 1e-12
+    assert float(jnp.max(jnp.abs(kin.velocity_residual(model, s1.q, s1.qd, t)))) < 1e-12
+    acc = kin.acceleration_residual(model, s1.q, s1.qd, s1.qdd, t)
+    assert float(jnp.max(jnp.abs(acc))) < 1e-11
+    i = s1.ind
+    qd_i = s0.qd[i] + h * 0.5 * (s0.qdd[i] + s1.qdd[i])
+    q_i = s0.q[i] + h * s0.qd[i] + h**2 / 4 * (s0.qdd[i] + s1.qdd[i])
+    np.testing.assert_allclose(s1.qd[i], qd_i, atol=1e-12)
+    np.testing.assert_allclose(s1.q[i], q_i, atol=1e-14)
+
+
+def test_step_is_pure(stepped):
+    _, s0, step = stepped
+    a, b = step(s0), step(s0)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_without_repartitioning_the_pendulum_fails_at_the_far_horizontal(model):
+    """With the initial partition (e0 dependent) kept, the dependent block becomes singular
+    as e0 → 0 at the far turning point (t = T/2): the step fails, reported, not NaN."""
+    sol = tj.simulate(model, tj.TLISMNI(repartition="never"), 0.0, 0.7, 1e-3, throw=False)
+    assert sol.result != tj.RESULTS.successful
+    assert abs(float(sol.t_fail) - T_EXACT / 2) < 0.05
+    assert np.all(np.isfinite(np.asarray(sol.q)))
+
+
+def test_repartitioning_on_ill_conditioning_carries_the_pendulum_through(model):
+    solver = tj.TLISMNI(repartition="on_ill_conditioning")
+    sol = tj.simulate(model, solver, 0.0, T_EXACT, 1e-3)
+    assert int(np.sum(sol.repartitioned)) >= 2
+    res = tj.constraint_residuals(model, sol)
+    assert max(float(np.max(r)) for r in res.values()) < 1e-10
+
+
+def test_predictor_saves_inner_iterations(model):
+    """Section 5, item 5: starting Newton from the Newmark prediction of the dependent
+    coordinates needs fewer inner iterations than starting from their latest values."""
+    runs = {p: tj.simulate(model, tj.TLISMNI(predict_dependent=p), 0.0, 0.5, 2e-3)
+            for p in (True, False)}  # fmt: skip
+    inner = {p: float(np.mean(s.inner_iterations)) for p, s in runs.items()}
+    assert inner[True] < inner[False], inner
+    np.testing.assert_allclose(runs[True].q, runs[False].q, atol=1e-8)
+
+
+def test_literal_eq11_gains_energy_where_state_space_hht_dissipates(model):
+    """The finding behind HHT's default form (see `HHT`): over one period at α = −0.1,
+    h = 1e-3, the literal eq. 11 gains 0.17% of m g L/2 (halving with h: first order); the
+    state-space form's error is the trapezoidal O(h²) one, ~1e-8 of m g L/2."""
+    E = {}
+    for form in ("eq11", "state_space"):
+        solver = tj.TLISMNI(integrator=tj.HHT(alpha=-0.1, form=form))
+        sol = tj.simulate(model, solver, 0.0, T_EXACT, 1e-3, saveat=tj.SaveAt(t1_only=True))
+        E[form] = float(tj.energies(model, sol)["total"][-1])
+    assert E["eq11"] > 1e-3 * MGD
+    assert abs(E["state_space"]) < 1e-6 * MGD
+
+
+def test_consistent_initialization_projects_onto_the_manifold(model):
+    """From a perturbed q0 and an arbitrary q̇0: the projected state satisfies the constraints
+    at the three levels, and the position correction is normal to the manifold (it lies in the
+    range of C_qᵀ to first order, so its component in the null space of C_q is second order)."""
+    rng = np.random.default_rng(0)
+    q0 = model.q0 + 1e-3 * rng.standard_normal(7)
+    qd0 = rng.standard_normal(7)
+    state, result = tj.TLISMNI().init(model, 0.0, q0, qd0)
+    assert result == tj.RESULTS.successful
+    assert float(jnp.max(jnp.abs(model.constraints(state.q, 0.0)))) < 1e-12
+    assert float(jnp.max(jnp.abs(kin.velocity_residual(model, state.q, state.qd, 0.0)))) < 1e-12
+    acc = kin.acceleration_residual(model, state.q, state.qd, state.qdd, 0.0)
+    assert float(jnp.max(jnp.abs(acc))) < 1e-11
+    Cq = np.asarray(kin.constraint_jacobian(model, state.q, 0.0))
+    N = np.linalg.svd(Cq)[2][Cq.shape[0]:]  # null-space basis (rows)
+    dq = np.asarray(state.q - q0)
+    assert np.linalg.norm(N @ dq) < 1e-3 * np.linalg.norm(dq)
+    # the velocity projection is orthogonal: the removed part lies in the range of C_qᵀ
+    dv = np.asarray(state.qd - qd0)
+    assert np.linalg.norm(N @ dv) < 1e-12
