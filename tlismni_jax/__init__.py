@@ -16,6 +16,7 @@ if _os.environ.get("TLISMNI_JAX_X64", "1") != "0":
 from . import scenes as scenes
 from ._analysis import constraint_residuals as constraint_residuals
 from ._analysis import energies as energies
+from ._analysis import zero_crossings as zero_crossings
 from ._integrator.newmark import HHT as HHT
 from ._integrator.newmark import AbstractNewmarkFamily as AbstractNewmarkFamily
 from ._integrator.newmark import Newmark as Newmark

@@ -24,7 +24,19 @@ from ._solution import Solution
 
 
 class SimulationError(RuntimeError):
-    """A step failed (its loops hit their caps or produced non-finite values)."""
+    """A step failed (its loops hit their caps or produced non-finite values).
+
+    **Attributes:** `result` (the RESULTS item), `step` (index of the failed step), `t` (the
+    time the failed step started from), `reason` (the message of `result`).
+    """
+
+    def __init__(self, result, step, t):
+        self.result, self.step, self.t = result, step, t
+        self.reason = RESULTS[result]
+        super().__init__(
+            f"{self.reason} (step {step}, from t = {t:.6g} s). Pass throw=False to get the "
+            "partial solution."
+        )
 
 
 # ---- input checks ---------------------------------------------------------------------------
@@ -117,8 +129,9 @@ class _Carry(eqx.Module):
     i: jax.Array
 
 
-def _step(model, solver, dt, last_dt, n_steps, carry: _Carry):
-    h = jnp.where(carry.i == n_steps - 1, last_dt, dt)
+def _step(model, solver, t0, dt, last_dt, n_steps, carry: _Carry):
+    last = carry.i == n_steps - 1
+    h = jnp.where(last, last_dt, dt)
     ok = carry.result == RESULTS.successful
 
     def attempt(state):
@@ -130,6 +143,9 @@ def _step(model, solver, dt, last_dt, n_steps, carry: _Carry):
                                 jnp.zeros((), state.q.dtype))  # fmt: skip
 
     new_state, stats = lax.cond(ok, attempt, skip, carry.state)
+    # Times from the grid t0 + (i+1) dt, not by accumulating dt (no drift in ts).
+    t_grid = jnp.where(last, t0 + (n_steps - 1) * dt + last_dt, t0 + (carry.i + 1) * dt)
+    new_state = eqx.tree_at(lambda s: s.t, new_state, jnp.where(ok, t_grid, new_state.t))
     failed_now = ok & (stats.result != RESULTS.successful)
     state = jax.tree.map(lambda a, b: jnp.where(failed_now, a, b), carry.state, new_state)
     result = RESULTS.where(failed_now, stats.result, carry.result)
@@ -149,11 +165,12 @@ def _snapshot(state: State):
 
 @eqx.filter_jit
 def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt):
+    """`n_steps` steps from `state0` (the last of length `last_dt`), saving per `saveat`."""
     dtype = state0.q.dtype
     carry = _Carry(state0, RESULTS.successful, jnp.array(-1), jnp.array(jnp.nan, dtype),
                    jnp.array(0))  # fmt: skip
     dt, last_dt = jnp.asarray(dt, dtype), jnp.asarray(last_dt, dtype)
-    step = lambda c, _: _step(model, solver, dt, last_dt, n_steps, c)  # noqa: E731
+    step = lambda c, _: _step(model, solver, state0.t, dt, last_dt, n_steps, c)  # noqa: E731
 
     k = n_steps if saveat.t1_only else min(saveat.every, n_steps)
     n_chunks, rem = divmod(n_steps, k)
@@ -241,11 +258,7 @@ def simulate(
         failed = sol.result != RESULTS.successful
         if is_concrete(sol):
             if bool(failed):
-                raise SimulationError(
-                    f"{RESULTS[sol.result]} (step {int(sol.failed_step)}, from "
-                    f"t = {float(sol.t_fail):.6g} s). Pass throw=False to get the partial "
-                    "solution."
-                )
+                raise SimulationError(sol.result, int(sol.failed_step), float(sol.t_fail))
         else:
             sol = sol.result.error_if(sol, failed)
     return sol

@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._analysis import zero_crossings
+
 # ---- helpers shared by the subcommands ---------------------------------------------------------
 
 
@@ -65,35 +67,11 @@ def _timed_simulate(model, solver, t0, t1, dt, **kwargs):
     return sol, max(times[0] - times[1], 0.0), times[1]
 
 
-def hermite_zero_crossings(ts, x, xd):
-    """Times where x(t) crosses zero, located on the cubic Hermite interpolant of (x, ẋ) in
-    each interval (interpolation error O(h⁴), well below the integrators' O(h²))."""
-    import scipy.optimize
-
-    ts, x, xd = (np.asarray(a, dtype=float) for a in (ts, x, xd))
-    out = []
-    sign = np.sign(x)
-    for k in np.nonzero(sign[:-1] * sign[1:] < 0)[0]:
-        h = ts[k + 1] - ts[k]
-        x0, x1, v0, v1 = x[k], x[k + 1], h * xd[k], h * xd[k + 1]
-
-        def p(s):
-            return ((2 * s**3 - 3 * s**2 + 1) * x0 + (s**3 - 2 * s**2 + s) * v0
-                    + (-2 * s**3 + 3 * s**2) * x1 + (s**3 - s**2) * v1)  # fmt: skip
-
-        out.append(ts[k] + h * scipy.optimize.brentq(p, 0.0, 1.0, xtol=1e-15))
-    # A sample exactly at zero: count it once (a touch without a sign change is no crossing).
-    for k in np.nonzero(sign == 0)[0]:
-        if 0 < k < len(x) - 1 and sign[k - 1] * sign[k + 1] < 0:
-            out.append(ts[k])
-    return np.sort(np.array(out))
-
-
 def pendulum_period(ts, x, xd):
     """Period of a pendulum released from rest with its CG at x > 0 (x = 0 at the pivot): x
     crosses zero at T/4 and 3T/4, so T = 2 (t₂ − t₁). Returns (T or None when fewer than two
     crossings are seen, the crossing times)."""
-    c = hermite_zero_crossings(ts, x, xd)
+    c = zero_crossings(ts, x, xd)
     return (2 * (c[1] - c[0]) if len(c) >= 2 else None), c
 
 
@@ -403,8 +381,8 @@ def cmd_simulate(args, parser) -> int:
         sol = tj.simulate(model, solver, args.t0, args.t1, args.dt, saveat=saveat, throw=True,
                           progress=True)  # fmt: skip
     except tj.SimulationError as e:
-        msg = str(e).replace(" Pass throw=False to get the partial solution.", "")
-        print(f"tlismni simulate: simulation failed: {msg}", file=sys.stderr)
+        print(f"tlismni simulate: simulation failed at step {e.step} (t = {e.t:.6g} s): "
+              f"{e.reason}", file=sys.stderr)  # fmt: skip
         return 1
     except ValueError as e:
         parser.error(str(e))
