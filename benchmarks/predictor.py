@@ -107,10 +107,18 @@ def plot(rows, path):
     for ax, (key, label) in zip(axes, panels):
         for name, color in styles.items():
             for predict, ls, marker in ((True, "-", "o"), (False, "--", "s")):
-                sel = [r for r in rows if r["integrator"] == name and r["predict_dependent"] == predict]
+                sel = [
+                    r for r in rows if r["integrator"] == name and r["predict_dependent"] == predict
+                ]
                 sel.sort(key=lambda r: r["dt"])
-                ax.plot([r["dt"] for r in sel], [r[key] for r in sel], ls=ls, marker=marker,
-                        color=color, label=f"{name}, {'predicted' if predict else 'latest'} q_d")
+                ax.plot(
+                    [r["dt"] for r in sel],
+                    [r[key] for r in sel],
+                    ls=ls,
+                    marker=marker,
+                    color=color,
+                    label=f"{name}, {'predicted' if predict else 'latest'} q_d",
+                )
         ax.set_xscale("log")
         ax.set(xlabel="dt [s]", ylabel=label)
         ax.grid(True, which="both", alpha=0.3)
@@ -127,8 +135,12 @@ def main(argv=None):
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"),
                    help="output folder (default: benchmarks/results/)")  # fmt: skip
     p.add_argument("--t1", type=float, default=2.0, help="simulated time [s] (default 2)")
-    p.add_argument("--repeat", type=int, default=1,
-                   help="run time = fastest of this many calls after the first (default 1)")
+    p.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="run time = fastest of this many calls after the first (default 1)",
+    )
     p.add_argument("--dts", type=float, nargs="+", default=list(DTS))
     args = p.parse_args(argv)
     out = Path(args.out)
