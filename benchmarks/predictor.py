@@ -4,9 +4,9 @@ inner loop?
 The paper: "[eqs. 6 and 7] can also be applied to predict the dependent coordinates before the
 start of the iterations of the inner loop. These predicted coordinates can be used as initial
 guess for the Newton-Raphson iterations [...]. Such a procedure can significantly speed up the
-convergence." `TLISMNI(predict_dependent=True)` starts each inner loop from that prediction;
-`predict_dependent=False` starts it from the latest dependent coordinates (those of the
-previous outer iteration, or of t_n in the first one).
+convergence." `TLISMNI(predict_dependent=True)` starts the first inner loop of each step from
+that prediction; `predict_dependent=False` starts it from the dependent coordinates at t_n.
+Later outer iterations of the step start from the latest dependent coordinates either way.
 
 Scene: the rigid pendulum of section 6 (3-D bar on a spherical joint, released from the
 horizontal), 2 s, dt in {4e-3, 2e-3, 1e-3, 5e-4}, trapezoidal Newmark and HHT(alpha=-0.1).
@@ -95,6 +95,7 @@ def markdown_table(rows):
 
 def plot(rows, path):
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -120,6 +121,9 @@ def plot(rows, path):
                     label=f"{name}, {'predicted' if predict else 'latest'} q_d",
                 )
         ax.set_xscale("log")
+        dts = sorted({r["dt"] for r in rows})
+        ax.set_xticks(dts, [f"{dt:g}" for dt in dts])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set(xlabel="dt [s]", ylabel=label)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=8)

@@ -116,15 +116,16 @@ class TLISMNI(eqx.Module):
     - `max_outer_iterations`: cap on the outer loop.
     - `inner_tol`: the inner Newton loop stops when ‖C(q, t)‖∞ ≤ inner_tol.
     - `max_inner_iterations`: cap on each inner loop.
-    - `predict_dependent`: start the inner loop from the Newmark prediction of the dependent
-      coordinates (section 5, item 5); otherwise from their latest values.
+    - `predict_dependent`: start the step's first inner loop from the Newmark prediction of
+      the dependent coordinates (section 5, item 5); otherwise from their values at t_n.
+      Later outer iterations start from the latest dependent coordinates either way.
     - `repartition`: when to choose the partition (step 1).
         - `"every_step"` (default): at the start of every step, as section 4 states it. The
           partition is then a function of the configuration alone, which keeps the
           trapezoidal rule time-reversible: on the seed's 3-D pendulum (whose Euler
           parameters force a switch twice per period) the energy error stays bounded
-          (1e-5 J at h = 1e-3), where any history-dependent switching drifts (≈1e-4 J per
-          period).
+          (1.1e-5 J at h = 1e-3), where history-dependent switching drifts (4e-4 J per
+          period with `"on_ill_conditioning"`; `benchmarks/partitioning.py`).
         - `"on_ill_conditioning"`: keep the partition (and with it the sparsity pattern of
           eqs. 9–10, section 5 item 1) until the dependent block's conditioning
           (`dense.dependent_block_rcond`) falls below `repartition_ratio` times its value
@@ -233,11 +234,15 @@ class TLISMNI(eqx.Module):
         dep, ind, rcond_ref, repartitioned = self._maybe_repartition(model, state, h)
         dep_mask = jnp.zeros(state.q.shape, bool).at[dep].set(True)
 
-        def iterate(qdd_k, q_prev):
-            # Step 3: independent coordinates and velocities from eqs. 6–7; the same formulas
-            # predict the dependent ones (section 5, item 5).
+        def iterate(qdd_k, q_prev, k):
+            # Step 3: independent coordinates and velocities from eqs. 6–7. The same formulas
+            # predict the dependent ones for the first inner loop of the step (section 5,
+            # item 5); later outer iterations start from the latest dependent coordinates,
+            # which are closer once the outer loop settles (measured: 2.6 vs 3.4 inner
+            # iterations per step at h = 1e-3, `benchmarks/predictor.py`).
             q_pred, qd_pred = self.integrator(h, state.q, state.qd, state.qdd, qdd_k)
-            q_start = q_pred if self.predict_dependent else jnp.where(dep_mask, q_prev, q_pred)
+            use_latest = dep_mask & ((k > 0) | (not self.predict_dependent))
+            q_start = jnp.where(use_latest, q_prev, q_pred)
             # Step 4: inner loop.
             q, Cq, n_inner, inner_ok = self._inner_loop(model, q_start, t1, dep)
             # Step 5: dependent velocities.
@@ -262,7 +267,7 @@ class TLISMNI(eqx.Module):
             return (~converged(c)) & (c["k"] < self.max_outer_iterations) & ok
 
         def body(c):
-            q, qd, qdd, lam, residual, n_inner, inner_ok = iterate(c["qdd"], c["q"])
+            q, qd, qdd, lam, residual, n_inner, inner_ok = iterate(c["qdd"], c["q"], c["k"])
             finite = jnp.all(jnp.isfinite(qdd)) & jnp.all(jnp.isfinite(lam))
             return dict(
                 qdd=qdd, lam=lam, q=q, qd=qd, residual=residual, k=c["k"] + 1,

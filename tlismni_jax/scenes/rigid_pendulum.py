@@ -33,7 +33,7 @@ def rigid_pendulum(
         "bar",
         size=jnp.stack([jnp.asarray(length), jnp.asarray(width), jnp.asarray(height)]),
         density=density,
-        position=jnp.stack([half * c, 0.0 * c, -half * s]),
+        position=jnp.stack([half * c, 0.0 * c, 0.0 - half * s]) + 0.0,  # no −0.0
         orientation=rot,
     )
     b.add_spherical(b.ground, bar, point=(0.0, 0.0, 0.0), name="pivot")
