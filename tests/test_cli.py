@@ -141,13 +141,14 @@ def test_simulate_bad_arguments_exit_2(tmp_path, capsys, args):
 
 def test_simulate_failure_exits_1(tmp_path, capsys, monkeypatch):
     def failing(*a, **k):
-        raise tj.SimulationError("The outer loop did not converge (step 3, from t = 0.003 s).")
+        raise tj.SimulationError(tj.RESULTS.outer_max_iterations, 3, 0.003)
 
     monkeypatch.setattr(tj, "simulate", failing)
     with pytest.raises(SystemExit) as e:
         cli.main(["simulate", "rigid_pendulum", "--out", str(tmp_path / "x.npz")])
     assert e.value.code == 1
-    assert "outer loop did not converge" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "outer loop" in err and "step 3" in err
     assert not (tmp_path / "x.npz").exists()
 
 

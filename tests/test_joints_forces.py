@@ -80,14 +80,14 @@ def period_from_crossings(c):
     return 2 * np.polyfit(np.arange(len(c)), c, 1)[0]
 
 
-def trapezoid_linear(A, z0, h, n):
-    """The trapezoidal rule's exact discrete solution of ż = A z: z_{k+1} = (I − hA/2)⁻¹(I + hA/2) z_k.
-    (Newmark with γ = 1/2, β = 1/4 on a linear 2nd-order ODE is exactly this rule.)"""
+def trapezoid_linear(A, z0, ts):
+    """The trapezoidal rule's exact discrete solution of ż = A z on the grid ts:
+    z_{k+1} = (I − h_k A/2)⁻¹ (I + h_k A/2) z_k. Newmark with γ = 1/2, β = 1/4 applied to a
+    linear 2nd-order ODE is exactly this rule (x_{k+1} = x_k + h(ẋ_k + ẋ_{k+1})/2)."""
     I = np.eye(len(z0))
-    P = np.linalg.solve(I - 0.5 * h * A, I + 0.5 * h * A)
     out = [np.asarray(z0, float)]
-    for _ in range(n):
-        out.append(P @ out[-1])
+    for h in np.diff(ts):
+        out.append(np.linalg.solve(I - 0.5 * h * A, (I + 0.5 * h * A) @ out[-1]))
     return np.array(out)
 
 
@@ -366,7 +366,7 @@ def build_zoo3():
     k3 = m3 * (2 * math.pi / SPRING3_PERIOD) ** 2
     b.add_spring_damper(b.ground, h["spring3"], p0 - 0.5 * SPRING3_AXIS, p0, k3, 0.0,
                         rest_length=0.4, name="spring3_spring")  # fmt: skip
-    return b.build(), h
+    return b.build(project=False), h
 
 
 def _box_inertia(rho, size):
@@ -484,7 +484,7 @@ def build_zoo2():
     h["pfree"] = b.add_box("pfree", **PBOX, position=(0, 16), velocity=(0.3, 1.0),
                            angular_velocity=1.5)  # fmt: skip
     b.add_force(h["pfree"], _const_force, params=(2.0, -0.5), name="pfree_force")
-    return b.build(), h
+    return b.build(project=False), h
 
 
 EXPECTED_2D = {
@@ -517,3 +517,707 @@ def scene():
     sol, post = _run(model)
     return SimpleNamespace(model=model, sol=sol, post=post, ts=np.asarray(sol.ts),
                            q=np.asarray(sol.q))  # fmt: skip
+
+
+# ---- shared checks ---------------------------------------------------------------------------------
+
+
+def hermite_eval(ts, x, xd, t):
+    """Cubic Hermite interpolant of (x, ẋ) at the times t."""
+    k = np.clip(np.searchsorted(ts, t) - 1, 0, len(ts) - 2)
+    h = ts[k + 1] - ts[k]
+    s = (t - ts[k]) / h
+    h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
+    h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
+    return h00 * x[k] + h10 * h * xd[k] + h01 * x[k + 1] + h11 * h * xd[k + 1]
+
+
+def log_decrement_zeta(ts, x, xd, xdd):
+    """ζ from the ratio of successive maxima of x (ẋ = 0 downward crossings, one damped
+    period T_d apart): x_{k+1}/x_k = exp(−2πζ/√(1−ζ²))."""
+    peaks = [t for t in hermite_crossings(ts, xd, xdd) if hermite_eval(ts, xd, xdd, t + 1e-6) < 0]
+    assert len(peaks) >= 2, "run too short to see two maxima"
+    xp = hermite_eval(ts, x, xd, np.array(peaks))
+    delta = np.log(xp[0] / xp[1])
+    return delta / math.sqrt(4 * math.pi**2 + delta**2), np.diff(peaks)
+
+
+def _residuals_by_joint(z):
+    """max over the run of |C|, |C_q q̇ + C_t|, |C_q q̈ − Q_d| per joint (constraint group)."""
+    out = {}
+    for c, name in enumerate(z.names):
+        key = joint_of(name)
+        prev = out.get(key, (0.0, 0.0, 0.0))
+        cur = tuple(float(np.abs(z.post[lvl][:, c]).max()) for lvl in ("pos", "vel", "acc"))
+        out[key] = tuple(max(a, b) for a, b in zip(prev, cur))
+    return out
+
+
+def _counts(names):
+    out = {}
+    for n in names:
+        out[joint_of(n)] = out.get(joint_of(n), 0) + 1
+    return out
+
+
+# ---- constraint counts and residuals -----------------------------------------------------------------
+
+
+def test_constraint_counts_3d():
+    model, h = build_zoo3()
+    counts = _counts(model.constraint_names())
+    nb = len(h)
+    expected = dict(EXPECTED_3D, **{f"normalization({n})": 1 for n in h})
+    assert counts == expected
+    assert model.n_coordinates == 7 * nb
+    assert model.n_constraints == sum(expected.values()) == 94
+    # dof by hand: slider 1, spinner 2, revolute bar 1, spherical bar 3, distance 5, universal
+    # double pendulum 4, Cardan 0, weld 6, angle-driven bar 0, z-driven block 0, torsion 1+1,
+    # free body 6, torqued 1, spring 1
+    assert model.n_dof == 32
+
+
+def test_constraint_counts_2d():
+    model, h = build_zoo2()
+    assert _counts(model.constraint_names()) == EXPECTED_2D
+    assert model.n_coordinates == 3 * len(h)
+    assert model.n_constraints == sum(EXPECTED_2D.values()) == 20
+    # pslider 1, pbar 1, pdrv 0, springs 1+1, torsion 1+1, ptorque 1, pfollow 1, pdist 2, pfree 3
+    assert model.n_dof == 13
+
+
+@pytest.mark.parametrize("zoo", ["zoo3", "zoo2"])
+def test_residuals_all_levels_per_joint(zoo, request):
+    """Every joint's constraints hold at position, velocity and acceleration level at every
+    saved step to 1e-10 (the inner tolerance is 1e-12; eqs. 3 and 4 are solved exactly)."""
+    z = request.getfixturevalue(zoo)
+    per_joint = _residuals_by_joint(z)
+    bad = {k: v for k, v in per_joint.items() if max(v) > EXACT}
+    print(zoo, "worst (pos, vel, acc):", max(max(v) for v in per_joint.values()))
+    assert not bad, bad
+    for level in ("position", "velocity", "acceleration"):
+        assert z.post["summary"][level].max() <= EXACT
+
+
+# ---- prismatic ------------------------------------------------------------------------------------
+
+
+def test_prismatic_3d_incline(zoo3):
+    """A block on a frictionless inclined prismatic joint: s = ½ g sin30° t² along the axis
+    (constant acceleration: Newmark is exact), no motion across it, orientation fixed, and the
+    joint's force on the block is m(a − g) (C_qᵀλ read against Newton's law)."""
+    z, k = zoo3, zoo3.h["slider"]
+    R, A = z.B.R(k), z.B.A[k]
+    d = R - R[0]
+    s = d @ SLIDE_AXIS
+    s_exact = 0.5 * G * math.sin(math.radians(30)) * z.ts**2
+    err = np.abs(s - s_exact).max()
+    perp = np.abs(d - s[:, None] * SLIDE_AXIS).max()
+    print(f"prismatic 3-D: |s - s_exact| {err:.2e}, off-axis {perp:.2e}")
+    assert err <= EXACT * max(1.0, s_exact[-1])
+    assert perp <= EXACT
+    assert np.abs(A - A[0]).max() <= EXACT
+    m = z.B.mass[k]
+    a_exact = G * math.sin(math.radians(30)) * SLIDE_AXIS
+    f_exact = m * (a_exact - np.array([0, 0, -G]))
+    f = z.post["fc"][:, 7 * k : 7 * k + 3]
+    assert np.abs(f - f_exact).max() <= 1e-9 * m * G
+    # the reaction is normal to the axis, of size m g cos30°
+    assert np.abs(f @ SLIDE_AXIS).max() <= 1e-9 * m * G
+    assert np.allclose(np.linalg.norm(f, axis=1), m * G * math.cos(math.radians(30)), rtol=1e-10)
+
+
+def test_prismatic_planar_incline(zoo2):
+    """The same slide in the plane (35° incline): s = ½ g sin35° t² exact, φ fixed, joint
+    force m(a − g) and no couple about the CG."""
+    z, k = zoo2, zoo2.h["pslider"]
+    axis = np.array([math.cos(PSLIDE_ANGLE), math.sin(PSLIDE_ANGLE)])
+    R = z.q[:, 3 * k : 3 * k + 2]
+    s = (R - R[0]) @ axis
+    s_exact = 0.5 * G * math.sin(-PSLIDE_ANGLE) * z.ts**2
+    err = np.abs(s - s_exact).max()
+    print(f"prismatic planar: |s - s_exact| {err:.2e}")
+    assert err <= EXACT * max(1.0, s_exact[-1])
+    assert np.abs((R - R[0]) @ np.array([-axis[1], axis[0]])).max() <= EXACT
+    assert np.abs(z.q[:, 3 * k + 2] - 0.3).max() <= EXACT
+    f = z.post["fc"][:, 3 * k : 3 * k + 3]
+    f_exact = PBOX_M * (G * math.sin(-PSLIDE_ANGLE) * axis - np.array([0, -G]))
+    assert np.abs(f[:, :2] - f_exact).max() <= 1e-9 * PBOX_M * G
+    assert np.abs(f[:, 2]).max() <= 1e-9 * PBOX_M * G
+
+
+# ---- cylindrical ------------------------------------------------------------------------------------
+
+
+def test_cylindrical_fall_and_spin(zoo3):
+    """A box on a vertical cylindrical joint through its CG (joint axis not a principal axis),
+    spinning at ω about it under gravity along it: z = −½ g t² exactly (constant
+    acceleration), x, y fixed, ω ∥ axis (velocity constraint), and no axial torque, so the
+    spin rate stays ω. The spin is carried by Euler parameters, e.g. e3 = sin(ψ/2) n_z, a
+    harmonic oscillator of frequency ω/2 integrated by the trapezoidal rule: its amplitude (so
+    the rate ω = 2|ṗ|) is conserved exactly, its phase lags by (ω/2) t ((ω/2)h)²/12, i.e. the
+    spin angle by ω t (ωh)²/48 = 1.69e-4 rad at t = 1.5 s (measured: 1.69e-4)."""
+    z, k = zoo3, zoo3.h["spinner"]
+    R = z.B.R(k)
+    z_err = np.abs(R[:, 2] - (R[0, 2] - 0.5 * G * z.ts**2)).max()
+    assert z_err <= EXACT * 11
+    assert np.abs(R[:, :2] - R[0, :2]).max() <= EXACT
+    w = z.B.omega(k)
+    assert np.abs(w[:, :2]).max() <= EXACT
+    rate_err = np.abs(w[:, 2] - SPIN_OMEGA).max()
+    ang, _ = z.B.angle_about(k, (0, 0, 1))
+    ang_err = np.abs(ang - SPIN_OMEGA * z.ts).max()
+    print(f"cylindrical: z {z_err:.2e}, spin rate {rate_err:.2e} rad/s, angle {ang_err:.2e} rad")
+    assert rate_err <= 1e-7 * SPIN_OMEGA  # measured 1.0e-8 rad/s: outer-loop tolerance
+    estimate = SPIN_OMEGA * T1 * (SPIN_OMEGA * DT) ** 2 / 48
+    assert 0.5 * estimate <= ang_err <= 1.5 * estimate
+
+
+# ---- revolute (3-D and planar) and spherical pendulums -----------------------------------------------
+
+
+def test_pendulums_revolute_3d_planar_spherical_agree(zoo3, zoo2, scene):
+    """The seed's bar released horizontal from rest on a 3-D revolute joint, a planar pin
+    joint, a spherical joint (zoo) and the `rigid_pendulum` scene: all four are the same
+    physical pendulum, θ̈ = (g d/(I_O/m)) cos θ, so each CG height below its pivot must follow
+    −d sin θ(t) of the reference ODE (DOP853, 1e-12) to O(h²), and the period
+    4√(I_O/(m g d)) K(1/2) to O(h²)."""
+    d = BAR_L / 2
+    ts = zoo3.ts
+    ref = -d * np.sin(cg_pendulum_reference(ts, BAR_IO_OVER_M, d))
+    heights = {
+        "revolute 3-D": zoo3.B.R(zoo3.h["rev_bar"])[:, 2],
+        "spherical (zoo)": zoo3.B.R(zoo3.h["sph_bar"])[:, 2],
+        "scene": scene.q[:, 2],
+        "planar pin": zoo2.q[:, 3 * zoo2.h["pbar"] + 1] - 2.0,
+    }
+    errs = {k: np.abs(v - ref).max() for k, v in heights.items()}
+    print("pendulum CG height vs reference ODE:", {k: f"{v:.2e}" for k, v in errs.items()})
+    # O(h²) at h = 5e-3, set by the fastest part of the swing (ω ≈ 7 rad/s at the bottom):
+    # measured 1.40e-4 m (0.07% of d) for the three 3-D models, whose independent coordinate
+    # is an Euler parameter, and 7.3e-5 m for the planar pin, which integrates φ itself
+    bounds = {"revolute 3-D": 3e-4, "spherical (zoo)": 3e-4, "scene": 3e-4, "planar pin": 1.5e-4}
+    for k, e in errs.items():
+        assert e <= bounds[k], (k, e)
+    # the three 3-D formulations reduce to the same independent-coordinate ODE: they agree to
+    # round-off (measured: revolute = spherical bit for bit, scene within 2.3e-10 m)
+    for k in ("spherical (zoo)", "scene"):
+        assert np.abs(heights[k] - heights["revolute 3-D"]).max() <= 1e-9, k
+    # 3-D vs planar differ by the difference of their O(h²) errors (measured 6.7e-5 m)
+    assert np.abs(heights["planar pin"] - heights["revolute 3-D"]).max() <= 1.5e-4
+    # spherical pendulums released in a plane stay in it
+    assert np.abs(zoo3.B.R(zoo3.h["sph_bar"])[:, 1] - 5.0).max() <= EXACT
+    assert np.abs(scene.q[:, 1]).max() <= EXACT
+    T_exact = tj.scenes.rigid_pendulum_period(length=BAR_L, height=BAR_H, g=G)
+    xs = {
+        "revolute 3-D": (zoo3.B.R(zoo3.h["rev_bar"])[:, 0], zoo3.B.v(zoo3.h["rev_bar"])[:, 0]),
+        "scene": (scene.q[:, 0], np.asarray(scene.sol.qd)[:, 0]),
+        "planar pin": (zoo2.q[:, 3 * zoo2.h["pbar"]], zoo2.qd[:, 3 * zoo2.h["pbar"]]),
+    }
+    for k, (x, xd) in xs.items():
+        c = hermite_crossings(ts, x, xd)
+        T = 2 * (c[1] - c[0])
+        rel = abs(T / T_exact - 1)
+        print(f"pendulum period ({k}): {T:.6f} s vs {T_exact:.6f} s, rel {rel:.1e}")
+        # O(h²); measured 1.0e-4 (3-D: revolute and scene) and 5.3e-5 (planar)
+        assert rel <= (1.3e-4 if k == "planar pin" else 2.5e-4), (k, rel)
+
+
+# ---- distance ------------------------------------------------------------------------------------
+
+
+def _distance_period_exact():
+    return 4 * math.sqrt(DIST_L / G) * scipy.special.ellipk(math.sin(DIST_THETA0 / 2) ** 2)
+
+
+def test_distance_pendulum_3d(zoo3):
+    """The CG of a cube held at L from a ground point by a distance constraint is a point-mass
+    pendulum (the constraint force acts through the CG, so the rotation is decoupled and stays
+    zero): period 4√(L/g) K(sin²(θ₀/2)), O(h²)."""
+    z, k = zoo3, zoo3.h["dist"]
+    x, xd = z.B.R(k)[:, 0] - 6.0, z.B.v(k)[:, 0]
+    T = period_from_crossings(hermite_crossings(z.ts, x, xd))
+    rel = abs(T / _distance_period_exact() - 1)
+    print(f"distance pendulum 3-D: T {T:.6f} s, exact {_distance_period_exact():.6f}, rel {rel:.1e}")
+    assert rel <= 4e-4  # O(h²); measured 2.2e-4 ((ωh)²/12 = 8e-5 for ω = √(g/L))
+    assert np.abs(z.B.A[k] - z.B.A[k][0]).max() <= EXACT
+    assert np.abs(z.B.omega(k)).max() <= EXACT
+    assert np.abs(z.B.R(k)[:, 1]).max() <= EXACT  # stays in its plane of release
+
+
+def test_distance_pendulum_planar(zoo2):
+    """The same point-mass pendulum in the plane."""
+    z, k = zoo2, zoo2.h["pdist"]
+    x, xd = z.q[:, 3 * k], z.qd[:, 3 * k]
+    T = period_from_crossings(hermite_crossings(z.ts, x, xd))
+    rel = abs(T / _distance_period_exact() - 1)
+    print(f"distance pendulum planar: T {T:.6f} s, rel {rel:.1e}")
+    assert rel <= 4e-4  # O(h²); measured 2.2e-4, the same as in 3-D
+    assert np.abs(z.q[:, 3 * k + 2] - 0.7).max() <= EXACT
+
+
+# ---- universal joint -------------------------------------------------------------------------------
+
+
+def test_universal_cardan_kinematics(zoo3):
+    """A Cardan (Hooke) joint between an input shaft driven at θ₁ = rate·t and an output shaft
+    at β = 30° (a 0-dof mechanism, so exact at every step): the cross arms stay perpendicular,
+    which gives tan θ₂ = cos β tan θ₁ and ω₂/ω₁ = cos β / (cos²θ₁ + cos²β sin²θ₁), over
+    θ₁ ∈ [0, 3] rad (through the extremes ω₂/ω₁ = cos β and 1/cos β)."""
+    z, B = zoo3, zoo3.B
+    k1, k2 = z.h["shaft1"], z.h["shaft2"]
+    cb, sb = math.cos(CARDAN_BETA), math.sin(CARDAN_BETA)
+    a2 = np.array([cb, 0, sb])
+    th1, w1 = B.angle_about(k1, (1, 0, 0))
+    th2, w2 = B.angle_about(k2, a2)
+    t = z.ts
+    assert np.abs(th1 - CARDAN_RATE * t).max() <= EXACT
+    assert np.abs(w1 - CARDAN_RATE).max() <= EXACT
+    th2_exact = np.unwrap(np.arctan2(cb * np.sin(th1), np.cos(th1)))
+    w2_exact = CARDAN_RATE * cb / (np.cos(th1) ** 2 + cb**2 * np.sin(th1) ** 2)
+    print(f"Cardan: θ₂ err {np.abs(th2 - th2_exact).max():.1e}, ω₂ err "
+          f"{np.abs(w2 - w2_exact).max():.1e}, ω₂/ω₁ in [{w2.min() / 2:.4f}, {w2.max() / 2:.4f}]")  # fmt: skip
+    assert np.abs(th2 - th2_exact).max() <= EXACT
+    assert np.abs(w2 - w2_exact).max() <= EXACT
+    assert w2.min() <= CARDAN_RATE * cb * (1 + 1e-3) and w2.max() >= CARDAN_RATE / cb * (1 - 1e-3)
+    # the shafts turn about their own (fixed) axes only
+    assert np.abs(np.cross(B.omega(k1), (1, 0, 0))).max() <= EXACT
+    assert np.abs(np.cross(B.omega(k2), a2)).max() <= EXACT
+
+
+def _uj_axes(B, h):
+    """Global cross axes of both universal joints of the double pendulum over the run."""
+    o_axes = []
+    d1 = unit((0.3, 0.2, -1.0))
+    d2 = unit((-0.2, 0.4, -1.0))
+    ax_i2 = unit(np.cross(d1, (0, 1, 0)))
+    pairs = [
+        (None, np.array([1.0, 0, 0]), h["uj1"], unit(np.cross(d1, (1, 0, 0)))),
+        (h["uj1"], ax_i2, h["uj2"], unit(np.cross(ax_i2, d2))),
+    ]
+    for bi, ai, bj, aj in pairs:
+        wi = np.broadcast_to(ai, (len(B.q), 3)) if bi is None else B.A[bi] @ (B.A[bi][0].T @ ai)
+        wj = B.A[bj] @ (B.A[bj][0].T @ aj)
+        o_axes.append((wi, wj))
+    return o_axes
+
+
+def test_universal_double_pendulum(zoo3):
+    """A double pendulum of two bars on universal joints, in genuinely 3-D motion: the cross
+    axes stay perpendicular and the total energy is conserved to O(h²)."""
+    z, B = zoo3, zoo3.B
+    for wi, wj in _uj_axes(B, z.h):
+        dots = np.einsum("si,si->s", wi, wj)
+        assert np.abs(dots).max() <= EXACT
+    ks = (z.h["uj1"], z.h["uj2"])
+    E = sum(B.kinetic(k) + B.gravity_potential(k) for k in ks)
+    scale = sum(B.mass[k] for k in ks) * G * 0.3  # m g L
+    drift = np.abs(E - E[0]).max() / scale
+    swing = [np.ptp(B.R(k), axis=0) for k in ks]
+    print(f"universal double pendulum: energy error {drift:.1e} m g L, CG excursions {swing}")
+    assert all(np.all(s > 0.01) for s in swing)  # it moves in all three directions
+    assert drift <= 1e-4  # O(h²); measured 3.2e-5 m g L
+
+
+# ---- fixed joint -----------------------------------------------------------------------------------
+
+
+def test_fixed_joint_weld_moves_as_one_body(zoo3):
+    """Two boxes welded by a fixed joint, tumbling freely under gravity: their relative pose
+    is constant; the composite CG falls on the parabola R_c0 + V_c0 t + ½ g t², and the
+    angular momentum about the composite CG and the energy are conserved, to O(h²).
+
+    The CG is O(h²), not exact, although the weld's forces are internal (M R̈_c = M g holds
+    exactly at every step): TLISMNI integrates only the independent coordinates with the
+    Newmark formulas, and the dependent ones (here CG components of one box) come from the
+    constraints through the Euler parameters, themselves O(h²)."""
+    z, B = zoo3, zoo3.B
+    k1, k2 = z.h["weld1"], z.h["weld2"]
+    A1, A2, R1, R2 = B.A[k1], B.A[k2], B.R(k1), B.R(k2)
+    rel_rot = np.einsum("sji,sjk->sik", A1, A2)
+    rel_pos = np.einsum("sji,sj->si", A1, R2 - R1)
+    assert np.abs(rel_rot - rel_rot[0]).max() <= EXACT
+    assert np.abs(rel_pos - rel_pos[0]).max() <= EXACT
+    assert np.abs(B.omega(k1) - B.omega(k2)).max() <= EXACT
+    m1, m2 = B.mass[k1], B.mass[k2]
+    M = m1 + m2
+    Rc = (m1 * R1 + m2 * R2) / M
+    Vc = (m1 * B.v(k1) + m2 * B.v(k2)) / M
+    t = z.ts[:, None]
+    Rc_exact = Rc[0] + Vc[0] * t + 0.5 * np.array([0, 0, -G]) * t**2
+    cg_err = np.abs(Rc - Rc_exact).max()
+    assert np.abs((m1 * B.a(k1) + m2 * B.a(k2)) / M - (0, 0, -G)).max() <= EXACT
+    H = sum(B.angular_momentum(k) + B.mass[k] * np.cross(B.R(k) - Rc, B.v(k) - Vc) for k in (k1, k2))
+    H_err = np.abs(H - H[0]).max() / np.linalg.norm(H[0])
+    E = sum(B.kinetic(k) + B.gravity_potential(k) for k in (k1, k2))
+    T0 = B.kinetic(k1)[0] + B.kinetic(k2)[0]
+    E_err = np.abs(E - E[0]).max() / T0
+    print(f"weld: CG error {cg_err:.1e} m, angular momentum error {H_err:.1e} (relative), "
+          f"energy error {E_err:.1e} T0")  # fmt: skip
+    # O(h²) at |ω| = 3.9 rad/s, h = 5e-3; measured 6.8e-6 m, 1.4e-5, 6.6e-5
+    assert cg_err <= 2e-5
+    assert H_err <= 5e-5
+    assert E_err <= 2e-4
+
+
+# ---- drives ------------------------------------------------------------------------------------------
+
+
+def _lam(z, name):
+    return np.asarray(z.sol.lam)[:, z.names.index(name)]
+
+
+def test_planar_drive_follows_and_multiplier_is_the_torque(zoo2):
+    """A planar bar pinned at its end, driven at φ = ω t under gravity (0 dof). φ follows
+    exactly; the CG moves on the circle with centripetal acceleration −ω² d (cos φ, sin φ).
+    The drive C = φ − ω t enters eq. 1 as C_qᵀλ = λ e_φ, i.e. a couple −λ on the bar; with
+    φ̈ = 0 the moment balance about the pin, I_O φ̈ = −m g d cos φ − λ, gives
+    λ = −m g d cos φ (nothing inertial). The pin force is m a_CG − m g."""
+    z, k = zoo2, zoo2.h["pdrv"]
+    m = 7800.0 * BAR_L * BAR_H  # mass per unit thickness
+    d = BAR_L / 2
+    phi = z.q[:, 3 * k + 2]
+    assert np.abs(phi - PDRIVE_OMEGA * z.ts).max() <= EXACT
+    assert np.abs(z.qd[:, 3 * k + 2] - PDRIVE_OMEGA).max() <= EXACT
+    lam = _lam(z, "pdrv_drive[0]")
+    lam_exact = -m * G * d * np.cos(phi)
+    err = np.abs(lam - lam_exact).max()
+    print(f"planar drive: |λ − (−m g d cos φ)| {err:.1e} (m g d = {m * G * d:.3f} N m)")
+    assert err <= 1e-9 * m * G * d
+    a_cg = -(PDRIVE_OMEGA**2) * d * np.c_[np.cos(phi), np.sin(phi)]
+    assert np.abs(z.qdd[:, 3 * k : 3 * k + 2] - a_cg).max() <= 1e-9
+    # −C_qᵀλ on (x, y) of the bar: only the pin acts there (the drive is on φ)
+    f_pin = z.post["fc"][:, 3 * k : 3 * k + 2]
+    assert np.abs(f_pin - m * (a_cg - np.array([0, -G]))).max() <= 1e-9 * m * G
+
+
+def test_angle_drive_3d_follows_and_multiplier_is_the_torque(zoo3):
+    """3-D angle drive: a bar on a revolute about y at its end, driven at θ = w t + A sin Ωt.
+    θ follows exactly. The drive C = θ(q) − f(t) does virtual work −λ δθ, a torque −λ about
+    +y on the bar; gravity's torque about +y at CG = d(cos θ, 0, −sin θ) is +m g d cos θ, so
+    I_O θ̈ = m g d cos θ − λ, i.e. λ = m g d cos θ − I_O θ̈ with θ̈ = −A Ω² sin Ωt."""
+    z, B, k = zoo3, zoo3.B, zoo3.h["drv_bar"]
+    t = z.ts
+    th, w = B.angle_about(k, (0, 1, 0))
+    th_exact = DRIVE3_W * t + DRIVE3_A * np.sin(DRIVE3_OM * t)
+    assert np.abs(th - th_exact).max() <= EXACT
+    assert np.abs(w - (DRIVE3_W + DRIVE3_A * DRIVE3_OM * np.cos(DRIVE3_OM * t))).max() <= EXACT
+    m, d = B.mass[k], BAR_L / 2
+    thdd = -DRIVE3_A * DRIVE3_OM**2 * np.sin(DRIVE3_OM * t)
+    lam_exact = m * G * d * np.cos(th) - m * BAR_IO_OVER_M * thdd
+    lam = _lam(z, "drv_bar_angle_drive[0]")
+    err = np.abs(lam - lam_exact).max()
+    print(f"3-D angle drive: |λ − λ_exact| {err:.1e} (max |λ| {np.abs(lam_exact).max():.3f})")
+    assert err <= 1e-9 * np.abs(lam_exact).max()
+
+
+def test_coordinate_drive_3d_multiplier(zoo3):
+    """A block on a vertical prismatic joint with z driven as A sin Ωt: z follows exactly,
+    and the drive's multiplier (generalized force −λ on z) is λ = −m (z̈ + g)."""
+    z, B, k = zoo3, zoo3.B, zoo3.h["zblock"]
+    t = z.ts
+    assert np.abs(B.R(k)[:, 2] - ZDRIVE_A * np.sin(ZDRIVE_OM * t)).max() <= EXACT
+    assert np.abs(B.R(k)[:, :2] - (16, 0)).max() <= EXACT
+    m = B.mass[k]
+    lam_exact = -m * (G - ZDRIVE_A * ZDRIVE_OM**2 * np.sin(ZDRIVE_OM * t))
+    err = np.abs(_lam(z, "zblock_drive[0]") - lam_exact).max()
+    print(f"3-D coordinate drive: |λ − λ_exact| {err:.1e}")
+    assert err <= 1e-9 * m * G
+
+
+# ---- spring-dampers (translational and rotational) ---------------------------------------------------
+
+
+def check_oscillator(label, ts, x, xd, xdd, omega, zeta, x0, v0, linear, bounds):
+    """x(t) of a (damped) linear oscillator ẍ + 2ζωẋ + ω²x = 0, x(0) = x0, ẋ(0) = v0.
+
+    - `linear`: the independent coordinate obeys this ODE itself (planar, or translation at
+      fixed orientation), so the run must equal the trapezoidal rule's discrete solution
+      exactly, and (undamped) conserve ½ẋ² + ½ω²x² exactly.
+    - always: the continuous solution to O(h²) (`bounds["traj"]`, relative to the amplitude);
+      undamped: the period 2π/ω to O(h²) (`bounds["period"]`); damped: ζ from the log
+      decrement of successive maxima (`bounds["zeta"]`, relative).
+    """
+    wd = omega * math.sqrt(1 - zeta**2)
+    env = np.exp(-zeta * omega * ts)
+    exact = env * (x0 * np.cos(wd * ts) + (v0 + zeta * omega * x0) / wd * np.sin(wd * ts))
+    amp = math.hypot(x0, (v0 + zeta * omega * x0) / wd)
+    out = {"traj": np.abs(x - exact).max() / amp}
+    if linear:
+        disc = trapezoid_linear(oscillator_A(omega, zeta), (x0, v0), ts)
+        out["discrete"] = max(np.abs(x - disc[:, 0]).max(), np.abs(xd - disc[:, 1]).max() / omega) / amp
+        if zeta == 0:
+            energy = 0.5 * xd**2 + 0.5 * omega**2 * x**2
+            out["energy"] = np.abs(energy - energy[0]).max() / energy[0]
+    if zeta == 0:
+        T = period_from_crossings(hermite_crossings(ts, x, xd))
+        out["period"] = abs(T * omega / (2 * math.pi) - 1)
+    else:
+        z_meas, _ = log_decrement_zeta(ts, x, xd, xdd)
+        out["zeta"] = abs(z_meas / zeta - 1)
+    print(label, {k: f"{v:.1e}" for k, v in out.items()}, f"(ωh)²/12 = {(omega * DT) ** 2 / 12:.1e}")
+    # "Exact" here means: to the outer-loop tolerance (rtol = atol = 1e-8 on q̈, relative to
+    # the zoo's largest acceleration); measured 3e-11 … 5e-9 of the amplitude (energy 4e-11 …
+    # 1.3e-9). With rtol = atol = 1e-13 the planar runs match the discrete solution to 1e-16
+    # (checked when writing this test), so the method is the trapezoidal rule.
+    for k in ("discrete", "energy"):
+        if k in out:
+            assert out[k] <= 5e-8, (label, k, out[k])
+    for k, bound in bounds.items():
+        assert out[k] <= bound, (label, k, out[k], bound)
+    return out
+
+
+def test_spring_damper_planar_prismatic(zoo2):
+    """A block on a horizontal prismatic joint with a linear spring(-damper) to ground, from
+    x = 0 with ẋ = v0: undamped period 2π√(m/k), and with damping ζ = c/(2√(km)) = 0.05
+    (log decrement). Both are linear in the independent coordinate, so the runs must equal
+    the trapezoidal rule's discrete solution (to the outer-loop tolerance). O(h²) bounds: the trapezoidal phase
+    error is ω t (ωh)²/12 (6.2e-3 of the amplitude at t = 1.5 s), its period error
+    (ωh)²/12 = 3.3e-4 (measured 3.3e-4)."""
+    z = zoo2
+    omega = 2 * math.pi / PSPRING_PERIOD
+    for name, zeta in (("pspring", 0.0), ("pspring_damped", PSPRING_ZETA)):
+        k = z.h[name]
+        x, xd, xdd = z.q[:, 3 * k], z.qd[:, 3 * k], z.qdd[:, 3 * k]
+        assert np.abs(z.q[:, 3 * k + 1 : 3 * k + 3] - (z.q[0, 3 * k + 1], 0.0)).max() <= EXACT
+        bounds = {"traj": 1e-2, "period": 4e-4} if zeta == 0 else {"traj": 1e-2, "zeta": 1e-3}
+        check_oscillator(f"{name}:", z.ts, x, xd, xdd, omega, zeta, 0.0, PSPRING_V0, True, bounds)
+
+
+def test_rotational_spring_damper_planar(zoo2):
+    """Torsional oscillators in the plane: a box pinned at its CG with a rotational
+    spring(-damper) to ground, from its rest angle with φ̇ = ω0: period 2π√(I/k) and, damped,
+    ζ = c/(2√(kI)). Linear in φ: exact against the discrete trapezoidal solution. O(h²):
+    ω = 5π rad/s, (ωh)²/12 = 5.1e-4 (measured period error 5.1e-4, trajectory 1.1e-2 of the
+    amplitude ≈ ω t (ωh)²/12)."""
+    z = zoo2
+    omega = 2 * math.pi / PTORSION_PERIOD
+    for name, zeta in (("ptorsion", 0.0), ("ptorsion_damped", PTORSION_ZETA)):
+        k = z.h[name]
+        x = z.q[:, 3 * k + 2] - 0.2
+        assert np.abs(z.q[:, 3 * k : 3 * k + 2] - z.q[0, 3 * k : 3 * k + 2]).max() <= EXACT
+        bounds = {"traj": 1.5e-2, "period": 7e-4} if zeta == 0 else {"traj": 1.5e-2, "zeta": 2e-3}
+        check_oscillator(f"{name}:", z.ts, x, z.qd[:, 3 * k + 2], z.qdd[:, 3 * k + 2], omega, zeta,
+                         0.0, PTORSION_W0, True, bounds)  # fmt: skip
+
+
+def test_rotational_spring_damper_3d(zoo3):
+    """Torsional oscillators in 3-D: a tilted box on a revolute joint through its CG about a
+    skew axis n (not principal), with a rotational spring(-damper) about n, from rest angle with
+    ω = 3 n: period 2π√(I_n/k), I_n = nᵀ J n, and the damped ζ. The angle is carried by Euler
+    parameters, so this is O(h²) only (no discrete-exact check): measured period error
+    2.3e-4 (= (ωh)²/12), trajectory 3.6e-3 (undamped) and 1.9e-3 (damped) of the amplitude,
+    ζ within 4.4e-4."""
+    z, B = zoo3, zoo3.B
+    omega = 2 * math.pi / TORSION_PERIOD
+    for name, zeta in (("torsion", 0.0), ("torsion_damped", TORSION_ZETA)):
+        k = z.h[name]
+        th, w = B.angle_about(k, TORSION_AXIS)
+        wd = B.alpha(k) @ TORSION_AXIS
+        assert np.abs(np.cross(B.omega(k), TORSION_AXIS)).max() <= EXACT
+        bounds = {"traj": 1e-2, "period": 5e-4} if zeta == 0 else {"traj": 1e-2, "zeta": 2e-3}
+        check_oscillator(f"{name} 3-D:", z.ts, th, w, wd, omega, zeta, 0.0, 3.0, False, bounds)
+
+
+def test_spring_3d_inclined_prismatic(zoo3):
+    """A block on an inclined prismatic joint (45°) hanging on a linear spring along the axis:
+    it oscillates about s_eq = m g sin45°/k − (l0 − l_rest) with period 2π√(m/k). Translation at
+    fixed orientation is linear in the independent coordinate: the run equals the discrete
+    trapezoidal solution and conserves its energy (gravity + spring + kinetic), both to the
+    outer-loop tolerance."""
+    z, B, k = zoo3, zoo3.B, zoo3.h["spring3"]
+    omega = 2 * math.pi / SPRING3_PERIOD
+    d = B.R(k) - B.R(k)[0]
+    s = d @ SPRING3_AXIS
+    assert np.abs(d - s[:, None] * SPRING3_AXIS).max() <= EXACT
+    assert np.abs(B.A[k] - B.A[k][0]).max() <= EXACT
+    s_eq = G * math.sin(math.radians(45)) / omega**2 - 0.1
+    check_oscillator("spring 3-D:", z.ts, s - s_eq, B.v(k) @ SPRING3_AXIS, B.a(k) @ SPRING3_AXIS,
+                     omega, 0.0, -s_eq, 0.0, True, {"traj": 1e-2, "period": 4e-4})  # fmt: skip
+    m = B.mass[k]
+    E = B.kinetic(k) + B.gravity_potential(k) + 0.5 * m * omega**2 * (0.5 + s - 0.4) ** 2
+    assert np.abs(E - E[0]).max() <= 1e-8 * np.abs(E - B.gravity_potential(k)[0]).max()
+
+
+# ---- applied forces and torques ----------------------------------------------------------------------
+
+
+def test_applied_torque_planar(zoo2):
+    """A constant torque τ on a box pinned at its CG: φ = φ0 + ½ (τ/I) t² exactly (constant
+    acceleration), the CG does not move and the pin carries no force beyond the weight."""
+    z, k = zoo2, zoo2.h["ptorque"]
+    phi_exact = -0.4 + 0.5 * PTORQUE / PBOX_I * z.ts**2
+    err = np.abs(z.q[:, 3 * k + 2] - phi_exact).max()
+    print(f"planar torque: |φ − φ_exact| {err:.1e} rad (φ − φ0 reaches {phi_exact[-1] + 0.4:.1f})")
+    assert err <= EXACT * 10
+    assert np.abs(z.q[:, 3 * k : 3 * k + 2] - (0, 10)).max() <= EXACT
+    assert np.abs(z.post["fc"][:, 3 * k : 3 * k + 2] - (0, PBOX_M * G)).max() <= 1e-9 * PBOX_M * G
+
+
+def test_applied_follower_force_at_offset_point_planar(zoo2):
+    """A force of fixed body-frame components f at the body point s of a box pinned at its CG
+    (a follower force, F = A(φ) f from q inside fn): constant torque s × f, so
+    φ = ½ (s × f)/I t² exactly; the pin force on the box is −F − m g."""
+    z, k = zoo2, zoo2.h["pfollow"]
+    torque = PFOLLOW_S[0] * PFOLLOW_F[1] - PFOLLOW_S[1] * PFOLLOW_F[0]
+    phi = z.q[:, 3 * k + 2]
+    err = np.abs(phi - 0.5 * torque / PBOX_I * z.ts**2).max()
+    print(f"planar follower force: |φ − φ_exact| {err:.1e} rad")
+    assert err <= EXACT * 10
+    c, s = np.cos(phi), np.sin(phi)
+    F = np.c_[c * PFOLLOW_F[0] - s * PFOLLOW_F[1], s * PFOLLOW_F[0] + c * PFOLLOW_F[1]]
+    f_pin = z.post["fc"][:, 3 * k : 3 * k + 2]
+    assert np.abs(f_pin - (-F - PBOX_M * np.array([0, -G]))).max() <= 1e-9 * PBOX_M * G
+
+
+def test_applied_force_free_body_planar(zoo2):
+    """A free planar body with a constant force at its CG: R = R0 + v0 t + ½ (F/m + g) t² and
+    φ = φ0 + ω0 t, exactly."""
+    z, k = zoo2, zoo2.h["pfree"]
+    t = z.ts[:, None]
+    R_exact = np.array([0, 16]) + np.array([0.3, 1.0]) * t + 0.5 * (np.array([2.0, -0.5]) / PBOX_M + (0, -G)) * t**2
+    assert np.abs(z.q[:, 3 * k : 3 * k + 2] - R_exact).max() <= EXACT * 10
+    assert np.abs(z.q[:, 3 * k + 2] - 1.5 * z.ts).max() <= EXACT
+
+
+def test_applied_forces_free_body_3d(zoo3):
+    """A free 3-D box with a constant force F1 at its CG and F2 at an offset point s: the CG
+    moves on R0 + v0 t + ½ ((F1+F2)/m + g) t² exactly (constant accelerations); the initial
+    angular acceleration is J⁻¹ (s × F2) (eq. 5 at t0, exact); and the work balance
+    E(t) − E(0) = F1·ΔR + F2·Δr_P (constant forces) holds to O(h²): the torque s × F2
+    follows the body as it turns."""
+    z, B, k = zoo3, zoo3.B, zoo3.h["free"]
+    m = B.mass[k]
+    t = z.ts[:, None]
+    R0 = np.array([20.0, 0, 0])
+    R_exact = R0 + FREE_V0 * t + 0.5 * ((FREE_F1 + FREE_F2) / m + (0, 0, -G)) * t**2
+    err = np.abs(B.R(k) - R_exact).max()
+    assert err <= EXACT * 10
+    alpha0 = np.linalg.solve(B.J[k], np.cross(FREE_S, FREE_F2))
+    assert np.abs(B.alpha(k)[0] - alpha0).max() <= 1e-9 * np.abs(alpha0).max()
+    rP = B.R(k) + np.einsum("sij,j->si", B.A[k], FREE_S)
+    work = (B.R(k) - R0) @ FREE_F1 + (rP - rP[0]) @ FREE_F2
+    E = B.kinetic(k) + B.gravity_potential(k)
+    bal = np.abs(E - E[0] - work).max() / np.abs(work).max()
+    turned = np.degrees(np.arccos(np.clip((np.trace(B.A[k][-1]) - 1) / 2, -1, 1)))
+    print(f"free 3-D body: CG err {err:.1e} m, work balance {bal:.1e} (turned {turned:.0f}°)")
+    assert turned > 20
+    assert bal <= 3e-5  # O(h²); measured 8.3e-6 of the work done
+
+
+def test_applied_torque_3d(zoo3):
+    """A constant torque T on a tilted box on a revolute joint through its CG about a skew
+    axis n: only T·n acts (the rest is reacted), so ψ = ½ (T·n / I_n) t², I_n = nᵀ J n.
+    Euler parameters: O(h²)."""
+    z, B, k = zoo3, zoo3.B, zoo3.h["torqued"]
+    I_n = TORQUE_AXIS @ B.J_global(k)[0] @ TORQUE_AXIS
+    psi, w = B.angle_about(k, TORQUE_AXIS)
+    acc = TORQUE_VEC @ TORQUE_AXIS / I_n
+    err = np.abs(psi - 0.5 * acc * z.ts**2).max()
+    rate_err = np.abs(w - acc * z.ts).max()
+    print(f"3-D torque: ψ err {err:.1e} rad, rate err {rate_err:.1e} rad/s (ψ(T1) = {psi[-1]:.2f})")
+    assert np.abs(np.cross(B.omega(k), TORQUE_AXIS)).max() <= EXACT
+    assert err <= 5e-6 and rate_err <= 5e-6  # O(h²); measured 1.7e-6 rad, 1.9e-6 rad/s
+    assert np.abs(B.R(k) - (22, 0, 0)).max() <= EXACT
+
+
+# ---- energies --------------------------------------------------------------------------------------
+
+
+def test_energies_match_closed_forms(zoo3, zoo2, scene):
+    """`tj.energies` against hand-written sums: kinetic ½mv² + ½ωᵀJω, potential m g h plus
+    ½k(l − l₀)² of every spring and ½k(θ − θ₀)² of every rotational spring (dampers store
+    nothing); and the conservative scene pendulum keeps its total energy to O(h²)."""
+    # planar
+    z = zoo2
+    m = np.asarray(z.model.bodies.mass)
+    I = np.asarray(z.model.bodies.inertia)
+    nb = len(m)
+    v = z.qd.reshape(-1, nb, 3)
+    qq = z.q.reshape(-1, nb, 3)
+    T = np.sum(0.5 * m * (v[..., 0] ** 2 + v[..., 1] ** 2) + 0.5 * I * v[..., 2] ** 2, axis=1)
+    V = np.sum(m * G * qq[..., 1], axis=1)
+    k_lin = PBOX_M * (2 * math.pi / PSPRING_PERIOD) ** 2
+    k_rot = PBOX_I * (2 * math.pi / PTORSION_PERIOD) ** 2
+    for name in ("pspring", "pspring_damped"):
+        V = V + 0.5 * k_lin * (qq[:, z.h[name], 0] + 0.5 - 0.5) ** 2
+    for name in ("ptorsion", "ptorsion_damped"):
+        V = V + 0.5 * k_rot * (qq[:, z.h[name], 2] - 0.2) ** 2
+    e = z.post["energies"]
+    assert np.allclose(e["kinetic"], T, rtol=1e-12, atol=1e-12 * T.max())
+    assert np.allclose(e["potential"], V, rtol=1e-12, atol=1e-12 * np.abs(V).max())
+    assert np.all(e["strain"] == 0) and np.allclose(e["total"], T + V, rtol=1e-12)
+    # 3-D
+    z, B = zoo3, zoo3.B
+    T3 = sum(B.kinetic(k) for k in range(len(B.mass)))
+    V3 = sum(B.gravity_potential(k) for k in range(len(B.mass)))
+    for name in ("torsion", "torsion_damped"):
+        k = z.h[name]
+        I_n = TORSION_AXIS @ B.J_global(k)[0] @ TORSION_AXIS
+        V3 = V3 + 0.5 * I_n * (2 * math.pi / TORSION_PERIOD) ** 2 * B.angle_about(k, TORSION_AXIS)[0] ** 2
+    k = z.h["spring3"]
+    s = (B.R(k) - B.R(k)[0]) @ SPRING3_AXIS
+    V3 = V3 + 0.5 * B.mass[k] * (2 * math.pi / SPRING3_PERIOD) ** 2 * (0.5 + s - 0.4) ** 2
+    e = z.post["energies"]
+    assert np.allclose(e["kinetic"], T3, rtol=1e-12, atol=1e-12 * T3.max())
+    assert np.allclose(e["potential"], V3, rtol=1e-12, atol=1e-12 * np.abs(V3).max())
+    # the conservative scene: total energy to O(h²), relative to m g L/2
+    e = scene.post["energies"]["total"]
+    mgd = float(scene.model.bodies.mass[0]) * G * BAR_L / 2
+    drift = np.abs(e - e[0]).max() / mgd
+    print(f"scene pendulum: energy error {drift:.1e} m g d")
+    assert drift <= 3e-4  # O(h²); measured 1.2e-4
+
+
+# ---- known bug: 3-D relative angles wrap at ±π ------------------------------------------------------
+
+WRAP_REASON = (
+    "BUG: the 3-D relative angle of add_angle_drive / add_rotational_spring_damper "
+    "(joints.relative_angle, arctan2) is wrapped to (−π, π]: a drive cannot turn a crank past "
+    "π (the inner Newton loop fails there) and a torsion spring wound past π flips its torque. "
+    "The planar versions (φ_j − φ_i) are continuous."
+)
+WRAP_DRIVE_RATE = 2.5  # the drive reaches π at t = 1.26 s
+WRAP_T1, WRAP_DT = 1.5, 1e-2
+
+
+@pytest.fixture(scope="module")
+def wrap_run():
+    b = tj.ModelBuilder(dim=3, gravity=(0.0, 0.0, -G))
+    bar = b.add_box("bar", **BAR, position=(0.2, 0, 0))
+    b.add_revolute(b.ground, bar, (0, 0, 0), (0, 1, 0), name="crank")
+    b.add_angle_drive(b.ground, bar, (0, 1, 0), _cardan_drive, params=(WRAP_DRIVE_RATE,),
+                      name="crank_drive")  # fmt: skip
+    # unit-inertia disk on a vertical revolute with a unit torsion spring, ω0 = 4: θ = 4 sin t
+    disk = b.add_body("disk", mass=1.0, inertia=np.eye(3), position=(2, 0, 0),
+                      angular_velocity=(0, 0, 4.0))  # fmt: skip
+    b.add_revolute(b.ground, disk, (2, 0, 0), (0, 0, 1), name="disk_axle")
+    b.add_rotational_spring_damper(b.ground, disk, 1.0, axis=(0, 0, 1), name="disk_spring")
+    model = b.build(project=False)
+    sol = tj.simulate(model, tj.TLISMNI(), 0.0, WRAP_T1, WRAP_DT, throw=False)
+    return SimpleNamespace(model=model, sol=sol, B=Bodies3D(model, sol), ts=np.asarray(sol.ts),
+                           ok=bool(sol.result == tj.RESULTS.successful),
+                           t_fail=float(sol.t_fail))  # fmt: skip
+
+
+@pytest.mark.xfail(strict=True, reason=WRAP_REASON)
+def test_angle_drive_3d_turns_a_crank_past_pi(wrap_run):
+    """θ = 2.5 t on a revolute bar through θ = π (t = 1.26 s) to 3.75 rad."""
+    r = wrap_run
+    assert r.ok, f"simulation failed at t = {r.t_fail:.3f} s (θ = {WRAP_DRIVE_RATE * r.t_fail:.3f})"
+    th, _ = r.B.angle_about(0, (0, 1, 0))
+    assert np.abs(th - WRAP_DRIVE_RATE * r.ts).max() <= EXACT
+
+
+@pytest.mark.xfail(strict=True, reason=WRAP_REASON)
+def test_rotational_spring_3d_wound_past_pi(wrap_run):
+    """A torsional oscillator of amplitude 4 rad: ω_z = 4 cos t must turn back at t = π/2 (as
+    the planar spring does); with the wrapped angle the torque flips at θ = π (t = 0.90 s) and
+    the disk spins on. Checked up to the end of the run (or the drive's failure)."""
+    r = wrap_run
+    t_end = WRAP_T1 if r.ok else r.t_fail
+    keep = r.ts < t_end
+    wz = r.B.omega(1)[keep, 2]
+    err = np.abs(wz - 4 * np.cos(r.ts[keep])).max()
+    assert err <= 1e-3, f"ω_z deviates from 4 cos t by {err:.2f} rad/s"
