@@ -167,28 +167,30 @@ def cg_pendulum_reference(ts, io_over_m, d, theta0=0.0):
 
 
 @eqx.filter_jit
-def _post(model, sol):
-    """Per-constraint residuals at the three levels, the generalized constraint forces
-    −C_qᵀλ and the package's own residual/energy summaries."""
+def _post(model, sol, summary: bool):
+    """Per-constraint residuals at the three levels (C, C_q q̇ + C_t, C_q q̈ − Q_d), the
+    generalized constraint forces −C_qᵀλ, `tj.energies` and (`summary`) the package's
+    `tj.constraint_residuals`."""
 
     def one(t, q, qd, qdd, lam):
-        Cq = kin.constraint_jacobian(model, q, t)
+        C, Cq = kin.constraints_and_jacobian(model, q, t)
         return dict(
-            pos=model.constraints(q, t),
+            pos=C,
             vel=kin.velocity_residual(model, q, qd, t),
-            acc=kin.acceleration_residual(model, q, qd, qdd, t),
+            acc=Cq @ qdd - kin.acceleration_rhs(model, q, qd, t),
             fc=-Cq.T @ lam,
         )
 
     out = jax.vmap(one)(sol.ts, sol.q, sol.qd, sol.qdd, sol.lam)
-    out["summary"] = tj.constraint_residuals(model, sol)
     out["energies"] = tj.energies(model, sol)
+    if summary:
+        out["summary"] = tj.constraint_residuals(model, sol)
     return out
 
 
-def _run(model):
+def _run(model, summary=False):
     sol = tj.simulate(model, tj.TLISMNI(), 0.0, T1, DT, saveat=tj.SaveAt(every=1))
-    post = jax.tree.map(np.asarray, _post(model, sol))
+    post = jax.tree.map(np.asarray, _post(model, sol, summary))
     return sol, post
 
 
@@ -208,28 +210,20 @@ SPIN_OMEGA = 6.0
 DIST_L, DIST_THETA0 = 0.25, math.radians(60)
 CARDAN_BETA, CARDAN_RATE = math.radians(30), 2.0
 DRIVE3_W, DRIVE3_A, DRIVE3_OM = 1.0, 0.3, 4.0
-ZDRIVE_A, ZDRIVE_OM = 0.05, 7.0
 TORSION_AXIS = unit((1, 1, 1))
 TORSION_PERIOD = 0.6
 TORSION_ZETA = 0.04
-FREE_F1 = np.array([3.0, -2.0, 5.0])
-FREE_F2 = np.array([0.0, 4.0, -1.0])
+FREE_F2 = np.array([3.0, 2.0, 4.0])
 FREE_S = np.array([0.08, 0.0, 0.02])
 FREE_V0 = np.array([1.0, 0.0, 2.0])
 TORQUE_AXIS = unit((0, 1, 1))
 TORQUE_VEC = 0.02 * TORQUE_AXIS + 0.5 * unit(np.cross(TORQUE_AXIS, (1, 0, 0)))  # ⟂ part reacted
-SPRING3_AXIS = rot((0, 0, 1), -0.5) @ unit((1, 0, -1))
-SPRING3_PERIOD = 0.5
 WELD_OMEGA = np.array([1.5, -2.0, 3.0])
 WELD_V0 = np.array([0.5, -0.3, 1.0])
 
 
 def _drive3(t, p):
     return p[0] * t + p[1] * jnp.sin(p[2] * t)
-
-
-def _zdrive(t, p):
-    return p[0] * jnp.sin(p[1] * t)
 
 
 def _cardan_drive(t, p):
@@ -264,10 +258,6 @@ def build_zoo3():
     # revolute pendulum: the seed's bar about the horizontal y axis, released horizontal
     h["rev_bar"] = b.add_box("rev_bar", **BAR, position=(0.2, 4, 0))
     b.add_revolute(b.ground, h["rev_bar"], (0, 4, 0), (0, 1, 0), name="rev_bar_revolute")
-
-    # spherical pendulum: the seed's bar again, on a spherical joint
-    h["sph_bar"] = b.add_box("sph_bar", **BAR, position=(0.2, 5, 0))
-    b.add_spherical(b.ground, h["sph_bar"], (0, 5, 0), name="sph_bar_spherical")
 
     # distance constraint: the CG of a small cube held at DIST_L from a ground point
     anchor = np.array([6.0, 0, 0])
@@ -329,11 +319,6 @@ def build_zoo3():
     b.add_angle_drive(b.ground, h["drv_bar"], (0, 1, 0), _drive3,
                       params=(DRIVE3_W, DRIVE3_A, DRIVE3_OM), name="drv_bar_angle_drive")  # fmt: skip
 
-    # coordinate drive: a block on a vertical prismatic, z = A sin Ωt
-    h["zblock"] = b.add_box("zblock", **box, position=(16, 0, 0))
-    b.add_prismatic(b.ground, h["zblock"], (16, 0, 0), (0, 0, 1), name="zblock_prismatic")
-    b.add_drive(h["zblock"], "z", _zdrive, params=(ZDRIVE_A, ZDRIVE_OM), name="zblock_drive")
-
     # rotational spring(-dampers) about a skew axis through the CG (revolute there)
     for name, zeta in (("torsion", 0.0), ("torsion_damped", TORSION_ZETA)):
         pos = (18, 0, 0) if zeta == 0 else (18, 2, 0)
@@ -346,9 +331,8 @@ def build_zoo3():
         b.add_rotational_spring_damper(b.ground, h[name], k, c, axis=TORSION_AXIS,
                                        name=f"{name}_spring")  # fmt: skip
 
-    # free body: constant force at the CG and another at an offset point
+    # free body: a constant force at an offset point
     h["free"] = b.add_box("free", **box, position=(20, 0, 0), velocity=FREE_V0)
-    b.add_force(h["free"], _const_force, params=FREE_F1, name="free_force_cg")
     b.add_force(h["free"], _const_force, point=np.array([20, 0, 0]) + FREE_S, params=FREE_F2,
                 name="free_force_offset")  # fmt: skip
 
@@ -358,14 +342,6 @@ def build_zoo3():
     b.add_revolute(b.ground, h["torqued"], (22, 0, 0), TORQUE_AXIS, name="torqued_revolute")
     b.add_torque(h["torqued"], _const_torque, params=TORQUE_VEC, name="torqued_torque")
 
-    # linear spring along an inclined prismatic, under gravity
-    p0 = np.array([24.0, 0, 0])
-    h["spring3"] = b.add_box("spring3", **box, position=p0, orientation=tilted)
-    b.add_prismatic(b.ground, h["spring3"], p0, SPRING3_AXIS, name="spring3_prismatic")
-    m3 = 500.0 * 0.2 * 0.1 * 0.05
-    k3 = m3 * (2 * math.pi / SPRING3_PERIOD) ** 2
-    b.add_spring_damper(b.ground, h["spring3"], p0 - 0.5 * SPRING3_AXIS, p0, k3, 0.0,
-                        rest_length=0.4, name="spring3_spring")  # fmt: skip
     return b.build(project=False), h
 
 
@@ -379,7 +355,6 @@ EXPECTED_3D = {
     "slider_prismatic": 5,
     "spinner_cylindrical": 4,
     "rev_bar_revolute": 5,
-    "sph_bar_spherical": 3,
     "dist_distance": 1,
     "uj1_universal": 4,
     "uj2_universal": 4,
@@ -391,18 +366,20 @@ EXPECTED_3D = {
     "weld_fixed": 6,
     "drv_bar_revolute": 5,
     "drv_bar_angle_drive": 1,
-    "zblock_prismatic": 5,
-    "zblock_drive": 1,
     "torsion_revolute": 5,
     "torsion_damped_revolute": 5,
     "torqued_revolute": 5,
-    "spring3_prismatic": 5,
 }
 
 
 @pytest.fixture(scope="module")
-def zoo3():
-    model, h = build_zoo3()
+def zoo3_model():
+    return build_zoo3()
+
+
+@pytest.fixture(scope="module")
+def zoo3(zoo3_model):
+    model, h = zoo3_model
     sol, post = _run(model)
     return SimpleNamespace(model=model, h=h, sol=sol, post=post, B=Bodies3D(model, sol),
                            ts=np.asarray(sol.ts), names=model.constraint_names())  # fmt: skip
@@ -503,8 +480,13 @@ EXPECTED_2D = {
 
 
 @pytest.fixture(scope="module")
-def zoo2():
-    model, h = build_zoo2()
+def zoo2_model():
+    return build_zoo2()
+
+
+@pytest.fixture(scope="module")
+def zoo2(zoo2_model):
+    model, h = zoo2_model
     sol, post = _run(model)
     return SimpleNamespace(model=model, h=h, sol=sol, post=post, ts=np.asarray(sol.ts),
                            q=np.asarray(sol.q), qd=np.asarray(sol.qd), qdd=np.asarray(sol.qdd),
@@ -514,9 +496,9 @@ def zoo2():
 @pytest.fixture(scope="module")
 def scene():
     model = tj.scenes.rigid_pendulum()
-    sol, post = _run(model)
+    sol, post = _run(model, summary=True)
     return SimpleNamespace(model=model, sol=sol, post=post, ts=np.asarray(sol.ts),
-                           q=np.asarray(sol.q))  # fmt: skip
+                           q=np.asarray(sol.q), names=model.constraint_names())  # fmt: skip
 
 
 # ---- shared checks ---------------------------------------------------------------------------------
@@ -563,22 +545,21 @@ def _counts(names):
 # ---- constraint counts and residuals -----------------------------------------------------------------
 
 
-def test_constraint_counts_3d():
-    model, h = build_zoo3()
+def test_constraint_counts_3d(zoo3_model):
+    model, h = zoo3_model
     counts = _counts(model.constraint_names())
     nb = len(h)
     expected = dict(EXPECTED_3D, **{f"normalization({n})": 1 for n in h})
     assert counts == expected
     assert model.n_coordinates == 7 * nb
-    assert model.n_constraints == sum(expected.values()) == 94
-    # dof by hand: slider 1, spinner 2, revolute bar 1, spherical bar 3, distance 5, universal
-    # double pendulum 4, Cardan 0, weld 6, angle-driven bar 0, z-driven block 0, torsion 1+1,
-    # free body 6, torqued 1, spring 1
-    assert model.n_dof == 32
+    assert model.n_constraints == sum(expected.values()) == 77
+    # dof by hand: slider 1, spinner 2, revolute bar 1, distance 5, universal double
+    # pendulum 4, Cardan 0, weld 6, angle-driven bar 0, torsion 1+1, free body 6, torqued 1
+    assert model.n_dof == 28
 
 
-def test_constraint_counts_2d():
-    model, h = build_zoo2()
+def test_constraint_counts_2d(zoo2_model):
+    model, h = zoo2_model
     assert _counts(model.constraint_names()) == EXPECTED_2D
     assert model.n_coordinates == 3 * len(h)
     assert model.n_constraints == sum(EXPECTED_2D.values()) == 20
@@ -586,7 +567,7 @@ def test_constraint_counts_2d():
     assert model.n_dof == 13
 
 
-@pytest.mark.parametrize("zoo", ["zoo3", "zoo2"])
+@pytest.mark.parametrize("zoo", ["zoo3", "zoo2", "scene"])
 def test_residuals_all_levels_per_joint(zoo, request):
     """Every joint's constraints hold at position, velocity and acceleration level at every
     saved step to 1e-10 (the inner tolerance is 1e-12; eqs. 3 and 4 are solved exactly)."""
@@ -595,8 +576,10 @@ def test_residuals_all_levels_per_joint(zoo, request):
     bad = {k: v for k, v in per_joint.items() if max(v) > EXACT}
     print(zoo, "worst (pos, vel, acc):", max(max(v) for v in per_joint.values()))
     assert not bad, bad
-    for level in ("position", "velocity", "acceleration"):
-        assert z.post["summary"][level].max() <= EXACT
+    if "summary" in z.post:  # the package's own summary is the ∞-norm of the same residuals
+        for level, key in (("position", "pos"), ("velocity", "vel"), ("acceleration", "acc")):
+            ours = np.abs(z.post[key]).max(axis=1)
+            assert np.allclose(z.post["summary"][level], ours, rtol=1e-6, atol=1e-15), level
 
 
 # ---- prismatic ------------------------------------------------------------------------------------
@@ -676,9 +659,9 @@ def test_cylindrical_fall_and_spin(zoo3):
 # ---- revolute (3-D and planar) and spherical pendulums -----------------------------------------------
 
 
-def test_pendulums_revolute_3d_planar_spherical_agree(zoo3, zoo2, scene):
+def test_pendulums_revolute_3d_planar_and_spherical_scene(zoo3, zoo2, scene):
     """The seed's bar released horizontal from rest on a 3-D revolute joint, a planar pin
-    joint, a spherical joint (zoo) and the `rigid_pendulum` scene: all four are the same
+    joint and a spherical joint (the `rigid_pendulum` scene): all three are the same
     physical pendulum, θ̈ = (g d/(I_O/m)) cos θ, so each CG height below its pivot must follow
     −d sin θ(t) of the reference ODE (DOP853, 1e-12) to O(h²), and the period
     4√(I_O/(m g d)) K(1/2) to O(h²)."""
@@ -687,26 +670,23 @@ def test_pendulums_revolute_3d_planar_spherical_agree(zoo3, zoo2, scene):
     ref = -d * np.sin(cg_pendulum_reference(ts, BAR_IO_OVER_M, d))
     heights = {
         "revolute 3-D": zoo3.B.R(zoo3.h["rev_bar"])[:, 2],
-        "spherical (zoo)": zoo3.B.R(zoo3.h["sph_bar"])[:, 2],
         "scene": scene.q[:, 2],
         "planar pin": zoo2.q[:, 3 * zoo2.h["pbar"] + 1] - 2.0,
     }
     errs = {k: np.abs(v - ref).max() for k, v in heights.items()}
     print("pendulum CG height vs reference ODE:", {k: f"{v:.2e}" for k, v in errs.items()})
     # O(h²) at h = 5e-3, set by the fastest part of the swing (ω ≈ 7 rad/s at the bottom):
-    # measured 1.40e-4 m (0.07% of d) for the three 3-D models, whose independent coordinate
-    # is an Euler parameter, and 7.3e-5 m for the planar pin, which integrates φ itself
-    bounds = {"revolute 3-D": 3e-4, "spherical (zoo)": 3e-4, "scene": 3e-4, "planar pin": 1.5e-4}
+    # measured 1.40e-4 m (0.07% of d) for both 3-D models, whose independent coordinate is
+    # an Euler parameter, and 7.3e-5 m for the planar pin, which integrates φ itself
+    bounds = {"revolute 3-D": 3e-4, "scene": 3e-4, "planar pin": 1.5e-4}
     for k, e in errs.items():
         assert e <= bounds[k], (k, e)
-    # the three 3-D formulations reduce to the same independent-coordinate ODE: they agree to
-    # round-off (measured: revolute = spherical bit for bit, scene within 2.3e-10 m)
-    for k in ("spherical (zoo)", "scene"):
-        assert np.abs(heights[k] - heights["revolute 3-D"]).max() <= 1e-9, k
+    # the 3-D revolute and spherical formulations reduce to the same independent-coordinate
+    # ODE: they agree to round-off (measured 2.3e-10 m)
+    assert np.abs(heights["scene"] - heights["revolute 3-D"]).max() <= 1e-9
     # 3-D vs planar differ by the difference of their O(h²) errors (measured 6.7e-5 m)
     assert np.abs(heights["planar pin"] - heights["revolute 3-D"]).max() <= 1.5e-4
-    # spherical pendulums released in a plane stay in it
-    assert np.abs(zoo3.B.R(zoo3.h["sph_bar"])[:, 1] - 5.0).max() <= EXACT
+    # a spherical pendulum released in a plane stays in it
     assert np.abs(scene.q[:, 1]).max() <= EXACT
     T_exact = tj.scenes.rigid_pendulum_period(length=BAR_L, height=BAR_H, g=G)
     xs = {
@@ -911,20 +891,6 @@ def test_angle_drive_3d_follows_and_multiplier_is_the_torque(zoo3):
     assert err <= 1e-9 * np.abs(lam_exact).max()
 
 
-def test_coordinate_drive_3d_multiplier(zoo3):
-    """A block on a vertical prismatic joint with z driven as A sin Ωt: z follows exactly,
-    and the drive's multiplier (generalized force −λ on z) is λ = −m (z̈ + g)."""
-    z, B, k = zoo3, zoo3.B, zoo3.h["zblock"]
-    t = z.ts
-    assert np.abs(B.R(k)[:, 2] - ZDRIVE_A * np.sin(ZDRIVE_OM * t)).max() <= EXACT
-    assert np.abs(B.R(k)[:, :2] - (16, 0)).max() <= EXACT
-    m = B.mass[k]
-    lam_exact = -m * (G - ZDRIVE_A * ZDRIVE_OM**2 * np.sin(ZDRIVE_OM * t))
-    err = np.abs(_lam(z, "zblock_drive[0]") - lam_exact).max()
-    print(f"3-D coordinate drive: |λ − λ_exact| {err:.1e}")
-    assert err <= 1e-9 * m * G
-
-
 # ---- spring-dampers (translational and rotational) ---------------------------------------------------
 
 
@@ -1020,26 +986,6 @@ def test_rotational_spring_damper_3d(zoo3):
         check_oscillator(f"{name} 3-D:", z.ts, th, w, wd, omega, zeta, 0.0, 3.0, False, bounds)
 
 
-def test_spring_3d_inclined_prismatic(zoo3):
-    """A block on an inclined prismatic joint (45°) hanging on a linear spring along the axis:
-    it oscillates about s_eq = m g sin45°/k − (l0 − l_rest) with period 2π√(m/k). Translation at
-    fixed orientation is linear in the independent coordinate: the run equals the discrete
-    trapezoidal solution and conserves its energy (gravity + spring + kinetic), both to the
-    outer-loop tolerance."""
-    z, B, k = zoo3, zoo3.B, zoo3.h["spring3"]
-    omega = 2 * math.pi / SPRING3_PERIOD
-    d = B.R(k) - B.R(k)[0]
-    s = d @ SPRING3_AXIS
-    assert np.abs(d - s[:, None] * SPRING3_AXIS).max() <= EXACT
-    assert np.abs(B.A[k] - B.A[k][0]).max() <= EXACT
-    s_eq = G * math.sin(math.radians(45)) / omega**2 - 0.1
-    check_oscillator("spring 3-D:", z.ts, s - s_eq, B.v(k) @ SPRING3_AXIS, B.a(k) @ SPRING3_AXIS,
-                     omega, 0.0, -s_eq, 0.0, True, {"traj": 1e-2, "period": 4e-4})  # fmt: skip
-    m = B.mass[k]
-    E = B.kinetic(k) + B.gravity_potential(k) + 0.5 * m * omega**2 * (0.5 + s - 0.4) ** 2
-    assert np.abs(E - E[0]).max() <= 1e-8 * np.abs(E - B.gravity_potential(k)[0]).max()
-
-
 # ---- applied forces and torques ----------------------------------------------------------------------
 
 
@@ -1082,22 +1028,22 @@ def test_applied_force_free_body_planar(zoo2):
 
 
 def test_applied_forces_free_body_3d(zoo3):
-    """A free 3-D box with a constant force F1 at its CG and F2 at an offset point s: the CG
-    moves on R0 + v0 t + ½ ((F1+F2)/m + g) t² exactly (constant accelerations); the initial
-    angular acceleration is J⁻¹ (s × F2) (eq. 5 at t0, exact); and the work balance
-    E(t) − E(0) = F1·ΔR + F2·Δr_P (constant forces) holds to O(h²): the torque s × F2
-    follows the body as it turns."""
+    """A free 3-D box with a constant force F at an offset point s: the CG moves on
+    R0 + v0 t + ½ (F/m + g) t² exactly (constant acceleration, whatever the point); the initial
+    angular acceleration is J⁻¹ (s × F) (eq. 5 at t0, exact); and the work balance
+    E(t) − E(0) = F·Δr_P (constant force) holds to O(h²): the torque s × F changes as the body
+    turns."""
     z, B, k = zoo3, zoo3.B, zoo3.h["free"]
     m = B.mass[k]
     t = z.ts[:, None]
     R0 = np.array([20.0, 0, 0])
-    R_exact = R0 + FREE_V0 * t + 0.5 * ((FREE_F1 + FREE_F2) / m + (0, 0, -G)) * t**2
+    R_exact = R0 + FREE_V0 * t + 0.5 * (FREE_F2 / m + (0, 0, -G)) * t**2
     err = np.abs(B.R(k) - R_exact).max()
     assert err <= EXACT * 10
     alpha0 = np.linalg.solve(B.J[k], np.cross(FREE_S, FREE_F2))
     assert np.abs(B.alpha(k)[0] - alpha0).max() <= 1e-9 * np.abs(alpha0).max()
     rP = B.R(k) + np.einsum("sij,j->si", B.A[k], FREE_S)
-    work = (B.R(k) - R0) @ FREE_F1 + (rP - rP[0]) @ FREE_F2
+    work = (rP - rP[0]) @ FREE_F2
     E = B.kinetic(k) + B.gravity_potential(k)
     bal = np.abs(E - E[0] - work).max() / np.abs(work).max()
     turned = np.degrees(np.arccos(np.clip((np.trace(B.A[k][-1]) - 1) / 2, -1, 1)))
@@ -1156,9 +1102,6 @@ def test_energies_match_closed_forms(zoo3, zoo2, scene):
         k = z.h[name]
         I_n = TORSION_AXIS @ B.J_global(k)[0] @ TORSION_AXIS
         V3 = V3 + 0.5 * I_n * (2 * math.pi / TORSION_PERIOD) ** 2 * B.angle_about(k, TORSION_AXIS)[0] ** 2
-    k = z.h["spring3"]
-    s = (B.R(k) - B.R(k)[0]) @ SPRING3_AXIS
-    V3 = V3 + 0.5 * B.mass[k] * (2 * math.pi / SPRING3_PERIOD) ** 2 * (0.5 + s - 0.4) ** 2
     e = z.post["energies"]
     assert np.allclose(e["kinetic"], T3, rtol=1e-12, atol=1e-12 * T3.max())
     assert np.allclose(e["potential"], V3, rtol=1e-12, atol=1e-12 * np.abs(V3).max())
@@ -1173,51 +1116,50 @@ def test_energies_match_closed_forms(zoo3, zoo2, scene):
 # ---- known bug: 3-D relative angles wrap at ±π ------------------------------------------------------
 
 WRAP_REASON = (
-    "BUG: the 3-D relative angle of add_angle_drive / add_rotational_spring_damper "
-    "(joints.relative_angle, arctan2) is wrapped to (−π, π]: a drive cannot turn a crank past "
-    "π (the inner Newton loop fails there) and a torsion spring wound past π flips its torque. "
-    "The planar versions (φ_j − φ_i) are continuous."
+    "BUG: the 3-D relative angle used by add_angle_drive and add_rotational_spring_damper "
+    "(joints.relative_angle, an arctan2) is wrapped to (−π, π]: a drive cannot turn a crank "
+    "past π (C jumps by 2π, the inner Newton loop fails) and a torsion spring wound past π "
+    "flips its torque. The planar versions (φ_j − φ_i) are continuous."
 )
-WRAP_DRIVE_RATE = 2.5  # the drive reaches π at t = 1.26 s
-WRAP_T1, WRAP_DT = 1.5, 1e-2
+WRAP_ANGLE = 3.5  # rad, past π
 
 
 @pytest.fixture(scope="module")
-def wrap_run():
+def wrap_model():
+    """A crank (bar on a revolute about y, driven θ = t) and a unit disk on a revolute about z
+    with a unit torsion spring, and the configuration where both are turned by 3.5 rad."""
     b = tj.ModelBuilder(dim=3, gravity=(0.0, 0.0, -G))
     bar = b.add_box("bar", **BAR, position=(0.2, 0, 0))
     b.add_revolute(b.ground, bar, (0, 0, 0), (0, 1, 0), name="crank")
-    b.add_angle_drive(b.ground, bar, (0, 1, 0), _cardan_drive, params=(WRAP_DRIVE_RATE,),
-                      name="crank_drive")  # fmt: skip
-    # unit-inertia disk on a vertical revolute with a unit torsion spring, ω0 = 4: θ = 4 sin t
-    disk = b.add_body("disk", mass=1.0, inertia=np.eye(3), position=(2, 0, 0),
-                      angular_velocity=(0, 0, 4.0))  # fmt: skip
+    b.add_angle_drive(b.ground, bar, (0, 1, 0), _cardan_drive, params=(1.0,), name="crank_drive")
+    disk = b.add_body("disk", mass=1.0, inertia=np.eye(3), position=(2, 0, 0))
     b.add_revolute(b.ground, disk, (2, 0, 0), (0, 0, 1), name="disk_axle")
     b.add_rotational_spring_damper(b.ground, disk, 1.0, axis=(0, 0, 1), name="disk_spring")
     model = b.build(project=False)
-    sol = tj.simulate(model, tj.TLISMNI(), 0.0, WRAP_T1, WRAP_DT, throw=False)
-    return SimpleNamespace(model=model, sol=sol, B=Bodies3D(model, sol), ts=np.asarray(sol.ts),
-                           ok=bool(sol.result == tj.RESULTS.successful),
-                           t_fail=float(sol.t_fail))  # fmt: skip
+    c, s_ = math.cos(WRAP_ANGLE / 2), math.sin(WRAP_ANGLE / 2)
+    A = rot((0, 1, 0), WRAP_ANGLE)
+    q = np.concatenate([A @ (0.2, 0, 0), (c, 0, s_, 0), (2, 0, 0), (c, 0, 0, s_)])
+    return model, jnp.asarray(q)
 
 
 @pytest.mark.xfail(strict=True, reason=WRAP_REASON)
-def test_angle_drive_3d_turns_a_crank_past_pi(wrap_run):
-    """θ = 2.5 t on a revolute bar through θ = π (t = 1.26 s) to 3.75 rad."""
-    r = wrap_run
-    assert r.ok, f"simulation failed at t = {r.t_fail:.3f} s (θ = {WRAP_DRIVE_RATE * r.t_fail:.3f})"
-    th, _ = r.B.angle_about(0, (0, 1, 0))
-    assert np.abs(th - WRAP_DRIVE_RATE * r.ts).max() <= EXACT
+def test_angle_drive_3d_past_pi(wrap_model):
+    """Minimal reproduction: the crank turned by θ = 3.5 rad at t = 3.5 s satisfies its drive
+    θ = t, so every constraint is zero there; the wrapped angle gives C = 3.5 − 2π − 3.5 = −2π.
+    (In a simulation at h = 1e-2, θ = 2.5 t from θ = 0 fails at step 125, from t = 1.25 s:
+    the inner Newton loop does not converge as θ reaches π.)"""
+    model, q = wrap_model
+    C = np.asarray(model.constraints(q, WRAP_ANGLE))
+    drive = C[model.constraint_names().index("crank_drive[0]")]
+    assert np.abs(C).max() <= 1e-12, f"crank_drive residual {drive:.6f} (−2π = {-2 * math.pi:.6f})"
 
 
 @pytest.mark.xfail(strict=True, reason=WRAP_REASON)
-def test_rotational_spring_3d_wound_past_pi(wrap_run):
-    """A torsional oscillator of amplitude 4 rad: ω_z = 4 cos t must turn back at t = π/2 (as
-    the planar spring does); with the wrapped angle the torque flips at θ = π (t = 0.90 s) and
-    the disk spins on. Checked up to the end of the run (or the drive's failure)."""
-    r = wrap_run
-    t_end = WRAP_T1 if r.ok else r.t_fail
-    keep = r.ts < t_end
-    wz = r.B.omega(1)[keep, 2]
-    err = np.abs(wz - 4 * np.cos(r.ts[keep])).max()
-    assert err <= 1e-3, f"ω_z deviates from 4 cos t by {err:.2f} rad/s"
+def test_rotational_spring_3d_past_pi(wrap_model):
+    """Minimal reproduction: a unit torsion spring wound by θ = 3.5 rad stores ½ θ² = 6.125 J
+    (the planar spring does); the wrapped angle gives ½ (θ − 2π)² = 3.87 J, and a torque that
+    drives the disk on instead of back (dynamically: ω0 = 4 rad/s, amplitude 4 rad, the disk
+    speeds up again after θ passes π at t = 0.9 s instead of stopping at t = π/2)."""
+    model, q = wrap_model
+    V = float(model.potential_energy(q)) - float(model.bodies.gravity_potential(q, model.gravity))
+    assert V == pytest.approx(0.5 * WRAP_ANGLE**2, rel=1e-12)

@@ -267,10 +267,10 @@ class TLISMNI(eqx.Module):
             return (~converged(c)) & (c["k"] < self.max_outer_iterations) & ok
 
         def body(c):
-            q, qd, qdd, lam, residual, n_inner, inner_ok = iterate(c["qdd"], c["q"], c["k"])
+            q, qd, qdd, lam, history, n_inner, inner_ok = iterate(c["qdd"], c["q"], c["k"])
             finite = jnp.all(jnp.isfinite(qdd)) & jnp.all(jnp.isfinite(lam))
             return dict(
-                qdd=qdd, lam=lam, q=q, qd=qd, residual=residual, k=c["k"] + 1,
+                qdd=qdd, lam=lam, q=q, qd=qd, history=history, k=c["k"] + 1,
                 n_inner=c["n_inner"] + n_inner, err=error(qdd, lam, c["qdd"], c["lam"]),
                 err_prev=c["err"], inner_ok=inner_ok, finite=finite,
             )  # fmt: skip
@@ -278,7 +278,7 @@ class TLISMNI(eqx.Module):
         inf = jnp.array(jnp.inf, dtype)
         init = dict(
             qdd=state.qdd, lam=state.lam, q=state.q, qd=state.qd,
-            residual=state.history, k=jnp.array(0), n_inner=jnp.array(0), err=inf,
+            history=state.history, k=jnp.array(0), n_inner=jnp.array(0), err=inf,
             err_prev=inf, inner_ok=jnp.array(True), finite=jnp.array(True),
         )  # fmt: skip
         c = lax.while_loop(cond, body, init)
@@ -288,7 +288,7 @@ class TLISMNI(eqx.Module):
         finite = c["finite"] & jnp.all(jnp.isfinite(c["q"])) & jnp.all(jnp.isfinite(c["qd"]))
         result = RESULTS.where(finite, result, RESULTS.nonfinite)
 
-        new_state = State(t1, c["q"], c["qd"], c["qdd"], c["lam"], c["residual"], dep, ind,
+        new_state = State(t1, c["q"], c["qd"], c["qdd"], c["lam"], c["history"], dep, ind,
                           rcond_ref)  # fmt: skip
         stats = StepStats(c["k"], c["n_inner"], repartitioned, result, c["err"])
         return new_state, stats
