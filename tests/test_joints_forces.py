@@ -1,19 +1,24 @@
 """Every joint type and force element against a closed-form answer.
 
-To keep compilation (the dominant cost on CPU) small, the mechanisms are gathered into a few
-models: one 3-D "zoo" and one planar "zoo" whose sub-mechanisms share no joint or force, so
-each moves exactly as it would alone (M is block diagonal and C_q has one block per
-sub-mechanism; the multipliers of one block do not see the others). Each zoo is simulated once
-(module-scoped fixture) on the common grid h = DT, [0, T1]; the seed's spherical pendulum
-scene is simulated on the same grid.
+To keep compilation (the dominant cost on CPU: ~3 s per joint/force group in 3-D) small, the
+mechanisms are gathered into two models, a 3-D "zoo" and a planar one, whose sub-mechanisms
+share no joint or force: M is block diagonal and C_q has one block per sub-mechanism, so each
+moves as it would alone (the outer loop's convergence test is global, which only makes each
+block converge at least as tightly). Each zoo, and the seed's `rigid_pendulum` scene, is
+simulated once (module-scoped fixtures) with the default `tj.TLISMNI()` (trapezoidal
+Newmark) on the common grid h = DT = 1e-2 on [0, T1 = 1.5 s]. The zoos are built with
+`project=False` (their initial states are consistent by construction, except the universal
+double pendulum's velocities, which `simulate` projects); the closed forms start from sol.q[0].
 
-Tolerances. The trapezoidal Newmark rule (γ = 1/2, β = 1/4) is exact for constant
-accelerations, and for a linear ODE in the independent coordinate it *is* the trapezoidal rule,
-whose discrete solution is known in closed form (a Cayley transform). Those cases are held to
-1e-10 (round-off and the solver tolerances). Everything else is O(h²); each such test states the
-leading-order estimate, the error measured at h = DT, and the bound (≈ 2–3× the measurement).
-Kinematic quantities fixed by the constraints (0-dof sub-mechanisms, drives, multipliers read
-from eq. 5 at the converged state) are exact at every step up to the constraint tolerance.
+Tolerances. The trapezoidal rule is exact for constant accelerations (held to 1e-10, scaled
+by the size of the quantity where it is large), and for a linear ODE in the independent coordinate
+Newmark (γ = 1/2, β = 1/4) *is* the trapezoidal rule, whose discrete solution is known in
+closed form (held to 1e-7 of the amplitude: the outer-loop tolerance 1e-8 on q̈ sets the
+floor). Kinematic quantities fixed by the constraints (0-dof sub-mechanisms, drives) and
+multipliers read from eq. 5 at a converged state are exact at every step (1e-9 relative).
+Everything else is O(h²): each such test states the leading-order estimate where there is one,
+the error measured at h = 1e-2 (and at h = 5e-3 when the test was written: the ratios are
+3.9–4.3, i.e. second order), and a bound of 1.5–2.5× the measurement.
 """
 
 from __future__ import annotations
@@ -27,7 +32,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.integrate
-import scipy.optimize
 import scipy.special
 
 import tlismni_jax as tj
@@ -37,8 +41,8 @@ from tlismni_jax._system import kinematics as kin
 jax.config.update("jax_enable_x64", True)
 
 G = 9.81
-DT = 5e-3
-T1 = 1.5  # 300 steps
+DT = 1e-2
+T1 = 1.5  # 150 steps
 EXACT = 1e-10  # constant accelerations / linear trapezoid / kinematics / residuals
 
 
@@ -58,20 +62,7 @@ def unit(v):
     return v / np.linalg.norm(v)
 
 
-def hermite_crossings(ts, x, xd):
-    """Times where x(t) changes sign, from the cubic Hermite interpolant of (x, ẋ) on each step
-    (interpolation error O(h⁴), below the integrator's O(h²))."""
-    out = []
-    for k in np.nonzero(np.sign(x[:-1]) * np.sign(x[1:]) < 0)[0]:
-        h = ts[k + 1] - ts[k]
-
-        def p(s, k=k, h=h):
-            h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
-            h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
-            return h00 * x[k] + h10 * h * xd[k] + h01 * x[k + 1] + h11 * h * xd[k + 1]
-
-        out.append(ts[k] + h * scipy.optimize.brentq(p, 0.0, 1.0, xtol=1e-15))
-    return np.array(out)
+hermite_crossings = tj.zero_crossings  # cubic Hermite interpolant of (x, ẋ) per step
 
 
 def period_from_crossings(c):
@@ -157,13 +148,19 @@ def cg_pendulum_reference(ts, io_over_m, d, theta0=0.0):
     """θ(t) below the horizontal of a physical pendulum released from rest at θ0:
     θ̈ = (g d / (I_O/m)) cos θ, integrated to 1e-12 (DOP853)."""
     k = G * d / io_over_m
-    r = scipy.integrate.solve_ivp(lambda t, y: [y[1], k * np.cos(y[0])], (ts[0], ts[-1]),
-                                  [theta0, 0.0], method="DOP853", rtol=1e-12, atol=1e-12,
-                                  t_eval=ts)  # fmt: skip
+    r = scipy.integrate.solve_ivp(
+        lambda t, y: [y[1], k * np.cos(y[0])],
+        (ts[0], ts[-1]),
+        [theta0, 0.0],
+        method="DOP853",
+        rtol=1e-12,
+        atol=1e-12,
+        t_eval=ts,
+    )
     return r.y[0]
 
 
-# ---- post-processing compiled once per model ------------------------------------------------------
+# ---- post-processing compiled once per model -----------------------------------------------------
 
 
 @eqx.filter_jit
@@ -198,35 +195,34 @@ def joint_of(constraint_name):
     return constraint_name.split("[")[0]
 
 
-# ---- the 3-D zoo -----------------------------------------------------------------------------------
+# ---- the 3-D zoo ---------------------------------------------------------------------------------
 
 # 3-D pendulum bar: the seed's bar (0.4 × 0.02 × 0.02 m, steel)
 BAR = dict(size=(0.4, 0.02, 0.02), density=7800.0)
 BAR_L, BAR_H = 0.4, 0.02
 BAR_IO_OVER_M = (BAR_L**2 + BAR_H**2) / 12 + (BAR_L / 2) ** 2
 
-SLIDE_AXIS = rot((0, 0, 1), 0.7) @ np.array([math.cos(math.radians(30)), 0, -math.sin(math.radians(30))])
+SLIDE_AXIS = rot((0, 0, 1), 0.7) @ np.array(
+    [math.cos(math.radians(30)), 0, -math.sin(math.radians(30))]
+)
 SPIN_OMEGA = 6.0
 DIST_L, DIST_THETA0 = 0.25, math.radians(60)
 CARDAN_BETA, CARDAN_RATE = math.radians(30), 2.0
-DRIVE3_W, DRIVE3_A, DRIVE3_OM = 1.0, 0.3, 4.0
+CARDAN_SHAFT2 = (0.3, 0.2, 0.2)  # a heavy output shaft (flywheel) for a sizeable drive torque
 TORSION_AXIS = unit((1, 1, 1))
 TORSION_PERIOD = 0.6
 TORSION_ZETA = 0.04
-FREE_F2 = np.array([3.0, 2.0, 4.0])
+FREE_F = np.array([3.0, 2.0, 4.0])
 FREE_S = np.array([0.08, 0.0, 0.02])
 FREE_V0 = np.array([1.0, 0.0, 2.0])
 TORQUE_AXIS = unit((0, 1, 1))
 TORQUE_VEC = 0.02 * TORQUE_AXIS + 0.5 * unit(np.cross(TORQUE_AXIS, (1, 0, 0)))  # ⟂ part reacted
+UJ_D1, UJ_D2 = unit((0.3, 0.2, -1.0)), unit((-0.2, 0.4, -1.0))  # the bars' initial directions
 WELD_OMEGA = np.array([1.5, -2.0, 3.0])
 WELD_V0 = np.array([0.5, -0.3, 1.0])
 
 
-def _drive3(t, p):
-    return p[0] * t + p[1] * jnp.sin(p[2] * t)
-
-
-def _cardan_drive(t, p):
+def _ramp(t, p):
     return p[0] * t
 
 
@@ -245,14 +241,20 @@ def build_zoo3():
     tilted = rot((1, 0, 0), 0.5) @ rot((0, 1, 0), 0.3)
 
     # prismatic: a tilted block sliding down an inclined axis through ground
-    h["slider"] = b.add_box("slider", **box, position=(0, 0, 0),
-                            orientation=rot((0, 0, 1), 0.4) @ rot((1, 0, 0), 0.3))  # fmt: skip
+    h["slider"] = b.add_box(
+        "slider", **box, position=(0, 0, 0), orientation=rot((0, 0, 1), 0.4) @ rot((1, 0, 0), 0.3)
+    )
     b.add_prismatic(b.ground, h["slider"], (0, 0, 0), SLIDE_AXIS, name="slider_prismatic")
 
     # cylindrical: vertical axis through the CG of a box whose principal axes are tilted off it
-    h["spinner"] = b.add_box("spinner", size=(0.3, 0.15, 0.08), density=1000.0,
-                             position=(2, 0, 0), orientation=tilted,
-                             angular_velocity=(0, 0, SPIN_OMEGA))  # fmt: skip
+    h["spinner"] = b.add_box(
+        "spinner",
+        size=(0.3, 0.15, 0.08),
+        density=1000.0,
+        position=(2, 0, 0),
+        orientation=tilted,
+        angular_velocity=(0, 0, SPIN_OMEGA),
+    )
     b.add_cylindrical(b.ground, h["spinner"], (2, 0, 0), (0, 0, 1), name="spinner_cylindrical")
 
     # revolute pendulum: the seed's bar about the horizontal y axis, released horizontal
@@ -262,26 +264,38 @@ def build_zoo3():
     # distance constraint: the CG of a small cube held at DIST_L from a ground point
     anchor = np.array([6.0, 0, 0])
     cg = anchor + DIST_L * np.array([math.sin(DIST_THETA0), 0, -math.cos(DIST_THETA0)])
-    h["dist"] = b.add_box("dist", size=(0.03, 0.03, 0.03), density=1000.0, position=cg,
-                          orientation=tilted)  # fmt: skip
+    h["dist"] = b.add_box(
+        "dist", size=(0.03, 0.03, 0.03), density=1000.0, position=cg, orientation=tilted
+    )
     b.add_distance(b.ground, h["dist"], anchor, cg, name="dist_distance")
 
     # universal-joint double pendulum (3-D motion)
     o = np.array([8.0, 0, 0])
-    d1 = unit((0.3, 0.2, -1.0))
-    d2 = unit((-0.2, 0.4, -1.0))
+    d1, d2 = UJ_D1, UJ_D2
     e1 = o + 0.3 * d1
-    A1 = rot(np.cross((0, 0, -1), d1), math.acos(-d1[2]))  # body z ↦ ... (any orientation)
+    A1 = rot(np.cross((0, 0, -1), d1), math.acos(-d1[2]))  # body −z along the bar, d1
     A2 = rot(np.cross((0, 0, -1), d2), math.acos(-d2[2]))
-    h["uj1"] = b.add_box("uj1", size=(0.03, 0.03, 0.3), density=2000.0, position=o + 0.15 * d1,
-                         orientation=A1, angular_velocity=(2.0, 0.0, 0.0))  # fmt: skip
-    h["uj2"] = b.add_box("uj2", size=(0.03, 0.03, 0.3), density=2000.0, position=e1 + 0.15 * d2,
-                         orientation=A2, angular_velocity=(0.0, -3.0, 1.0))  # fmt: skip
-    b.add_universal(b.ground, h["uj1"], o, (1, 0, 0), unit(np.cross(d1, (1, 0, 0))),
-                    name="uj1_universal")  # fmt: skip
+    h["uj1"] = b.add_box(
+        "uj1",
+        size=(0.03, 0.03, 0.3),
+        density=2000.0,
+        position=o + 0.15 * d1,
+        orientation=A1,
+        angular_velocity=(2.0, 0.0, 0.0),
+    )
+    h["uj2"] = b.add_box(
+        "uj2",
+        size=(0.03, 0.03, 0.3),
+        density=2000.0,
+        position=e1 + 0.15 * d2,
+        orientation=A2,
+        angular_velocity=(0.0, -3.0, 1.0),
+    )
+    b.add_universal(
+        b.ground, h["uj1"], o, (1, 0, 0), unit(np.cross(d1, (1, 0, 0))), name="uj1_universal"
+    )
     ax_i2 = unit(np.cross(d1, (0, 1, 0)))
-    b.add_universal(h["uj1"], h["uj2"], e1, ax_i2, unit(np.cross(ax_i2, d2)),
-                    name="uj2_universal")  # fmt: skip
+    b.add_universal(h["uj1"], h["uj2"], e1, ax_i2, unit(np.cross(ax_i2, d2)), name="uj2_universal")
 
     # Cardan shaft (0 dof): input shaft along x on a revolute, driven at θ1 = rate·t; output
     # shaft along a2 (angle β) joined by a universal joint at the origin O_c, its far end
@@ -290,55 +304,87 @@ def build_zoo3():
     cb, sb = math.cos(CARDAN_BETA), math.sin(CARDAN_BETA)
     a2 = np.array([cb, 0, sb])
     n2 = np.array([-sb, 0, cb])
-    h["shaft1"] = b.add_box("shaft1", size=(0.3, 0.03, 0.03), density=1000.0,
-                            position=oc - (0.15, 0, 0))  # fmt: skip
-    h["shaft2"] = b.add_box("shaft2", size=(0.3, 0.03, 0.03), density=1000.0,
-                            position=oc + 0.15 * a2, orientation=np.c_[a2, (0, 1, 0), n2])  # fmt: skip
+    h["shaft1"] = b.add_box(
+        "shaft1", size=(0.3, 0.03, 0.03), density=1000.0, position=oc - (0.15, 0, 0)
+    )
+    h["shaft2"] = b.add_box(
+        "shaft2",
+        size=CARDAN_SHAFT2,
+        density=1000.0,
+        position=oc + 0.15 * a2,
+        orientation=np.c_[a2, (0, 1, 0), n2],
+    )
     b.add_revolute(b.ground, h["shaft1"], oc - (0.15, 0, 0), (1, 0, 0), name="shaft1_revolute")
     b.add_universal(h["shaft1"], h["shaft2"], oc, (0, 1, 0), n2, name="cardan_universal")
     far = oc + 0.3 * a2
     b.add_distance(b.ground, h["shaft2"], far + (0, 0.1, 0), far, name="shaft2_distance_a")
     b.add_distance(b.ground, h["shaft2"], far + 0.1 * n2, far, name="shaft2_distance_b")
-    b.add_angle_drive(b.ground, h["shaft1"], (1, 0, 0), _cardan_drive, params=(CARDAN_RATE,),
-                      name="shaft1_angle_drive")  # fmt: skip
+    b.add_angle_drive(
+        b.ground, h["shaft1"], (1, 0, 0), _ramp, params=(CARDAN_RATE,), name="shaft1_angle_drive"
+    )
 
     # welded pair tumbling freely
     r1, r2 = np.array([12.0, 0, 0]), np.array([12.15, 0.1, 0.05])
     w = WELD_OMEGA
-    h["weld1"] = b.add_box("weld1", size=(0.2, 0.1, 0.05), density=800.0, position=r1,
-                           orientation=rot((1, 2, 3), 0.4), velocity=WELD_V0,
-                           angular_velocity=w)  # fmt: skip
-    h["weld2"] = b.add_box("weld2", size=(0.1, 0.3, 0.05), density=1200.0, position=r2,
-                           orientation=rot((3, -1, 1), 0.9),
-                           velocity=WELD_V0 + np.cross(w, r2 - r1), angular_velocity=w)  # fmt: skip
+    h["weld1"] = b.add_box(
+        "weld1",
+        size=(0.2, 0.1, 0.05),
+        density=800.0,
+        position=r1,
+        orientation=rot((1, 2, 3), 0.4),
+        velocity=WELD_V0,
+        angular_velocity=w,
+    )
+    h["weld2"] = b.add_box(
+        "weld2",
+        size=(0.1, 0.3, 0.05),
+        density=1200.0,
+        position=r2,
+        orientation=rot((3, -1, 1), 0.9),
+        velocity=WELD_V0 + np.cross(w, r2 - r1),
+        angular_velocity=w,
+    )
     b.add_fixed(h["weld1"], h["weld2"], point=(12.1, 0.05, 0.0), name="weld_fixed")
-
-    # 3-D angle drive: bar on a revolute about y at its end, θ = w t + A sin Ωt
-    h["drv_bar"] = b.add_box("drv_bar", **BAR, position=(14.2, 0, 0))
-    b.add_revolute(b.ground, h["drv_bar"], (14, 0, 0), (0, 1, 0), name="drv_bar_revolute")
-    b.add_angle_drive(b.ground, h["drv_bar"], (0, 1, 0), _drive3,
-                      params=(DRIVE3_W, DRIVE3_A, DRIVE3_OM), name="drv_bar_angle_drive")  # fmt: skip
 
     # rotational spring(-dampers) about a skew axis through the CG (revolute there)
     for name, zeta in (("torsion", 0.0), ("torsion_damped", TORSION_ZETA)):
         pos = (18, 0, 0) if zeta == 0 else (18, 2, 0)
-        h[name] = b.add_box(name, size=(0.3, 0.15, 0.08), density=1000.0, position=pos,
-                            orientation=tilted, angular_velocity=3.0 * TORSION_AXIS)  # fmt: skip
+        h[name] = b.add_box(
+            name,
+            size=(0.3, 0.15, 0.08),
+            density=1000.0,
+            position=pos,
+            orientation=tilted,
+            angular_velocity=3.0 * TORSION_AXIS,
+        )
         b.add_revolute(b.ground, h[name], pos, TORSION_AXIS, name=f"{name}_revolute")
-        I_n = TORSION_AXIS @ tilted @ _box_inertia(1000.0, (0.3, 0.15, 0.08)) @ tilted.T @ TORSION_AXIS
+        I_n = (
+            TORSION_AXIS
+            @ tilted
+            @ _box_inertia(1000.0, (0.3, 0.15, 0.08))
+            @ tilted.T
+            @ TORSION_AXIS
+        )
         k = I_n * (2 * math.pi / TORSION_PERIOD) ** 2
         c = 2 * zeta * math.sqrt(k * I_n)
-        b.add_rotational_spring_damper(b.ground, h[name], k, c, axis=TORSION_AXIS,
-                                       name=f"{name}_spring")  # fmt: skip
+        b.add_rotational_spring_damper(
+            b.ground, h[name], k, c, axis=TORSION_AXIS, name=f"{name}_spring"
+        )
 
     # free body: a constant force at an offset point
     h["free"] = b.add_box("free", **box, position=(20, 0, 0), velocity=FREE_V0)
-    b.add_force(h["free"], _const_force, point=np.array([20, 0, 0]) + FREE_S, params=FREE_F2,
-                name="free_force_offset")  # fmt: skip
+    b.add_force(
+        h["free"],
+        _const_force,
+        point=np.array([20, 0, 0]) + FREE_S,
+        params=FREE_F,
+        name="free_force_offset",
+    )
 
     # applied torque on a body on a revolute through its CG (skew axis, non-principal)
-    h["torqued"] = b.add_box("torqued", size=(0.3, 0.15, 0.08), density=1000.0,
-                             position=(22, 0, 0), orientation=tilted)  # fmt: skip
+    h["torqued"] = b.add_box(
+        "torqued", size=(0.3, 0.15, 0.08), density=1000.0, position=(22, 0, 0), orientation=tilted
+    )
     b.add_revolute(b.ground, h["torqued"], (22, 0, 0), TORQUE_AXIS, name="torqued_revolute")
     b.add_torque(h["torqued"], _const_torque, params=TORQUE_VEC, name="torqued_torque")
 
@@ -364,8 +410,6 @@ EXPECTED_3D = {
     "shaft2_distance_b": 1,
     "shaft1_angle_drive": 1,
     "weld_fixed": 6,
-    "drv_bar_revolute": 5,
-    "drv_bar_angle_drive": 1,
     "torsion_revolute": 5,
     "torsion_damped_revolute": 5,
     "torqued_revolute": 5,
@@ -381,11 +425,18 @@ def zoo3_model():
 def zoo3(zoo3_model):
     model, h = zoo3_model
     sol, post = _run(model)
-    return SimpleNamespace(model=model, h=h, sol=sol, post=post, B=Bodies3D(model, sol),
-                           ts=np.asarray(sol.ts), names=model.constraint_names())  # fmt: skip
+    return SimpleNamespace(
+        model=model,
+        h=h,
+        sol=sol,
+        post=post,
+        B=Bodies3D(model, sol),
+        ts=np.asarray(sol.ts),
+        names=model.constraint_names(),
+    )
 
 
-# ---- the planar zoo --------------------------------------------------------------------------------
+# ---- the planar zoo ------------------------------------------------------------------------------
 
 PSLIDE_ANGLE = math.radians(-35)
 PDRIVE_OMEGA = 2.0
@@ -403,39 +454,49 @@ PBOX_M = 500.0 * 0.2 * 0.1
 PBOX_I = PBOX_M / 12 * (0.2**2 + 0.1**2)
 
 
-def _pdrive(t, p):
-    return p[0] * t
-
-
 def build_zoo2():
     b = tj.ModelBuilder(dim=2, gravity=(0.0, -G))
     h = {}
     # planar prismatic: a block sliding down an incline
     h["pslider"] = b.add_box("pslider", **PBOX, position=(0, 0), orientation=0.3)
-    b.add_prismatic(b.ground, h["pslider"], (0, 0), (math.cos(PSLIDE_ANGLE), math.sin(PSLIDE_ANGLE)),
-                    name="pslider_prismatic")  # fmt: skip
+    b.add_prismatic(
+        b.ground,
+        h["pslider"],
+        (0, 0),
+        (math.cos(PSLIDE_ANGLE), math.sin(PSLIDE_ANGLE)),
+        name="pslider_prismatic",
+    )
     # planar pin-joint pendulum: the seed's bar (0.4 × 0.02), pin at one end, horizontal
     h["pbar"] = b.add_box("pbar", size=(BAR_L, BAR_H), density=7800.0, position=(0.2, 2))
     b.add_revolute(b.ground, h["pbar"], (0, 2), name="pbar_revolute")
     # driven bar: pin at the end and φ = ω t
     h["pdrv"] = b.add_box("pdrv", size=(BAR_L, BAR_H), density=7800.0, position=(0.2, 4))
     b.add_revolute(b.ground, h["pdrv"], (0, 4), name="pdrv_revolute")
-    b.add_drive(h["pdrv"], "phi", _pdrive, params=(PDRIVE_OMEGA,), name="pdrv_drive")
+    b.add_drive(h["pdrv"], "phi", _ramp, params=(PDRIVE_OMEGA,), name="pdrv_drive")
     # springs on horizontal prismatic joints (undamped / damped)
     k = PBOX_M * (2 * math.pi / PSPRING_PERIOD) ** 2
     for name, zeta, y in (("pspring", 0.0, 6.0), ("pspring_damped", PSPRING_ZETA, 7.0)):
         h[name] = b.add_box(name, **PBOX, position=(0, y), velocity=(PSPRING_V0, 0))
         b.add_prismatic(b.ground, h[name], (0, y), (1, 0), name=f"{name}_prismatic")
-        b.add_spring_damper(b.ground, h[name], (-0.5, y), (0, y), k,
-                            2 * zeta * math.sqrt(k * PBOX_M), name=f"{name}_spring")  # fmt: skip
+        b.add_spring_damper(
+            b.ground,
+            h[name],
+            (-0.5, y),
+            (0, y),
+            k,
+            2 * zeta * math.sqrt(k * PBOX_M),
+            name=f"{name}_spring",
+        )
     # torsional oscillators: pinned at the CG, rotational spring(-damper) to ground
     kt = PBOX_I * (2 * math.pi / PTORSION_PERIOD) ** 2
     for name, zeta, y in (("ptorsion", 0.0, 8.0), ("ptorsion_damped", PTORSION_ZETA, 9.0)):
-        h[name] = b.add_box(name, **PBOX, position=(0, y), orientation=0.2,
-                            angular_velocity=PTORSION_W0)  # fmt: skip
+        h[name] = b.add_box(
+            name, **PBOX, position=(0, y), orientation=0.2, angular_velocity=PTORSION_W0
+        )
         b.add_revolute(b.ground, h[name], (0, y), name=f"{name}_revolute")
-        b.add_rotational_spring_damper(b.ground, h[name], kt, 2 * zeta * math.sqrt(kt * PBOX_I),
-                                       name=f"{name}_spring")  # fmt: skip
+        b.add_rotational_spring_damper(
+            b.ground, h[name], kt, 2 * zeta * math.sqrt(kt * PBOX_I), name=f"{name}_spring"
+        )
     # constant torque on a body pinned at its CG
     h["ptorque"] = b.add_box("ptorque", **PBOX, position=(0, 10), orientation=-0.4)
     b.add_revolute(b.ground, h["ptorque"], (0, 10), name="ptorque_revolute")
@@ -449,17 +510,22 @@ def build_zoo2():
         c, s = jnp.cos(q[i_phi]), jnp.sin(q[i_phi])
         return jnp.stack([c * p[0] - s * p[1], s * p[0] + c * p[1]])
 
-    b.add_force(h["pfollow"], follower, point=np.array([0, 12]) + PFOLLOW_S, params=PFOLLOW_F,
-                name="pfollow_force")  # fmt: skip
+    b.add_force(
+        h["pfollow"],
+        follower,
+        point=np.array([0, 12]) + PFOLLOW_S,
+        params=PFOLLOW_F,
+        name="pfollow_force",
+    )
     # planar distance pendulum (point mass)
     anchor = np.array([0.0, 14.0])
     cg = anchor + DIST_L * np.array([math.sin(DIST_THETA0), -math.cos(DIST_THETA0)])
-    h["pdist"] = b.add_box("pdist", size=(0.03, 0.03), density=1000.0, position=cg,
-                           orientation=0.7)  # fmt: skip
+    h["pdist"] = b.add_box("pdist", size=(0.03, 0.03), density=1000.0, position=cg, orientation=0.7)
     b.add_distance(b.ground, h["pdist"], anchor, cg, name="pdist_distance")
     # free body with a constant force at its CG
-    h["pfree"] = b.add_box("pfree", **PBOX, position=(0, 16), velocity=(0.3, 1.0),
-                           angular_velocity=1.5)  # fmt: skip
+    h["pfree"] = b.add_box(
+        "pfree", **PBOX, position=(0, 16), velocity=(0.3, 1.0), angular_velocity=1.5
+    )
     b.add_force(h["pfree"], _const_force, params=(2.0, -0.5), name="pfree_force")
     return b.build(project=False), h
 
@@ -488,20 +554,35 @@ def zoo2_model():
 def zoo2(zoo2_model):
     model, h = zoo2_model
     sol, post = _run(model)
-    return SimpleNamespace(model=model, h=h, sol=sol, post=post, ts=np.asarray(sol.ts),
-                           q=np.asarray(sol.q), qd=np.asarray(sol.qd), qdd=np.asarray(sol.qdd),
-                           lam=np.asarray(sol.lam), names=model.constraint_names())  # fmt: skip
+    return SimpleNamespace(
+        model=model,
+        h=h,
+        sol=sol,
+        post=post,
+        ts=np.asarray(sol.ts),
+        q=np.asarray(sol.q),
+        qd=np.asarray(sol.qd),
+        qdd=np.asarray(sol.qdd),
+        lam=np.asarray(sol.lam),
+        names=model.constraint_names(),
+    )
 
 
 @pytest.fixture(scope="module")
 def scene():
     model = tj.scenes.rigid_pendulum()
     sol, post = _run(model, summary=True)
-    return SimpleNamespace(model=model, sol=sol, post=post, ts=np.asarray(sol.ts),
-                           q=np.asarray(sol.q), names=model.constraint_names())  # fmt: skip
+    return SimpleNamespace(
+        model=model,
+        sol=sol,
+        post=post,
+        ts=np.asarray(sol.ts),
+        q=np.asarray(sol.q),
+        names=model.constraint_names(),
+    )
 
 
-# ---- shared checks ---------------------------------------------------------------------------------
+# ---- shared checks -------------------------------------------------------------------------------
 
 
 def hermite_eval(ts, x, xd, t):
@@ -535,6 +616,10 @@ def _residuals_by_joint(z):
     return out
 
 
+def _lam(z, name):
+    return np.asarray(z.sol.lam)[:, z.names.index(name)]
+
+
 def _counts(names):
     out = {}
     for n in names:
@@ -542,23 +627,28 @@ def _counts(names):
     return out
 
 
-# ---- constraint counts and residuals -----------------------------------------------------------------
+# ---- constraint counts and residuals -------------------------------------------------------------
 
 
 def test_constraint_counts_3d(zoo3_model):
+    """Equations per joint: revolute 5, prismatic 5, cylindrical 4, universal 4, fixed 6,
+    distance 1, angle drive 1, plus one Euler-parameter normalization per body (the spherical
+    joint's 3 are checked on the scene)."""
     model, h = zoo3_model
     counts = _counts(model.constraint_names())
     nb = len(h)
     expected = dict(EXPECTED_3D, **{f"normalization({n})": 1 for n in h})
     assert counts == expected
     assert model.n_coordinates == 7 * nb
-    assert model.n_constraints == sum(expected.values()) == 77
+    assert model.n_constraints == sum(expected.values()) == 70
     # dof by hand: slider 1, spinner 2, revolute bar 1, distance 5, universal double
-    # pendulum 4, Cardan 0, weld 6, angle-driven bar 0, torsion 1+1, free body 6, torqued 1
+    # pendulum 4, Cardan 0, weld 6, torsion 1+1, free body 6, torqued 1
     assert model.n_dof == 28
 
 
 def test_constraint_counts_2d(zoo2_model):
+    """Planar: pin (revolute) 2, prismatic 2, distance 1, coordinate drive 1, no
+    normalizations."""
     model, h = zoo2_model
     assert _counts(model.constraint_names()) == EXPECTED_2D
     assert model.n_coordinates == 3 * len(h)
@@ -582,7 +672,7 @@ def test_residuals_all_levels_per_joint(zoo, request):
             assert np.allclose(z.post["summary"][level], ours, rtol=1e-6, atol=1e-15), level
 
 
-# ---- prismatic ------------------------------------------------------------------------------------
+# ---- prismatic -----------------------------------------------------------------------------------
 
 
 def test_prismatic_3d_incline(zoo3):
@@ -629,7 +719,7 @@ def test_prismatic_planar_incline(zoo2):
     assert np.abs(f[:, 2]).max() <= 1e-9 * PBOX_M * G
 
 
-# ---- cylindrical ------------------------------------------------------------------------------------
+# ---- cylindrical ---------------------------------------------------------------------------------
 
 
 def test_cylindrical_fall_and_spin(zoo3):
@@ -639,11 +729,12 @@ def test_cylindrical_fall_and_spin(zoo3):
     spin rate stays ω. The spin is carried by Euler parameters, e.g. e3 = sin(ψ/2) n_z, a
     harmonic oscillator of frequency ω/2 integrated by the trapezoidal rule: its amplitude (so
     the rate ω = 2|ṗ|) is conserved exactly, its phase lags by (ω/2) t ((ω/2)h)²/12, i.e. the
-    spin angle by ω t (ωh)²/48 = 1.69e-4 rad at t = 1.5 s (measured: 1.69e-4)."""
+    spin angle by ω t (ωh)²/48 = 6.75e-4 rad at t = 1.5 s (measured: 6.75e-4; 1.69e-4 at
+    h = 5e-3)."""
     z, k = zoo3, zoo3.h["spinner"]
     R = z.B.R(k)
     z_err = np.abs(R[:, 2] - (R[0, 2] - 0.5 * G * z.ts**2)).max()
-    assert z_err <= EXACT * 11
+    assert z_err <= EXACT * 11  # it falls 11 m
     assert np.abs(R[:, :2] - R[0, :2]).max() <= EXACT
     w = z.B.omega(k)
     assert np.abs(w[:, :2]).max() <= EXACT
@@ -651,12 +742,12 @@ def test_cylindrical_fall_and_spin(zoo3):
     ang, _ = z.B.angle_about(k, (0, 0, 1))
     ang_err = np.abs(ang - SPIN_OMEGA * z.ts).max()
     print(f"cylindrical: z {z_err:.2e}, spin rate {rate_err:.2e} rad/s, angle {ang_err:.2e} rad")
-    assert rate_err <= 1e-7 * SPIN_OMEGA  # measured 1.0e-8 rad/s: outer-loop tolerance
+    assert rate_err <= 1e-7 * SPIN_OMEGA  # measured 1.2e-8 rad/s: outer-loop tolerance
     estimate = SPIN_OMEGA * T1 * (SPIN_OMEGA * DT) ** 2 / 48
     assert 0.5 * estimate <= ang_err <= 1.5 * estimate
 
 
-# ---- revolute (3-D and planar) and spherical pendulums -----------------------------------------------
+# ---- revolute (3-D and planar) and spherical pendulums -------------------------------------------
 
 
 def test_pendulums_revolute_3d_planar_and_spherical_scene(zoo3, zoo2, scene):
@@ -675,19 +766,23 @@ def test_pendulums_revolute_3d_planar_and_spherical_scene(zoo3, zoo2, scene):
     }
     errs = {k: np.abs(v - ref).max() for k, v in heights.items()}
     print("pendulum CG height vs reference ODE:", {k: f"{v:.2e}" for k, v in errs.items()})
-    # O(h²) at h = 5e-3, set by the fastest part of the swing (ω ≈ 7 rad/s at the bottom):
-    # measured 1.40e-4 m (0.07% of d) for both 3-D models, whose independent coordinate is
-    # an Euler parameter, and 7.3e-5 m for the planar pin, which integrates φ itself
-    bounds = {"revolute 3-D": 3e-4, "scene": 3e-4, "planar pin": 1.5e-4}
+    # O(h²), set by the fastest part of the swing (ω ≈ 7 rad/s at the bottom): measured
+    # 6.0e-4 m (0.3% of d) for both 3-D models, whose independent coordinate is an Euler
+    # parameter, and 2.9e-4 m for the planar pin, which integrates φ itself (at h = 5e-3:
+    # 1.40e-4 and 7.3e-5 m, ratios 4.3 and 4.0)
+    bounds = {"revolute 3-D": 1.2e-3, "scene": 1.2e-3, "planar pin": 6e-4}
     for k, e in errs.items():
         assert e <= bounds[k], (k, e)
     # the 3-D revolute and spherical formulations reduce to the same independent-coordinate
-    # ODE: they agree to round-off (measured 2.3e-10 m)
+    # ODE: they agree to round-off (measured 5.6e-10 m)
     assert np.abs(heights["scene"] - heights["revolute 3-D"]).max() <= 1e-9
-    # 3-D vs planar differ by the difference of their O(h²) errors (measured 6.7e-5 m)
-    assert np.abs(heights["planar pin"] - heights["revolute 3-D"]).max() <= 1.5e-4
+    # 3-D vs planar differ by the difference of their O(h²) errors (measured 3.1e-4 m)
+    assert np.abs(heights["planar pin"] - heights["revolute 3-D"]).max() <= 6e-4
     # a spherical pendulum released in a plane stays in it
     assert np.abs(scene.q[:, 1]).max() <= EXACT
+    # the scene's constraints: one normalization and the spherical joint's three equations
+    assert scene.model.n_constraints == 4 and scene.model.n_dof == 3
+    assert _counts(scene.names) == {"normalization(bar)": 1, "pivot": 3}
     T_exact = tj.scenes.rigid_pendulum_period(length=BAR_L, height=BAR_H, g=G)
     xs = {
         "revolute 3-D": (zoo3.B.R(zoo3.h["rev_bar"])[:, 0], zoo3.B.v(zoo3.h["rev_bar"])[:, 0]),
@@ -699,8 +794,9 @@ def test_pendulums_revolute_3d_planar_and_spherical_scene(zoo3, zoo2, scene):
         T = 2 * (c[1] - c[0])
         rel = abs(T / T_exact - 1)
         print(f"pendulum period ({k}): {T:.6f} s vs {T_exact:.6f} s, rel {rel:.1e}")
-        # O(h²); measured 1.0e-4 (3-D: revolute and scene) and 5.3e-5 (planar)
-        assert rel <= (1.3e-4 if k == "planar pin" else 2.5e-4), (k, rel)
+        # O(h²); measured 4.2e-4 (3-D: revolute and scene) and 2.1e-4 (planar); 1.0e-4 and
+        # 5.3e-5 at h = 5e-3
+        assert rel <= (4e-4 if k == "planar pin" else 8e-4), (k, rel)
 
 
 # ---- distance ------------------------------------------------------------------------------------
@@ -718,8 +814,12 @@ def test_distance_pendulum_3d(zoo3):
     x, xd = z.B.R(k)[:, 0] - 6.0, z.B.v(k)[:, 0]
     T = period_from_crossings(hermite_crossings(z.ts, x, xd))
     rel = abs(T / _distance_period_exact() - 1)
-    print(f"distance pendulum 3-D: T {T:.6f} s, exact {_distance_period_exact():.6f}, rel {rel:.1e}")
-    assert rel <= 4e-4  # O(h²); measured 2.2e-4 ((ωh)²/12 = 8e-5 for ω = √(g/L))
+    print(
+        f"distance pendulum 3-D: T {T:.6f} s, exact {_distance_period_exact():.6f}, rel {rel:.1e}"
+    )
+    # O(h²); measured 8.7e-4 (2.2e-4 at h = 5e-3); (ωh)²/12 = 3.3e-4 for ω = √(g/L), larger
+    # at 60° amplitude where the motion is far from linear
+    assert rel <= 1.5e-3
     assert np.abs(z.B.A[k] - z.B.A[k][0]).max() <= EXACT
     assert np.abs(z.B.omega(k)).max() <= EXACT
     assert np.abs(z.B.R(k)[:, 1]).max() <= EXACT  # stays in its plane of release
@@ -732,18 +832,24 @@ def test_distance_pendulum_planar(zoo2):
     T = period_from_crossings(hermite_crossings(z.ts, x, xd))
     rel = abs(T / _distance_period_exact() - 1)
     print(f"distance pendulum planar: T {T:.6f} s, rel {rel:.1e}")
-    assert rel <= 4e-4  # O(h²); measured 2.2e-4, the same as in 3-D
+    assert rel <= 1.5e-3  # O(h²); measured 8.7e-4, the same as in 3-D
     assert np.abs(z.q[:, 3 * k + 2] - 0.7).max() <= EXACT
 
 
-# ---- universal joint -------------------------------------------------------------------------------
+# ---- universal joint -----------------------------------------------------------------------------
 
 
 def test_universal_cardan_kinematics(zoo3):
     """A Cardan (Hooke) joint between an input shaft driven at θ₁ = rate·t and an output shaft
     at β = 30° (a 0-dof mechanism, so exact at every step): the cross arms stay perpendicular,
     which gives tan θ₂ = cos β tan θ₁ and ω₂/ω₁ = cos β / (cos²θ₁ + cos²β sin²θ₁), over
-    θ₁ ∈ [0, 3] rad (through the extremes ω₂/ω₁ = cos β and 1/cos β)."""
+    θ₁ ∈ [0, 3] rad (through the extremes ω₂/ω₁ = cos β and 1/cos β).
+
+    The angle drive's multiplier is the driving torque: C = θ₁(q) − f(t) does virtual work
+    −λ δθ₁, a torque −λ about x on the input shaft. The CGs lie on the fixed shaft axes, so
+    gravity and the ideal joints do no work, and the power balance −λ ω₁ = d/dt(½ I₂ ω₂²)
+    (ω₁ constant) gives λ = −I₂ ω₂ ω̇₂/ω₁ = −I₂ ω₁² cos²β sin²β sin 2θ₁ / D³, with
+    D = cos²θ₁ + cos²β sin²θ₁ and I₂ the output shaft's axial moment — inertial, exact."""
     z, B = zoo3, zoo3.B
     k1, k2 = z.h["shaft1"], z.h["shaft2"]
     cb, sb = math.cos(CARDAN_BETA), math.sin(CARDAN_BETA)
@@ -755,11 +861,21 @@ def test_universal_cardan_kinematics(zoo3):
     assert np.abs(w1 - CARDAN_RATE).max() <= EXACT
     th2_exact = np.unwrap(np.arctan2(cb * np.sin(th1), np.cos(th1)))
     w2_exact = CARDAN_RATE * cb / (np.cos(th1) ** 2 + cb**2 * np.sin(th1) ** 2)
-    print(f"Cardan: θ₂ err {np.abs(th2 - th2_exact).max():.1e}, ω₂ err "
-          f"{np.abs(w2 - w2_exact).max():.1e}, ω₂/ω₁ in [{w2.min() / 2:.4f}, {w2.max() / 2:.4f}]")  # fmt: skip
+    print(
+        f"Cardan: θ₂ err {np.abs(th2 - th2_exact).max():.1e}, ω₂ err "
+        f"{np.abs(w2 - w2_exact).max():.1e}, ω₂/ω₁ in [{w2.min() / 2:.4f}, {w2.max() / 2:.4f}]"
+    )
     assert np.abs(th2 - th2_exact).max() <= EXACT
     assert np.abs(w2 - w2_exact).max() <= EXACT
     assert w2.min() <= CARDAN_RATE * cb * (1 + 1e-3) and w2.max() >= CARDAN_RATE / cb * (1 - 1e-3)
+    I2 = B.mass[k2] / 12 * (CARDAN_SHAFT2[1] ** 2 + CARDAN_SHAFT2[2] ** 2)
+    D = np.cos(th1) ** 2 + cb**2 * np.sin(th1) ** 2
+    lam_exact = -I2 * CARDAN_RATE**2 * cb**2 * sb**2 * np.sin(2 * th1) / D**3
+    lam = _lam(z, "shaft1_angle_drive[0]")
+    lam_err = np.abs(lam - lam_exact).max()
+    lam_max = np.abs(lam_exact).max()
+    print(f"Cardan drive torque: |λ − λ_exact| {lam_err:.1e} (max |λ| {lam_max:.3f} N m)")
+    assert lam_err <= 1e-9 * lam_max
     # the shafts turn about their own (fixed) axes only
     assert np.abs(np.cross(B.omega(k1), (1, 0, 0))).max() <= EXACT
     assert np.abs(np.cross(B.omega(k2), a2)).max() <= EXACT
@@ -768,8 +884,7 @@ def test_universal_cardan_kinematics(zoo3):
 def _uj_axes(B, h):
     """Global cross axes of both universal joints of the double pendulum over the run."""
     o_axes = []
-    d1 = unit((0.3, 0.2, -1.0))
-    d2 = unit((-0.2, 0.4, -1.0))
+    d1, d2 = UJ_D1, UJ_D2
     ax_i2 = unit(np.cross(d1, (0, 1, 0)))
     pairs = [
         (None, np.array([1.0, 0, 0]), h["uj1"], unit(np.cross(d1, (1, 0, 0)))),
@@ -796,10 +911,10 @@ def test_universal_double_pendulum(zoo3):
     swing = [np.ptp(B.R(k), axis=0) for k in ks]
     print(f"universal double pendulum: energy error {drift:.1e} m g L, CG excursions {swing}")
     assert all(np.all(s > 0.01) for s in swing)  # it moves in all three directions
-    assert drift <= 1e-4  # O(h²); measured 3.2e-5 m g L
+    assert drift <= 3e-4  # O(h²); measured 1.3e-4 m g L (3.2e-5 at h = 5e-3)
 
 
-# ---- fixed joint -----------------------------------------------------------------------------------
+# ---- fixed joint ---------------------------------------------------------------------------------
 
 
 def test_fixed_joint_weld_moves_as_one_body(zoo3):
@@ -809,8 +924,9 @@ def test_fixed_joint_weld_moves_as_one_body(zoo3):
 
     The CG is O(h²), not exact, although the weld's forces are internal (M R̈_c = M g holds
     exactly at every step): TLISMNI integrates only the independent coordinates with the
-    Newmark formulas, and the dependent ones (here CG components of one box) come from the
-    constraints through the Euler parameters, themselves O(h²)."""
+    Newmark formulas, and the dependent ones (CG components of both boxes among them: weld1.z,
+    weld2.x, weld2.y at t0) come from the constraints through the Euler parameters, themselves
+    O(h²)."""
     z, B = zoo3, zoo3.B
     k1, k2 = z.h["weld1"], z.h["weld2"]
     A1, A2, R1, R2 = B.A[k1], B.A[k2], B.R(k1), B.R(k2)
@@ -827,24 +943,25 @@ def test_fixed_joint_weld_moves_as_one_body(zoo3):
     Rc_exact = Rc[0] + Vc[0] * t + 0.5 * np.array([0, 0, -G]) * t**2
     cg_err = np.abs(Rc - Rc_exact).max()
     assert np.abs((m1 * B.a(k1) + m2 * B.a(k2)) / M - (0, 0, -G)).max() <= EXACT
-    H = sum(B.angular_momentum(k) + B.mass[k] * np.cross(B.R(k) - Rc, B.v(k) - Vc) for k in (k1, k2))
+    H = sum(
+        B.angular_momentum(k) + B.mass[k] * np.cross(B.R(k) - Rc, B.v(k) - Vc) for k in (k1, k2)
+    )
     H_err = np.abs(H - H[0]).max() / np.linalg.norm(H[0])
     E = sum(B.kinetic(k) + B.gravity_potential(k) for k in (k1, k2))
     T0 = B.kinetic(k1)[0] + B.kinetic(k2)[0]
     E_err = np.abs(E - E[0]).max() / T0
-    print(f"weld: CG error {cg_err:.1e} m, angular momentum error {H_err:.1e} (relative), "
-          f"energy error {E_err:.1e} T0")  # fmt: skip
-    # O(h²) at |ω| = 3.9 rad/s, h = 5e-3; measured 6.8e-6 m, 1.4e-5, 6.6e-5
-    assert cg_err <= 2e-5
-    assert H_err <= 5e-5
+    print(
+        f"weld: CG error {cg_err:.1e} m, angular momentum error {H_err:.1e} (relative), "
+        f"energy error {E_err:.1e} T0"
+    )
+    # O(h²) at |ω| = 3.9 rad/s: measured 4.3e-5 m, 5.6e-5, 8.4e-5 (at h = 5e-3: 6.8e-6 m,
+    # 1.4e-5, 6.6e-5)
+    assert cg_err <= 1e-4
+    assert H_err <= 1.2e-4
     assert E_err <= 2e-4
 
 
-# ---- drives ------------------------------------------------------------------------------------------
-
-
-def _lam(z, name):
-    return np.asarray(z.sol.lam)[:, z.names.index(name)]
+# ---- drives --------------------------------------------------------------------------------------
 
 
 def test_planar_drive_follows_and_multiplier_is_the_torque(zoo2):
@@ -871,47 +988,36 @@ def test_planar_drive_follows_and_multiplier_is_the_torque(zoo2):
     assert np.abs(f_pin - m * (a_cg - np.array([0, -G]))).max() <= 1e-9 * m * G
 
 
-def test_angle_drive_3d_follows_and_multiplier_is_the_torque(zoo3):
-    """3-D angle drive: a bar on a revolute about y at its end, driven at θ = w t + A sin Ωt.
-    θ follows exactly. The drive C = θ(q) − f(t) does virtual work −λ δθ, a torque −λ about
-    +y on the bar; gravity's torque about +y at CG = d(cos θ, 0, −sin θ) is +m g d cos θ, so
-    I_O θ̈ = m g d cos θ − λ, i.e. λ = m g d cos θ − I_O θ̈ with θ̈ = −A Ω² sin Ωt."""
-    z, B, k = zoo3, zoo3.B, zoo3.h["drv_bar"]
-    t = z.ts
-    th, w = B.angle_about(k, (0, 1, 0))
-    th_exact = DRIVE3_W * t + DRIVE3_A * np.sin(DRIVE3_OM * t)
-    assert np.abs(th - th_exact).max() <= EXACT
-    assert np.abs(w - (DRIVE3_W + DRIVE3_A * DRIVE3_OM * np.cos(DRIVE3_OM * t))).max() <= EXACT
-    m, d = B.mass[k], BAR_L / 2
-    thdd = -DRIVE3_A * DRIVE3_OM**2 * np.sin(DRIVE3_OM * t)
-    lam_exact = m * G * d * np.cos(th) - m * BAR_IO_OVER_M * thdd
-    lam = _lam(z, "drv_bar_angle_drive[0]")
-    err = np.abs(lam - lam_exact).max()
-    print(f"3-D angle drive: |λ − λ_exact| {err:.1e} (max |λ| {np.abs(lam_exact).max():.3f})")
-    assert err <= 1e-9 * np.abs(lam_exact).max()
+# ---- spring-dampers (translational and rotational) -----------------------------------------------
 
 
-# ---- spring-dampers (translational and rotational) ---------------------------------------------------
-
-
-def check_oscillator(label, ts, x, xd, xdd, omega, zeta, x0, v0, linear, bounds):
+def check_oscillator(label, ts, x, xd, xdd, omega, zeta, x0, v0, linear):
     """x(t) of a (damped) linear oscillator ẍ + 2ζωẋ + ω²x = 0, x(0) = x0, ẋ(0) = v0.
 
     - `linear`: the independent coordinate obeys this ODE itself (planar, or translation at
       fixed orientation), so the run must equal the trapezoidal rule's discrete solution
       exactly, and (undamped) conserve ½ẋ² + ½ω²x² exactly.
-    - always: the continuous solution to O(h²) (`bounds["traj"]`, relative to the amplitude);
-      undamped: the period 2π/ω to O(h²) (`bounds["period"]`); damped: ζ from the log
-      decrement of successive maxima (`bounds["zeta"]`, relative).
+    - always: the continuous solution to O(h²). The trapezoidal rule's frequency is
+      (2/h) arctan(ωh/2) = ω (1 − (ωh)²/12 + …), so the period is long by (ωh)²/12 and the
+      phase lags by ω t (ωh)²/12; the bounds are 1.5× these leading terms (the measured errors
+      equal them to within a few per cent, and scale by 4.0 from h = 5e-3 to 1e-2).
+    - damped: ζ from the log decrement of successive maxima. The trapezoidal rule maps the
+      eigenvalue λ = ω(−ζ + i√(1−ζ²)) to λ_h = λ (1 + (hλ)²/12 + …), whose damping ratio is
+      ζ (1 − (ωh)²/6 + O(ζ²)): the bound is 1.5 (ωh)²/6 (measured 1.9–2.0 (ωh)²/12).
     """
     wd = omega * math.sqrt(1 - zeta**2)
     env = np.exp(-zeta * omega * ts)
     exact = env * (x0 * np.cos(wd * ts) + (v0 + zeta * omega * x0) / wd * np.sin(wd * ts))
     amp = math.hypot(x0, (v0 + zeta * omega * x0) / wd)
+    est_period = (omega * DT) ** 2 / 12
+    est_phase = omega * ts[-1] * est_period
+    est_zeta = (omega * DT) ** 2 / 6
     out = {"traj": np.abs(x - exact).max() / amp}
     if linear:
         disc = trapezoid_linear(oscillator_A(omega, zeta), (x0, v0), ts)
-        out["discrete"] = max(np.abs(x - disc[:, 0]).max(), np.abs(xd - disc[:, 1]).max() / omega) / amp
+        out["discrete"] = (
+            max(np.abs(x - disc[:, 0]).max(), np.abs(xd - disc[:, 1]).max() / omega) / amp
+        )
         if zeta == 0:
             energy = 0.5 * xd**2 + 0.5 * omega**2 * x**2
             out["energy"] = np.abs(energy - energy[0]).max() / energy[0]
@@ -921,16 +1027,23 @@ def check_oscillator(label, ts, x, xd, xdd, omega, zeta, x0, v0, linear, bounds)
     else:
         z_meas, _ = log_decrement_zeta(ts, x, xd, xdd)
         out["zeta"] = abs(z_meas / zeta - 1)
-    print(label, {k: f"{v:.1e}" for k, v in out.items()}, f"(ωh)²/12 = {(omega * DT) ** 2 / 12:.1e}")
+    print(
+        label,
+        {k: f"{v:.2e}" for k, v in out.items()},
+        f"estimates: phase {est_phase:.2e}, period {est_period:.2e}",
+    )
     # "Exact" here means: to the outer-loop tolerance (rtol = atol = 1e-8 on q̈, relative to
-    # the zoo's largest acceleration); measured 3e-11 … 5e-9 of the amplitude (energy 4e-11 …
-    # 1.3e-9). With rtol = atol = 1e-13 the planar runs match the discrete solution to 1e-16
+    # the zoo's largest acceleration); measured 3e-10 … 1e-8 of the amplitude (energy 5e-10 …
+    # 1.5e-9). With rtol = atol = 1e-13 the planar runs match the discrete solution to 1e-16
     # (checked when writing this test), so the method is the trapezoidal rule.
     for k in ("discrete", "energy"):
         if k in out:
-            assert out[k] <= 5e-8, (label, k, out[k])
-    for k, bound in bounds.items():
-        assert out[k] <= bound, (label, k, out[k], bound)
+            assert out[k] <= 1e-7, (label, k, out[k])
+    assert out["traj"] <= 1.5 * est_phase, (label, out["traj"], est_phase)
+    if zeta == 0:
+        assert out["period"] <= 1.5 * est_period, (label, out["period"], est_period)
+    else:
+        assert out["zeta"] <= 1.5 * est_zeta, (label, out["zeta"], est_zeta)
     return out
 
 
@@ -938,43 +1051,51 @@ def test_spring_damper_planar_prismatic(zoo2):
     """A block on a horizontal prismatic joint with a linear spring(-damper) to ground, from
     x = 0 with ẋ = v0: undamped period 2π√(m/k), and with damping ζ = c/(2√(km)) = 0.05
     (log decrement). Both are linear in the independent coordinate, so the runs must equal
-    the trapezoidal rule's discrete solution (to the outer-loop tolerance). O(h²) bounds: the trapezoidal phase
-    error is ω t (ωh)²/12 (6.2e-3 of the amplitude at t = 1.5 s), its period error
-    (ωh)²/12 = 3.3e-4 (measured 3.3e-4)."""
+    the trapezoidal rule's discrete solution (to the outer-loop tolerance), and the continuous
+    one to O(h²): ω = 4π rad/s, (ωh)²/12 = 1.32e-3 (measured period error 1.31e-3, phase
+    2.47e-2 of the amplitude at t = 1.5 s, ζ 2.6e-3 = 2.0 (ωh)²/12)."""
     z = zoo2
     omega = 2 * math.pi / PSPRING_PERIOD
     for name, zeta in (("pspring", 0.0), ("pspring_damped", PSPRING_ZETA)):
         k = z.h[name]
         x, xd, xdd = z.q[:, 3 * k], z.qd[:, 3 * k], z.qdd[:, 3 * k]
         assert np.abs(z.q[:, 3 * k + 1 : 3 * k + 3] - (z.q[0, 3 * k + 1], 0.0)).max() <= EXACT
-        bounds = {"traj": 1e-2, "period": 4e-4} if zeta == 0 else {"traj": 1e-2, "zeta": 1e-3}
-        check_oscillator(f"{name}:", z.ts, x, xd, xdd, omega, zeta, 0.0, PSPRING_V0, True, bounds)
+        check_oscillator(f"{name}:", z.ts, x, xd, xdd, omega, zeta, 0.0, PSPRING_V0, True)
 
 
 def test_rotational_spring_damper_planar(zoo2):
     """Torsional oscillators in the plane: a box pinned at its CG with a rotational
     spring(-damper) to ground, from its rest angle with φ̇ = ω0: period 2π√(I/k) and, damped,
-    ζ = c/(2√(kI)). Linear in φ: exact against the discrete trapezoidal solution. O(h²):
-    ω = 5π rad/s, (ωh)²/12 = 5.1e-4 (measured period error 5.1e-4, trajectory 1.1e-2 of the
-    amplitude ≈ ω t (ωh)²/12)."""
+    ζ = c/(2√(kI)). Linear in φ: exact against the discrete trapezoidal solution; O(h²)
+    against the continuous one: ω = 5π rad/s, (ωh)²/12 = 2.06e-3 (measured period error
+    2.05e-3, phase 4.5e-2 of the amplitude at t = 1.5 s, ζ 4.1e-3 = 2.0 (ωh)²/12)."""
     z = zoo2
     omega = 2 * math.pi / PTORSION_PERIOD
     for name, zeta in (("ptorsion", 0.0), ("ptorsion_damped", PTORSION_ZETA)):
         k = z.h[name]
         x = z.q[:, 3 * k + 2] - 0.2
         assert np.abs(z.q[:, 3 * k : 3 * k + 2] - z.q[0, 3 * k : 3 * k + 2]).max() <= EXACT
-        bounds = {"traj": 1.5e-2, "period": 7e-4} if zeta == 0 else {"traj": 1.5e-2, "zeta": 2e-3}
-        check_oscillator(f"{name}:", z.ts, x, z.qd[:, 3 * k + 2], z.qdd[:, 3 * k + 2], omega, zeta,
-                         0.0, PTORSION_W0, True, bounds)  # fmt: skip
+        check_oscillator(
+            f"{name}:",
+            z.ts,
+            x,
+            z.qd[:, 3 * k + 2],
+            z.qdd[:, 3 * k + 2],
+            omega,
+            zeta,
+            0.0,
+            PTORSION_W0,
+            True,
+        )
 
 
 def test_rotational_spring_damper_3d(zoo3):
     """Torsional oscillators in 3-D: a tilted box on a revolute joint through its CG about a
     skew axis n (not principal), with a rotational spring(-damper) about n, from rest angle with
     ω = 3 n: period 2π√(I_n/k), I_n = nᵀ J n, and the damped ζ. The angle is carried by Euler
-    parameters, so this is O(h²) only (no discrete-exact check): measured period error
-    2.3e-4 (= (ωh)²/12), trajectory 3.6e-3 (undamped) and 1.9e-3 (damped) of the amplitude,
-    ζ within 4.4e-4."""
+    parameters, so there is no discrete-exact check, but the O(h²) errors are the planar
+    trapezoidal ones: measured period error 9.2e-4 ((ωh)²/12 = 9.1e-4), phase 1.42e-2 of the
+    amplitude (estimate 1.44e-2), ζ 1.75e-3 ((ωh)²/6 = 1.8e-3)."""
     z, B = zoo3, zoo3.B
     omega = 2 * math.pi / TORSION_PERIOD
     for name, zeta in (("torsion", 0.0), ("torsion_damped", TORSION_ZETA)):
@@ -982,11 +1103,10 @@ def test_rotational_spring_damper_3d(zoo3):
         th, w = B.angle_about(k, TORSION_AXIS)
         wd = B.alpha(k) @ TORSION_AXIS
         assert np.abs(np.cross(B.omega(k), TORSION_AXIS)).max() <= EXACT
-        bounds = {"traj": 1e-2, "period": 5e-4} if zeta == 0 else {"traj": 1e-2, "zeta": 2e-3}
-        check_oscillator(f"{name} 3-D:", z.ts, th, w, wd, omega, zeta, 0.0, 3.0, False, bounds)
+        check_oscillator(f"{name} 3-D:", z.ts, th, w, wd, omega, zeta, 0.0, 3.0, False)
 
 
-# ---- applied forces and torques ----------------------------------------------------------------------
+# ---- applied forces and torques ------------------------------------------------------------------
 
 
 def test_applied_torque_planar(zoo2):
@@ -1022,7 +1142,11 @@ def test_applied_force_free_body_planar(zoo2):
     φ = φ0 + ω0 t, exactly."""
     z, k = zoo2, zoo2.h["pfree"]
     t = z.ts[:, None]
-    R_exact = np.array([0, 16]) + np.array([0.3, 1.0]) * t + 0.5 * (np.array([2.0, -0.5]) / PBOX_M + (0, -G)) * t**2
+    R_exact = (
+        np.array([0, 16])
+        + np.array([0.3, 1.0]) * t
+        + 0.5 * (np.array([2.0, -0.5]) / PBOX_M + (0, -G)) * t**2
+    )
     assert np.abs(z.q[:, 3 * k : 3 * k + 2] - R_exact).max() <= EXACT * 10
     assert np.abs(z.q[:, 3 * k + 2] - 1.5 * z.ts).max() <= EXACT
 
@@ -1037,19 +1161,19 @@ def test_applied_forces_free_body_3d(zoo3):
     m = B.mass[k]
     t = z.ts[:, None]
     R0 = np.array([20.0, 0, 0])
-    R_exact = R0 + FREE_V0 * t + 0.5 * (FREE_F2 / m + (0, 0, -G)) * t**2
+    R_exact = R0 + FREE_V0 * t + 0.5 * (FREE_F / m + (0, 0, -G)) * t**2
     err = np.abs(B.R(k) - R_exact).max()
     assert err <= EXACT * 10
-    alpha0 = np.linalg.solve(B.J[k], np.cross(FREE_S, FREE_F2))
+    alpha0 = np.linalg.solve(B.J[k], np.cross(FREE_S, FREE_F))
     assert np.abs(B.alpha(k)[0] - alpha0).max() <= 1e-9 * np.abs(alpha0).max()
     rP = B.R(k) + np.einsum("sij,j->si", B.A[k], FREE_S)
-    work = (rP - rP[0]) @ FREE_F2
+    work = (rP - rP[0]) @ FREE_F
     E = B.kinetic(k) + B.gravity_potential(k)
     bal = np.abs(E - E[0] - work).max() / np.abs(work).max()
     turned = np.degrees(np.arccos(np.clip((np.trace(B.A[k][-1]) - 1) / 2, -1, 1)))
     print(f"free 3-D body: CG err {err:.1e} m, work balance {bal:.1e} (turned {turned:.0f}°)")
     assert turned > 20
-    assert bal <= 3e-5  # O(h²); measured 8.3e-6 of the work done
+    assert bal <= 3e-5  # O(h²); measured 9.2e-6 of the work done
 
 
 def test_applied_torque_3d(zoo3):
@@ -1064,11 +1188,12 @@ def test_applied_torque_3d(zoo3):
     rate_err = np.abs(w - acc * z.ts).max()
     print(f"3-D torque: ψ err {err:.1e} rad, rate err {rate_err:.1e} rad/s (ψ(T1) = {psi[-1]:.2f})")
     assert np.abs(np.cross(B.omega(k), TORQUE_AXIS)).max() <= EXACT
-    assert err <= 5e-6 and rate_err <= 5e-6  # O(h²); measured 1.7e-6 rad, 1.9e-6 rad/s
+    # O(h²); measured 6.8e-6 rad, 7.8e-6 rad/s (1.7e-6, 1.9e-6 at h = 5e-3)
+    assert err <= 1.5e-5 and rate_err <= 1.5e-5
     assert np.abs(B.R(k) - (22, 0, 0)).max() <= EXACT
 
 
-# ---- energies --------------------------------------------------------------------------------------
+# ---- energies ------------------------------------------------------------------------------------
 
 
 def test_energies_match_closed_forms(zoo3, zoo2, scene):
@@ -1101,7 +1226,13 @@ def test_energies_match_closed_forms(zoo3, zoo2, scene):
     for name in ("torsion", "torsion_damped"):
         k = z.h[name]
         I_n = TORSION_AXIS @ B.J_global(k)[0] @ TORSION_AXIS
-        V3 = V3 + 0.5 * I_n * (2 * math.pi / TORSION_PERIOD) ** 2 * B.angle_about(k, TORSION_AXIS)[0] ** 2
+        V3 = (
+            V3
+            + 0.5
+            * I_n
+            * (2 * math.pi / TORSION_PERIOD) ** 2
+            * B.angle_about(k, TORSION_AXIS)[0] ** 2
+        )
     e = z.post["energies"]
     assert np.allclose(e["kinetic"], T3, rtol=1e-12, atol=1e-12 * T3.max())
     assert np.allclose(e["potential"], V3, rtol=1e-12, atol=1e-12 * np.abs(V3).max())
@@ -1110,17 +1241,11 @@ def test_energies_match_closed_forms(zoo3, zoo2, scene):
     mgd = float(scene.model.bodies.mass[0]) * G * BAR_L / 2
     drift = np.abs(e - e[0]).max() / mgd
     print(f"scene pendulum: energy error {drift:.1e} m g d")
-    assert drift <= 3e-4  # O(h²); measured 1.2e-4
+    assert drift <= 1e-3  # O(h²); measured 4.4e-4 (1.2e-4 at h = 5e-3)
 
 
-# ---- known bug: 3-D relative angles wrap at ±π ------------------------------------------------------
+# ---- 3-D relative angles past ±π (a regression: they once wrapped, an arctan2 of the axes) ------
 
-WRAP_REASON = (
-    "BUG: the 3-D relative angle used by add_angle_drive and add_rotational_spring_damper "
-    "(joints.relative_angle, an arctan2) is wrapped to (−π, π]: a drive cannot turn a crank "
-    "past π (C jumps by 2π, the inner Newton loop fails) and a torsion spring wound past π "
-    "flips its torque. The planar versions (φ_j − φ_i) are continuous."
-)
 WRAP_ANGLE = 3.5  # rad, past π
 
 
@@ -1131,7 +1256,7 @@ def wrap_model():
     b = tj.ModelBuilder(dim=3, gravity=(0.0, 0.0, -G))
     bar = b.add_box("bar", **BAR, position=(0.2, 0, 0))
     b.add_revolute(b.ground, bar, (0, 0, 0), (0, 1, 0), name="crank")
-    b.add_angle_drive(b.ground, bar, (0, 1, 0), _cardan_drive, params=(1.0,), name="crank_drive")
+    b.add_angle_drive(b.ground, bar, (0, 1, 0), _ramp, params=(1.0,), name="crank_drive")
     disk = b.add_body("disk", mass=1.0, inertia=np.eye(3), position=(2, 0, 0))
     b.add_revolute(b.ground, disk, (2, 0, 0), (0, 0, 1), name="disk_axle")
     b.add_rotational_spring_damper(b.ground, disk, 1.0, axis=(0, 0, 1), name="disk_spring")
@@ -1142,7 +1267,6 @@ def wrap_model():
     return model, jnp.asarray(q)
 
 
-@pytest.mark.xfail(strict=True, reason=WRAP_REASON)
 def test_angle_drive_3d_past_pi(wrap_model):
     """Minimal reproduction: the crank turned by θ = 3.5 rad at t = 3.5 s satisfies its drive
     θ = t, so every constraint is zero there; the wrapped angle gives C = 3.5 − 2π − 3.5 = −2π.
@@ -1154,7 +1278,6 @@ def test_angle_drive_3d_past_pi(wrap_model):
     assert np.abs(C).max() <= 1e-12, f"crank_drive residual {drive:.6f} (−2π = {-2 * math.pi:.6f})"
 
 
-@pytest.mark.xfail(strict=True, reason=WRAP_REASON)
 def test_rotational_spring_3d_past_pi(wrap_model):
     """Minimal reproduction: a unit torsion spring wound by θ = 3.5 rad stores ½ θ² = 6.125 J
     (the planar spring does); the wrapped angle gives ½ (θ − 2π)² = 3.87 J, and a torque that
@@ -1163,3 +1286,20 @@ def test_rotational_spring_3d_past_pi(wrap_model):
     model, q = wrap_model
     V = float(model.potential_energy(q)) - float(model.bodies.gravity_potential(q, model.gravity))
     assert V == pytest.approx(0.5 * WRAP_ANGLE**2, rel=1e-12)
+
+
+def test_angle_drive_3d_turns_a_crank_many_times():
+    """The angle drive is written as sin(θ − f(t)) = 0, so a crank can be driven through any
+    number of turns: θ = 2.5 t to t = 4 s is 1.6 turns; the bar's Euler parameters then equal
+    (cos(θ/2), 0, sin(θ/2), 0) for θ = 10 rad about +y to the inner tolerance."""
+    b = tj.ModelBuilder(dim=3, gravity=(0.0, 0.0, -G))
+    bar = b.add_box("bar", **BAR, position=(0.2, 0, 0))
+    b.add_revolute(b.ground, bar, (0, 0, 0), (0, 1, 0))
+    b.add_angle_drive(b.ground, bar, (0, 1, 0), _ramp, params=(2.5,))
+    model = b.build()
+    sol = tj.simulate(model, tj.TLISMNI(), 0.0, 4.0, 1e-2, saveat=tj.SaveAt(t1_only=True))
+    # rotation about +y by θ maps x to (cos θ, 0, −sin θ); Euler parameters (c, 0, s, 0) up to
+    # the double cover's sign
+    p = np.asarray(sol.q[-1, 3:])
+    expected = np.array([math.cos(5.0), 0.0, math.sin(5.0), 0.0])
+    assert min(np.abs(p - expected).max(), np.abs(p + expected).max()) < 1e-10

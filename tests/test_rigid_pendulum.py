@@ -7,9 +7,9 @@ d = L/2 (`scenes.rigid_pendulum_period`).
 
 import numpy as np
 import pytest
+from helpers import fit_order, pendulum_period
 
 import tlismni_jax as tj
-from helpers import fit_order, pendulum_period
 
 T_EXACT = tj.scenes.rigid_pendulum_period()
 MGD = 7800 * 0.4 * 0.02 * 0.02 * 9.81 * 0.2  # m g L/2, the energy scale (J)

@@ -4,9 +4,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import pendulum_period
 
 import tlismni_jax as tj
-from helpers import pendulum_period
 
 T1, DT = 0.3, 5e-3
 

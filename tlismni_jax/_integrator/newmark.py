@@ -74,8 +74,9 @@ class HHT(AbstractNewmarkFamily):
     HHT it is cancelled by the Newmark damping of the dependent (e.g. centripetal)
     accelerations, but TLISMNI applies no Newmark formula to those — so `"eq11"` gains
     energy at O(h) and is first order (measured on the seed's pendulum: total energy +0.17%
-    of m g L/2 per period at α = −0.1, h = 1e-3, +0.085% at h = 5e-4). `"state_space"` applies the HHT weighting
-    to the accelerations the independent coordinates obey (their ODE, eq. 5 projected),
+    of m g L/2 per period at α = −0.1, h = 1e-3, +0.085% at h = 5e-4). `"state_space"`
+    applies the HHT weighting to the accelerations the independent coordinates obey (their
+    ODE, eq. 5 projected),
     q̈_i,n+1 = (1+α) q̄̈_i(t_n+1) − α q̄̈_i(t_n), which is HHT-α proper: second order and
     dissipative.
     """

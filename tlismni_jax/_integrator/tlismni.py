@@ -25,7 +25,6 @@ equivalent reduced form C_qd x_d = rhs − C_qi x_i (with x_i = 0 in eq. 9).
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
@@ -182,7 +181,8 @@ class TLISMNI(eqx.Module):
             # Chosen at the predicted mid-step configuration, so that a step and its time
             # reverse see the same partition up to O(h²).
             q_mid = state.q + 0.5 * h * state.qd + 0.125 * h**2 * state.qdd
-            dep, ind, rcond = self._partition(kin.constraint_jacobian(model, q_mid, state.t + h / 2))
+            Cq_mid = kin.constraint_jacobian(model, q_mid, state.t + h / 2)
+            dep, ind, rcond = self._partition(Cq_mid)
             changed = jnp.any(jnp.sort(dep) != jnp.sort(state.dep))
             return dep, ind, rcond, changed
         # "on_ill_conditioning": keep the partition until its dependent block degrades.

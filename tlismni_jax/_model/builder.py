@@ -13,7 +13,7 @@ concrete. Topology is checked always.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax.numpy as jnp
 import numpy as np
@@ -269,7 +269,9 @@ class ModelBuilder:
         """Driving constraint q_body[c] − q_rel[c] = fn(t, params) on one coordinate, named by
         index or by name ('x', 'y', 'z', 'phi', ...); `fn` is a pure JAX function of t."""
         names = self.frame.coordinate_names
-        c = names.index(coordinate) if isinstance(coordinate, str) and coordinate in names else coordinate
+        c = coordinate
+        if isinstance(coordinate, str) and coordinate in names:
+            c = names.index(coordinate)
         if not isinstance(c, int) or not 0 <= c < len(names):
             raise ValueError(f"coordinate must be one of {names} or an index; got {coordinate!r}.")
         _check_callable(fn, "fn")
@@ -384,8 +386,8 @@ class ModelBuilder:
         static = {"coordinate", "fn"}
         if cls in (F.AppliedForce, F.AppliedTorque):
             (_, p), = items
-            kw.update(index=Index(self._coord_index(p["i"])), fn=p["fn"],
-                      n=len(self._bodies) * self.frame.n_coordinates, params=p["params"])  # fmt: skip
+            n = len(self._bodies) * self.frame.n_coordinates
+            kw.update(index=Index(self._coord_index(p["i"])), fn=p["fn"], n=n, params=p["params"])
             if cls is F.AppliedForce:
                 kw["s"] = p["s"]
             return cls(**kw)

@@ -12,7 +12,7 @@ Gravity belongs to the bodies (see `Model`), since it needs only their masses.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -83,7 +83,9 @@ class SpringDamper(_ScalarSpringDamper):
 
 class RotationalSpringDamper(_ScalarSpringDamper):
     """Rotational spring-dampers: torque −(k (θ − θ₀) + c θ̇) about the joint axis, θ the
-    rotation of body j relative to body i (3-D: about w of the joint frames; planar: φ_j − φ_i)."""
+    rotation of body j relative to body i (3-D: about w of the joint frames, measured from the
+    initial configuration, valid for one full turn either way, |θ| < 2π; planar: φ_j − φ_i,
+    unbounded). See `joints.relative_angle`."""
 
     index_i: Index = eqx.field(static=True)
     index_j: Index = eqx.field(static=True)

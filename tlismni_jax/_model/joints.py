@@ -13,7 +13,8 @@ w is the joint axis. Ground is body −1, with coordinates of the identity frame
 
 from __future__ import annotations
 
-from typing import Callable, ClassVar
+from collections.abc import Callable
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -21,7 +22,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._misc import Index
-from .frames import AbstractFrame
+from .frames import AbstractFrame, euler_from_rotation
 
 
 class AbstractJoint(eqx.Module):
@@ -244,18 +245,39 @@ class DriveCoordinate(AbstractJoint):
         return (qi[c] - qj[c] - self.fn(t, params))[None]
 
 
+def _quat_mul(a, b):
+    """Euler-parameter product (scalar first): A(a ⊗ b) = A(a) A(b)."""
+    return jnp.concatenate([
+        (a[0] * b[0] - a[1:] @ b[1:])[None],
+        a[0] * b[1:] + b[0] * a[1:] + jnp.cross(a[1:], b[1:]),
+    ])  # fmt: skip
+
+
 def relative_angle(frame, qi, qj, F_i, F_j):
-    """Rotation angle of body j relative to body i about the joint axis w (3-D: from the
-    joint frames; planar: φ_j − φ_i). Defined in (−π, π] in 3-D."""
+    """Rotation angle of body j relative to body i about the joint axis w.
+
+    Planar: φ_j − φ_i (unbounded). 3-D: from the Euler parameters of the relative rotation of
+    the joint frames, p_rel = (p_i ⊗ p_Fi)* ⊗ (p_j ⊗ p_Fj), as θ = 2 atan2(p_rel,w, p_rel,0).
+    The body coordinates evolve continuously, so θ does too, over (−2π, 2π) — one full turn
+    either way from the initial configuration (an arctan2 of the frame axes would wrap at ±π).
+    """
     if frame.dim == 2:
         return qj[2] - qi[2]
-    ui, _, wi = _axis_pair(frame.rotation(qi) @ F_i)
-    uj = frame.rotation(qj) @ F_j[:, 0]
-    return jnp.arctan2(jnp.cross(ui, uj) @ wi, ui @ uj)
+    gi = _quat_mul(qi[3:], euler_from_rotation(F_i))
+    gj = _quat_mul(qj[3:], euler_from_rotation(F_j))
+    rel = _quat_mul(gi * jnp.array([1.0, -1.0, -1.0, -1.0], gi.dtype), gj)
+    return 2 * jnp.arctan2(rel[3], rel[0])
 
 
 class DriveAngle(AbstractJoint):
-    """Driving constraint on the relative rotation about a joint axis: θ(q) − f(t) = 0."""
+    """Driving constraint on the rotation θ of body j relative to body i about a joint axis
+    (3-D), θ measured from the initial configuration (so f(t0) should be 0):
+
+        sin(θ − f(t)) = (u_i × u_j)·w_i cos f − (u_i·u_j) sin f = 0.
+
+    Near its solution this is θ − f(t) = 0 to first order (same Jacobian, so λ is the driving
+    torque), and it needs no angle: a crank can turn any number of times. The Newton loop
+    keeps the branch θ = f it starts on."""
 
     index_i: Index = eqx.field(static=True)
     index_j: Index = eqx.field(static=True)
@@ -273,4 +295,7 @@ class DriveAngle(AbstractJoint):
         return (self.F_i, self.F_j, self.params)
 
     def _equations(self, qi, qj, t, F_i, F_j, params):
-        return (relative_angle(self.frame, qi, qj, F_i, F_j) - self.fn(t, params))[None]
+        ui, _, wi = _axis_pair(self.frame.rotation(qi) @ F_i)
+        uj = self.frame.rotation(qj) @ F_j[:, 0]
+        f = self.fn(t, params)
+        return (jnp.cross(ui, uj) @ wi * jnp.cos(f) - (ui @ uj) * jnp.sin(f))[None]
