@@ -118,3 +118,22 @@ def test_consistent_initialization_projects_onto_the_manifold(model):
     # the velocity projection is orthogonal: the removed part lies in the range of C_qᵀ
     dv = np.asarray(state.qd - qd0)
     assert np.linalg.norm(N @ dv) < 1e-12
+
+
+@pytest.mark.parametrize("h_omega, converges", [(1.0, True), (2.2, False)])
+def test_outer_fixed_point_limit_is_reported(h_omega, converges):
+    """The paper's outer loop is a fixed point whose error is multiplied by about −βh²ω² per
+    iteration (NOTES.md): on a stiff spring-mass it converges for hω < 2 (β = 1/4) and
+    diverges beyond. A divergence is reported as `outer_max_iterations` — never accepted by
+    the round-off stagnation test."""
+    k, h = (h_omega / 1e-2) ** 2, 1e-2  # m = 1 kg
+    b = tj.ModelBuilder(dim=2, gravity=(0.0, 0.0))
+    body = b.add_body("m", mass=1.0, inertia=1.0, position=(0.1, 0.0))
+    b.add_prismatic(b.ground, body, (0.0, 0.0), (1.0, 0.0))
+    b.add_spring_damper(b.ground, body, (-1.0, 0.0), (0.1, 0.0), stiffness=k, rest_length=1.0)
+    sol = tj.simulate(b.build(), tj.TLISMNI(), 0.0, 0.05, h, throw=False)
+    if converges:
+        assert sol.result == tj.RESULTS.successful
+    else:
+        assert sol.result == tj.RESULTS.outer_max_iterations
+        assert int(sol.failed_step) == 0

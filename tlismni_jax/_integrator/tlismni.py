@@ -109,9 +109,10 @@ class TLISMNI(eqx.Module):
 
     - `integrator`: [`Newmark`][] (default: trapezoidal) or [`HHT`][].
     - `rtol`, `atol`: outer-loop tolerances; a step has converged when
-      ‖Δq̈‖∞ ≤ atol + rtol‖q̈‖∞ and ‖Δλ‖∞ ≤ atol + rtol‖λ‖∞. An iteration that no longer
-      reduces the increment while within 100× of the tolerance has reached the round-off
-      floor and is accepted.
+      ‖Δq̈‖∞ ≤ atol + rtol‖q̈‖∞ and ‖Δλ‖∞ ≤ atol + rtol‖λ‖∞. When the decreasing
+      increments stop decreasing while within 100× of the tolerance, the iteration has
+      reached the round-off floor (NOTES.md) and is accepted; a monotonically growing
+      increment (divergence) never is.
     - `max_outer_iterations`: cap on the outer loop.
     - `inner_tol`: the inner Newton loop stops when ‖C(q, t)‖∞ ≤ inner_tol.
     - `max_inner_iterations`: cap on each inner loop.
@@ -258,8 +259,11 @@ class TLISMNI(eqx.Module):
             return jnp.maximum(e_a, e_l)
 
         def converged(c):
-            # Within tolerance, or no longer decreasing while near it (the round-off floor).
-            stalled = (c["k"] >= 3) & (c["err"] >= c["err_prev"]) & (c["err"] <= 100)
+            # Within tolerance, or at the round-off floor: the increments were decreasing and
+            # have just stopped (a turn, not a trend — a divergence grows monotonically),
+            # while within 100× of the tolerance.
+            turned = (c["err"] >= c["err_prev"]) & (c["err_prev"] < c["err_prev2"])
+            stalled = (c["k"] >= 3) & turned & (c["err"] <= 100)
             return (c["err"] <= 1) | stalled
 
         def cond(c):
@@ -272,14 +276,14 @@ class TLISMNI(eqx.Module):
             return dict(
                 qdd=qdd, lam=lam, q=q, qd=qd, history=history, k=c["k"] + 1,
                 n_inner=c["n_inner"] + n_inner, err=error(qdd, lam, c["qdd"], c["lam"]),
-                err_prev=c["err"], inner_ok=inner_ok, finite=finite,
+                err_prev=c["err"], err_prev2=c["err_prev"], inner_ok=inner_ok, finite=finite,
             )  # fmt: skip
 
         inf = jnp.array(jnp.inf, dtype)
         init = dict(
             qdd=state.qdd, lam=state.lam, q=state.q, qd=state.qd,
             history=state.history, k=jnp.array(0), n_inner=jnp.array(0), err=inf,
-            err_prev=inf, inner_ok=jnp.array(True), finite=jnp.array(True),
+            err_prev=inf, err_prev2=inf, inner_ok=jnp.array(True), finite=jnp.array(True),
         )  # fmt: skip
         c = lax.while_loop(cond, body, init)
 
