@@ -28,11 +28,6 @@ class AbstractNewmarkFamily(eqx.Module):
         q = q_n + h * qd_n + 0.5 * h**2 * ((1 - 2 * self.beta) * qdd_n + 2 * self.beta * qdd)
         return q, qd
 
-    @property
-    def order(self) -> int:
-        """Order of accuracy: 2 for γ = 1/2 (trapezoidal, HHT), else 1."""
-        return 2 if abs(self.gamma - 0.5 + self.alpha) < 1e-12 else 1
-
 
 class Newmark(AbstractNewmarkFamily):
     """Newmark's method. Defaults to the trapezoidal rule (γ = 1/2, β = 1/4): second order,

@@ -177,16 +177,16 @@ class TLISMNI(eqx.Module):
         mode = self.repartition
         if mode == "never" or model.n_constraints == 0:
             return state.dep, state.ind, state.rcond_ref, jnp.array(False)
-        Cq = kin.constraint_jacobian(model, state.q, state.t)
         if mode == "every_step":
             # Chosen at the predicted mid-step configuration, so that a step and its time
-            # reverse see the same partition up to O(h²).
+            # reverse see the same partition up to O(h²). (rcond_ref is not needed here.)
             q_mid = state.q + 0.5 * h * state.qd + 0.125 * h**2 * state.qdd
             Cq_mid = kin.constraint_jacobian(model, q_mid, state.t + h / 2)
-            dep, ind, rcond = self._partition(Cq_mid)
+            dep, ind, _ = dense.full_pivot_partition(Cq_mid)
             changed = jnp.any(jnp.sort(dep) != jnp.sort(state.dep))
-            return dep, ind, rcond, changed
+            return dep, ind, state.rcond_ref, changed
         # "on_ill_conditioning": keep the partition until its dependent block degrades.
+        Cq = kin.constraint_jacobian(model, state.q, state.t)
         rcond = dense.dependent_block_rcond(Cq[:, state.dep])
         need = rcond < self.repartition_ratio * state.rcond_ref
         dep, ind, ref = lax.cond(

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -457,8 +458,6 @@ def _check_mass_properties(name, mass, inertia):
 def make_consistent(model, t0=0.0, solver=None):
     """Return `model` with q0, q̇0 projected onto the position and velocity constraints at t0.
     Raises `ValueError` (concrete inputs) when the constraints are redundant or cannot be met."""
-    import equinox as eqx
-
     from .._integrator.tlismni import TLISMNI
     from .._simulate import check_init_result, initial_state
 
