@@ -80,33 +80,46 @@ def _leaf_names(tree):
 
 
 def check_values(model, q0=None, qd0=None):
-    """NaN/Inf in parameters or the initial state, and non-physical masses: `ValueError`
-    naming the leaf when the values are concrete; `eqx.error_if` checks when traced."""
+    """NaN/Inf in parameters or the initial state, and non-physical masses or materials:
+    `ValueError` naming the leaf when the values are concrete; `eqx.error_if` checks when
+    traced."""
     tree = {"model": model, "q0": q0, "qd0": qd0}
     bodies = model.bodies
-    mass_ok_fn = lambda: jnp.all(bodies.mass > 0)  # noqa: E731
+    checks = []  # (predicate thunk, message)
+    if bodies is not None:
+        def inertia_ok_fn():
+            J = bodies.inertia
+            if J.ndim == 1:
+                return jnp.all(J > 0)
+            sym = jnp.allclose(J, jnp.swapaxes(J, -1, -2))
+            return sym & jnp.all(jnp.linalg.eigvalsh(0.5 * (J + jnp.swapaxes(J, -1, -2))) > 0)
 
-    def inertia_ok_fn():
-        J = bodies.inertia
-        if J.ndim == 1:
-            return jnp.all(J > 0)
-        sym = jnp.allclose(J, jnp.swapaxes(J, -1, -2))
-        return sym & jnp.all(jnp.linalg.eigvalsh(0.5 * (J + jnp.swapaxes(J, -1, -2))) > 0)
+        checks += [(lambda: jnp.all(bodies.mass > 0), "Body masses must be positive."),
+                   (inertia_ok_fn, "Body inertias must be symmetric positive definite.")]  # fmt: skip
+    for m in model.meshes:
+        checks += [
+            (lambda m=m: (m.young > 0) & (m.density > 0) & (m.width > 0) & (m.height > 0),
+             f"Mesh {m.name!r}: E, density and the section sizes must be positive."),
+            (lambda m=m: (m.poisson > -1) & (m.poisson < 0.5),
+             f"Mesh {m.name!r}: Poisson's ratio must be in (-1, 0.5)."),
+        ]  # fmt: skip
+        if m.damping is not None:
+            checks.append((lambda m=m: m.damping >= 0, f"Mesh {m.name!r}: damping must be >= 0."))
 
     if is_concrete(tree):
         for name, x in _leaf_names(tree):
             if not np.all(np.isfinite(np.asarray(x))):
                 raise ValueError(f"{name} contains NaN or Inf; all parameters and the initial "
                                  "state must be finite.")  # fmt: skip
-        if not bool(mass_ok_fn()):
-            raise ValueError(f"Body masses must be positive; got {np.asarray(bodies.mass)}.")
-        if not bool(inertia_ok_fn()):
-            raise ValueError("Body inertias must be symmetric positive definite.")
+        for ok, message in checks:
+            if not bool(ok()):
+                raise ValueError(message)
         return model
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for _, x in _leaf_names(tree)]))
     model = eqx.error_if(model, ~finite, "NaN or Inf in the model parameters or initial state.")
-    model = eqx.error_if(model, ~mass_ok_fn(), "Body masses must be positive.")
-    return eqx.error_if(model, ~inertia_ok_fn(), "Body inertias must be positive definite.")
+    for ok, message in checks:
+        model = eqx.error_if(model, ~ok(), message)
+    return model
 
 
 def check_init_result(result, state):

@@ -138,3 +138,18 @@ class AppliedTorque(AbstractForce):
         omega = lambda v: self.frame.angular_velocity(q_ext[idx], v[idx])  # noqa: E731
         _, pullback = jax.vjp(omega, qd_ext)
         return pullback(jnp.asarray(T, dtype=q_ext.dtype))[0]
+
+
+class NodeForce(AbstractForce):
+    """A user force F = fn(t, q, q̇, params) (global components) on an ANCF node's position:
+    Q = (∂r_node/∂q)ᵀ F, i.e. F added to the node's position coordinates."""
+
+    index: Index = eqx.field(static=True)  # the node's position coordinates
+    names: tuple[str, ...] = eqx.field(static=True)
+    fn: Callable = eqx.field(static=True)
+    n: int = eqx.field(static=True)
+    params: Array
+
+    def generalized_force(self, t, q_ext, qd_ext):
+        F = self.fn(t, q_ext[: self.n], qd_ext[: self.n], self.params)
+        return jnp.zeros_like(q_ext).at[self.index.array].add(jnp.asarray(F, q_ext.dtype))

@@ -299,3 +299,61 @@ class DriveAngle(AbstractJoint):
         uj = self.frame.rotation(qj) @ F_j[:, 0]
         f = self.fn(t, params)
         return (jnp.cross(ui, uj) @ wi * jnp.cos(f) - (ui @ uj) * jnp.sin(f))[None]
+
+
+# ---- joints on flexible (ANCF) nodes ----------------------------------------------------------
+# Body i is a mesh node, whose coordinates are (r, r_x[, r_y, r_z]) in physical form; body j is
+# a rigid body or the ground (the identity frame at the origin).
+
+
+class NodeSpherical(AbstractJoint):
+    """An ANCF node's position held at a point of body j: r_node − r_j(s_j) = 0 (a spherical
+    joint in 3-D, a pin in the plane; `dim` equations)."""
+
+    index_i: Index = eqx.field(static=True)
+    index_j: Index = eqx.field(static=True)
+    frame: AbstractFrame = eqx.field(static=True)
+    names: tuple[str, ...] = eqx.field(static=True)
+    s_j: Float[Array, "k d"]
+
+    dims: ClassVar[tuple[int, ...]] = (3, 2)
+
+    @property
+    def n_equations(self) -> int:  # type: ignore[override]
+        return self.frame.dim
+
+    def _params(self):
+        return (self.s_j,)
+
+    def _equations(self, qi, qj, t, s_j):
+        return qi[: self.frame.dim] - self.frame.point(qj, s_j)
+
+
+class NodeRigid(AbstractJoint):
+    """An ANCF node rigidly connected to body j: its position and every gradient follow the
+    body, r = r_j(s_j) and r_α = A_j ḡ_α with ḡ_α the gradients in body axes at the initial
+    configuration (node_size equations). Connected to the ground it is a clamp."""
+
+    index_i: Index = eqx.field(static=True)
+    index_j: Index = eqx.field(static=True)
+    frame: AbstractFrame = eqx.field(static=True)
+    names: tuple[str, ...] = eqx.field(static=True)
+    node_size: int = eqx.field(static=True)
+    s_j: Float[Array, "k d"]
+    G_j: Float[Array, "k g d"]
+
+    dims: ClassVar[tuple[int, ...]] = (3, 2)
+
+    @property
+    def n_equations(self) -> int:  # type: ignore[override]
+        return self.node_size
+
+    def _params(self):
+        return (self.s_j, self.G_j)
+
+    def _equations(self, qi, qj, t, s_j, G_j):
+        d = self.frame.dim
+        A = self.frame.rotation(qj)
+        r = qi[:d] - self.frame.point(qj, s_j)
+        grads = qi[d:].reshape(-1, d) - G_j @ A.T
+        return jnp.concatenate([r, grads.reshape(-1)])

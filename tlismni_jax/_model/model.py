@@ -4,8 +4,12 @@ Physical parameters (masses, inertias, joint geometry, spring constants, gravity
 initial state `q0`, `qd0` are array leaves: `jax.grad` and `jax.vmap` reach them. The
 topology (which coordinates each element touches) is static NumPy data fixed by the builder.
 
-Coordinates q are laid out body after body; `q_ext = [q, ground]` appends the coordinates of
-the ground frame so that joints to ground are evaluated by the same gathers as any other.
+Coordinates q are laid out rigid body after rigid body, then the nodes of each flexible mesh;
+`q_ext = [q, ground]` appends the coordinates of the ground frame so that joints to ground are
+evaluated by the same gathers as any other. A mesh in Cholesky coordinates stores p = (Lᵀ⊗I)e
+in q; `physical(q)` maps it back to nodal coordinates, and joints and force elements act on
+the physical coordinates (their generalized forces pulled back through the same linear map by
+autodiff).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .ancf import ANCFMesh
 from .bodies import RigidBodies
 from .forces import AbstractForce
 from .frames import AbstractFrame
@@ -28,13 +33,14 @@ class Model(eqx.Module):
     `tlismni_jax.scenes`.
     """
 
-    bodies: RigidBodies
+    bodies: RigidBodies | None
     joints: tuple[AbstractJoint, ...]
     forces: tuple[AbstractForce, ...]
     gravity: Float[Array, " d"]
     q0: Float[Array, " n"]
     qd0: Float[Array, " n"]
     frame: AbstractFrame = eqx.field(static=True)
+    meshes: tuple[ANCFMesh, ...] = ()
 
     # ---- sizes and names -------------------------------------------------------------------
     @property
@@ -43,7 +49,8 @@ class Model(eqx.Module):
 
     @property
     def n_constraints(self) -> int:
-        return self.bodies.n_constraints + sum(j.n_constraints for j in self.joints)
+        rigid = self.bodies.n_constraints if self.bodies is not None else 0
+        return rigid + sum(j.n_constraints for j in self.joints)
 
     @property
     def n_dof(self) -> int:
@@ -55,58 +62,145 @@ class Model(eqx.Module):
 
     def coordinate_names(self) -> list[str]:
         names = self.frame.coordinate_names
-        return [f"{b}.{c}" for b in self.bodies.names for c in names]
+        out = [] if self.bodies is None else [f"{b}.{c}" for b in self.bodies.names for c in names]
+        for mesh in self.meshes:
+            out += mesh.coordinate_names()
+        return out
 
     def constraint_names(self) -> list[str]:
-        out = self.bodies.constraint_names()
+        out = [] if self.bodies is None else self.bodies.constraint_names()
         for j in self.joints:
             out += j.constraint_names()
         return out
 
+    def mesh(self, name: str) -> ANCFMesh:
+        """The flexible mesh called `name`."""
+        for m in self.meshes:
+            if m.name == name:
+                return m
+        raise ValueError(f"No mesh named {name!r}; the model has {[m.name for m in self.meshes]}.")
+
     def _extend(self, q):
         return jnp.concatenate([q, self.frame.ground(q.dtype)])
+
+    @property
+    def _has_cholesky(self) -> bool:
+        return any(m.cholesky for m in self.meshes)
+
+    def physical(self, q: Float[Array, " n"]) -> Float[Array, " n"]:
+        """q with every Cholesky-coordinate mesh block mapped to its physical nodal
+        coordinates (identity when no mesh uses Cholesky coordinates). Linear, so it maps
+        velocities and accelerations too."""
+        for m in self.meshes:
+            if m.cholesky:
+                idx = m.index.array.reshape(-1)
+                q = q.at[idx].set(m.nodal(q[idx]).reshape(-1))
+        return q
+
+    def from_physical(self, q_phys: Float[Array, " n"]) -> Float[Array, " n"]:
+        """The inverse of `physical`."""
+        for m in self.meshes:
+            if m.cholesky:
+                idx = m.index.array.reshape(-1)
+                q_phys = q_phys.at[idx].set(m.from_nodal(q_phys[idx]))
+        return q_phys
+
+    def _mesh_blocks(self, q):
+        return [q[m.index.array.reshape(-1)] for m in self.meshes]
 
     # ---- the DAE's functions ----------------------------------------------------------------
     def constraints(self, q: Float[Array, " n"], t) -> Float[Array, " m"]:
         """C(q, t): Euler-parameter normalizations first, then the joints."""
+        q = self.physical(q)
         q_ext = self._extend(q)
-        parts = [self.bodies.constraints(q)] + [j.constraints(q_ext, t) for j in self.joints]
-        return jnp.concatenate(parts)
+        parts = [] if self.bodies is None else [self.bodies.constraints(q)]
+        parts += [j.constraints(q_ext, t) for j in self.joints]
+        return jnp.concatenate(parts) if parts else jnp.zeros((0,), q.dtype)
 
     def mass_matrix(self, q) -> Float[Array, "n n"]:
-        """The dense mass matrix (block diagonal; dense path for small systems)."""
+        """The dense mass matrix (block diagonal over bodies and meshes; the dense path for
+        small systems). Mesh blocks are constant: m ⊗ I_d, or I in Cholesky coordinates."""
         n = self.n_coordinates
-        idx = self.bodies.index.array
-        blocks = self.bodies.mass_blocks(q)
         M = jnp.zeros((n, n), dtype=q.dtype)
-        return M.at[idx[:, :, None], idx[:, None, :]].add(blocks)
+        if self.bodies is not None:
+            idx = self.bodies.index.array
+            M = M.at[idx[:, :, None], idx[:, None, :]].add(self.bodies.mass_blocks(q))
+        for m in self.meshes:
+            idx = m.index.array.reshape(-1)
+            M = M.at[idx[:, None], idx[None, :]].add(m.mass_matrix().astype(q.dtype))
+        return M
+
+    def _mesh_potential(self, q):
+        """Strain energy and gravity potential of the meshes, as a function of q."""
+        V = jnp.zeros((), q.dtype)
+        for m, qm in zip(self.meshes, self._mesh_blocks(self.physical(q)), strict=True):
+            V = V + m.strain_energy(qm) + m.gravity_potential(qm, self.gravity)
+        return V
+
+    def _mesh_dissipation(self, q, qd):
+        R = jnp.zeros((), q.dtype)
+        qp, qdp = self.physical(q), self.physical(qd)
+        for m, qm, qdm in zip(self.meshes, self._mesh_blocks(qp), self._mesh_blocks(qdp),
+                              strict=True):  # fmt: skip
+            if m.damping is not None:
+                R = R + m.dissipation(qm, qdm)
+        return R
 
     def generalized_forces(self, t, q, qd) -> Float[Array, " n"]:
-        """Q(t, q, q̇): quadratic-velocity forces, gravity and the force elements."""
+        """Q(t, q, q̇): quadratic-velocity forces and gravity of the rigid bodies; elastic,
+        damping and gravity forces of the meshes (−∂U/∂q, −∂R/∂q̇, by autodiff); the force
+        elements."""
         n = self.n_coordinates
-        Q = jnp.zeros_like(q).at[self.bodies.index.array].add(
-            self.bodies.quadratic_velocity_forces(q, qd)
-        )
-        Q = Q - jax.grad(self.bodies.gravity_potential)(q, self.gravity)
+        Q = jnp.zeros_like(q)
+        if self.bodies is not None:
+            Q = Q.at[self.bodies.index.array].add(self.bodies.quadratic_velocity_forces(q, qd))
+            Q = Q - jax.grad(self.bodies.gravity_potential)(q, self.gravity)
+        if self.meshes:
+            Q = Q - jax.grad(self._mesh_potential)(q)
+            if any(m.damping is not None for m in self.meshes):
+                Q = Q - jax.grad(self._mesh_dissipation, argnums=1)(q, qd)
         if self.forces:
-            q_ext = self._extend(q)
-            qd_ext = jnp.concatenate([qd, jnp.zeros(self.frame.n_coordinates, qd.dtype)])
-            for f in self.forces:
-                Q = Q + f.generalized_force(t, q_ext, qd_ext)[:n]
+            def applied(q):
+                q_ext = self._extend(q)
+                qd_ext = jnp.concatenate([self.physical(qd),
+                                          jnp.zeros(self.frame.n_coordinates, qd.dtype)])
+                out = jnp.zeros_like(q)
+                for f in self.forces:
+                    out = out + f.generalized_force(t, q_ext, qd_ext)[:n]
+                return out
+
+            if self._has_cholesky:  # Q = Tᵀ Q_phys for the linear map q_phys = T q
+                Q_phys = applied(self.physical(q))
+                Q = Q + jax.linear_transpose(self.physical, q)(Q_phys)[0]
+            else:
+                Q = Q + applied(q)
         return Q
 
     # ---- energies -----------------------------------------------------------------------------
     def kinetic_energy(self, q, qd):
-        return self.bodies.kinetic_energy(q, qd)
+        T = jnp.zeros((), q.dtype) if self.bodies is None else self.bodies.kinetic_energy(q, qd)
+        for m in self.meshes:
+            idx = m.index.array.reshape(-1)
+            T = T + m.kinetic_energy(q[idx], qd[idx])
+        return T
 
     def potential_energy(self, q, t=0.0):
-        """Gravity plus the potentials of conservative force elements (springs)."""
-        V = self.bodies.gravity_potential(q, self.gravity)
-        q_ext = self._extend(q)
+        """Gravity plus the potentials of conservative force elements (springs); the strain
+        energy of flexible bodies is `strain_energy`."""
+        V = jnp.zeros((), q.dtype)
+        if self.bodies is not None:
+            V = V + self.bodies.gravity_potential(q, self.gravity)
+        qp = self.physical(q)
+        for m, qm in zip(self.meshes, self._mesh_blocks(qp), strict=True):
+            V = V + m.gravity_potential(qm, self.gravity)
+        q_ext = self._extend(qp)
         for f in self.forces:
             V = V + f.potential_energy(t, q_ext)
         return V
 
     def strain_energy(self, q):
-        """Elastic strain energy of flexible bodies (none in a rigid model)."""
-        return jnp.zeros((), dtype=q.dtype)
+        """Elastic strain energy of the flexible bodies (zero in a rigid model)."""
+        U = jnp.zeros((), dtype=q.dtype)
+        for m, qm in zip(self.meshes, self._mesh_blocks(self.physical(q)), strict=True):
+            U = U + m.strain_energy(qm)
+        return U

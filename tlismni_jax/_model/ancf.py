@@ -1,0 +1,534 @@
+"""Flexible bodies: absolute nodal coordinate formulation (ANCF) beam meshes.
+
+An ANCF element interpolates the global position of its material points from global nodal
+vectors: r(x, y, z) = Σ_k s_k(x, y, z) e_k, where e_k are the node positions and position
+gradients and s_k scalar shape functions. The shape matrix is S = s ⊗ I_d, so
+
+    mass matrix       M = ∫ ρ SᵀS dV = (∫ ρ s sᵀ dV) ⊗ I_d      constant (no Coriolis terms)
+    elastic forces    Q_k = −∂U/∂e,   U = ∫ W(E) dV_0             (autodiff of U, never by hand)
+
+Three elements (local coordinates: x along the reference axis, ξ = x/l ∈ [0, 1]; y, z across
+the section, centred on the axis):
+
+- `Beam3D`: the fully parameterized spatial beam — nodes carry r, r_x, r_y, r_z (12
+  coordinates), s = [h₁, h₂, y(1−ξ), z(1−ξ), h₃, h₄, yξ, zξ]; 24 per element.
+- `Beam2D`: the fully parameterized planar beam — r, r_x, r_y in the plane (6 per node),
+  s = [h₁, h₂, y(1−ξ), h₃, h₄, yξ].
+- `Cable3D`, `Cable2D`: the gradient-deficient cable — r, r_x (2·dim per node), s = [h₁, h₂, h₃, h₄],
+  in the plane or in space.
+
+with the cubic Hermite polynomials h₁ = 1 − 3ξ² + 2ξ³, h₂ = l(ξ − 2ξ² + ξ³), h₃ = 3ξ² − 2ξ³,
+h₄ = l(ξ³ − ξ²). All three describe rigid motion exactly (zero strain).
+
+Elastic energy (the "general continuum mechanics approach" for the fully parameterized
+elements): deformation gradient F = J J₀⁻¹ with J = ∂r/∂(x, y, z) and J₀ its value in the
+reference configuration, Green–Lagrange strain E = ½(FᵀF − I), Saint Venant–Kirchhoff
+W = λ/2 (tr E)² + μ E:E (plane stress λ* = Eν/(1 − ν²) for `Beam2D`), Gauss quadrature over
+the element volume. Its known defect is Poisson locking: the linear cross-section field cannot
+contract trapezoidally in bending, so for ν ≠ 0 the lateral strain stiffens bending. The
+remedy `poisson="centerline"` splits W = W(ν=0) + [W(ν) − W(ν=0)] and integrates the first
+part over the volume and the Poisson correction at the centreline only (one point across the
+section): bending sees E alone, axial and shear deformation see the full 3-D material (in the
+spirit of the enhanced continuum mechanics approach of Gerstmayr, Matikainen and Mikkola).
+The cable uses Euler–Bernoulli energy: U = ½ ∫ (EA ε² + EI |k − k₀|²) dx₀ with the Green
+axial strain ε = (|r_x|² − |r₀ₓ|²)/(2|r₀ₓ|²) and curvature vector k = r_x × r_xx / |r_x|³.
+
+Optional Kelvin–Voigt damping with time constant c: the dissipation function R = c ∫ W(Ė) dV
+(the same material law applied to the strain rate) gives the damping forces −∂R/∂ė.
+
+Cholesky coordinates (section 5, item 2): with the mesh's scalar mass matrix m = L Lᵀ, the
+coordinates p = (Lᵀ ⊗ I_d) e have the identity mass matrix. A mesh with `cholesky=True` stores
+p in q; `physical` maps back (a triangular solve).
+
+Everything per element is written for one element and `jax.vmap`ped over the mesh.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .._misc import Index
+
+# ---- shape functions ---------------------------------------------------------------------------
+
+
+def _hermite(xi, l):
+    return (
+        1 - 3 * xi**2 + 2 * xi**3,
+        l * (xi - 2 * xi**2 + xi**3),
+        3 * xi**2 - 2 * xi**3,
+        l * (xi**3 - xi**2),
+    )
+
+
+def gauss_rule(counts, lows, highs):
+    """Tensor-product Gauss–Legendre points (n, len(counts)) on the box [lows, highs] and
+    weights summing to 1 (NumPy, for static quadrature data)."""
+    axes = []
+    for n, a, b in zip(counts, lows, highs, strict=True):
+        x, w = np.polynomial.legendre.leggauss(int(n))
+        axes.append((0.5 * (b - a) * x + 0.5 * (a + b), 0.5 * w))
+    grids = np.meshgrid(*[x for x, _ in axes], indexing="ij")
+    wgrid = np.meshgrid(*[w for _, w in axes], indexing="ij")
+    points = np.stack([g.reshape(-1) for g in grids], axis=1)
+    weights = np.prod(np.stack([g.reshape(-1) for g in wgrid], axis=1), axis=1)
+    return points, weights
+
+
+class AbstractElement(eqx.Module):
+    """An ANCF beam element kind: its shape functions and strain energy density. Stateless
+    (used as a static field)."""
+
+    dim: ClassVar[int]  # spatial dimension
+    slots: ClassVar[int]  # vectors per node
+    section_dims: ClassVar[int]  # local coordinates across the section the shape uses
+    name: ClassVar[str]
+    fully_parameterized: ClassVar[bool]
+    slot_names: ClassVar[tuple[str, ...]]
+    #: default quadrature points (along x, across y, across z) for the elastic energy
+    default_quadrature: ClassVar[tuple[int, ...]]
+
+    def shape(self, X, l):
+        """Scalar shape functions (2·slots,) at the local point X = (ξ l, y[, z])."""
+        raise NotImplementedError
+
+    @property
+    def n_local(self) -> int:
+        return 1 + self.section_dims
+
+    @property
+    def node_size(self) -> int:
+        return self.slots * self.dim
+
+    def mass_quadrature(self) -> tuple[int, ...]:
+        """Points integrating ρ s sᵀ exactly: degree 6 along x, 2 across."""
+        return (4,) + (2,) * self.section_dims
+
+
+class Beam3D(AbstractElement):
+    dim: ClassVar[int] = 3
+    slots: ClassVar[int] = 4
+    section_dims: ClassVar[int] = 2
+    name: ClassVar[str] = "beam"
+    fully_parameterized: ClassVar[bool] = True
+    slot_names: ClassVar[tuple[str, ...]] = ("r", "r_x", "r_y", "r_z")
+    default_quadrature: ClassVar[tuple[int, ...]] = (5, 3, 3)
+
+    def shape(self, X, l):
+        xi, y, z = X[0] / l, X[1], X[2]
+        h1, h2, h3, h4 = _hermite(xi, l)
+        return jnp.stack([h1, h2, y * (1 - xi), z * (1 - xi), h3, h4, y * xi, z * xi])
+
+
+class Beam2D(AbstractElement):
+    dim: ClassVar[int] = 2
+    slots: ClassVar[int] = 3
+    section_dims: ClassVar[int] = 1
+    name: ClassVar[str] = "planar_beam"
+    fully_parameterized: ClassVar[bool] = True
+    slot_names: ClassVar[tuple[str, ...]] = ("r", "r_x", "r_y")
+    default_quadrature: ClassVar[tuple[int, ...]] = (5, 3)
+
+    def shape(self, X, l):
+        xi, y = X[0] / l, X[1]
+        h1, h2, h3, h4 = _hermite(xi, l)
+        return jnp.stack([h1, h2, y * (1 - xi), h3, h4, y * xi])
+
+
+class _Cable(AbstractElement):
+    slots: ClassVar[int] = 2
+    section_dims: ClassVar[int] = 0
+    fully_parameterized: ClassVar[bool] = False
+    slot_names: ClassVar[tuple[str, ...]] = ("r", "r_x")
+    default_quadrature: ClassVar[tuple[int, ...]] = (5,)
+
+    def shape(self, X, l):
+        return jnp.stack(_hermite(X[0] / l, l))
+
+
+class Cable3D(_Cable):
+    dim: ClassVar[int] = 3
+    name: ClassVar[str] = "cable"
+
+
+class Cable2D(_Cable):
+    dim: ClassVar[int] = 2
+    name: ClassVar[str] = "planar_cable"
+
+
+#: Element kinds by name (the `element=` argument of the builder and scenes).
+ELEMENTS: dict[str, AbstractElement] = {
+    "beam": Beam3D(),
+    "cable": Cable3D(),
+    "planar_beam": Beam2D(),
+    "planar_cable": Cable2D(),
+}
+
+
+def lame(young, nu, plane_stress):
+    """Lamé constants (λ, μ); plane stress λ* = Eν/(1 − ν²) for planar continua."""
+    mu = young / (2 * (1 + nu))
+    lam = young * nu / (1 - nu**2) if plane_stress else young * nu / ((1 + nu) * (1 - 2 * nu))
+    return lam, mu
+
+
+def _svk(Ee, lam, mu):
+    tr = jnp.trace(Ee)
+    return 0.5 * lam * tr**2 + mu * jnp.sum(Ee * Ee)
+
+
+# ---- the mesh --------------------------------------------------------------------------------
+
+
+class ANCFMesh(eqx.Module):
+    """A flexible body: a mesh of ANCF beam elements of one kind sharing nodes.
+
+    **Fields** (array leaves are scalars unless stated; `jax.grad` and `jax.vmap` reach them):
+
+    - `e0`: reference nodal coordinates, shape `(n_nodes, slots, dim)` (straight elements).
+    - `width`, `height`: section sizes along the local y and z axes (`height` is the
+      out-of-plane thickness of a planar element; the cable's section is width × height).
+    - `density`, `young`, `poisson`: ρ, E, ν.
+    - `damping`: Kelvin–Voigt time constant c in seconds, or None (no damping terms at all).
+    - static: `element`, `name`, `connectivity` `(n_el, 2)`, `index` `(n_nodes, slots·dim)`
+      (the coordinates of each node in q), `quadrature` (Gauss points along x and across the
+      section for the elastic energy), `poisson_remedy` (`"full"` or `"centerline"`),
+      `cholesky` (q holds Cholesky coordinates).
+    """
+
+    e0: Float[Array, "nodes slots d"]
+    width: Float[Array, ""]
+    height: Float[Array, ""]
+    density: Float[Array, ""]
+    young: Float[Array, ""]
+    poisson: Float[Array, ""]
+    damping: Float[Array, ""] | None
+    element: AbstractElement = eqx.field(static=True)
+    name: str = eqx.field(static=True)
+    connectivity: Index = eqx.field(static=True)
+    index: Index = eqx.field(static=True)
+    quadrature: tuple[int, ...] = eqx.field(static=True)
+    poisson_remedy: str = eqx.field(static=True)
+    cholesky: bool = eqx.field(static=True)
+
+    # ---- sizes ---------------------------------------------------------------------------
+    @property
+    def n_nodes(self) -> int:
+        return self.index.array.shape[0]
+
+    @property
+    def n_elements(self) -> int:
+        return self.connectivity.array.shape[0]
+
+    @property
+    def n_coordinates(self) -> int:
+        return self.index.array.size
+
+    @property
+    def n_scalar(self) -> int:
+        """Scalar nodal unknowns (nodes × slots): the size of the scalar mass matrix."""
+        return self.n_nodes * self.element.slots
+
+    def coordinate_names(self) -> list[str]:
+        comps = "xyz"[: self.element.dim]
+        return [f"{self.name}.n{k}.{s}[{c}]" for k in range(self.n_nodes)
+                for s in self.element.slot_names for c in comps]  # fmt: skip
+
+    # ---- gathering -------------------------------------------------------------------------
+    def _element_lengths(self):
+        r0 = self.e0[:, 0]
+        conn = self.connectivity.array
+        return jnp.linalg.norm(r0[conn[:, 1]] - r0[conn[:, 0]], axis=-1)
+
+    def _elements(self, nodal):
+        """(n_nodes, slots, d) → (n_el, 2·slots, d)."""
+        conn = self.connectivity.array
+        el = nodal[conn]  # (n_el, 2, slots, d)
+        return el.reshape(el.shape[0], 2 * self.element.slots, el.shape[-1])
+
+    def nodal(self, q_mesh) -> Float[Array, "nodes slots d"]:
+        """Physical nodal coordinates from this mesh's block of q (undoing Cholesky)."""
+        el = self.element
+        P = q_mesh.reshape(self.n_scalar, el.dim)
+        if self.cholesky:
+            L = self.cholesky_factor()
+            P = jax.scipy.linalg.solve_triangular(L.T, P, lower=False)
+        return P.reshape(self.n_nodes, el.slots, el.dim)
+
+    def from_nodal(self, nodal) -> Float[Array, " n"]:
+        """This mesh's block of q from physical nodal coordinates."""
+        P = nodal.reshape(self.n_scalar, self.element.dim)
+        if self.cholesky:
+            P = self.cholesky_factor().T @ P
+        return P.reshape(-1)
+
+    # ---- geometry of one element -------------------------------------------------------------
+    def _section(self):
+        return (self.width, self.height)[: self.element.section_dims]
+
+    def _local_point(self, p, l):
+        """Parametric (ξ ∈ [0,1], η, ζ ∈ [−½, ½]) → local (ξ l, η w, ζ h)."""
+        sec = self._section()
+        return jnp.stack([p[0] * l] + [p[1 + i] * sec[i] for i in range(len(sec))])
+
+    def _measure(self, l):
+        """Local volume (3-D beam), area × thickness (planar), or length × A (cable)."""
+        return l * self.width * self.height
+
+    def _J(self, e, X, l):
+        """∂r/∂X_local (d × n_local) at the local point X."""
+        dS = jax.jacfwd(self.element.shape)(X, l)  # (2·slots, n_local)
+        return e.T @ dS
+
+    # ---- mass ------------------------------------------------------------------------------------
+    def _mass_rule(self):
+        el = self.element
+        counts = el.mass_quadrature()
+        return gauss_rule(counts, [0.0] + [-0.5] * el.section_dims, [1.0] + [0.5] * el.section_dims)
+
+    def element_mass_scalar(self) -> Float[Array, "el k k"]:
+        """ρ ∫ s sᵀ dV₀ per element (exact by Gauss quadrature for straight elements):
+        the element mass matrix is this ⊗ I_d."""
+        pts, wts = self._mass_rule()
+        e0 = self._elements(self.e0)
+
+        def one(e0_el, l):
+            def at(p, w):
+                X = self._local_point(p, l)
+                s = self.element.shape(X, l)
+                return w * jnp.outer(s, s) * self._dV_factor(e0_el, X, l)
+
+            return self.density * self._measure(l) * jnp.sum(jax.vmap(at)(pts, wts), axis=0)
+
+        return jax.vmap(one)(e0, self._element_lengths())
+
+    def element_first_moments(self) -> Float[Array, "el k"]:
+        """ρ ∫ s dV₀ per element (gravity and the centre of mass)."""
+        pts, wts = self._mass_rule()
+        e0 = self._elements(self.e0)
+
+        def one(e0_el, l):
+            def at(p, w):
+                X = self._local_point(p, l)
+                return w * self.element.shape(X, l) * self._dV_factor(e0_el, X, l)
+
+            return self.density * self._measure(l) * jnp.sum(jax.vmap(at)(pts, wts), axis=0)
+
+        return jax.vmap(one)(e0, self._element_lengths())
+
+    def _dV_factor(self, e0_el, X, l):
+        """dV₀ / dV_local: det J₀ (continuum elements) or |r₀ₓ| (cable)."""
+        J0 = self._J(e0_el, X, l)
+        if self.element.fully_parameterized:
+            return jnp.linalg.det(J0)
+        return jnp.linalg.norm(J0[:, 0])
+
+    def mass_scalar(self) -> Float[Array, "k k"]:
+        """The mesh's assembled scalar mass matrix m (n_scalar × n_scalar, banded); the mass
+        matrix of the physical coordinates is m ⊗ I_d."""
+        k = self.element.slots
+        conn = self.connectivity.array
+        sidx = (conn[:, :, None] * k + np.arange(k)[None, None, :]).reshape(conn.shape[0], 2 * k)
+        m = jnp.zeros((self.n_scalar, self.n_scalar), self.e0.dtype)
+        return m.at[sidx[:, :, None], sidx[:, None, :]].add(self.element_mass_scalar())
+
+    def cholesky_factor(self):
+        """Lower-triangular L with m = L Lᵀ (the scalar mass matrix)."""
+        return jnp.linalg.cholesky(self.mass_scalar())
+
+    def mass_matrix(self) -> Float[Array, "n n"]:
+        """This mesh's (constant) block of the mass matrix: m ⊗ I_d, or I in Cholesky
+        coordinates."""
+        n = self.n_coordinates
+        if self.cholesky:
+            return jnp.eye(n, dtype=self.e0.dtype)
+        return jnp.kron(self.mass_scalar(), jnp.eye(self.element.dim, dtype=self.e0.dtype))
+
+    def kinetic_energy(self, q_mesh, qd_mesh):
+        if self.cholesky:
+            return 0.5 * jnp.sum(qd_mesh * qd_mesh)
+        Ed = self.nodal(qd_mesh)
+        el = self._elements(Ed)  # (n_el, 2k, d)
+        m = self.element_mass_scalar()
+        return 0.5 * jnp.sum(el * jnp.einsum("eab,ebd->ead", m, el))
+
+    def gravity_potential(self, q_mesh, gravity):
+        el = self._elements(self.nodal(q_mesh))
+        return -jnp.sum(jnp.einsum("ea,ead->ed", self.element_first_moments(), el) @ gravity)
+
+    # ---- elasticity --------------------------------------------------------------------------------
+    def _energy_rule(self):
+        el = self.element
+        counts = self.quadrature
+        lows, highs = [0.0] + [-0.5] * el.section_dims, [1.0] + [0.5] * el.section_dims
+        volume = gauss_rule(counts, lows, highs)
+        centre = gauss_rule(counts[:1], [0.0], [1.0])
+        centre = (np.concatenate([centre[0], np.zeros((len(centre[1]), el.section_dims))], 1),
+                  centre[1])  # fmt: skip
+        return volume, centre
+
+    def _strain(self, e, e0_el, X, l):
+        """Strain measures at a point: Green–Lagrange E (continuum elements) or (ε, k)
+        (cable)."""
+        if self.element.fully_parameterized:
+            J, J0 = self._J(e, X, l), self._J(e0_el, X, l)
+            F = J @ jnp.linalg.inv(J0)
+            return 0.5 * (F.T @ F - jnp.eye(F.shape[0], dtype=F.dtype))
+        return self._cable_strain(e, X, l) - self._cable_strain(e0_el, X, l) * jnp.array(
+            [0.0] + [1.0] * (1 if self.element.dim == 2 else 3), e.dtype
+        )
+
+    def _cable_strain(self, e, X, l):
+        """(ε, k): Green axial strain w.r.t. the reference and the curvature vector (a scalar
+        in the plane)."""
+        d1 = lambda x: self._J(e, x, l)[:, 0]  # noqa: E731
+        rx, rxx = jax.jvp(d1, (X,), (jnp.ones_like(X),))
+        if self.element.dim == 2:
+            k = (rx[0] * rxx[1] - rx[1] * rxx[0])[None]
+        else:
+            k = jnp.cross(rx, rxx)
+        nrm2 = rx @ rx
+        k = k / nrm2**1.5
+        return jnp.concatenate([(0.5 * nrm2)[None], k])
+
+    def _cable_section(self):
+        """Area and bending moment of the section: bending is about the local z axis (in the
+        plane) or isotropic (in space, where the builder requires a square section)."""
+        return self.width * self.height, self.height * self.width**3 / 12
+
+    def _cable_energy_density(self, strain, e0_el, X, l, young):
+        """½ EA ε² + ½ EI |k − k₀|², per unit reference length (strain = (½|r_x|², k − k₀))."""
+        r0x = self._J(e0_el, X, l)[:, 0]
+        n0 = r0x @ r0x
+        eps = (strain[0] - 0.5 * n0) / n0
+        A, inertia = self._cable_section()
+        return 0.5 * young * A * eps**2 + 0.5 * young * inertia * jnp.sum(strain[1:] ** 2)
+
+    def _element_energy(self, strain_at, e0_el, l, rate):
+        """∫ W over one element, with `strain_at(X)` the strain (or strain rate) measure.
+        With `rate=True` the strain is a rate and W is applied to it without the reference
+        offset (the dissipation function)."""
+        el = self.element
+        (pv, wv), (pc, wc) = self._energy_rule()
+        dV = self._measure(l)
+
+        def integrate(points, weights, density):
+            def at(p, w):
+                X = self._local_point(p, l)
+                return w * density(strain_at(X), X) * self._dV_factor(e0_el, X, l)
+
+            return dV * jnp.sum(jax.vmap(at)(points, weights))
+
+        if not el.fully_parameterized:
+            A, inertia = self._cable_section()
+
+            def cable(s, X):
+                if rate:  # (ε̇·|r₀ₓ|², k̇): the same quadratic form on the rates
+                    r0x = self._J(e0_el, X, l)[:, 0]
+                    eps = s[0] / (r0x @ r0x)
+                    W = 0.5 * self.young * (A * eps**2 + inertia * jnp.sum(s[1:] ** 2))
+                else:
+                    W = self._cable_energy_density(s, e0_el, X, l, self.young)
+                return W / A  # per unit volume: the measure carries A
+
+            return integrate(pv, wv, cable)
+        lam, mu = lame(self.young, self.poisson, plane_stress=el.dim == 2)
+        if self.poisson_remedy == "full":
+            return integrate(pv, wv, lambda E, X: _svk(E, lam, mu))
+        mu0 = 0.5 * self.young
+        bulk = integrate(pv, wv, lambda E, X: _svk(E, 0.0, mu0))
+        correction = integrate(pc, wc, lambda E, X: _svk(E, lam, mu) - _svk(E, 0.0, mu0))
+        return bulk + correction
+
+    def strain_energy(self, q_mesh):
+        """U = Σ_elements ∫ W dV₀ (vmapped over the elements)."""
+        el = self._elements(self.nodal(q_mesh))
+        e0 = self._elements(self.e0)
+
+        def one(e, e0_el, l):
+            return self._element_energy(lambda X: self._strain(e, e0_el, X, l), e0_el, l, False)
+
+        return jnp.sum(jax.vmap(one)(el, e0, self._element_lengths()))
+
+    def dissipation(self, q_mesh, qd_mesh):
+        """Kelvin–Voigt dissipation function R = c ∫ W(Ė) dV₀; damping forces are −∂R/∂q̇."""
+        el = self._elements(self.nodal(q_mesh))
+        eld = self._elements(self.nodal(qd_mesh))
+        e0 = self._elements(self.e0)
+
+        def one(e, ed, e0_el, l):
+            def rate(X):
+                return jax.jvp(lambda x: self._strain(x, e0_el, X, l), (e,), (ed,))[1]
+
+            return self._element_energy(rate, e0_el, l, True)
+
+        return self.damping * jnp.sum(jax.vmap(one)(el, eld, e0, self._element_lengths()))
+
+    # ---- material points -------------------------------------------------------------------------
+    def _locate(self, xi):
+        """Element and local ξ of the mesh's parametric coordinate xi ∈ [0, 1] (static)."""
+        xi = float(xi)
+        if not 0.0 <= xi <= 1.0:
+            raise ValueError(f"xi is the position along the beam as a fraction of its length, "
+                             f"in [0, 1]; got {xi}.")  # fmt: skip
+        n = self.n_elements
+        k = min(int(np.floor(xi * n)), n - 1)
+        return k, xi * n - k
+
+    def _point_args(self, q_mesh, xi, y, z):
+        k, local = self._locate(xi)
+        e = self._elements(self.nodal(q_mesh))[k]
+        e0_el = self._elements(self.e0)[k]
+        l = self._element_lengths()[k]
+        sec = [y, z][: self.element.section_dims]
+        X = jnp.stack([jnp.asarray(local, e.dtype) * l] + [jnp.asarray(s, e.dtype) for s in sec])
+        return e, e0_el, X, l
+
+    def position(self, q_mesh, xi, y=0.0, z=0.0):
+        """Global position of the material point at fraction `xi` of the length and section
+        offsets (y, z) in metres."""
+        e, _, X, l = self._point_args(q_mesh, xi, y, z)
+        return e.T @ self.element.shape(X, l)
+
+    def deformation_gradient(self, q_mesh, xi, y=0.0, z=0.0):
+        """F = ∂r/∂r₀ at a material point (fully parameterized elements)."""
+        if not self.element.fully_parameterized:
+            raise ValueError(f"The {self.element.name!r} element has no cross-section "
+                             "gradients, so F is not defined; use a fully parameterized "
+                             "element ('beam' or 'planar_beam').")  # fmt: skip
+        e, e0_el, X, l = self._point_args(q_mesh, xi, y, z)
+        return self._J(e, X, l) @ jnp.linalg.inv(self._J(e0_el, X, l))
+
+    def area_ratio(self, q_mesh, xi, y=0.0, z=0.0):
+        """da/dA of the cross-section through a material point by Nanson's formula,
+        n da = J F⁻ᵀ N dA: da/dA = J |F⁻ᵀ N|, N the reference normal (the beam axis). In the
+        plane it is the ratio of section lengths (plane stress: the thickness is not
+        tracked)."""
+        F = self.deformation_gradient(q_mesh, xi, y, z)
+        e, e0_el, X, l = self._point_args(q_mesh, xi, y, z)
+        N = self._J(e0_el, X, l)[:, 0]
+        N = N / jnp.linalg.norm(N)
+        return jnp.linalg.det(F) * jnp.linalg.norm(jnp.linalg.solve(F.T, N))
+
+    def midpoint_deflection(self, q_mesh, normal=None):
+        """Transverse deformation at the material mid-point (Fig. 6): its distance from the
+        chord through the beam's two ends. In the plane it is signed (positive to the left of
+        the chord from end A to end B); in space it is signed along `normal` when given
+        (the deflection component along normal × chord), else the unsigned distance."""
+        a, b = self.position(q_mesh, 0.0), self.position(q_mesh, 1.0)
+        m = self.position(q_mesh, 0.5)
+        c = b - a
+        c = c / jnp.linalg.norm(c)
+        d = m - a
+        if self.element.dim == 2:
+            return c[0] * d[1] - c[1] * d[0]
+        if normal is None:
+            return jnp.linalg.norm(d - (d @ c) * c)
+        n = jnp.asarray(normal, d.dtype)
+        return jnp.cross(n / jnp.linalg.norm(n), c) @ d
