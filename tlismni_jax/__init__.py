@@ -14,8 +14,15 @@ if _os.environ.get("TLISMNI_JAX_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)
 
 from . import scenes as scenes
+from ._analysis import area_ratio as area_ratio
+from ._analysis import beam_position as beam_position
 from ._analysis import constraint_residuals as constraint_residuals
+from ._analysis import deformation_gradient as deformation_gradient
 from ._analysis import energies as energies
+from ._analysis import midpoint_deflection as midpoint_deflection
+from ._analysis import natural_frequencies as natural_frequencies
+from ._analysis import static_equilibrium as static_equilibrium
+from ._analysis import system_nonzeros as system_nonzeros
 from ._analysis import zero_crossings as zero_crossings
 from ._integrator.newmark import HHT as HHT
 from ._integrator.newmark import AbstractNewmarkFamily as AbstractNewmarkFamily
@@ -23,6 +30,9 @@ from ._integrator.newmark import Newmark as Newmark
 from ._integrator.tlismni import TLISMNI as TLISMNI
 from ._integrator.tlismni import State as State
 from ._integrator.tlismni import StepStats as StepStats
+from ._model.ancf import ELEMENTS as ELEMENTS
+from ._model.ancf import ANCFMesh as ANCFMesh
+from ._model.builder import MeshHandle as MeshHandle
 from ._model.builder import ModelBuilder as ModelBuilder
 from ._model.builder import make_consistent as make_consistent
 from ._model.model import Model as Model

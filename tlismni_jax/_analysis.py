@@ -150,7 +150,7 @@ def natural_frequencies(model, q=None, lam=None, t=0.0, n_modes=None):
     return omega, modes
 
 
-# ---- flexible-body outputs ------------------------------------------------------------------------
+# ---- flexible-body outputs ---------------------------------------------------------------
 
 
 def _mesh_and_blocks(model, q, mesh):
@@ -196,3 +196,15 @@ def midpoint_deflection(model, q, mesh=0, normal=None):
     from the chord through its two ends (signed in the plane, or along `normal` × chord in
     space when `normal` is given)."""
     return _per_configuration(model, q, mesh, lambda m, x: m.midpoint_deflection(x, normal))
+
+
+def system_nonzeros(model, q=None, t=0.0) -> dict:
+    """Nonzero counts of M, C_q and the eq.-5 matrix [[M, C_qᵀ], [C_q, 0]] at q (default
+    `model.q0`): the storage the paper's Cholesky coordinates (section 5, item 2) reduce.
+    Counts entries with |a| > 0 of the matrices formed densely (host-side diagnostic)."""
+    q = model.q0 if q is None else jnp.asarray(q, model.dtype)
+    M = np.asarray(model.mass_matrix(q))
+    Cq = np.asarray(kin.constraint_jacobian(model, q, jnp.asarray(t, q.dtype)))
+    nnz_M, nnz_C = int(np.count_nonzero(M)), int(np.count_nonzero(Cq))
+    return {"mass_matrix": nnz_M, "constraint_jacobian": nnz_C, "eq5": nnz_M + 2 * nnz_C,
+            "n": int(M.shape[0]), "m": int(Cq.shape[0])}  # fmt: skip

@@ -94,8 +94,10 @@ def check_values(model, q0=None, qd0=None):
             sym = jnp.allclose(J, jnp.swapaxes(J, -1, -2))
             return sym & jnp.all(jnp.linalg.eigvalsh(0.5 * (J + jnp.swapaxes(J, -1, -2))) > 0)
 
-        checks += [(lambda: jnp.all(bodies.mass > 0), "Body masses must be positive."),
-                   (inertia_ok_fn, "Body inertias must be symmetric positive definite.")]  # fmt: skip
+        checks += [
+            (lambda: jnp.all(bodies.mass > 0), "Body masses must be positive."),
+            (inertia_ok_fn, "Body inertias must be symmetric positive definite."),
+        ]
     for m in model.meshes:
         checks += [
             (lambda m=m: (m.young > 0) & (m.density > 0) & (m.width > 0) & (m.height > 0),

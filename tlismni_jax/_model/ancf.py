@@ -14,8 +14,8 @@ the section, centred on the axis):
   coordinates), s = [h₁, h₂, y(1−ξ), z(1−ξ), h₃, h₄, yξ, zξ]; 24 per element.
 - `Beam2D`: the fully parameterized planar beam — r, r_x, r_y in the plane (6 per node),
   s = [h₁, h₂, y(1−ξ), h₃, h₄, yξ].
-- `Cable3D`, `Cable2D`: the gradient-deficient cable — r, r_x (2·dim per node), s = [h₁, h₂, h₃, h₄],
-  in the plane or in space.
+- `Cable3D`, `Cable2D`: the gradient-deficient cable — r, r_x (2·dim per node),
+  s = [h₁, h₂, h₃, h₄], in space or in the plane.
 
 with the cubic Hermite polynomials h₁ = 1 − 3ξ² + 2ξ³, h₂ = l(ξ − 2ξ² + ξ³), h₃ = 3ξ² − 2ξ³,
 h₄ = l(ξ³ − ξ²). All three describe rigid motion exactly (zero strain).
@@ -362,7 +362,7 @@ class ANCFMesh(eqx.Module):
         el = self._elements(self.nodal(q_mesh))
         return -jnp.sum(jnp.einsum("ea,ead->ed", self.element_first_moments(), el) @ gravity)
 
-    # ---- elasticity --------------------------------------------------------------------------------
+    # ---- elasticity ----------------------------------------------------------------------------
     def _energy_rule(self):
         el = self.element
         counts = self.quadrature

@@ -397,9 +397,9 @@ class ModelBuilder:
             raise ValueError(f"element must be one of {sorted(ELEMENTS)}; got {element!r}.")
         kind = ELEMENTS[element]
         if kind.dim != self.dim:
+            same = [k for k, v in ELEMENTS.items() if v.dim == self.dim]
             raise ValueError(f"The {element!r} element is {kind.dim}-D but the builder is "
-                             f"{self.dim}-D; use one of "
-                             f"{[k for k, v in ELEMENTS.items() if v.dim == self.dim]}.")  # fmt: skip
+                             f"{self.dim}-D; use one of {same}.")  # fmt: skip
         if isinstance(n_elements, bool) or not isinstance(n_elements, (int, np.integer)) \
                 or n_elements < 1:  # fmt: skip
             raise ValueError(f"n_elements must be an integer >= 1; got {n_elements!r}.")
@@ -430,8 +430,9 @@ class ModelBuilder:
             quadrature = kind.default_quadrature
         quadrature = tuple(int(n) for n in quadrature)
         if len(quadrature) != kind.n_local or min(quadrature) < 1:
-            raise ValueError(f"quadrature for the {element!r} element is {kind.n_local} point "
-                             f"counts >= 1 (along the axis, then across); got {quadrature}.")  # fmt: skip
+            raise ValueError(f"quadrature for the {element!r} element is {kind.n_local} "
+                             "point counts >= 1 (along the axis, then across); got "
+                             f"{quadrature}.")  # fmt: skip
         poisson_remedy = DEFAULT_POISSON_REMEDY if poisson_remedy is None else poisson_remedy
         if poisson_remedy not in ("full", "centerline"):
             raise ValueError(f"poisson_remedy must be 'full' or 'centerline'; got "
