@@ -61,17 +61,16 @@ def bending_frequencies(model, k=3):
     transverse translation of the centreline (torsion, axial and cross-section modes are
     not), with the degenerate y/z pairs of the square section counted once."""
     omega, modes = tj.natural_frequencies(model)
-    xi = np.linspace(0, 1, 161)
+    xi = np.linspace(0, 1, 41)
     mesh = model.meshes[0]
     rho_a = float(mesh.density * mesh.width * mesh.height)
+    # centreline displacement of every mode at every xi (positions are linear in q)
+    dr = jax.jit(lambda Q: jnp.stack([tj.beam_position(model, Q, x) for x in xi], axis=1))(
+        jnp.asarray(modes.T))  # (modes, xi, d)
+    frac = rho_a * L * np.trapezoid(np.sum(np.asarray(dr)[..., 1:] ** 2, axis=-1), xi, axis=1)
     out = []
-    for w, phi in zip(omega, modes.T, strict=True):
-        if w < 1e-6:
-            continue
-        dr = np.stack([np.asarray(tj.beam_position(model, jnp.asarray(phi), x)) for x in xi])
-        trans = np.sum(dr[:, 1:] ** 2, axis=1)  # ⟂ to the axis (x)
-        frac = rho_a * L * np.trapezoid(trans, xi)  # modal mass φᵀMφ = 1
-        if frac > 0.5 and (not out or w > out[-1] * (1 + 1e-6)):
+    for w, f in zip(omega, frac, strict=True):
+        if w > 1e-6 and f > 0.5 and (not out or w > out[-1] * (1 + 1e-6)):
             out.append(float(w))
         if len(out) == k:
             break

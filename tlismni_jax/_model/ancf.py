@@ -374,76 +374,56 @@ class ANCFMesh(eqx.Module):
         return volume, centre
 
     def _strain(self, e, e0_el, X, l):
-        """Strain measures at a point: Green–Lagrange E (continuum elements) or (ε, k)
-        (cable)."""
+        """Strain measures at a point: Green–Lagrange E (continuum elements), or (ε, k − k₀)
+        with the Green axial strain ε = (|r_x|² − |r₀ₓ|²)/(2|r₀ₓ|²) (cable)."""
         if self.element.fully_parameterized:
             J, J0 = self._J(e, X, l), self._J(e0_el, X, l)
             F = J @ jnp.linalg.inv(J0)
             return 0.5 * (F.T @ F - jnp.eye(F.shape[0], dtype=F.dtype))
-        return self._cable_strain(e, X, l) - self._cable_strain(e0_el, X, l) * jnp.array(
-            [0.0] + [1.0] * (1 if self.element.dim == 2 else 3), e.dtype
-        )
+        (n2, k), (n2_0, k0) = self._cable_kinematics(e, X, l), self._cable_kinematics(e0_el, X, l)
+        return jnp.concatenate([((n2 - n2_0) / (2 * n2_0))[None], k - k0])
 
-    def _cable_strain(self, e, X, l):
-        """(ε, k): Green axial strain w.r.t. the reference and the curvature vector (a scalar
-        in the plane)."""
+    def _cable_kinematics(self, e, X, l):
+        """(|r_x|², k) with the curvature vector k = r_x × r_xx / |r_x|³ (a scalar in the
+        plane)."""
         d1 = lambda x: self._J(e, x, l)[:, 0]  # noqa: E731
         rx, rxx = jax.jvp(d1, (X,), (jnp.ones_like(X),))
         if self.element.dim == 2:
             k = (rx[0] * rxx[1] - rx[1] * rxx[0])[None]
         else:
             k = jnp.cross(rx, rxx)
-        nrm2 = rx @ rx
-        k = k / nrm2**1.5
-        return jnp.concatenate([(0.5 * nrm2)[None], k])
+        n2 = rx @ rx
+        return n2, k / n2**1.5
 
     def _cable_section(self):
         """Area and bending moment of the section: bending is about the local z axis (in the
         plane) or isotropic (in space, where the builder requires a square section)."""
         return self.width * self.height, self.height * self.width**3 / 12
 
-    def _cable_energy_density(self, strain, e0_el, X, l, young):
-        """½ EA ε² + ½ EI |k − k₀|², per unit reference length (strain = (½|r_x|², k − k₀))."""
-        r0x = self._J(e0_el, X, l)[:, 0]
-        n0 = r0x @ r0x
-        eps = (strain[0] - 0.5 * n0) / n0
-        A, inertia = self._cable_section()
-        return 0.5 * young * A * eps**2 + 0.5 * young * inertia * jnp.sum(strain[1:] ** 2)
-
-    def _element_energy(self, strain_at, e0_el, l, rate):
-        """∫ W over one element, with `strain_at(X)` the strain (or strain rate) measure.
-        With `rate=True` the strain is a rate and W is applied to it without the reference
-        offset (the dissipation function)."""
+    def _element_energy(self, strain_at, e0_el, l):
+        """∫ W(s(X)) dV₀ over one element, with `strain_at(X)` the strain measure — or its
+        rate, for the dissipation function (W is a quadratic form in either)."""
         el = self.element
-        (pv, wv), (pc, wc) = self._energy_rule()
-        dV = self._measure(l)
 
         def integrate(points, weights, density):
             def at(p, w):
                 X = self._local_point(p, l)
-                return w * density(strain_at(X), X) * self._dV_factor(e0_el, X, l)
+                return w * density(strain_at(X)) * self._dV_factor(e0_el, X, l)
 
-            return dV * jnp.sum(jax.vmap(at)(points, weights))
+            return self._measure(l) * jnp.sum(jax.vmap(at)(points, weights))
 
+        (pv, wv), (pc, wc) = self._energy_rule()
         if not el.fully_parameterized:
             A, inertia = self._cable_section()
-
-            def cable(s, X):
-                if rate:  # (ε̇·|r₀ₓ|², k̇): the same quadratic form on the rates
-                    r0x = self._J(e0_el, X, l)[:, 0]
-                    eps = s[0] / (r0x @ r0x)
-                    W = 0.5 * self.young * (A * eps**2 + inertia * jnp.sum(s[1:] ** 2))
-                else:
-                    W = self._cable_energy_density(s, e0_el, X, l, self.young)
-                return W / A  # per unit volume: the measure carries A
-
-            return integrate(pv, wv, cable)
+            # ½ (EA ε² + EI |k − k₀|²) per unit length, per unit volume (the measure has A)
+            return integrate(pv, wv, lambda s: 0.5 * self.young * (
+                s[0] ** 2 + inertia / A * jnp.sum(s[1:] ** 2)))  # fmt: skip
         lam, mu = lame(self.young, self.poisson, plane_stress=el.dim == 2)
         if self.poisson_remedy == "full":
-            return integrate(pv, wv, lambda E, X: _svk(E, lam, mu))
+            return integrate(pv, wv, lambda E: _svk(E, lam, mu))
         mu0 = 0.5 * self.young
-        bulk = integrate(pv, wv, lambda E, X: _svk(E, 0.0, mu0))
-        correction = integrate(pc, wc, lambda E, X: _svk(E, lam, mu) - _svk(E, 0.0, mu0))
+        bulk = integrate(pv, wv, lambda E: _svk(E, 0.0, mu0))
+        correction = integrate(pc, wc, lambda E: _svk(E, lam, mu) - _svk(E, 0.0, mu0))
         return bulk + correction
 
     def strain_energy(self, q_mesh):
@@ -452,7 +432,7 @@ class ANCFMesh(eqx.Module):
         e0 = self._elements(self.e0)
 
         def one(e, e0_el, l):
-            return self._element_energy(lambda X: self._strain(e, e0_el, X, l), e0_el, l, False)
+            return self._element_energy(lambda X: self._strain(e, e0_el, X, l), e0_el, l)
 
         return jnp.sum(jax.vmap(one)(el, e0, self._element_lengths()))
 
@@ -466,7 +446,7 @@ class ANCFMesh(eqx.Module):
             def rate(X):
                 return jax.jvp(lambda x: self._strain(x, e0_el, X, l), (e,), (ed,))[1]
 
-            return self._element_energy(rate, e0_el, l, True)
+            return self._element_energy(rate, e0_el, l)
 
         return self.damping * jnp.sum(jax.vmap(one)(el, eld, e0, self._element_lengths()))
 
