@@ -1,7 +1,9 @@
 """The `tlismni` command line, run in-process through `main` (JAX compiles are shared).
 
-The `paper` run is short (t1 = 1.4 s, h = 4 ms: 350 steps, both zero crossings of the CG x
-coordinate at T/4 ≈ 0.306 s and 3T/4 ≈ 0.917 s are inside) and is made once per module.
+The `paper` run is short and is made once per module: the rigid pendulum to t1 = 1.4 s with
+h = 4 ms (350 steps; both zero crossings of the CG x coordinate, at T/4 ≈ 0.306 s and
+3T/4 ≈ 0.917 s, are inside), the flexible pendulum to 20 ms with h = 1e-4 s (200 steps, saved
+every 1 ms; about a third of the first bending period 2π/28 rad/s ≈ 0.22 s).
 """
 
 import contextlib
@@ -20,6 +22,10 @@ import tlismni_jax as tj  # noqa: E402
 from tlismni_jax import cli  # noqa: E402
 
 DT, T1 = 4e-3, 1.4
+FLEX_DT, FLEX_T1 = 1e-4, 0.02
+FLEX_RUNS = ("beam6_newmark", "beam8_newmark", "beam8_hht_alpha_-0.1")
+FLEX_FIGURES = ["fig4_area_ratio.png", "fig5_area_ratio_methods.png", "fig6_midpoint_measure.png",
+                "fig7_midpoint_deflection.png", "fig_flex_energy_balance.png"]  # fmt: skip
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
@@ -28,7 +34,8 @@ def paper(tmp_path_factory):
     out = tmp_path_factory.mktemp("paper")
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        code = cli.main(["paper", "--out", str(out), "--t1", str(T1), "--dt", str(DT)])
+        code = cli.main(["paper", "--out", str(out), "--t1", str(T1), "--dt", str(DT),
+                         "--flex-t1", str(FLEX_T1), "--flex-dt", str(FLEX_DT)])  # fmt: skip
     assert code == 0
     return out, json.loads((out / "results.json").read_text(encoding="utf-8")), buf.getvalue()
 
@@ -76,6 +83,153 @@ def test_paper_prints_summary(paper):
     text = paper[2]
     assert "rigid_pendulum" in text and "Newmark" in text and "HHT" in text
     assert "T err" in text and "results.json" in text
+
+
+def test_paper_flexible_writes_figures_and_results(paper):
+    out, results, _ = paper
+    for name in FLEX_FIGURES:
+        data = (out / name).read_bytes()
+        assert data[:8] == PNG_MAGIC and len(data) > 10_000, name
+    assert results["settings"]["flex_dt"] == FLEX_DT and results["settings"]["flex_t1"] == FLEX_T1
+    sec = results["examples"]["flexible_pendulum"]
+    assert sec["figures"] == FLEX_FIGURES
+    assert (sec["t0"], sec["t1"], sec["dt"]) == (0.0, FLEX_T1, FLEX_DT)
+    assert sec["save_interval_s"] == pytest.approx(1e-3)
+    p = sec["parameters"]
+    assert (p["young"], p["poisson"], p["element"], p["n_elements"]) == (2e7, 0.3, "beam", [6, 8])
+    assert p["mass_kg"] == pytest.approx(7800 * 0.4 * 0.02 * 0.02)
+    assert p["m_g_L_over_2_J"] == pytest.approx(p["mass_kg"] * 9.81 * 0.2)
+    assert list(sec["runs"]) == list(FLEX_RUNS)
+    keys = {"label", "integrator", "n_elements", "n_coordinates", "n_constraints", "quadrature",
+            "poisson_remedy", "omega_max_rad_s", "h_omega_max", "outer_rate_estimate",
+            "energy_error_max_J", "energy_error_rel_mgL2", "constraint_residual_max",
+            "outer_iterations_mean", "outer_iterations_max", "inner_iterations_mean",
+            "inner_iterations_max", "n_steps", "compile_time_s", "run_time_s",
+            "midpoint_deflection_max_abs_m", "area_ratio_min", "area_ratio_max",
+            "tip_position_t1_m", "figures"}  # fmt: skip
+    for key, m in sec["runs"].items():
+        assert keys <= set(m), (key, keys - set(m))
+        assert "error" not in m and "warning" not in m, key
+        n_el = m["n_elements"]
+        # 3-D fully parameterized beam: 12 coordinates per node, spherical joint: 3 equations.
+        assert (m["n_coordinates"], m["n_constraints"]) == (12 * (n_el + 1), 3)
+        assert m["poisson_remedy"] == "centerline" and m["quadrature"] == [5, 3, 3]
+        assert set(m["figures"]) <= set(FLEX_FIGURES) and m["figures"]
+    # Every figure shows at least one run; Fig. 5 compares the two methods on 8 elements.
+    shown = {f for m in sec["runs"].values() for f in m["figures"]}
+    assert shown == set(FLEX_FIGURES)
+    assert "fig5_area_ratio_methods.png" in sec["runs"]["beam8_hht_alpha_-0.1"]["figures"]
+
+
+@pytest.mark.parametrize("run", FLEX_RUNS)
+def test_paper_flexible_physics(paper, run):
+    sec = paper[1]["examples"]["flexible_pendulum"]
+    m, mgl2 = sec["runs"][run], sec["parameters"]["m_g_L_over_2_J"]
+    assert m["n_steps"] == round(FLEX_T1 / FLEX_DT) and m["n_saved"] == 21
+    # Outer loop: the fixed-point rate is ≈ (1+α)β(hω_max)² with ω_max ≈ 1.28e4 (6 el.) and
+    # 1.36e4 rad/s (8 el.): 0.41, 0.46 (Newmark), 0.50 (HHT) at h = 1e-4 s, so ~25 iterations
+    # take an O(1) increment below the 1e-8 tolerance (measured at most 13-15); the cap is 50.
+    assert 1.2e4 < m["omega_max_rad_s"] < 1.45e4
+    assert m["h_omega_max"] < 2 and m["outer_rate_estimate"] < 0.55
+    assert 1 <= m["outer_iterations_mean"] <= m["outer_iterations_max"] <= 25
+    assert m["outer_iterations_max"] < m["max_outer_iterations"]
+    assert m["inner_iterations_max"] < m["max_inner_iterations"]
+    # Energy: no dissipation (Newmark) or only HHT's O(h²)-small damping of the vibrations. By
+    # 20 ms the bar exchanges 0.022 J of potential energy; the trapezoidal rule's error
+    # ~(ω₁h)²·U with ω₁ ≈ 28 rad/s and U ≈ 8e-4 J is ~6e-9 J ≈ 3e-9 m g L/2. Measured 1.1e-10
+    # (Newmark) and 3.1e-9 (HHT) of m g L/2; 1e-7 leaves a factor 30.
+    assert m["energy_error_rel_mgL2"] < 1e-7
+    assert m["energy_error_max_J"] == pytest.approx(m["energy_error_rel_mgL2"] * mgl2)
+    assert 0 < m["strain_energy_max_J"] < 0.05 * mgl2
+    # Constraints: the spherical joint fixes node 0's position coordinates, a linear
+    # constraint, so all three levels hold to round-off (measured exactly 0), far below the
+    # inner tolerance 1e-12.
+    res = m["constraint_residual_max"]
+    assert res["position"] < 1e-12 and res["velocity"] < 1e-12 and res["acceleration"] < 1e-12
+    # Area ratio at the joint (Nanson): starts at exactly 1 (undeformed). The joint section
+    # carries a reaction of the order of the bar's weight m g = 12 N over A = 4e-4 m², i.e.
+    # σ ≲ 3e4 Pa and strains ≲ σ/E = 1.5e-3; with ν = 0.3 the area changes by ≲ 1e-3.
+    # Measured: contraction to 1 − 4.0e-5 (6 and 8 elements, both methods).
+    assert 1 - 1e-3 < m["area_ratio_min"] < 1 - 1e-6
+    assert 1 - 1e-12 < m["area_ratio_max"] < 1 + 1e-6
+    # Mid-point deflection: just after release the beam away from the joint is in free fall,
+    # end B at g and the chord's mid-point at g/2, so the material mid-point leaves the chord
+    # at g/2: δ ≈ g t²/4 = 0.98 mm at 20 ms, below the chord (δ > 0 along y × chord). The
+    # joint's bending wave slows this only later (a quarter of the first bending period is
+    # 56 ms). Measured 1.08 mm (ratio 1.10); the band ±50 % catches a wrong sign, a wrong
+    # unit or a wrong material point.
+    ratio = m["midpoint_deflection_t1_m"] / (9.81 * FLEX_T1**2 / 4)
+    assert 0.5 < ratio < 1.5
+    assert m["midpoint_deflection_max_abs_m"] == pytest.approx(m["midpoint_deflection_t1_m"])
+    # The tip stays at the bar's length from the joint: axial strain ≲ 1e-4 here and the chord
+    # shortens by ~(8/3)δ²/L ≈ 8e-6 m from bending (measured |r_tip| − L = −3e-6 m).
+    tip = np.asarray(m["tip_position_t1_m"])
+    assert abs(np.linalg.norm(tip) - 0.4) < 4e-5
+    assert tip[2] < 0 and abs(tip[1]) < 1e-12  # it falls (−z) and stays in the x–z plane
+    assert m["compile_time_s"] >= 0 and m["run_time_s"] > 0
+
+
+def test_paper_flexible_meshes_and_methods_agree(paper):
+    runs = paper[1]["examples"]["flexible_pendulum"]["runs"]
+    nm, hht, nm6 = runs["beam8_newmark"], runs["beam8_hht_alpha_-0.1"], runs["beam6_newmark"]
+    # Newmark and HHT α = −0.1 are both second order; over 20 ms at h = 1e-4 s they differ by
+    # O(α h²) on the motion (measured: tip 9e-9 m, δ 9e-9 m apart, 1e-5 relative). 1e-6 m.
+    assert np.allclose(nm["tip_position_t1_m"], hht["tip_position_t1_m"], atol=1e-6)
+    assert nm["midpoint_deflection_t1_m"] == pytest.approx(hht["midpoint_deflection_t1_m"],
+                                                           rel=1e-3)  # fmt: skip
+    # 6 against 8 elements: mesh error of the smooth early deflection (measured 0.4 % in δ,
+    # 2e-5 m at the tip, which the coarser mesh makes fall slightly faster); 5 % and 1e-4 m.
+    assert nm6["midpoint_deflection_t1_m"] == pytest.approx(nm["midpoint_deflection_t1_m"],
+                                                            rel=0.05)  # fmt: skip
+    assert np.allclose(nm6["tip_position_t1_m"], nm["tip_position_t1_m"], atol=1e-4)
+    # HHT dissipates: its energy error exceeds the trapezoidal rule's.
+    assert hht["energy_error_max_J"] > nm["energy_error_max_J"]
+
+
+def test_paper_flexible_prints_summary(paper):
+    text = paper[2]
+    assert "== flexible_pendulum" in text and "hω_max" in text and "|δ|max mm" in text
+    for run in FLEX_RUNS:
+        assert run in text
+    assert ", ".join(FLEX_FIGURES) in text
+
+
+def test_paper_flexible_warns_and_records_failures(paper, tmp_path, capsys, monkeypatch):
+    # After the `paper` fixture the scenes' compilations are cached in this process. A
+    # pretended ω_max = 2e4 rad/s puts h·ω_max at 2 (h = 1e-4 s): estimated outer-loop rates
+    # (1+α)β(hω)² of 1.0 (Newmark) and 0.9·0.3025·4 = 1.089 (HHT α = −0.1), above the warning
+    # threshold; every simulation then fails and each run records its error, like the rigid
+    # example, and no figure is drawn.
+    def failing(*a, **k):
+        raise tj.SimulationError(tj.RESULTS.outer_max_iterations, 7, 7e-4)
+
+    monkeypatch.setattr(cli, "_flex_omega_max", lambda model: 2.0e4)
+    monkeypatch.setattr(cli, "_timed_simulate", failing)
+    cfg = cli.PaperConfig(out=tmp_path, flex_dt=FLEX_DT, flex_t1=FLEX_T1)
+    sec = cli._jsonable(cli.example_flexible_pendulum(cfg))
+    err = capsys.readouterr().err
+    assert sec["figures"] == [] and not list(tmp_path.iterdir())
+    rates = {"beam6_newmark": 1.0, "beam8_newmark": 1.0, "beam8_hht_alpha_-0.1": 1.089}
+    for key, m in sec["runs"].items():
+        assert "outer loop" in m["error"] and "step 7" in m["error"], key
+        assert m["outer_rate_estimate"] == pytest.approx(rates[key])
+        assert "--flex-dt <=" in m["warning"] and f"flexible pendulum {key}: " in err
+        assert m["figures"] == []
+    buf = io.StringIO()
+    cli._print_summary({"examples": {"flexible_pendulum": sec}}, file=buf)
+    assert buf.getvalue().count("FAILED: ") == 3
+
+
+def test_paper_flex_dt_too_large_exits_2(tmp_path, capsys):
+    # h·ω_max ≥ 2 for the 8-element beam beyond 1.47e-4 s: the outer loop cannot converge,
+    # so the command refuses before running anything (nothing is written).
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as e:
+        cli.main(["paper", "--out", str(out), "--flex-dt", "2e-4"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--flex-dt" in err and "h·ω_max < 2" in err
+    assert not out.exists()
 
 
 def test_pendulum_period_from_hermite_crossings():

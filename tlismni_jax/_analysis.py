@@ -132,7 +132,7 @@ def natural_frequencies(model, q=None, lam=None, t=0.0, n_modes=None):
     lam = jnp.zeros(model.n_constraints, q.dtype) if lam is None else jnp.asarray(lam, q.dtype)
     t = jnp.asarray(t, q.dtype)
     fn = _kkt_residual(model, t)
-    K = np.asarray(jax.jacfwd(lambda x: fn((x, lam), None)[0])(q))
+    K = np.asarray(jax.jit(jax.jacfwd(lambda x: fn((x, lam), None)[0]))(q))
     M = np.asarray(model.mass_matrix(q))
     if model.n_constraints:
         Cq = np.asarray(kin.constraint_jacobian(model, q, t))

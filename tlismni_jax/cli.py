@@ -1,8 +1,9 @@
 """The `tlismni` command line.
 
-    tlismni paper --out DIR [--dt 1e-3] [--t1 2.0]
-        Run the paper's examples (section 6) that exist so far, write their figures and a
-        `results.json`, and print a summary table.
+    tlismni paper --out DIR [--dt 1e-3] [--t1 2.0] [--flex-dt 1e-4] [--flex-t1 1.0]
+        Run the paper's examples (section 6) that exist so far — the rigid pendulum (--dt,
+        --t1) and the flexible pendulum (--flex-dt, --flex-t1) — write their figures and a
+        `results.json`, and print summary tables.
     tlismni simulate SCENE --out FILE.npz [--t0 0] [--t1 1] [--dt 1e-3]
                    [--integrator newmark|hht] [--alpha -0.05] [--tol 1e-8] [--every 1]
         Run one of `tlismni_jax.scenes.SCENES` and save the trajectory as an npz file (numeric
@@ -14,6 +15,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -116,6 +118,8 @@ class PaperConfig:
     dt: float = 1e-3
     t1: float = 2.0
     t0: float = 0.0
+    flex_dt: float = 1e-4
+    flex_t1: float = 1.0
 
 
 def _methods():
@@ -287,9 +291,391 @@ def _rigid_pendulum_figures(cfg: PaperConfig, curves: dict, mgl2: float):
     return files
 
 
+# ---- the flexible pendulum (section 6, Figs. 4–7) -------------------------------------------
+
+#: Largest --flex-dt accepted. The outer loop is a fixed-point iteration on (q̈, λ) whose
+#: contraction rate is about (1+α) β (h ω_max)² (β = 1/4 for the trapezoidal rule, (1−α)²/4
+#: for HHT): it diverges once h ω_max ≥ 2 (Newmark) or 1.92 (HHT α = −0.1). The beam's highest
+#: frequency at E = 2e7 N/m² is ω_max ≈ 1.28e4 rad/s with 6 elements and 1.36e4 with 8, so
+#: beyond 1.5e-4 s no run can converge.
+FLEX_DT_MAX = 1.5e-4
+
+#: Estimated outer-loop rate above which a run is warned about before it starts: with the
+#: default cap of 50 outer iterations, 8-element runs at rates 0.85–0.90 failed within 10 ms,
+#: at 0.78 they passed with 25 iterations per step (measured, h = 1.2e-4…1.45e-4 s).
+FLEX_RATE_WARN = 0.75
+
+#: Save interval of the flexible runs (s): every ~1 ms.
+FLEX_SAVE_INTERVAL = 1e-3
+
+
+@functools.cache
+def _flex_programs():
+    """The flexible example's compiled post-processing, made once per process (jax is imported
+    lazily so that `tlismni --help` stays fast); `eqx.filter_jit` then compiles each once per
+    model shape, and the persistent compilation cache (when enabled) keeps them. (The `tj.*`
+    post-processing functions evaluated op by op cost more than the short runs.)"""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    import tlismni_jax as tj
+
+    @eqx.filter_jit
+    def stiffness_and_mass(model, q):
+        return jax.hessian(model.strain_energy)(q), model.mass_matrix(q)
+
+    @eqx.filter_jit
+    def outputs(model, sol):
+        return dict(
+            E=tj.energies(model, sol),
+            R=tj.constraint_residuals(model, sol),
+            area_ratio=tj.area_ratio(model, sol.q, xi=0.0),
+            delta=tj.midpoint_deflection(model, sol.q, normal=(0.0, 1.0, 0.0)),
+            tip=tj.beam_position(model, sol.q, 1.0),
+        )
+
+    @eqx.filter_jit
+    def points(model, q, xs):  # xs: a tuple of floats, static
+        return jnp.stack([tj.beam_position(model, q, s) for s in xs], axis=-2)
+
+    return stiffness_and_mass, outputs, points
+
+
+def _flex_omega_max(model) -> float:
+    """Highest natural frequency (rad/s) of the beam linearized at q0, from the strain-energy
+    Hessian and the (constant) mass matrix of the free mesh: by the Rayleigh quotient it bounds
+    the pinned beam's from above (and equals it to 4 digits here; the joint only removes the
+    rigid translations)."""
+    import scipy.linalg
+
+    K, M = (np.asarray(a) for a in _flex_programs()[0](model, model.q0))
+    n = K.shape[0]
+    w2 = scipy.linalg.eigh(0.5 * (K + K.T), 0.5 * (M + M.T), eigvals_only=True,
+                           subset_by_index=[n - 1, n - 1])  # fmt: skip
+    return float(np.sqrt(max(w2[0], 0.0)))
+
+
+def _flex_outputs(model, sol):
+    """Energies, constraint residuals, the area ratio at the joint (xi = 0), the signed
+    mid-point deflection (normal +y) and the tip position at the saved times, as NumPy."""
+    out = _flex_programs()[1](model, sol)
+    return {k: {kk: np.asarray(vv) for kk, vv in v.items()} if isinstance(v, dict)
+            else np.asarray(v) for k, v in out.items()}  # fmt: skip
+
+
+def _beam_points(model, q, xs):
+    """Beam centreline points r(ξ) by `tj.beam_position` at the fractions `xs` of the length,
+    for q of shape (n,) or (S, n): returns (len(xs), 3) or (S, len(xs), 3)."""
+    import jax.numpy as jnp
+
+    return np.asarray(_flex_programs()[2](model, jnp.asarray(q), tuple(float(s) for s in xs)))
+
+
+def example_flexible_pendulum(cfg: PaperConfig) -> dict:
+    """Section 6, second example (Figs. 4–7): the rigid pendulum's bar made flexible
+    (E = 2e7 N/m², ν = 0.3), meshed with 6 and 8 fully parameterized ANCF beam elements, on a
+    spherical joint at node 0, released from the horizontal. Runs 6 and 8 elements with
+    Newmark and 8 with HHT α = −0.1 (the paper's second method, an explicit Adams
+    predictor–corrector, is not implemented yet). Writes fig4_area_ratio.png,
+    fig5_area_ratio_methods.png, fig6_midpoint_measure.png, fig7_midpoint_deflection.png and
+    fig_flex_energy_balance.png; returns this example's section of results.json."""
+    import tlismni_jax as tj
+
+    params = dict(length=0.4, width=0.02, height=0.02, density=7800.0, young=2e7, poisson=0.3,
+                  g=9.81)  # fmt: skip
+    mass = params["density"] * params["length"] * params["width"] * params["height"]
+    mgl2 = mass * params["g"] * params["length"] / 2  # potential energy released at the bottom
+    every = max(1, round(FLEX_SAVE_INTERVAL / cfg.flex_dt))
+    methods = {key: (label, integrator) for key, label, integrator in _methods()}
+    plan = [(6, "newmark"), (8, "newmark"), (8, "hht_alpha_-0.1")]
+
+    models, omega_max, runs, curves = {}, {}, {}, {}
+    mesh_info = {}
+    for n_el, mkey in plan:
+        if n_el not in models:
+            models[n_el] = model = tj.scenes.flexible_pendulum(n_elements=n_el, element="beam",
+                                                               **params)  # fmt: skip
+            omega_max[n_el] = _flex_omega_max(model)
+            mesh = model.meshes[0]
+            mesh_info[n_el] = dict(
+                n_coordinates=model.n_coordinates, n_constraints=model.n_constraints,
+                quadrature=list(mesh.quadrature), poisson_remedy=mesh.poisson_remedy,
+            )  # fmt: skip
+        model = models[n_el]
+        label, integrator = methods[mkey]
+        key = f"beam{n_el}_{mkey}"
+        solver = tj.TLISMNI(integrator=integrator)
+        h_w = cfg.flex_dt * omega_max[n_el]
+        rate = (1 + integrator.alpha) * integrator.beta * h_w**2
+        m = {
+            "label": f"{n_el} elements, {label}",
+            "n_elements": n_el,
+            "integrator": repr(integrator),
+            **mesh_info[n_el],
+            "omega_max_rad_s": omega_max[n_el],
+            "h_omega_max": h_w,
+            "outer_rate_estimate": rate,
+            "max_outer_iterations": solver.max_outer_iterations,
+            "max_inner_iterations": solver.max_inner_iterations,
+        }
+        runs[key] = m
+        if rate >= FLEX_RATE_WARN:
+            # the step at which the estimated rate is 0.6 (≈ 15–20 iterations per step)
+            dt_ok = math.sqrt(0.6 / ((1 + integrator.alpha) * integrator.beta)) / omega_max[n_el]
+            m["warning"] = (
+                f"h·ω_max = {h_w:.2f} (h = {cfg.flex_dt:g} s, ω_max = {omega_max[n_el]:.4g} "
+                f"rad/s): the outer loop's estimated rate (1+α)β(hω_max)² = {rate:.2f} is near "
+                f"or above 1, so it will likely exceed {solver.max_outer_iterations} iterations "
+                f"or diverge; use --flex-dt <= {dt_ok:.2g}"
+            )
+            print(f"tlismni paper: warning: flexible pendulum {key}: {m['warning']}",
+                  file=sys.stderr)  # fmt: skip
+        try:
+            sol, t_compile, t_run = _timed_simulate(
+                model, solver, cfg.t0, cfg.flex_t1, cfg.flex_dt, saveat=tj.SaveAt(every=every)
+            )
+        except tj.SimulationError as e:
+            m["error"] = str(e)
+            continue
+        ts, q = np.asarray(sol.ts), np.asarray(sol.q)
+        out = _flex_outputs(model, sol)
+        E, R, ar, delta = out["E"], out["R"], out["area_ratio"], out["delta"]
+        tip = out["tip"][-1]
+        dE = np.max(np.abs(E["total"] - E["total"][0]))
+        outer, inner = np.asarray(sol.outer_iterations), np.asarray(sol.inner_iterations)
+        k_max = int(np.argmax(np.abs(delta)))
+        m.update(
+            energy_error_max_J=dE,
+            energy_error_rel_mgL2=dE / mgl2,
+            energy_final_minus_initial_J=E["total"][-1] - E["total"][0],
+            strain_energy_max_J=np.max(E["strain"]),
+            constraint_residual_max={k: np.max(v) for k, v in R.items()},
+            outer_iterations_mean=np.mean(outer),
+            outer_iterations_max=np.max(outer),
+            inner_iterations_mean=np.mean(inner),
+            inner_iterations_max=np.max(inner),
+            repartitions=int(np.sum(np.asarray(sol.repartitioned))),
+            n_steps=sol.n_steps,
+            n_saved=len(ts),
+            save_every_steps=every,
+            compile_time_s=t_compile,
+            run_time_s=t_run,
+            run_time_per_step_ms=1e3 * t_run / sol.n_steps,
+            midpoint_deflection_max_abs_m=np.abs(delta[k_max]),
+            midpoint_deflection_max_abs_t_s=ts[k_max],
+            midpoint_deflection_t1_m=delta[-1],
+            area_ratio_min=np.min(ar),
+            area_ratio_max=np.max(ar),
+            tip_position_t1_m=tip,
+        )
+        short = {"newmark": "Newmark (trapezoidal)", "hht_alpha_-0.1": "HHT α=−0.1"}[mkey]
+        curves[key] = dict(label=f"{n_el} elements, {short}", n_el=n_el, method=mkey,
+                           model=model, ts=ts, q=q, E=E, area_ratio=ar, delta=delta)  # fmt: skip
+
+    figures, shown = _flexible_pendulum_figures(cfg, curves, mgl2) if curves else ([], {})
+    for key, m in runs.items():
+        m["figures"] = shown.get(key, [])
+    return {
+        "description": "Flexible pendulum (section 6, Figs. 4-7): the rigid pendulum's "
+        "0.4 x 0.02 x 0.02 m bar made flexible (E = 2e7 N/m^2, nu = 0.3, 7800 kg/m^3), fully "
+        "parameterized ANCF beam elements (12 coordinates per node), spherical joint at node 0 "
+        "to ground at the origin, released from rest in the horizontal under gravity (-z). "
+        "The paper compares TLISMNI with an explicit Adams method (not implemented yet); here "
+        "the two methods are trapezoidal Newmark and HHT alpha = -0.1.",
+        "parameters": {**params, "element": "beam", "n_elements": sorted(models),
+                       "mass_kg": mass, "m_g_L_over_2_J": mgl2},  # fmt: skip
+        "t0": cfg.t0,
+        "t1": cfg.flex_t1,
+        "dt": cfg.flex_dt,
+        "save_interval_s": every * cfg.flex_dt,
+        "dt_max_accepted_s": FLEX_DT_MAX,
+        "measures": {
+            "area_ratio": "da/dA = J |F^-T N| (Nanson) of the cross-section at the joint, "
+            "xi = 0, on the centreline",
+            "midpoint_deflection": "distance of the material mid-point (xi = 1/2) from the "
+            "chord through the beam's ends, signed along e_y x chord (positive: displaced "
+            "towards the first swing's direction of motion; below the chord while it points "
+            "along +x)",
+            "omega_max": "highest natural frequency at q0 (free mesh; strain-energy Hessian "
+            "and mass matrix); outer_rate_estimate = (1+alpha) beta (h omega_max)^2",
+        },
+        "figures": figures,
+        "runs": runs,
+    }
+
+
+def _pick(curves, *keys):
+    """The first of `keys` that ran, else any run (None when nothing ran)."""
+    for k in keys:
+        if k in curves:
+            return k
+    return next(iter(curves), None)
+
+
+def _flexible_pendulum_figures(cfg: PaperConfig, curves: dict, mgl2: float):
+    """Writes the flexible pendulum's figures; returns (file names, {run key: its figures})."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    files, shown = [], {}
+    h = f"h = {cfg.flex_dt:g} s"
+    style = {"beam6_newmark": dict(color="tab:orange", ls="--", lw=1.3),
+             "beam8_newmark": dict(color="tab:blue", ls="-", lw=1.5),
+             "beam8_hht_alpha_-0.1": dict(color="tab:red", ls="-.", lw=1.3)}  # fmt: skip
+
+    def save(fig, name, keys):
+        fig.tight_layout()
+        path = cfg.out / name
+        fig.savefig(path, dpi=130)
+        plt.close(fig)
+        files.append(name)
+        for k in keys:
+            shown.setdefault(k, []).append(name)
+
+    def area_axes(ax):
+        ax.set_xlabel("time t (s)")
+        ax.set_ylabel("area ratio da/dA at the joint (–)")
+        ax.ticklabel_format(axis="y", useOffset=False)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+
+    # Fig. 4: area ratio at the joint, 6 vs 8 elements (Newmark).
+    keys = [k for k in ("beam6_newmark", "beam8_newmark") if k in curves]
+    if keys:
+        fig, ax = plt.subplots(figsize=(8, 4.2))
+        for k in keys:
+            c = curves[k]
+            ax.plot(c["ts"], c["area_ratio"], **style[k], label=c["label"])
+        ax.set_title("Fig. 4 — area ratio of the cross-section at the spherical joint\n"
+                     f"(Nanson's formula; 6 vs 8 ANCF beam elements, Newmark, {h})",
+                     fontsize=10)  # fmt: skip
+        area_axes(ax)
+        save(fig, "fig4_area_ratio.png", keys)
+
+    # Fig. 5: the same, two methods (8 elements).
+    keys = [k for k in ("beam8_newmark", "beam8_hht_alpha_-0.1") if k in curves]
+    if keys:
+        fig, ax = plt.subplots(figsize=(8, 4.2))
+        for k in keys:
+            c = curves[k]
+            ax.plot(c["ts"], c["area_ratio"], **style[k], label=c["label"])
+        ax.set_title("Fig. 5 — area ratio at the joint, two methods: Newmark vs HHT α=−0.1\n"
+                     f"(8 elements, {h}; the paper's explicit Adams method is not implemented "
+                     "yet)", fontsize=10)  # fmt: skip
+        area_axes(ax)
+        save(fig, "fig5_area_ratio_methods.png", keys)
+
+    # Fig. 6: how the mid-point deformation is measured.
+    key = _pick(curves, "beam8_newmark", "beam8_hht_alpha_-0.1")
+    c = curves[key]
+    k = int(np.argmax(np.abs(c["delta"])))
+    model, qk = c["model"], c["q"][k]
+    snaps = np.unique(np.linspace(0, len(c["ts"]) - 1, 7).round().astype(int))
+    # the centreline at xi = linspace(0, 1, 50), and the material mid-point xi = 1/2 (last)
+    pts = _beam_points(model, np.vstack([qk, c["q"][snaps]]), [*np.linspace(0, 1, 50), 0.5])
+    P, mid, shapes = pts[0, :-1], pts[0, -1], pts[1:, :-1]
+    A, B = P[0], P[-1]
+    chord = (B - A) / np.linalg.norm(B - A)
+    foot = A + ((mid - A) @ chord) * chord
+
+    def exaggerate(p, factor):
+        d = p - A
+        along = (d @ chord)[..., None] * chord
+        return A + along + factor * (d - along)
+
+    dev = np.max(np.linalg.norm((P - A) - ((P - A) @ chord)[:, None] * chord, axis=1))
+    factor = 1.0
+    if dev > 0:
+        target = 0.12 * np.linalg.norm(B - A) / dev  # the largest deviation to ~12 % of L
+        nice = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000]
+        factor = float(max([f for f in nice if f <= target], default=1))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.8))
+    for i, (ax, f) in enumerate(zip(axes, (1.0, factor))):
+        if i == 0:
+            for shp in shapes:
+                ax.plot(shp[:, 0], shp[:, 2], color="0.75", lw=0.8)
+            ax.plot([], [], color="0.75", lw=0.8, label="centreline at other times")
+        Pf, Mf, Ff = exaggerate(P, f), exaggerate(mid, f), exaggerate(foot, f)
+        ax.plot(Pf[:, 0], Pf[:, 2], "-", color="tab:blue", lw=2,
+                label=f"deformed centreline, t = {c['ts'][k]:.3f} s")  # fmt: skip
+        ax.plot([A[0], B[0]], [A[2], B[2]], "k--", lw=1, label="chord between the ends")
+        ax.plot([Mf[0], Ff[0]], [Mf[2], Ff[2]], "-", color="tab:red", lw=1.5,
+                label=f"δ = {1e3 * c['delta'][k]:.2f} mm (⊥ chord)")  # fmt: skip
+        ax.plot(Mf[0], Mf[2], "o", color="tab:red", ms=6, label="material mid-point ξ = 1/2")
+        ax.plot(Ff[0], Ff[2], "s", color="k", ms=4, mfc="w")
+        ax.plot(A[0], A[2], "k^", ms=8, label="spherical joint (origin)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("z (m)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=7)
+    axes[0].set_title("true scale", fontsize=9)
+    axes[1].set_title(f"deviation from the chord magnified ×{factor:g}", fontsize=9)
+    fig.suptitle("Fig. 6 — measuring the mid-point transverse deformation δ: distance of the "
+                 f"material mid-point from the chord\n({c['label']}, at the largest |δ| of the "
+                 "run; x–z plane)", fontsize=10)  # fmt: skip
+    save(fig, "fig6_midpoint_measure.png", [key])
+
+    # Fig. 7: mid-point deflection, two methods (8 elements), 6 elements thin.
+    keys = [k for k in ("beam8_newmark", "beam8_hht_alpha_-0.1", "beam6_newmark")
+            if k in curves]  # fmt: skip
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    for k in keys:
+        c = curves[k]
+        st = dict(style[k], lw=0.8) if k == "beam6_newmark" else style[k]
+        ax.plot(c["ts"], 1e3 * c["delta"], **st, label=c["label"])
+    # Early times: the material away from the joint is still in free fall (end B at g, the
+    # chord's mid-point at g/2), so the mid-point leaves the chord as δ ≈ g t²/4.
+    t_early = np.linspace(0.0, min(cfg.flex_t1, 0.025), 30)
+    ax.plot(t_early, 1e3 * 9.81 * t_early**2 / 4, ":", color="0.4", lw=1.2,
+            label="early-time free fall g t²/4")  # fmt: skip
+    ax.set_title("Fig. 7 — mid-point transverse deformation, two methods: Newmark vs HHT "
+                 f"α=−0.1\n(8 elements, {h}; 6 elements thin; the paper's explicit Adams "
+                 "method is not implemented yet)", fontsize=10)  # fmt: skip
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("mid-point deflection δ (mm), along e_y × chord")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    save(fig, "fig7_midpoint_deflection.png", keys)
+
+    # Energy balance (8 elements, Newmark).
+    key = _pick(curves, "beam8_newmark")
+    c = curves[key]
+    E = c["E"]
+    fig, (ax, ax_u, ax_err) = plt.subplots(
+        3, 1, figsize=(7, 7.5), sharex=True, gridspec_kw={"height_ratios": [3, 1.5, 1.5]}
+    )
+    colors = {"kinetic": "tab:red", "potential": "tab:blue", "strain": "tab:green", "total": "k"}
+    names = {"kinetic": "kinetic T", "potential": "gravity potential V", "strain": "strain U",
+             "total": "total T + V + U"}  # fmt: skip
+    for kind, color in colors.items():
+        ax.plot(c["ts"], E[kind], color=color, lw=1.3, label=names[kind])
+    ax.set_ylabel("energy (J)")
+    ax.set_title(f"Flexible pendulum — energy balance\n({c['label']}, {h}, "
+                 f"m g L/2 = {mgl2:.4g} J)", fontsize=10)  # fmt: skip
+    ax.grid(alpha=0.3)
+    lo, hi = ax.get_ylim()
+    ax.set_ylim(lo, hi + 0.25 * (hi - lo))  # room for the legend above the curves
+    ax.legend(loc="upper center", fontsize=8, ncol=4)
+    ax_u.plot(c["ts"], 1e3 * E["strain"], color="tab:green", lw=1.0)
+    ax_u.set_ylabel("strain U (mJ)")
+    ax_u.grid(alpha=0.3)
+    ax_err.plot(c["ts"], E["total"] - E["total"][0], color="k", lw=1.0)
+    ax_err.set_xlabel("time t (s)")
+    ax_err.set_ylabel("total − initial (J)")
+    ax_err.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
+    ax_err.grid(alpha=0.3)
+    save(fig, "fig_flex_energy_balance.png", [key])
+    return files, shown
+
+
 #: The paper's examples, in order; each takes a `PaperConfig` and returns its results section.
 EXAMPLES = [
     ("rigid_pendulum", example_rigid_pendulum),
+    ("flexible_pendulum", example_flexible_pendulum),
 ]
 
 
@@ -320,6 +706,9 @@ def _print_summary(results, file=None):
     header = " ".join(f"{name:>{w}}" if i else f"{name:<{w}}" for i, (name, w, _) in
                       enumerate(cols))  # fmt: skip
     for name, sec in results["examples"].items():
+        if "runs" in sec:
+            _print_runs(name, sec, file)
+            continue
         line = f"== {name}"
         if sec.get("period_exact_s") is not None:
             line += f"  (exact period {sec['period_exact_s']:.6f} s"
@@ -334,19 +723,72 @@ def _print_summary(results, file=None):
                            enumerate(cols)), file=file)  # fmt: skip
         if sec.get("figures"):
             print("figures: " + ", ".join(sec["figures"]), file=file)
-    print("T err: (T_sim − T_exact)/T_exact; dE: total energy − initial; res: max constraint "
-          "residual (inf-norm); outer/inner: mean iterations per step; inner*: inner without the "
-          "dependent-coordinate predictor; compile/run in s.", file=file)  # fmt: skip
+        print("T err: (T_sim − T_exact)/T_exact; dE: total energy − initial; res: max "
+              "constraint residual (inf-norm); outer/inner: mean iterations per step; inner*: "
+              "inner without the dependent-coordinate predictor; compile/run in s.",
+              file=file)  # fmt: skip
 
 
-def cmd_paper(args) -> int:
+def _print_runs(name, sec, file):
+    """The flexible example's table: one row per run (mesh and method)."""
+    cols = [
+        ("run", 20, lambda k, m: k),
+        ("hω_max", 6, lambda k, m: _fmt(m.get("h_omega_max"), ".2f")),
+        ("max|dE| J", 9, lambda k, m: _fmt(m.get("energy_error_max_J"), ".2e")),
+        ("/mgL/2", 8, lambda k, m: _fmt(m.get("energy_error_rel_mgL2"), ".1e")),
+        ("res max", 8, lambda k, m: _fmt(max(m["constraint_residual_max"].values(), default=None)
+                                         if "constraint_residual_max" in m else None, ".1e")),
+        ("outer", 5, lambda k, m: _fmt(m.get("outer_iterations_mean"), ".1f")),
+        ("max", 3, lambda k, m: _fmt(m.get("outer_iterations_max"), "d")),
+        ("inner", 5, lambda k, m: _fmt(m.get("inner_iterations_mean"), ".1f")),
+        ("steps", 6, lambda k, m: _fmt(m.get("n_steps"), "d")),
+        ("|δ|max mm", 9, lambda k, m: _fmt(None if "midpoint_deflection_max_abs_m" not in m
+                                           else 1e3 * m["midpoint_deflection_max_abs_m"],
+                                           ".3f")),
+        ("dA/A min", 8, lambda k, m: _fmt(m.get("area_ratio_min"), ".5f")),
+        ("dA/A max", 8, lambda k, m: _fmt(m.get("area_ratio_max"), ".5f")),
+        ("compile", 7, lambda k, m: _fmt(m.get("compile_time_s"), ".2f")),
+        ("run s", 7, lambda k, m: _fmt(m.get("run_time_s"), ".2f")),
+    ]  # fmt: skip
+    p = sec.get("parameters", {})
+    print(f"== {name}  (E = {p.get('young', 0):g} N/m², ν = {p.get('poisson', 0):g}, "
+          f"t = {sec['t0']:g}..{sec['t1']:g} s, h = {sec['dt']:g} s, "
+          f"saved every {sec['save_interval_s']:g} s)", file=file)  # fmt: skip
+    print(" ".join(f"{c:>{w}}" if i else f"{c:<{w}}" for i, (c, w, _) in enumerate(cols)),
+          file=file)  # fmt: skip
+    for key, m in sec["runs"].items():
+        if "error" in m:
+            print(f"{key:<20} FAILED: {m['error']}", file=file)
+            continue
+        print(" ".join(f"{f(key, m):>{w}}" if i else f"{f(key, m):<{w}}" for i, (_, w, f) in
+                       enumerate(cols)), file=file)  # fmt: skip
+    if sec.get("figures"):
+        print("figures: " + ", ".join(sec["figures"]), file=file)
+    print("hω_max: step × highest natural frequency (outer-loop rate ≈ (1+α)β(hω_max)², "
+          "converges below 1); res max: largest constraint residual over the three levels; "
+          "outer: mean (and max) outer iterations per step; inner: mean inner iterations; "
+          "δ: mid-point deflection from the chord; dA/A: cross-section area ratio at the joint.",
+          file=file)  # fmt: skip
+
+
+def cmd_paper(args, parser=None) -> int:
+    if args.flex_dt > FLEX_DT_MAX:
+        msg = (f"--flex-dt {args.flex_dt:g} is too large: the flexible pendulum's outer "
+               f"fixed-point loop converges only while h·ω_max < 2, and ω_max ≈ 1.3e4 rad/s "
+               f"for its 6- and 8-element beams (E = 2e7 N/m²); use --flex-dt <= "
+               f"{FLEX_DT_MAX:g} (default 1e-4)")  # fmt: skip
+        if parser is None:
+            raise ValueError(msg)
+        parser.error(msg)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = PaperConfig(out=out, dt=args.dt, t1=args.t1)
+    cfg = PaperConfig(out=out, dt=args.dt, t1=args.t1, flex_dt=args.flex_dt,
+                      flex_t1=args.flex_t1)  # fmt: skip
     start = time.perf_counter()
     results = {
         "machine": _machine(),
-        "settings": {"t0": cfg.t0, "t1": cfg.t1, "dt": cfg.dt},
+        "settings": {"t0": cfg.t0, "t1": cfg.t1, "dt": cfg.dt, "flex_t1": cfg.flex_t1,
+                     "flex_dt": cfg.flex_dt},  # fmt: skip
         "examples": {},
     }
     for name, fn in EXAMPLES:
@@ -358,7 +800,7 @@ def cmd_paper(args) -> int:
     _print_summary(results)
     print(f"wrote {out / 'results.json'} ({results['wall_time_s']:.1f} s)")
     failed = any("error" in m for sec in results["examples"].values()
-                 for m in sec.get("methods", {}).values())  # fmt: skip
+                 for group in ("methods", "runs") for m in sec.get(group, {}).values())  # fmt: skip
     return 1 if failed else 0
 
 
@@ -445,13 +887,23 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "paper",
         help="run the paper's section-6 examples; write figures and results.json",
-        description="Run the paper's section-6 examples that exist so far (rigid pendulum with "
-        "Newmark trapezoidal and HHT α=−0.1), write fig2_cg_vertical.png, "
-        "fig3_energy_balance.png and results.json to DIR, and print a summary.",
+        description="Run the paper's section-6 examples that exist so far: the rigid pendulum "
+        "(Newmark trapezoidal and HHT α=−0.1; fig2_cg_vertical.png, fig3_energy_balance.png) "
+        "and the flexible pendulum (ANCF beam, 6 and 8 elements with Newmark, 8 with HHT "
+        "α=−0.1; fig4_area_ratio.png, fig5_area_ratio_methods.png, fig6_midpoint_measure.png, "
+        "fig7_midpoint_deflection.png, fig_flex_energy_balance.png). Writes the figures and "
+        "results.json to DIR and prints summary tables.",
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    p.add_argument("--dt", type=_positive_float, default=1e-3, help="time step (s), default 1e-3")
-    p.add_argument("--t1", type=_positive_float, default=2.0, help="end time (s), default 2.0")
+    p.add_argument("--dt", type=_positive_float, default=1e-3,
+                   help="rigid pendulum time step (s), default 1e-3")  # fmt: skip
+    p.add_argument("--t1", type=_positive_float, default=2.0,
+                   help="rigid pendulum end time (s), default 2.0")  # fmt: skip
+    p.add_argument("--flex-dt", type=_positive_float, default=1e-4,
+                   help=f"flexible pendulum time step (s), default 1e-4, at most {FLEX_DT_MAX:g} "
+                   "(the outer loop needs h·ω_max < 2, ω_max ≈ 1.3e4 rad/s)")  # fmt: skip
+    p.add_argument("--flex-t1", type=_positive_float, default=1.0,
+                   help="flexible pendulum end time (s), default 1.0")  # fmt: skip
 
     names = _scene_names()
     p = sub.add_parser(
@@ -480,11 +932,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # the parser of the subcommand, for its error messages (usage line names the subcommand)
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     if args.command == "paper":
-        code = cmd_paper(args)
+        code = cmd_paper(args, sub.choices["paper"])
     else:
-        # the parser of the subcommand, for its error messages (usage line names the subcommand)
-        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
         code = cmd_simulate(args, sub.choices["simulate"])
     if code:
         sys.exit(code)

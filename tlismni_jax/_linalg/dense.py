@@ -23,6 +23,8 @@ def full_pivot_partition(Cq):
     well-posed problem; a pivot ≈ 0 means C_q is rank deficient).
     """
     m, n = Cq.shape
+    if m == 0:  # an unconstrained system: every coordinate is independent
+        return jnp.zeros(0, int), jnp.arange(n), jnp.zeros(0, Cq.dtype)
     rows = jnp.arange(m)
     cols = jnp.arange(n)
 

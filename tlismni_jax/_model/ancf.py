@@ -26,7 +26,7 @@ reference configuration, Green–Lagrange strain E = ½(FᵀF − I), Saint Vena
 W = λ/2 (tr E)² + μ E:E (plane stress λ* = Eν/(1 − ν²) for `Beam2D`), Gauss quadrature over
 the element volume. Its known defect is Poisson locking: the linear cross-section field cannot
 contract trapezoidally in bending, so for ν ≠ 0 the lateral strain stiffens bending. The
-remedy `poisson="centerline"` splits W = W(ν=0) + [W(ν) − W(ν=0)] and integrates the first
+remedy `poisson_remedy="centerline"` splits W = W(ν=0) + [W(ν) − W(ν=0)] and integrates the first
 part over the volume and the Poisson correction at the centreline only (one point across the
 section): bending sees E alone, axial and shear deformation see the full 3-D material (in the
 spirit of the enhanced continuum mechanics approach of Gerstmayr, Matikainen and Mikkola).
