@@ -1,13 +1,15 @@
 """ANCF element validation on a cantilever: static tip deflection against beam theory, bending
 frequencies against the analytic values, and the quadrature and locking-remedy study.
 
-    python benchmarks/ancf_cantilever.py [--quick]
+    python benchmarks/ancf_cantilever.py [--quick] [--sections static frequencies quadrature]
 
 The cantilever: L = 0.4 m, 0.02 × 0.02 m section, E = 2×10¹¹ N/m², ρ = 7800 kg/m³, node 0
 clamped, a 1 N transverse tip load (small: the response is linear), no gravity. References:
 Euler–Bernoulli δ = PL³/(3EI); Timoshenko δ = PL³/(3EI) + PL/(κGA) with κ = 5/6 for the
 rectangle; clamped-free bending frequencies ω_n = (β_n L)² √(EI/(ρA L⁴)) with
-β_n L = 1.8751, 4.6941, 7.8548 (Euler–Bernoulli).
+β_n L = 1.8751, 4.6941, 7.8548 (Euler–Bernoulli), and the Timoshenko beam's (shear and rotary
+inertia; κ = 1, the constant shear strain of the fully parameterized element) from a
+converged 1-D Timoshenko finite element model (800 elements, NumPy).
 
 Prints tables and writes benchmarks/results/ancf_cantilever.{json,png}.
 """
@@ -82,6 +84,29 @@ def analytic_frequencies():
     return BETA_L**2 * np.sqrt(E * I / (RHO * W * H * L**4))
 
 
+def timoshenko_frequencies(nu, kappa=1.0, n_el=800, k=3):
+    """Clamped-free Timoshenko beam frequencies: linear (w, θ) elements, one-point shear
+    integration (no shear locking), consistent mass with rotary inertia ρI."""
+    import scipy.linalg
+
+    A, I, G, le = W * H, W * H**3 / 12, E / (2 * (1 + nu)), L / n_el
+    n = 2 * (n_el + 1)
+    K, M = np.zeros((n, n)), np.zeros((n, n))
+    Kb = E * I / le * np.array([[0, 0, 0, 0], [0, 1, 0, -1], [0, 0, 0, 0], [0, -1, 0, 1]])
+    B = np.array([-1 / le, -0.5, 1 / le, -0.5])  # w' − θ at the element centre
+    Ke = Kb + kappa * G * A * le * np.outer(B, B)
+    lump = np.array([[2, 1], [1, 2]]) * le / 6
+    Me = np.zeros((4, 4))
+    Me[np.ix_([0, 2], [0, 2])] = RHO * A * lump
+    Me[np.ix_([1, 3], [1, 3])] = RHO * I * lump
+    for e in range(n_el):
+        idx = np.arange(2 * e, 2 * e + 4)
+        K[np.ix_(idx, idx)] += Ke
+        M[np.ix_(idx, idx)] += Me
+    w2 = scipy.linalg.eigh(K[2:, 2:], M[2:, 2:], eigvals_only=True, subset_by_index=[0, k - 1])
+    return np.sqrt(w2)
+
+
 def force_time(model, reps=200):
     """Compile time and run time of one elastic-force evaluation (jit)."""
     f = jax.jit(lambda q: model.generalized_forces(0.0, q, jnp.zeros_like(q)))
@@ -99,6 +124,7 @@ def force_time(model, reps=200):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer meshes (2, 8)")
+    ap.add_argument("--sections", nargs="+", default=["static", "frequencies", "quadrature"])
     args = ap.parse_args()
     meshes = [2, 8] if args.quick else [2, 4, 8, 16, 32]
     OUT.mkdir(exist_ok=True)
@@ -110,9 +136,10 @@ def main():
                 ("planar_beam", 0.3, "centerline"),
                 ("beam", 0.0, "full"), ("beam", 0.3, "full"),
                 ("beam", 0.3, "centerline")]  # fmt: skip
-    print("Static tip deflection / Euler–Bernoulli (Timoshenko/EB in brackets)")
-    print(f"{'element':<13}{'nu':>5} {'remedy':<11}" + "".join(f"{n:>9}" for n in meshes))
-    for element, nu, remedy in variants:
+    if "static" in args.sections:
+        print("Static tip deflection / Euler–Bernoulli (Timoshenko/EB in brackets)")
+        print(f"{'element':<13}{'nu':>5} {'remedy':<11}" + "".join(f"{n:>9}" for n in meshes))
+    for element, nu, remedy in (variants if "static" in args.sections else []):
         eb, timo = theory(nu)
         ratios = [tip_deflection(cantilever(element, n, nu, remedy)) / eb for n in meshes]
         results["static"].append(dict(element=element, nu=nu, remedy=remedy, n=meshes,
@@ -121,23 +148,34 @@ def main():
               + f"   [{timo / eb:.5f}]")  # fmt: skip
 
     ref = analytic_frequencies()
-    print(f"\nBending frequencies, relative error vs analytic {np.round(ref, 1)} rad/s")
-    for element, nu, remedy in [("cable", 0.3, None), ("planar_cable", 0.3, None),
-                                ("planar_beam", 0.3, "centerline"), ("beam", 0.0, "full"),
-                                ("beam", 0.3, "centerline")]:  # fmt: skip
-        for n in ([4, 8] if args.quick else [4, 8, 16]):
+    freq_cases = [("cable", 0.3, None), ("planar_cable", 0.3, None),
+                  ("planar_beam", 0.3, "centerline"), ("beam", 0.0, "full"),
+                  ("beam", 0.3, "centerline")]  # fmt: skip
+    if "frequencies" not in args.sections:
+        freq_cases = []
+    else:
+        print(f"\nBending frequencies, relative error vs Euler–Bernoulli {np.round(ref, 1)} rad/s"
+              " [vs Timoshenko for the fully parameterized elements]")  # fmt: skip
+    for element, nu, remedy in freq_cases:
+        timo = timoshenko_frequencies(nu)
+        for n in ([4, 8] if args.quick else [4, 8, 16, 32]):
             w = bending_frequencies(cantilever(element, n, nu, remedy, load=False))
             err = (w - ref[: len(w)]) / ref[: len(w)]
+            err_t = (w - timo[: len(w)]) / timo[: len(w)]
             results["frequencies"].append(dict(
                 element=element, nu=nu, remedy=remedy, n=n, omega=w.tolist(),
-                rel_error=err.tolist()))  # fmt: skip
-            print(f"{element:<13}{nu:>5} {str(remedy):<11} N={n:<3}"
-                  + "".join(f"{e:+10.2e}" for e in err))  # fmt: skip
+                rel_error=err.tolist(), rel_error_timoshenko=err_t.tolist()))  # fmt: skip
+            line = f"{element:<13}{nu:>5} {str(remedy):<11} N={n:<3}"
+            line += "".join(f"{e:+10.2e}" for e in err)
+            if "beam" in element and "cable" not in element:
+                line += "   [" + "".join(f"{e:+10.2e}" for e in err_t) + " ]"
+            print(line)
 
-    print("\nQuadrature study, 3-D beam, ν = 0.3, 8 elements: tip/EB, bending frequency errors,"
-          " force evaluation compile and run time")
     rules = [(3, 2, 2), (4, 2, 2), (5, 2, 2), (5, 3, 3), (6, 4, 4), (2, 1, 1), (3, 1, 1)]
-    for remedy in ("centerline", "full"):
+    if "quadrature" in args.sections:
+        print("\nQuadrature study, 3-D beam, ν = 0.3, 8 elements: tip/EB, bending frequency "
+              "errors, force evaluation compile and run time")  # fmt: skip
+    for remedy in (("centerline", "full") if "quadrature" in args.sections else ()):
         for rule in rules:
             try:
                 ratio = tip_deflection(cantilever("beam", 8, 0.3, remedy, rule)) / theory(0.3)[0]
@@ -153,7 +191,7 @@ def main():
             print(f"{remedy:<11} {str(rule):<10} {ratio:9.5f} {errs}   {c:5.2f} s "
                   f"{r * 1e6:8.1f} µs")
 
-    for element in ("cable", "planar_beam"):
+    for element in (("cable", "planar_beam") if "quadrature" in args.sections else ()):
         for rule in ([(2,), (3,), (4,), (5,), (6,)] if element == "cable"
                      else [(3, 2), (4, 2), (5, 3), (6, 4)]):  # fmt: skip
             ratio = tip_deflection(cantilever(element, 8, 0.3, None, rule)) / theory(0.3)[0]
@@ -162,9 +200,11 @@ def main():
                                               force_compile_s=c, force_run_s=r))  # fmt: skip
             print(f"{element:<11} {str(rule):<10} {ratio:9.5f}   {c:5.2f} s {r * 1e6:8.1f} µs")
 
-    (OUT / "ancf_cantilever.json").write_text(json.dumps(results, indent=2, default=str))
-    _plot(results, meshes)
-    print(f"wrote {OUT / 'ancf_cantilever.json'} and ancf_cantilever.png")
+    tag = "_".join(args.sections)
+    (OUT / f"ancf_cantilever_{tag}.json").write_text(json.dumps(results, indent=2, default=str))
+    if results["static"]:
+        _plot(results, meshes)
+    print(f"wrote {OUT / f'ancf_cantilever_{tag}.json'}")
 
 
 def _plot(results, meshes):

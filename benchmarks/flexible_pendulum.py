@@ -45,6 +45,8 @@ def run(element, n, t1, quadrature=None):
     tip = np.asarray(tj.beam_position(model, sol, 1.0))
     E = tj.energies(model, sol)
     total = np.asarray(E["total"])
+    print(f"  ran N = {n}, rule {quadrature}: {sol.n_steps} steps, compile ≈ {first - run_s:.1f} s,"
+          f" run {run_s:.1f} s", flush=True)
     return dict(
         n=n, quadrature=quadrature, dt=dt, n_coordinates=model.n_coordinates,
         ts=np.asarray(sol.ts).tolist(),

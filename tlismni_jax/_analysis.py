@@ -167,7 +167,7 @@ def _per_configuration(model, q, mesh, fn):
     idx = m.index.array.reshape(-1)
 
     def one(x):
-        return fn(m, model.physical(x)[idx])
+        return fn(m, x[idx])  # the mesh's stored block (its methods undo Cholesky)
 
     if q.ndim == 1:
         return one(q)

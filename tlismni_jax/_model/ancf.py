@@ -290,7 +290,9 @@ class ANCFMesh(eqx.Module):
     def _mass_rule(self):
         el = self.element
         counts = el.mass_quadrature()
-        return gauss_rule(counts, [0.0] + [-0.5] * el.section_dims, [1.0] + [0.5] * el.section_dims)
+        pts, wts = gauss_rule(counts, [0.0] + [-0.5] * el.section_dims,
+                              [1.0] + [0.5] * el.section_dims)  # fmt: skip
+        return jnp.asarray(pts, self.e0.dtype), jnp.asarray(wts, self.e0.dtype)
 
     def element_mass_scalar(self) -> Float[Array, "el k k"]:
         """ρ ∫ s sᵀ dV₀ per element (exact by Gauss quadrature for straight elements):
@@ -371,7 +373,8 @@ class ANCFMesh(eqx.Module):
         centre = gauss_rule(counts[:1], [0.0], [1.0])
         centre = (np.concatenate([centre[0], np.zeros((len(centre[1]), el.section_dims))], 1),
                   centre[1])  # fmt: skip
-        return volume, centre
+        cast = lambda r: tuple(jnp.asarray(x, self.e0.dtype) for x in r)  # noqa: E731
+        return cast(volume), cast(centre)
 
     def _strain(self, e, e0_el, X, l):
         """Strain measures at a point: Green–Lagrange E (continuum elements), or (ε, k − k₀)

@@ -106,6 +106,8 @@ class Model(eqx.Module):
         return q_phys
 
     def _mesh_blocks(self, q):
+        """Each mesh's block of q as stored (Cholesky coordinates where used: the mesh's own
+        methods map them to nodal coordinates)."""
         return [q[m.index.array.reshape(-1)] for m in self.meshes]
 
     # ---- the DAE's functions ----------------------------------------------------------------
@@ -133,14 +135,13 @@ class Model(eqx.Module):
     def _mesh_potential(self, q):
         """Strain energy and gravity potential of the meshes, as a function of q."""
         V = jnp.zeros((), q.dtype)
-        for m, qm in zip(self.meshes, self._mesh_blocks(self.physical(q)), strict=True):
+        for m, qm in zip(self.meshes, self._mesh_blocks(q), strict=True):
             V = V + m.strain_energy(qm) + m.gravity_potential(qm, self.gravity)
         return V
 
     def _mesh_dissipation(self, q, qd):
         R = jnp.zeros((), q.dtype)
-        qp, qdp = self.physical(q), self.physical(qd)
-        for m, qm, qdm in zip(self.meshes, self._mesh_blocks(qp), self._mesh_blocks(qdp),
+        for m, qm, qdm in zip(self.meshes, self._mesh_blocks(q), self._mesh_blocks(qd),
                               strict=True):  # fmt: skip
             if m.damping is not None:
                 R = R + m.dissipation(qm, qdm)
@@ -190,10 +191,9 @@ class Model(eqx.Module):
         V = jnp.zeros((), q.dtype)
         if self.bodies is not None:
             V = V + self.bodies.gravity_potential(q, self.gravity)
-        qp = self.physical(q)
-        for m, qm in zip(self.meshes, self._mesh_blocks(qp), strict=True):
+        for m, qm in zip(self.meshes, self._mesh_blocks(q), strict=True):
             V = V + m.gravity_potential(qm, self.gravity)
-        q_ext = self._extend(qp)
+        q_ext = self._extend(self.physical(q))
         for f in self.forces:
             V = V + f.potential_energy(t, q_ext)
         return V
@@ -201,6 +201,6 @@ class Model(eqx.Module):
     def strain_energy(self, q):
         """Elastic strain energy of the flexible bodies (zero in a rigid model)."""
         U = jnp.zeros((), dtype=q.dtype)
-        for m, qm in zip(self.meshes, self._mesh_blocks(self.physical(q)), strict=True):
+        for m, qm in zip(self.meshes, self._mesh_blocks(q), strict=True):
             U = U + m.strain_energy(qm)
         return U
