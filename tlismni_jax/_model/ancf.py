@@ -294,35 +294,27 @@ class ANCFMesh(eqx.Module):
                               [1.0] + [0.5] * el.section_dims)  # fmt: skip
         return jnp.asarray(pts, self.e0.dtype), jnp.asarray(wts, self.e0.dtype)
 
+    def _reference_integral(self, integrand):
+        """ρ ∫ integrand(s) dV₀ per element, s the shape-function vector, by the mass rule."""
+        pts, wts = self._mass_rule()
+
+        def one(e0_el, l):
+            def at(p, w):
+                X = self._local_point(p, l)
+                return w * integrand(self.element.shape(X, l)) * self._dV_factor(e0_el, X, l)
+
+            return self.density * self._measure(l) * jnp.sum(jax.vmap(at)(pts, wts), axis=0)
+
+        return jax.vmap(one)(self._elements(self.e0), self._element_lengths())
+
     def element_mass_scalar(self) -> Float[Array, "el k k"]:
         """ρ ∫ s sᵀ dV₀ per element (exact by Gauss quadrature for straight elements):
         the element mass matrix is this ⊗ I_d."""
-        pts, wts = self._mass_rule()
-        e0 = self._elements(self.e0)
-
-        def one(e0_el, l):
-            def at(p, w):
-                X = self._local_point(p, l)
-                s = self.element.shape(X, l)
-                return w * jnp.outer(s, s) * self._dV_factor(e0_el, X, l)
-
-            return self.density * self._measure(l) * jnp.sum(jax.vmap(at)(pts, wts), axis=0)
-
-        return jax.vmap(one)(e0, self._element_lengths())
+        return self._reference_integral(lambda s: jnp.outer(s, s))
 
     def element_first_moments(self) -> Float[Array, "el k"]:
         """ρ ∫ s dV₀ per element (gravity and the centre of mass)."""
-        pts, wts = self._mass_rule()
-        e0 = self._elements(self.e0)
-
-        def one(e0_el, l):
-            def at(p, w):
-                X = self._local_point(p, l)
-                return w * self.element.shape(X, l) * self._dV_factor(e0_el, X, l)
-
-            return self.density * self._measure(l) * jnp.sum(jax.vmap(at)(pts, wts), axis=0)
-
-        return jax.vmap(one)(e0, self._element_lengths())
+        return self._reference_integral(lambda s: s)
 
     def _dV_factor(self, e0_el, X, l):
         """dV₀ / dV_local: det J₀ (continuum elements) or |r₀ₓ| (cable)."""
