@@ -25,6 +25,7 @@ equivalent reduced form C_qd x_d = rhs − C_qi x_i (with x_i = 0 in eq. 9).
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
@@ -33,6 +34,7 @@ from .._linalg import dense
 from .._misc import tol_floor
 from .._results import RESULTS
 from .._system import kinematics as kin
+from . import implicit
 from .newmark import AbstractNewmarkFamily, Newmark
 
 
@@ -98,7 +100,7 @@ def _accelerations(model, integrator, t, q, qd, Cq, dep, ind, history):
         return qbar, lam, qbar
     # α P (q̄̈ − q̄̈_n), with P the projection onto C_q x = 0 that keeps the independent part.
     b = alpha * (qbar - history)
-    b = b.at[dep].set(dense.solve_dependent(Cq[:, dep], -Cq[:, ind] @ b[ind]))
+    b = b.at[dep].set(dense.solve_dependent(Cq[:, dep], -Cq[:, ind] @ b[ind]), unique_indices=True)
     return qbar + b, lam, qbar
 
 
@@ -169,7 +171,9 @@ class TLISMNI(eqx.Module):
         return jnp.maximum(self.inner_tol, 8 * eps * (1 + _inf_norm(q)))
 
     # ---- Step 1: coordinate partitioning ------------------------------------------------------
+    # The partition is a discrete choice: no derivative flows through it (stop_gradient).
     def _partition(self, Cq):
+        Cq = lax.stop_gradient(Cq)
         dep, ind, _ = dense.full_pivot_partition(Cq)
         return dep, ind, dense.dependent_block_rcond(Cq[:, dep])
 
@@ -181,12 +185,12 @@ class TLISMNI(eqx.Module):
             # Chosen at the predicted mid-step configuration, so that a step and its time
             # reverse see the same partition up to O(h²). (rcond_ref is not needed here.)
             q_mid = state.q + 0.5 * h * state.qd + 0.125 * h**2 * state.qdd
-            Cq_mid = kin.constraint_jacobian(model, q_mid, state.t + h / 2)
+            Cq_mid = lax.stop_gradient(kin.constraint_jacobian(model, q_mid, state.t + h / 2))
             dep, ind, _ = dense.full_pivot_partition(Cq_mid)
             changed = jnp.any(jnp.sort(dep) != jnp.sort(state.dep))
             return dep, ind, state.rcond_ref, changed
         # "on_ill_conditioning": keep the partition until its dependent block degrades.
-        Cq = kin.constraint_jacobian(model, state.q, state.t)
+        Cq = lax.stop_gradient(kin.constraint_jacobian(model, state.q, state.t))
         rcond = dense.dependent_block_rcond(Cq[:, state.dep])
         need = rcond < self.repartition_ratio * state.rcond_ref
         dep, ind, ref = lax.cond(
@@ -197,7 +201,9 @@ class TLISMNI(eqx.Module):
         return dep, ind, ref, need
 
     # ---- Step 4: inner Newton loop (eq. 9) -----------------------------------------------------
-    def _inner_loop(self, model, q, t, dep):
+    def _newton(self, model, q, t, dep):
+        """Newton–Raphson on C(q_i, q_d, t) = 0 for q_d from q (eq. 9). Returns
+        (q, C_q at q, iterations, converged)."""
         tol = self._constraint_tol(q)
         C, Cq = kin.constraints_and_jacobian(model, q, t)
 
@@ -209,69 +215,67 @@ class TLISMNI(eqx.Module):
         def body(carry):
             q, C, Cq, it = carry
             dq = dense.solve_dependent(Cq[:, dep], -C)
-            q = q.at[dep].add(dq)
+            q = q.at[dep].add(dq, unique_indices=True)
             C, Cq = kin.constraints_and_jacobian(model, q, t)
             return q, C, Cq, it + 1
 
         q, C, Cq, it = lax.while_loop(cond, body, (q, C, Cq, jnp.array(0)))
         return q, Cq, it, _inf_norm(C) <= tol
 
+    def _inner_loop(self, model, q, t, dep):
+        """Step 4, differentiable: `_newton`, with the tangent of its solution from the
+        implicit function theorem (`_inner_loop_jvp`)."""
+        return _inner_loop(model, q, t, dep, solver=self)
+
     # ---- Step 5: dependent velocities (eq. 10) -------------------------------------------------
     @staticmethod
     def _dependent_velocities(model, q, qd, t, Cq, dep, ind):
         Ct = kin.constraint_time_derivative(model, q, t)
         rhs = -Ct - Cq[:, ind] @ qd[ind]
-        return qd.at[dep].set(dense.solve_dependent(Cq[:, dep], rhs))
+        return qd.at[dep].set(dense.solve_dependent(Cq[:, dep], rhs), unique_indices=True)
 
-    # ---- one step -----------------------------------------------------------------------------
-    def step(self, model, state: State, dt) -> tuple[State, StepStats]:
-        """Advance `state` by `dt`. Pure: the same inputs give the same outputs, and a
-        converged result satisfies eq. 8 to the tolerances."""
-        dtype = state.q.dtype
-        h = jnp.asarray(dt, dtype)
+    # ---- Steps 3–6: one outer iteration ----------------------------------------------------------
+    def _iterate(self, model, state, h, dep, ind, qdd_k, q_prev, k):
+        """One outer iteration from the accelerations q̈_k (only their independent part is
+        used): Newmark (step 3), inner loop (step 4), velocities (step 5), eq. 5 (step 6).
+        Returns (q, q̇, q̈, λ, history, inner iterations, inner converged)."""
         t1 = state.t + h
+        # Step 3: independent coordinates and velocities from eqs. 6–7. The same formulas
+        # predict the dependent ones for the first inner loop of the step (section 5,
+        # item 5); later outer iterations start from the latest dependent coordinates,
+        # which are closer once the outer loop settles (measured: 2.6 vs 3.4 inner
+        # iterations per step at h = 1e-3, `benchmarks/predictor.py`).
+        q_pred, qd_pred = self.integrator(h, state.q, state.qd, state.qdd, qdd_k)
+        dep_mask = jnp.zeros(state.q.shape, bool).at[dep].set(True, unique_indices=True)
+        use_latest = dep_mask & ((k > 0) | (not self.predict_dependent))
+        q_start = jnp.where(use_latest, q_prev, q_pred)
+        # Step 4: inner loop.
+        q, Cq, n_inner, inner_ok = self._inner_loop(model, q_start, t1, dep)
+        # Step 5: dependent velocities.
+        qd = self._dependent_velocities(model, q, qd_pred, t1, Cq, dep, ind)
+        # Step 6 (eq. 5 / 11).
+        qdd, lam, history = _accelerations(model, self.integrator, t1, q, qd, Cq, dep, ind,
+                                           state.history)  # fmt: skip
+        return q, qd, qdd, lam, history, n_inner, inner_ok
+
+    # ---- the outer loop ------------------------------------------------------------------------
+    def _outer_loop(self, model, state, h, dep, ind):
+        """Iterate `_iterate` to convergence (a `lax.while_loop`). Returns the loop's carry."""
+        dtype = state.q.dtype
         rtol, atol = tol_floor(dtype, self.rtol), tol_floor(dtype, self.atol)
-
-        dep, ind, rcond_ref, repartitioned = self._maybe_repartition(model, state, h)
-        dep_mask = jnp.zeros(state.q.shape, bool).at[dep].set(True)
-
-        def iterate(qdd_k, q_prev, k):
-            # Step 3: independent coordinates and velocities from eqs. 6–7. The same formulas
-            # predict the dependent ones for the first inner loop of the step (section 5,
-            # item 5); later outer iterations start from the latest dependent coordinates,
-            # which are closer once the outer loop settles (measured: 2.6 vs 3.4 inner
-            # iterations per step at h = 1e-3, `benchmarks/predictor.py`).
-            q_pred, qd_pred = self.integrator(h, state.q, state.qd, state.qdd, qdd_k)
-            use_latest = dep_mask & ((k > 0) | (not self.predict_dependent))
-            q_start = jnp.where(use_latest, q_prev, q_pred)
-            # Step 4: inner loop.
-            q, Cq, n_inner, inner_ok = self._inner_loop(model, q_start, t1, dep)
-            # Step 5: dependent velocities.
-            qd = self._dependent_velocities(model, q, qd_pred, t1, Cq, dep, ind)
-            # Step 6 (eq. 5 / 11).
-            qdd, lam, history = _accelerations(model, self.integrator, t1, q, qd, Cq, dep, ind,
-                                               state.history)  # fmt: skip
-            return q, qd, qdd, lam, history, n_inner, inner_ok
 
         def error(qdd_new, lam_new, qdd_old, lam_old):
             e_a = _inf_norm(qdd_new - qdd_old) / (atol + rtol * _inf_norm(qdd_new))
             e_l = _inf_norm(lam_new - lam_old) / (atol + rtol * _inf_norm(lam_new))
             return jnp.maximum(e_a, e_l)
 
-        def converged(c):
-            # Within tolerance, or at the round-off floor: the increments were decreasing and
-            # have just stopped (a turn, not a trend — a divergence grows monotonically),
-            # while within 100× of the tolerance.
-            turned = (c["err"] >= c["err_prev"]) & (c["err_prev"] < c["err_prev2"])
-            stalled = (c["k"] >= 3) & turned & (c["err"] <= 100)
-            return (c["err"] <= 1) | stalled
-
         def cond(c):
             ok = c["inner_ok"] & c["finite"]
-            return (~converged(c)) & (c["k"] < self.max_outer_iterations) & ok
+            return (~_converged(c)) & (c["k"] < self.max_outer_iterations) & ok
 
         def body(c):
-            q, qd, qdd, lam, history, n_inner, inner_ok = iterate(c["qdd"], c["q"], c["k"])
+            q, qd, qdd, lam, history, n_inner, inner_ok = self._iterate(
+                model, state, h, dep, ind, c["qdd"], c["q"], c["k"])
             finite = jnp.all(jnp.isfinite(qdd)) & jnp.all(jnp.isfinite(lam))
             return dict(
                 qdd=qdd, lam=lam, q=q, qd=qd, history=history, k=c["k"] + 1,
@@ -285,23 +289,74 @@ class TLISMNI(eqx.Module):
             history=state.history, k=jnp.array(0), n_inner=jnp.array(0), err=inf,
             err_prev=inf, err_prev2=inf, inner_ok=jnp.array(True), finite=jnp.array(True),
         )  # fmt: skip
-        c = lax.while_loop(cond, body, init)
+        return lax.while_loop(cond, body, init)
 
-        result = RESULTS.where(converged(c), RESULTS.successful, RESULTS.outer_max_iterations)
+    # ---- one step -----------------------------------------------------------------------------
+    def step(self, model, state: State, dt) -> tuple[State, StepStats]:
+        """Advance `state` by `dt`. Pure: the same inputs give the same outputs, and a
+        converged result satisfies eq. 8 to the tolerances. Differentiable in the model, the
+        state and `dt` (forward and reverse mode) by implicit differentiation of eq. 8."""
+        h = jnp.asarray(dt, state.q.dtype)
+        dep, ind, rcond_ref, repartitioned = self._maybe_repartition(model, state, h)
+        c = _outer_loop(model, state, h, dep, ind, solver=self)
+
+        result = RESULTS.where(_converged(c), RESULTS.successful, RESULTS.outer_max_iterations)
         result = RESULTS.where(c["inner_ok"], result, RESULTS.inner_max_iterations)
         finite = c["finite"] & jnp.all(jnp.isfinite(c["q"])) & jnp.all(jnp.isfinite(c["qd"]))
         result = RESULTS.where(finite, result, RESULTS.nonfinite)
 
-        new_state = State(t1, c["q"], c["qd"], c["qdd"], c["lam"], c["history"], dep, ind,
-                          rcond_ref)  # fmt: skip
+        new_state = State(state.t + h, c["q"], c["qd"], c["qdd"], c["lam"], c["history"], dep,
+                          ind, rcond_ref)  # fmt: skip
         stats = StepStats(c["k"], c["n_inner"], repartitioned, result, c["err"])
         return new_state, stats
 
     # ---- consistent initial conditions --------------------------------------------------------
+    def _project(self, model, q0, t0, rank_ok):
+        """The point of C(q, t0) = 0 nearest to q0: q = q0 − C_q(q)ᵀw with C(q, t0) = 0.
+
+        Minimum-norm Gauss–Newton steps q ← q − C_qᵀ(C_q C_qᵀ)⁻¹C reach the manifold
+        robustly (quadratically near it) but not at its nearest point; a few fixed-point
+        steps q ← q0 − C_qᵀ(C_q C_qᵀ)⁻¹[C + C_q(q0 − q)] then make q − q0 normal to it. A
+        consistent q0 passes through unchanged. The nearest point is what makes the result a
+        smooth function of q0 and the model, with the derivative of `_project_positions_jvp`.
+        Returns (q, w, converged)."""
+        tol = self._constraint_tol(q0)
+        step_tol = 8 * jnp.finfo(q0.dtype).eps * (1 + _inf_norm(q0))
+
+        def gauss_newton(carry):
+            q, C, it = carry
+            _, Cq = kin.constraints_and_jacobian(model, q, t0)
+            q = q - Cq.T @ dense.solve_dependent(Cq @ Cq.T, C)
+            return q, model.constraints(q, t0), it + 1
+
+        def off(carry):
+            q, C, it = carry
+            return (_inf_norm(C) > tol) & (it < 50) & jnp.all(jnp.isfinite(q)) & rank_ok
+
+        C0 = model.constraints(q0, t0)
+        q, C, _ = lax.while_loop(off, gauss_newton, (q0, C0, jnp.array(0)))
+
+        def nearest(carry):
+            q, _, _, it = carry
+            C, Cq = kin.constraints_and_jacobian(model, q, t0)
+            w = dense.solve_dependent(Cq @ Cq.T, C + Cq @ (q0 - q))
+            q_new = q0 - Cq.T @ w
+            return q_new, w, _inf_norm(q_new - q), it + 1
+
+        def moving(carry):
+            q, _, dq, it = carry
+            return (dq > step_tol) & (it < 50) & jnp.all(jnp.isfinite(q)) & rank_ok
+
+        w0 = jnp.zeros(model.n_constraints, q0.dtype)
+        inf = jnp.array(jnp.inf, q0.dtype)
+        q, w, _, _ = lax.while_loop(moving, nearest, (q, w0, inf, jnp.array(0)))
+        C = model.constraints(q, t0)
+        return q, w, (_inf_norm(C) <= tol) & jnp.all(jnp.isfinite(q))
+
     def init(self, model, t0, q0=None, qd0=None) -> tuple[State, RESULTS]:
         """A consistent initial state from approximate q0, q̇0 (default: the model's).
 
-        Positions are projected onto C(q, t0) = 0 by minimum-norm Gauss–Newton steps,
+        Positions are projected onto the nearest point of C(q, t0) = 0 (`_project`),
         velocities orthogonally onto C_q q̇ + C_t = 0, and q̈0, λ0 follow from eq. 5.
         The partition is chosen here. Returns the state and a result code
         (`rank_deficient`, `inconsistent_initial_state` or `successful`).
@@ -315,26 +370,13 @@ class TLISMNI(eqx.Module):
         def full_rank(Cq):
             if m == 0:
                 return jnp.array(True)
-            piv = dense.full_pivot_partition(Cq)[2]
+            piv = dense.full_pivot_partition(lax.stop_gradient(Cq))[2]
             return piv[-1] > rank_tol * piv[0]
 
         rank_ok_q0 = full_rank(kin.constraint_jacobian(model, q, t0))
         rank_ok = rank_ok_q0
-        tol = self._constraint_tol(q)
 
-        def cond(carry):
-            q, C, it = carry
-            return (_inf_norm(C) > tol) & (it < 50) & jnp.all(jnp.isfinite(q)) & rank_ok
-
-        def body(carry):
-            q, C, it = carry
-            _, Cq = kin.constraints_and_jacobian(model, q, t0)
-            dq = -Cq.T @ dense.solve_dependent(Cq @ Cq.T, C)
-            q = q + dq
-            return q, model.constraints(q, t0), it + 1
-
-        q, C, _ = lax.while_loop(cond, body, (q, model.constraints(q, t0), jnp.array(0)))
-        position_ok = (_inf_norm(C) <= tol) & jnp.all(jnp.isfinite(q))
+        q, position_ok = _project_positions(model, q, t0, rank_ok, solver=self)
         Cq = kin.constraint_jacobian(model, q, t0)
         # Rank deficient at q0, or at a projected configuration that meets the constraints:
         # redundant constraints. (A projection that fails usually ends rank deficient too —
@@ -351,3 +393,107 @@ class TLISMNI(eqx.Module):
         result = RESULTS.where(position_ok, RESULTS.successful, RESULTS.inconsistent_initial_state)
         result = RESULTS.where(rank_ok, result, RESULTS.rank_deficient)
         return State(t0, q, qd, qdd, lam, residual, dep, ind, rcond), result
+
+
+# ---- implicit differentiation of the loops (see implicit.py) ------------------------------------
+
+
+def _converged(c):
+    """The outer loop's stopping test: within tolerance, or at the round-off floor — the
+    increments were decreasing and have just stopped (a turn, not a trend: a divergence grows
+    monotonically), while within 100× of the tolerance."""
+    turned = (c["err"] >= c["err_prev"]) & (c["err_prev"] < c["err_prev2"])
+    stalled = (c["k"] >= 3) & turned & (c["err"] <= 100)
+    return (c["err"] <= 1) | stalled
+
+
+@eqx.filter_custom_jvp
+def _inner_loop(model, q, t, dep, *, solver):
+    return solver._newton(model, q, t, dep)
+
+
+@_inner_loop.def_jvp
+def _inner_loop_jvp(primals, tangents, *, solver):
+    """Eq. 9 converged: q_i passes through and C(q_i, q_d, t) = 0 fixes q_d, so
+    C_qd dq_d = −(C_qi dq_i + C_p dp + C_t dt), one solve with the block already formed."""
+    model, q_start, t, dep = primals
+    out = q, Cq, it, ok = solver._newton(model, q_start, t, dep)
+    if implicit.all_none(tangents):
+        return out, (None, None, None, None)
+    t_model, t_q, t_t, _ = implicit.materialise(primals, tangents)
+    t_q = t_q.at[dep].set(0.0, unique_indices=True)
+    f = lambda m, x, s: m.constraints(x, s)  # noqa: E731
+    _, dC = implicit.jvp(f, (model, q, t), (t_model, t_q, t_t))
+    dq = t_q.at[dep].set(dense.solve_dependent(Cq[:, dep], -dC), unique_indices=True)
+    _, dCq = implicit.jvp(kin.constraint_jacobian, (model, q, t), (t_model, dq, t_t))
+    return out, (dq, dCq, None, None)
+
+
+@eqx.filter_custom_jvp
+def _outer_loop(model, state, h, dep, ind, *, solver):
+    return solver._outer_loop(model, state, h, dep, ind)
+
+
+@_outer_loop.def_jvp
+def _outer_loop_jvp(primals, tangents, *, solver):
+    """Eq. 8 converged. Every output of a step is z = Z(a, p): one outer iteration
+    (`TLISMNI._iterate`) from the independent accelerations a = q̈_i, with p the model, the
+    state at t_n and h. The loop has converged to a fixed point a = G(a, p) = Z(a, p)_q̈,i, so
+
+        (I − G_a) da = G_p dp,        dz = Z_a da + Z_p dp.
+
+    Z_a is (n − m) forward-mode directions through one iteration (the inner loop inside it
+    differentiates implicitly too); Z_p dp is one more. The loop iterations are never
+    differentiated."""
+    model, state, h, dep, ind = primals
+    c = solver._outer_loop(model, state, h, dep, ind)
+    floats = ("q", "qd", "qdd", "lam", "history")
+    none = {k: None for k in c}
+    if implicit.all_none(tangents):
+        return c, none
+
+    def Z(a, model, state, h):
+        qdd_k = c["qdd"].at[ind].set(a, unique_indices=True)
+        out = solver._iterate(model, state, h, dep, ind, qdd_k, c["q"], jnp.array(1))
+        q, qd, qdd, lam, history = out[:5]
+        return dict(q=q, qd=qd, qdd=qdd, lam=lam, history=history)
+
+    a = c["qdd"][ind]
+    Za = jax.jacfwd(lambda a: Z(a, model, state, h))(a)
+    t_model, t_state, t_h = implicit.materialise((model, state, h), tangents[:3])
+    _, dZ = implicit.jvp(lambda m, s, hh: Z(a, m, s, hh), (model, state, h),
+                         (t_model, t_state, t_h))  # fmt: skip
+    G_a = Za["qdd"][ind]
+    da = jnp.linalg.solve(jnp.eye(a.shape[0], dtype=a.dtype) - G_a, dZ["qdd"][ind])
+    t_out = dict(none, **{k: dZ[k] + Za[k] @ da for k in floats})
+    return c, t_out
+
+
+@eqx.filter_custom_jvp
+def _project_positions(model, q0, t0, rank_ok, *, solver):
+    q, _, ok = solver._project(model, q0, t0, rank_ok)
+    return q, ok
+
+
+@_project_positions.def_jvp
+def _project_positions_jvp(primals, tangents, *, solver):
+    """The nearest consistent point: F(q, w) = [q − q0 + C_q(q)ᵀw; C(q, t0)] = 0, so
+    F_z dz = −F_p dp with z = (q, w), one dense (n + m) solve at the start of a run."""
+    model, q0, t0, rank_ok = primals
+    q, w, ok = solver._project(model, q0, t0, rank_ok)
+    if implicit.all_none(tangents) or model.n_constraints == 0:
+        t_q0 = implicit.materialise((q0,), tangents[1:2])[0]
+        return (q, ok), (t_q0, None)
+    n = q.shape[0]
+
+    def F(z, model, q0, t0):
+        x, mu = z[:n], z[n:]
+        C, Cq = kin.constraints_and_jacobian(model, x, t0)
+        return jnp.concatenate([x - q0 + Cq.T @ mu, C])
+
+    z = jnp.concatenate([q, w])
+    F_z = jax.jacfwd(F)(z, model, q0, t0)
+    t_p = implicit.materialise((model, q0, t0), tangents[:3])
+    _, dF = implicit.jvp(lambda m, x0, s: F(z, m, x0, s), (model, q0, t0), t_p)
+    dz = -jnp.linalg.solve(F_z, dF)
+    return (q, ok), (dz[:n], None)
