@@ -15,6 +15,8 @@ if _os.environ.get("TLISMNI_JAX_X64", "1") != "0":
 
 from . import scenes as scenes
 from ._analysis import area_ratio as area_ratio
+from ._fit import FitResult as FitResult
+from ._fit import fit as fit
 from ._analysis import beam_position as beam_position
 from ._analysis import constraint_residuals as constraint_residuals
 from ._analysis import deformation_gradient as deformation_gradient

@@ -178,9 +178,27 @@ def _snapshot(state: State):
     return (state.t, state.q, state.qd, state.qdd, state.lam)
 
 
+def _scan(f, carry, length, segment):
+    """`lax.scan` of `f` (no xs) `length` times. With `segment`, the scan runs in segments of
+    `segment` iterations under `jax.checkpoint`: reverse mode stores the carry at segment
+    boundaries only and recomputes the iterations inside a segment in the backward pass."""
+    if segment is None or segment >= length:
+        return lax.scan(f, carry, None, length=length)
+    n_seg, rem = divmod(length, segment)
+    seg = jax.checkpoint(lambda c: lax.scan(f, c, None, length=segment))
+    carry, ys = lax.scan(lambda c, _: seg(c), carry, None, length=n_seg)
+    ys = jax.tree.map(lambda y: y.reshape(-1, *y.shape[2:]), ys)
+    if rem:
+        carry, ys_rem = lax.scan(f, carry, None, length=rem)
+        ys = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ys, ys_rem)
+    return carry, ys
+
+
 @eqx.filter_jit
-def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt):
-    """`n_steps` steps from `state0` (the last of length `last_dt`), saving per `saveat`."""
+def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
+               checkpoint: int | None = None):  # fmt: skip
+    """`n_steps` steps from `state0` (the last of length `last_dt`), saving per `saveat`;
+    with `checkpoint`, the time loop is checkpointed every `checkpoint` steps (`_scan`)."""
     dtype = state0.q.dtype
     carry = _Carry(state0, RESULTS.successful, jnp.array(-1), jnp.array(jnp.nan, dtype),
                    jnp.array(0))  # fmt: skip
@@ -189,16 +207,19 @@ def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt)
 
     k = n_steps if saveat.t1_only else min(saveat.every, n_steps)
     n_chunks, rem = divmod(n_steps, k)
+    # Checkpoint segments: inside a save chunk when chunks are long, else whole chunks.
+    inner = checkpoint if checkpoint is not None and checkpoint < k else None
+    outer = None if checkpoint is None or inner is not None else max(1, checkpoint // k)
 
     def chunk(c, _):
-        c, stats = lax.scan(step, c, None, length=k)
+        c, stats = _scan(step, c, k, inner)
         return c, (_snapshot(c.state), stats)
 
-    carry, (snaps, stats) = lax.scan(chunk, carry, None, length=n_chunks)
+    carry, (snaps, stats) = _scan(chunk, carry, n_chunks, outer)
     stats = jax.tree.map(lambda x: x.reshape(-1), stats)
     parts = [snaps]
     if rem:
-        carry, rem_stats = lax.scan(step, carry, None, length=rem)
+        carry, rem_stats = _scan(step, carry, rem, inner)
         parts.append(jax.tree.map(lambda x: x[None], _snapshot(carry.state)))
         stats = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), stats, rem_stats)
     if saveat.t0:
@@ -231,6 +252,7 @@ def simulate(
     qd0=None,
     throw: bool = True,
     progress: bool = False,
+    checkpoint: int | None = None,
 ) -> Solution:
     """Integrate a multibody model from t0 to t1 with fixed steps dt (the last step is
     shortened to land on t1).
@@ -248,15 +270,25 @@ def simulate(
     - `progress`: show a progress bar (tqdm). The run is then split into about 20 compiled
       chunks of equal length (one compilation, two with a shorter last chunk); the result is
       identical to an unsplit run. Needs concrete inputs (not under jit/vmap).
+    - `checkpoint`: for reverse mode (`jax.grad`) over long runs: keep the state only every
+      `checkpoint` steps and recompute the steps in between during the backward pass.
+      Memory then grows as n_steps/checkpoint + checkpoint instead of n_steps (√n_steps
+      is a good choice), for about one more forward pass of run time. It changes nothing
+      in the forward result. `None` (default): store every step.
 
     **Returns:** a [`Solution`][].
 
     Works under `jax.jit` (pass t0, t1, dt statically), `jax.vmap` (over model parameters or
-    initial states) and `jax.grad` of the model parameters in forward mode.
+    initial states), and `jax.grad` / `jax.jacfwd` with respect to model parameters, `q0`
+    and `qd0`. Derivatives are those of the discrete solution, by implicit differentiation
+    of each converged step (`tlismni_jax._integrator.implicit`): the solver's iterations are
+    not differentiated, so they cost one linear solve per step, not one per iteration.
     """
     solver = TLISMNI() if solver is None else solver
     if not isinstance(saveat, SaveAt):
         raise ValueError(f"saveat must be a tlismni_jax.SaveAt; got {type(saveat).__name__}.")
+    if checkpoint is not None and not (isinstance(checkpoint, int) and checkpoint >= 1):
+        raise ValueError(f"checkpoint must be None or an integer >= 1; got {checkpoint!r}.")
     t0, dt, n_steps, last_dt = _time_grid(t0, t1, dt)
     n = model.n_coordinates
     for name, v in (("q0", q0), ("qd0", qd0)):
@@ -268,7 +300,7 @@ def simulate(
     if progress and is_concrete(model, state0):
         sol = _integrate_with_progress(model, solver, state0, dt, last_dt, n_steps, saveat)
     else:
-        sol = _integrate(model, solver, state0, dt, last_dt, n_steps, saveat)
+        sol = _integrate(model, solver, state0, dt, last_dt, n_steps, saveat, checkpoint)
     if throw:
         failed = sol.result != RESULTS.successful
         if is_concrete(sol):
