@@ -1,0 +1,125 @@
+"""Gradients through `simulate`: implicit differentiation of every converged step.
+
+Reference: central finite differences of the *whole* simulation. With the solver converged to
+the round-off floor (rtol = atol = 1e-12), a central difference with relative step ε has
+truncation error O(ε²) and solver noise O(δ/ε) with δ ≈ 1e-13 relative: at ε = 1e-4 both are
+≲ 1e-8, well inside the issue's bound of 1e-6 relative. Forward (jacfwd) and reverse (grad)
+mode evaluate the same linear map, so they agree to round-off (bound 1e-10).
+
+One compiled loss per scene carries every parameter under test in one vector, so the suite
+compiles each of value / grad / jacfwd once.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tlismni_jax as tj
+
+TIGHT = tj.TLISMNI(rtol=1e-12, atol=1e-12, inner_tol=1e-14)
+FD_RTOL = 1e-6  # the issue's bound for gradient vs finite difference
+MODE_RTOL = 1e-10  # forward vs reverse mode
+
+
+def central_difference(f, p, i, rel=1e-4):
+    e = np.zeros_like(p)
+    e[i] = rel * (abs(p[i]) if p[i] != 0 else 1.0)
+    return (float(f(p + e)) - float(f(p - e))) / (2 * e[i])
+
+
+def check(f, grad, jac, p, names, rel=None):
+    """`rel`: the relative difference step per parameter (default 1e-4 each)."""
+    p = np.asarray(p, dtype=float)
+    g, J = np.asarray(grad(p)), np.asarray(jac(p))
+    np.testing.assert_allclose(J, g, rtol=MODE_RTOL, atol=0)
+    rel = [1e-4] * len(names) if rel is None else rel
+    for i, name in enumerate(names):
+        fd = central_difference(f, p, i, rel[i])
+        assert abs(g[i] - fd) <= FD_RTOL * abs(fd), (name, g[i], fd, abs(g[i] / fd - 1))
+
+
+# ---- the seed's rigid pendulum: length, density, initial velocity, an off-manifold q0 -------
+
+# q0 perturbed off the constraint manifold along `_OFF` (the initial projection's derivative),
+# and an initial velocity `v · _VEL` (projected onto the velocity constraints).
+_OFF = np.array([1.0, -0.5, 0.3, 0.2, -0.1, 0.4, 0.1])
+_VEL = np.array([0.0, 0.0, -0.2, 0.0, 0.3, 0.0, 0.1])
+RIGID_NAMES = ["length", "density", "initial velocity", "q0 offset"]
+RIGID_P = [0.4, 7800.0, 0.5, 1e-3]
+
+
+def rigid_loss(p, solver=TIGHT, checkpoint=None):
+    length, density, v, s = p[0], p[1], p[2], p[3]
+    model = tj.scenes.rigid_pendulum(length=length, density=density)
+    q0 = model.q0 + s * jnp.asarray(_OFF)
+    sol = tj.simulate(model, solver, 0.0, 0.2, 1e-3, saveat=tj.SaveAt(every=10), q0=q0,
+                      qd0=v * jnp.asarray(_VEL), checkpoint=checkpoint)  # fmt: skip
+    # CG trajectory and the pivot reaction (λ ∝ mass: the motion alone does not see it).
+    return jnp.sum(sol.q[:, :3] ** 2) + 1e-6 * jnp.sum(sol.lam[:, :3] ** 2)
+
+
+@pytest.fixture(scope="module")
+def rigid():
+    return jax.jit(rigid_loss), jax.jit(jax.grad(rigid_loss)), jax.jit(jax.jacfwd(rigid_loss))
+
+
+def test_rigid_pendulum_gradients_match_finite_differences(rigid):
+    # The q0 offset s = 1e-3 moves the loss by ~1e-6 per unit: an absolute step of 1e-7 would
+    # drown in solver noise (measured: 2.6e-4 relative), 1e-6 gives 1.7e-8.
+    check(*rigid, RIGID_P, RIGID_NAMES, rel=[1e-4, 1e-4, 1e-4, 1e-3])
+
+
+def test_hht_checkpointed_gradient_matches_finite_difference():
+    """HHT carries the eq.-5 accelerations of the previous step, so the history term is
+    differentiated too; `checkpoint` recomputes steps in the backward pass."""
+    solver = tj.TLISMNI(tj.HHT(alpha=-0.1), rtol=1e-12, atol=1e-12, inner_tol=1e-14)
+    rest = jnp.array(RIGID_P[1:])
+    f = lambda p: rigid_loss(jnp.concatenate([p, rest]), solver, checkpoint=7)  # noqa: E731
+    p = np.array([0.4])
+    g = float(jax.jit(jax.grad(f))(p)[0])
+    fd = central_difference(jax.jit(f), p, 0)
+    assert abs(g - fd) <= FD_RTOL * abs(fd), (g, fd)
+
+
+# ---- the flexible pendulum: E and density, as leaves of the Model ------------------------------
+
+
+def flexible_loss(model, t1=0.05, dt=2.5e-4, solver=TIGHT):
+    sol = tj.simulate(model, solver, 0.0, t1, dt, saveat=tj.SaveAt(every=20))
+    tip = tj.beam_position(model, sol, xi=1.0)
+    return jnp.sum(tip**2) + 1e-4 * jnp.sum(sol.lam**2)
+
+
+def check_leaves(loss, model, leaves):
+    """`eqx.filter_grad` of a function of the Model itself against central differences of
+    the named mesh leaves (perturbed with `eqx.tree_at`)."""
+    g = eqx.filter_jit(eqx.filter_grad(loss))(model)
+    f = eqx.filter_jit(loss)
+    for name in leaves:
+        get = lambda m, name=name: getattr(m.meshes[0], name)  # noqa: E731
+        x = get(model)
+        h = 1e-4 * x
+        fd = (f(eqx.tree_at(get, model, x + h)) - f(eqx.tree_at(get, model, x - h))) / (2 * h)
+        assert abs(get(g) - fd) <= FD_RTOL * abs(fd), (name, get(g), fd)
+    return g
+
+
+def test_flexible_pendulum_gradients_match_finite_differences():
+    model = tj.scenes.flexible_pendulum(n_elements=2, element="planar_cable")
+    g = check_leaves(flexible_loss, model, ["young", "density"])
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(eqx.filter(g, eqx.is_array)))
+
+
+@pytest.mark.slow
+def test_fully_parameterized_beam_gradient():
+    """The paper's element kind (continuum mechanics, Poisson remedy), a short run. Its
+    round-off floor lies above 1e-12 (the stress scale is larger), so rtol = atol = 1e-11:
+    the finite-difference noise is then ~1e-11 / 1e-4 = 1e-7, still inside the bound."""
+    model = tj.scenes.flexible_pendulum(n_elements=1, element="planar_beam")
+    solver = tj.TLISMNI(rtol=1e-11, atol=1e-11, inner_tol=1e-14)
+    check_leaves(lambda m: flexible_loss(m, t1=0.004, dt=1e-4, solver=solver), model,
+                 ["young", "density"])  # fmt: skip
