@@ -306,12 +306,121 @@ def test_simulate_failure_exits_1(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "x.npz").exists()
 
 
+# ---- `tlismni fit` --------------------------------------------------------------------------
+
+# A small identification: the planar cable pendulum with 2 elements (its outer loop needs
+# dt <= 5e-4), 100 steps to 50 ms sampled every 10 steps (11 tip positions, 22 values), E from
+# 1.5x the truth 2e7 N/m², noise σ = 1e-5 m (the default), seed 0.
+FIT_ARGS = ["fit", "--fixed", "n_elements=2", "--dt", "5e-4", "--t1", "0.05", "--every", "10",
+            "--fit", "young=3e7", "--truth", "young=2e7"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fit")
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = cli.main([*FIT_ARGS, "--out", str(out)])
+    assert code == 0
+    return out, json.loads((out / "fit.json").read_text(encoding="utf-8")), buf.getvalue()
+
+
+def test_fit_recovers_young_and_writes_results(fitted):
+    out, r, text = fitted
+    for name in ("fit_trajectory.png", "fit_convergence.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == PNG_MAGIC and len(data) > 10_000, name
+    s = r["setup"]
+    assert s["scene"] == "flexible_pendulum" and s["observe"] == "tip"
+    assert s["fixed"] == {"element": "planar_cable", "n_elements": 2}
+    assert (s["dt"], s["t1"], s["every"], s["noise_m"], s["seed"]) == (5e-4, 0.05, 10, 1e-5, 0)
+    assert r["n_samples"] == 11 and r["truth"] == {"young": 2e7}
+    assert r["initial"] == {"young": 3e7} and r["converged"] is True
+    assert 1 <= r["iterations"] < 50
+    assert len(r["losses"]) == len(r["history"]["young"]) == r["iterations"] + 1
+    assert r["history"]["young"][0] == 3e7 and r["history"]["young"][-1] == r["params"]["young"]
+    # From the start loss, E → 1.5 E moves the 22 tip values by 5.3e-4 m (root sum of
+    # squares), i.e. |∂y/∂ln E| ≈ 1.3e-3 m: σ = 1e-5 m of noise gives a Cramér-Rao standard
+    # deviation of ln E of σ/|∂y/∂ln E| ≈ 0.8 %. Measured 0.66 % (seed 0); 3 % is ~4σ, and a
+    # wrong gradient or a fit that stalls at the start (50 % off) fails it.
+    rel = abs(r["params"]["young"] / 2e7 - 1)
+    assert rel < 0.03 and r["relative_error"]["young"] == pytest.approx(rel)
+    # The misfit falls from the start's by > 100x to the noise floor.
+    assert r["losses"][-1] == r["loss"] < r["losses"][0] / 100
+    assert r["compile_time_s"] > 0 and r["run_time_s"] > 0
+    assert set(r["machine"]) >= {"processor", "cpu_count", "jax_devices"}
+    assert "young" in text and "rel. error" in text and "converged" in text
+
+
+def _fit_error(capsys, tmp_path, args):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["fit", "--out", str(tmp_path / "out"), *args])
+    assert e.value.code == 2
+    assert not (tmp_path / "out").exists()
+    return capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "args, fix",
+    [([], "--fit NAME=GUESS"),
+     (["--fit", "young=3e7", "--data", "x.npz", "--truth", "young=2e7"], "one or the other"),
+     (["--fit", "yung=3e7"], "has no parameter yung; it takes n_elements, element, length"),
+     (["--fit", "young"], "expected NAME=VALUE (e.g. young=2e7)"),
+     (["--fit", "young=abc"], "young: 'abc' is not a number"),
+     (["--fixed", "n_elements"], "expected NAME=VALUE"),
+     (["--fit", "n_elements=3"], "hold it with --fixed n_elements=VALUE"),
+     (["--fit", "young=3e7", "--fixed", "young=2e7"], "drop one"),
+     (["--fit", "young=-1"], "guesses must be > 0"),
+     (["--fit", "young=3e7", "--truth", "density=7000"], "give a truth only for --fit"),
+     (["--fit", "damping=1e-4"], "synthetic data needs --truth damping=VALUE"),
+     (["--fit", "young=3e7", "--fixed", "element=rope"], "cannot build flexible_pendulum")],
+)  # fmt: skip
+def test_fit_bad_arguments_exit_2(tmp_path, capsys, args, fix):
+    assert fix in _fit_error(capsys, tmp_path, args)
+
+
+def test_fit_bad_data_files_exit_2(tmp_path, capsys):
+    np.savez(tmp_path / "ts_only.npz", ts=np.linspace(0, 0.05, 11))
+    (tmp_path / "corrupt.npz").write_bytes(b"PK\x03\x04 not really a zip archive")
+    for name, fix in [("ts_only.npz", "missing array(s) y (it has ts)"),
+                      ("corrupt.npz", "cannot read it as an .npz archive"),
+                      ("absent.npz", "cannot read it")]:  # fmt: skip
+        err = _fit_error(capsys, tmp_path, ["--fit", "young=3e7", "--data", str(tmp_path / name)])
+        assert fix in err, name
+
+
+def test_fit_not_converged_exits_1(tmp_path, capsys, monkeypatch):
+    # Measured data (no truth) and a stand-in for tj.fit that stops without converging: the
+    # results are still written, the exit code is 1.
+    start_loss, fix = 2e-3, "raise --max-iterations"
+    ts, y = np.linspace(0.0, 0.05, 11), np.full((11, 2), 0.4)
+    np.savez(tmp_path / "data.npz", ts=ts, y=y)
+    result = tj.FitResult(
+        params={"young": 2.9e7}, initial={"young": 3e7}, loss=1e-3,
+        losses=np.array([start_loss, 1e-3]), history={"young": np.array([3e7, 2.9e7])},
+        iterations=1, converged=False, message="stopped after 1 iterations without converging",
+        compile_time=0.1, run_time=0.1, prediction=y, initial_prediction=y,
+    )  # fmt: skip
+    monkeypatch.setattr(tj, "fit", lambda *a, **k: result)
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as e:
+        cli.main(["fit", "--fit", "young=3e7", "--dt", "5e-4", "--data", str(tmp_path / "data.npz"),
+                  "--out", str(out)])  # fmt: skip
+    assert e.value.code == 1
+    assert fix in capsys.readouterr().err
+    r = json.loads((out / "fit.json").read_text(encoding="utf-8"))
+    assert r["converged"] is False and r["truth"] is None and r["relative_error"] is None
+    assert r["losses"][0] == start_loss
+    assert r["setup"]["data"] == str(tmp_path / "data.npz") and r["setup"]["t1"] == 0.05
+    assert (out / "fit_trajectory.png").exists() and (out / "fit_convergence.png").exists()
+
+
 def test_help(capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(["--help"])
     assert e.value.code == 0
     text = capsys.readouterr().out
-    assert "paper" in text and "simulate" in text
+    assert "paper" in text and "simulate" in text and "fit" in text
 
 
 def test_python_dash_m():

@@ -114,7 +114,7 @@ def fit(
 
     **Returns:** a [`FitResult`][]. A trial point where the simulation fails (e.g. a line
     search step to a stiffness the step size cannot carry) counts as infinite loss, so the
-    line search backs off from it.
+    line search backs off from it; a failure at the starting guess is a `ValueError`.
     """
     import optax
 
@@ -182,11 +182,17 @@ def fit(
         return optax.apply_updates(u, updates), state, value
 
     u = {n: jnp.zeros((), jnp.result_type(float)) for n in names}
-    state = optimizer.init(u)
-    predict_jit = jax.jit(lambda u: predict(u)[0])
+    # optax's initial state has weak-typed leaves (e.g. L-BFGS's line-search info) that the
+    # updated state lacks: made strong, `update` compiles once instead of again at iteration 2.
+    state = jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), optimizer.init(u))
+    predict_jit = jax.jit(predict)
 
     start = time.perf_counter()
-    initial_prediction = np.asarray(predict_jit(u))
+    initial_prediction, ok = predict_jit(u)
+    if not bool(ok):
+        raise ValueError(f"the simulation fails at the starting guess {theta0}: choose another "
+                         "start, or a smaller dt.")  # fmt: skip
+    initial_prediction = np.asarray(initial_prediction)
     first = time.perf_counter()
     jax.block_until_ready(update.lower(u, state).compile())
     compile_time = time.perf_counter() - first + _compile_part(predict_jit, u, start, first)
@@ -209,7 +215,7 @@ def fit(
         if step <= xtol:
             converged = True
             break
-    prediction = np.asarray(predict_jit(u))
+    prediction = np.asarray(predict_jit(u)[0])
     final_loss = float(np.sum((prediction - np.asarray(y)) ** 2) / float(scale))
     losses.append(final_loss)
     run_time = time.perf_counter() - run_start

@@ -8,6 +8,13 @@
                    [--integrator newmark|hht] [--alpha -0.05] [--tol 1e-8] [--every 1]
         Run one of `tlismni_jax.scenes.SCENES` and save the trajectory as an npz file (numeric
         arrays and string arrays only: it loads with `np.load(..., allow_pickle=False)`).
+    tlismni fit --fit NAME=GUESS [--fit ...] --out DIR [--scene flexible_pendulum]
+                [--fixed NAME=VALUE ...] [--dt 1.25e-4] [--observe tip|q]
+                [--data FILE.npz | --truth NAME=VALUE ... [--noise 1e-5] [--seed 0]
+                 [--t1 0.5] [--every 20]] [--max-iterations 50]
+        Identify scene parameters (`tlismni_jax.fit`) from a measured trajectory (npz with
+        arrays ts and y) or from synthetic noisy data; print a table, write `fit.json`,
+        `fit_trajectory.png` and `fit_convergence.png`. Exit code 1 when it does not converge.
 
 `python -m tlismni_jax.cli` is the same command.
 """
@@ -866,6 +873,280 @@ def cmd_simulate(args, parser) -> int:
     return 0
 
 
+# ---- `tlismni fit` -----------------------------------------------------------------------------
+
+#: Scene keywords `tlismni fit` holds fixed unless --fixed says otherwise.
+FIT_DEFAULT_FIXED = {"flexible_pendulum": {"element": "planar_cable", "n_elements": 3}}
+FIT_OBSERVE = ("tip", "q")
+
+
+def _scalar(s):
+    """int, else float, else the string itself."""
+    for convert in (int, float):
+        try:
+            return convert(s)
+        except ValueError:
+            pass
+    return s
+
+
+def _number(s):
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be finite; got {s!r}")
+    return v
+
+
+def _assignment(convert):
+    """An argparse type for NAME=VALUE; returns (name, convert(value))."""
+
+    def parse(s):
+        name, sep, value = (part.strip() for part in s.partition("="))
+        if not (sep and name.isidentifier() and value):
+            raise argparse.ArgumentTypeError(f"expected NAME=VALUE (e.g. young=2e7); got {s!r}")
+        try:
+            return name, convert(value)
+        except argparse.ArgumentTypeError as e:
+            raise argparse.ArgumentTypeError(f"{name}: {e}") from None
+
+    return parse
+
+
+def _non_negative_float(s):
+    v = float(s)
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0; got {s!r}")
+    return v
+
+
+def _pairs(parser, items, option):
+    out = {}
+    for name, value in items or ():
+        if name in out:
+            parser.error(f"{option} {name}= is given twice; give each parameter once")
+        out[name] = value
+    return out
+
+
+def _observer(model, kind):
+    """(observe(model, sol) -> (S, k) array, column labels, description) for --observe."""
+    import tlismni_jax as tj
+
+    if kind == "q":
+        return (lambda m, sol: sol.q), model.coordinate_names(), "coordinates q"
+    if model.meshes:
+        axes = ["x", "y", "z"][: model.meshes[0].element.dim]
+        return (lambda m, sol: tj.beam_position(m, sol, xi=1.0)), axes, "tip position (xi = 1)"
+    bodies = model.bodies
+    dim = bodies.frame.dim
+    idx = np.asarray(bodies.index.array)[0, :dim]  # a body's first coordinates: its CG position
+    return ((lambda m, sol: sol.q[:, idx]), ["x", "y", "z"][:dim],
+            f"CG position of body {bodies.names[0]!r}")  # fmt: skip
+
+
+def _fit_inputs(args, parser, scene):
+    """Validate the names and values; returns (fixed, guess, truth or None)."""
+    import inspect
+
+    keywords = inspect.signature(scene).parameters
+    fixed = {**FIT_DEFAULT_FIXED.get(args.scene, {}), **_pairs(parser, args.fixed, "--fixed")}
+    guess = _pairs(parser, args.fit, "--fit")
+    truth = _pairs(parser, args.truth, "--truth")
+    known = ", ".join(keywords)
+    if not guess:
+        parser.error("give at least one parameter to identify: --fit NAME=GUESS (e.g. --fit "
+                     f"young=3e7); {args.scene} takes {known}")  # fmt: skip
+    if args.data is not None and (truth or args.noise is not None or args.seed is not None):
+        parser.error("--data gives measured data; --truth, --noise and --seed make synthetic "
+                     "data: use one or the other")  # fmt: skip
+    if args.data is not None and (args.t1 is not None or args.every is not None):
+        parser.error("with --data the samples' times ts set the run: drop --t1 and --every")
+    for option, names in (("--fixed", fixed), ("--fit", guess), ("--truth", truth)):
+        if unknown := [n for n in names if n not in keywords]:
+            parser.error(f"{option}: {args.scene} has no parameter {', '.join(unknown)}; it "
+                         f"takes {known}")  # fmt: skip
+    for name, v in guess.items():
+        default = keywords[name].default
+        if name == "dtype" or isinstance(default, (bool, int, str)):
+            parser.error(f"--fit {name}: only float keywords can be fitted ({args.scene}'s "
+                         f"{name} defaults to {default!r}); hold it with --fixed {name}=VALUE")
+        if name in fixed:
+            parser.error(f"--fit {name} is also held fixed (--fixed {name}=...): drop one")
+        if v <= 0:
+            parser.error(f"--fit {name}={v:g}: guesses must be > 0 (the fit works on "
+                         "log(parameter))")  # fmt: skip
+    if extra := sorted(set(truth) - set(guess)):
+        parser.error(f"--truth {', '.join(extra)}: not fitted; give a truth only for --fit "
+                     "parameters (hold the others with --fixed NAME=VALUE)")  # fmt: skip
+    if args.data is not None:
+        return fixed, guess, None
+    for name in guess:
+        if name not in truth:
+            default = keywords[name].default
+            if not isinstance(default, (int, float)) or isinstance(default, bool):
+                parser.error(f"synthetic data needs --truth {name}=VALUE ({args.scene}'s "
+                             f"default is {default!r}), or give measured data with --data")
+            truth[name] = float(default)
+    return fixed, guess, truth
+
+
+def _load_data(parser, path):
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise ValueError("not an .npz archive")
+            if missing := sorted({"ts", "y"} - set(z.files)):
+                parser.error(f"--data {path}: missing array(s) {', '.join(missing)} (it has "
+                             f"{', '.join(z.files) or 'none'}); it needs ts (times, s) and y "
+                             "(the measurements, one row per time)")  # fmt: skip
+            return np.asarray(z["ts"], dtype=float), np.asarray(z["y"], dtype=float)
+    except AttributeError:  # np.load gave a plain array (.npy) without a context manager
+        parser.error(f"--data {path}: not an .npz archive with arrays ts and y")
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        parser.error(f"--data {path}: cannot read it as an .npz archive with arrays ts and y "
+                     f"({e})")  # fmt: skip
+
+
+def cmd_fit(args, parser) -> int:
+    import tlismni_jax as tj
+
+    scene = tj.scenes.SCENES[args.scene]
+    fixed, guess, truth = _fit_inputs(args, parser, scene)
+    try:
+        model0 = scene(**fixed, **(truth or guess))
+    except (TypeError, ValueError) as e:
+        parser.error(f"cannot build {args.scene} with {fixed | (truth or guess)}: {e}")
+    observe, columns, what = _observer(model0, args.observe)
+    solver = tj.TLISMNI()
+    setup = {"scene": args.scene, "fixed": fixed, "observe": args.observe,
+             "observation": what, "dt": args.dt, "max_iterations": args.max_iterations}  # fmt: skip
+
+    if truth is None:
+        ts, y = _load_data(parser, args.data)
+        setup.update(data=str(args.data), t0=float(ts[0]), t1=float(ts[-1]))
+        clean, data_time = None, 0.0
+    else:
+        every = 20 if args.every is None else args.every
+        t1 = 0.5 if args.t1 is None else args.t1
+        n = math.floor(t1 / (every * args.dt) + 1e-9)
+        if n < 1:
+            parser.error(f"--t1 {t1:g} is shorter than one sample interval --every {every} × "
+                         f"--dt {args.dt:g}; raise --t1 or lower --every")  # fmt: skip
+        if abs(n * every * args.dt - t1) > 1e-9 * t1:
+            print(f"tlismni fit: t1 = {n * every * args.dt:g} s (a whole number of samples "
+                  f"every {every * args.dt:g} s)")  # fmt: skip
+        ts = np.arange(n + 1) * (every * args.dt)
+        noise = 1e-5 if args.noise is None else args.noise
+        seed = 0 if args.seed is None else args.seed
+        start = time.perf_counter()
+        try:
+            sol = tj.simulate(model0, solver, 0.0, ts[-1], args.dt, saveat=tj.SaveAt(every=every))
+        except tj.SimulationError as e:
+            print(f"tlismni fit: the synthetic data's simulation (truth {truth}) failed at step "
+                  f"{e.step} (t = {e.t:.6g} s): {e.reason}", file=sys.stderr)  # fmt: skip
+            return 1
+        clean = np.asarray(observe(model0, sol))
+        data_time = time.perf_counter() - start
+        y = clean + noise * np.random.default_rng(seed).standard_normal(clean.shape)
+        setup.update(t0=0.0, t1=float(ts[-1]), every=every, noise_m=noise, seed=seed)
+
+    try:
+        res = tj.fit(scene, guess, (ts, y), observe, dt=args.dt, fixed=fixed, solver=solver,
+                     max_iterations=args.max_iterations)  # fmt: skip
+    except ValueError as e:
+        parser.error(str(e))
+
+    rel = None if truth is None else {n: abs(res.params[n] - truth[n]) / abs(truth[n])
+                                      for n in guess}  # fmt: skip
+    results = _jsonable({
+        "setup": setup, "params": res.params, "initial": res.initial, "truth": truth,
+        "relative_error": rel, "loss": res.loss, "losses": res.losses, "history": res.history,
+        "iterations": res.iterations, "converged": res.converged, "message": res.message,
+        "compile_time_s": res.compile_time, "run_time_s": res.run_time,
+        "data_time_s": data_time, "n_samples": len(ts), "machine": _machine(),
+    })  # fmt: skip
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(results, indent=2, allow_nan=False, ensure_ascii=False)
+    (out / "fit.json").write_text(text + "\n", encoding="utf-8")
+    _fit_figures(out, ts, y, clean, res, truth, columns, what)
+
+    print(f"{'parameter':<16} {'truth':>12} {'start':>12} {'fitted':>12} {'rel. error':>10}")
+    for n in guess:
+        t = None if truth is None else truth[n]
+        print(f"{n:<16} {_fmt(t, '12.5e'):>12} {res.initial[n]:12.5e} {res.params[n]:12.5e} "
+              f"{_fmt(None if rel is None else rel[n], '10.2e'):>10}")  # fmt: skip
+    print(f"{res.message}; loss {res.losses[0]:.3e} -> {res.loss:.3e} (Σ(pred − y)²/Σy², "
+          f"{len(ts)} samples of the {what}); compile {res.compile_time:.1f} s, "
+          f"run {res.run_time:.1f} s")  # fmt: skip
+    if stuck := [n for n in guess if np.all(res.history[n] == res.initial[n])]:
+        print(f"note: {', '.join(stuck)} never moved from the start: the data may not depend "
+              "on it (e.g. a rigid pendulum's motion does not depend on its density)")
+    print(f"wrote {out / 'fit.json'}, fit_trajectory.png, fit_convergence.png")
+    if not res.converged:
+        print(f"tlismni fit: not converged: {res.message} (raise --max-iterations)",
+              file=sys.stderr)  # fmt: skip
+        return 1
+    return 0
+
+
+def _fit_figures(out, ts, y, clean, res, truth, columns, what):
+    """fit_trajectory.png (data, initial and fitted prediction) and fit_convergence.png."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    y2 = y.reshape(len(ts), -1)
+    span = np.ptp(y2, axis=0)
+    shown = sorted(np.argsort(-span)[: min(3, y2.shape[1])])  # the columns that move most
+    fig, axes = plt.subplots(len(shown) + 1, 1, figsize=(8, 2.2 * len(shown) + 2.4),
+                             sharex=True)  # fmt: skip
+    pred, init = (np.asarray(p).reshape(len(ts), -1) for p in
+                  (res.prediction, res.initial_prediction))  # fmt: skip
+    for ax, j in zip(axes, shown, strict=False):
+        ax.plot(ts, y2[:, j], "k.", ms=3, label="data")
+        ax.plot(ts, init[:, j], "C1--", lw=1.2, label="initial guess")
+        ax.plot(ts, pred[:, j], "C0-", lw=1.2, label="fitted")
+        ax.set_ylabel(f"{columns[j]} (m)" if len(columns) <= 3 else columns[j])
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, ncol=3)
+    axes[0].set_title(f"{what}: data vs initial and fitted prediction", fontsize=10)
+    for j in shown:
+        axes[-1].plot(ts, pred[:, j] - y2[:, j], lw=1.0, label=columns[j])
+    axes[-1].set_ylabel("fitted − data (m)" if len(columns) <= 3 else "fitted − data")
+    axes[-1].set_xlabel("time t (s)")
+    axes[-1].ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
+    axes[-1].legend(fontsize=8, ncol=3)
+    axes[-1].grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "fit_trajectory.png", dpi=120)
+    plt.close(fig)
+
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    its = np.arange(len(res.losses))
+    a1.semilogy(its, np.maximum(res.losses, 1e-300), "ko-", ms=3)
+    a1.set_ylabel("loss Σ(pred − y)²/Σy²")
+    a1.grid(alpha=0.3)
+    ref = truth or res.params
+    for n, h in res.history.items():
+        a2.semilogy(np.arange(len(h)), np.maximum(np.abs(h - ref[n]) / abs(ref[n]), 1e-17),
+                    "o-", ms=3, label=n)  # fmt: skip
+    a2.set_ylabel("|θ − θ_true| / θ_true" if truth else "|θ − θ_fitted| / θ_fitted")
+    a2.set_xlabel("iteration")
+    a2.legend(fontsize=8)
+    a2.grid(alpha=0.3)
+    a1.set_title(f"fit convergence ({res.message})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out / "fit_convergence.png", dpi=120)
+    plt.close(fig)
+
+
 # ---- entry point -------------------------------------------------------------------------------
 
 
@@ -926,6 +1207,48 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--every", type=_positive_int, default=1,
                    help="save every N-th step, default 1")  # fmt: skip
     p.add_argument("--out", required=True, metavar="FILE.npz", help="output file")
+
+    p = sub.add_parser(
+        "fit",
+        help="identify scene parameters from a trajectory; write fit.json and figures",
+        description="Fit float keywords of a scene (e.g. the flexible pendulum's young and "
+        "damping) to a measured trajectory (--data) or to synthetic data made with --truth and "
+        "noise, by tlismni_jax.fit (gradients through the simulation, L-BFGS on log θ). Prints "
+        "a table, writes DIR/fit.json, DIR/fit_trajectory.png and DIR/fit_convergence.png; "
+        "exits 1 when the fit does not converge.",
+    )
+    p.add_argument("--scene", choices=names, default="flexible_pendulum",
+                   help="scene, default flexible_pendulum; one of: " + ", ".join(names))
+    p.add_argument("--fixed", action="append", type=_assignment(_scalar), metavar="NAME=VALUE",
+                   help="scene keyword held fixed (int, float or string; repeatable); the "
+                   "flexible pendulum defaults to element=planar_cable n_elements=3")
+    p.add_argument("--fit", action="append", type=_assignment(_number), metavar="NAME=GUESS",
+                   help="parameter to identify and its starting guess (> 0; repeatable, at "
+                   "least one), e.g. young=3e7")  # fmt: skip
+    p.add_argument("--dt", type=_positive_float, default=1.25e-4,
+                   help="time step (s), default 1.25e-4 (the planar cable's fixed-point outer "
+                   "loop needs dt <= 2.5e-4 with 3 elements, 5e-4 with 2, and 1.25e-4 with "
+                   "Kelvin-Voigt damping 3e-4 at E up to 3e7)")  # fmt: skip
+    p.add_argument("--t1", type=_positive_float, default=None,
+                   help="synthetic data: end time (s), default 0.5")
+    p.add_argument("--every", type=_positive_int, default=None,
+                   help="synthetic data: a sample every N steps, default 20 (2.5 ms)")
+    p.add_argument("--observe", choices=FIT_OBSERVE, default="tip",
+                   help="what is measured: tip (the beam's free end, xi = 1; a rigid scene's "
+                   "first body's CG) or q (all coordinates); default tip")  # fmt: skip
+    p.add_argument("--data", type=Path, metavar="FILE.npz",
+                   help="measured data: arrays ts (uniform times, spacing a multiple of --dt) "
+                   "and y (len(ts) rows shaped like --observe)")  # fmt: skip
+    p.add_argument("--truth", action="append", type=_assignment(_number), metavar="NAME=VALUE",
+                   help="synthetic data: the true value of a fitted parameter (repeatable; "
+                   "default: the scene's default)")  # fmt: skip
+    p.add_argument("--noise", type=_non_negative_float, default=None,
+                   help="synthetic data: Gaussian noise σ (m), default 1e-5")
+    p.add_argument("--seed", type=int, default=None,
+                   help="synthetic data: noise seed, default 0")
+    p.add_argument("--max-iterations", type=_positive_int, default=50,
+                   help="optimizer iterations at most, default 50")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     return parser
 
 
@@ -934,10 +1257,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     # the parser of the subcommand, for its error messages (usage line names the subcommand)
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    if args.command == "paper":
-        code = cmd_paper(args, sub.choices["paper"])
-    else:
-        code = cmd_simulate(args, sub.choices["simulate"])
+    commands = {"paper": cmd_paper, "simulate": cmd_simulate, "fit": cmd_fit}
+    code = commands[args.command](args, sub.choices[args.command])
     if code:
         sys.exit(code)
     return code
