@@ -15,8 +15,6 @@ if _os.environ.get("TLISMNI_JAX_X64", "1") != "0":
 
 from . import scenes as scenes
 from ._analysis import area_ratio as area_ratio
-from ._fit import FitResult as FitResult
-from ._fit import fit as fit
 from ._analysis import beam_position as beam_position
 from ._analysis import constraint_residuals as constraint_residuals
 from ._analysis import deformation_gradient as deformation_gradient
@@ -26,6 +24,10 @@ from ._analysis import natural_frequencies as natural_frequencies
 from ._analysis import static_equilibrium as static_equilibrium
 from ._analysis import system_nonzeros as system_nonzeros
 from ._analysis import zero_crossings as zero_crossings
+from ._baselines.diffrax_ode import DiffraxSolution as DiffraxSolution
+from ._baselines.diffrax_ode import simulate_diffrax as simulate_diffrax
+from ._fit import FitResult as FitResult
+from ._fit import fit as fit
 from ._integrator.newmark import HHT as HHT
 from ._integrator.newmark import AbstractNewmarkFamily as AbstractNewmarkFamily
 from ._integrator.newmark import Newmark as Newmark
