@@ -20,6 +20,10 @@ inner tolerance and round-off. `TLISMNI.step` is a pure function of (model, stat
 Equations 9 and 10 are written in the paper as n × n systems [C_q; I_in] x = [rhs; 0]. The
 identity rows fix the independent components, so the systems are solved in their exactly
 equivalent reduced form C_qd x_d = rhs − C_qi x_i (with x_i = 0 in eq. 9).
+
+Derivatives (`jax.grad`, `jax.jacfwd`) of a step are those of its converged solution, by the
+implicit function theorem applied to each loop (`_inner_loop_jvp`, `_outer_loop_jvp`,
+`_project_positions_jvp` at the end of this module; see `implicit.py`).
 """
 
 from __future__ import annotations
@@ -374,9 +378,7 @@ class TLISMNI(eqx.Module):
             return piv[-1] > rank_tol * piv[0]
 
         rank_ok_q0 = full_rank(kin.constraint_jacobian(model, q, t0))
-        rank_ok = rank_ok_q0
-
-        q, position_ok = _project_positions(model, q, t0, rank_ok, solver=self)
+        q, position_ok = _project_positions(model, q, t0, rank_ok_q0, solver=self)
         Cq = kin.constraint_jacobian(model, q, t0)
         # Rank deficient at q0, or at a projected configuration that meets the constraints:
         # redundant constraints. (A projection that fails usually ends rank deficient too —
@@ -481,9 +483,10 @@ def _project_positions_jvp(primals, tangents, *, solver):
     F_z dz = −F_p dp with z = (q, w), one dense (n + m) solve at the start of a run."""
     model, q0, t0, rank_ok = primals
     q, w, ok = solver._project(model, q0, t0, rank_ok)
-    if implicit.all_none(tangents) or model.n_constraints == 0:
-        t_q0 = implicit.materialise((q0,), tangents[1:2])[0]
-        return (q, ok), (t_q0, None)
+    if model.n_constraints == 0:  # nothing to project: q = q0
+        return (q, ok), (tangents[1], None)
+    if implicit.all_none(tangents):
+        return (q, ok), (None, None)
     n = q.shape[0]
 
     def F(z, model, q0, t0):
