@@ -1,0 +1,74 @@
+"""Structural sparsity patterns (`tlismni_jax._linalg.patterns`) against the numerical
+nonzeros of M, C_q and the eq.-5 matrix formed densely (these small models only).
+
+A structural pattern must contain every numerical nonzero at any configuration; we check at
+q0 and at a random perturbation of it (which lifts accidental zeros, e.g. of a straight beam).
+The patterns are structural supersets: assembled mass entries of a uniform mesh can cancel at
+shared nodes (the cable's ±11l/210), and a centred section zeroes the first moments ∫y, ∫z of
+the fully parameterized beam; both are kept in the pattern.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_joints_forces import build_zoo2, build_zoo3
+
+import tlismni_jax as tj
+from tlismni_jax._linalg import patterns
+from tlismni_jax._system import kinematics as kin
+
+MODELS = {
+    "rigid_pendulum": lambda: tj.scenes.rigid_pendulum(),
+    "beam": lambda: tj.scenes.flexible_pendulum(n_elements=3),
+    "planar_cable": lambda: tj.scenes.flexible_pendulum(n_elements=3, element="planar_cable"),
+    "cholesky_cable": lambda: tj.scenes.flexible_pendulum(n_elements=3, element="cable",
+                                                          cholesky=True),
+    "zoo3": lambda: build_zoo3()[0],
+    "zoo2": lambda: build_zoo2()[0],
+}  # fmt: skip
+
+
+@eqx.filter_jit
+def dense_matrices(model, q):
+    return model.mass_matrix(q), kin.constraint_jacobian(model, q, jnp.asarray(0.3, q.dtype))
+
+
+def dense_nonzeros(A):
+    r, c = np.nonzero(np.abs(np.asarray(A)) > 0)
+    return r, c
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_patterns_contain_numerical_nonzeros(name):
+    model = MODELS[name]()
+    M_p, C_p = patterns.mass_pattern(model), patterns.constraint_pattern(model)
+    A_p = patterns.augmented_pattern(model)
+    n, m = model.n_coordinates, model.n_constraints
+    assert M_p.shape == (n, n) and C_p.shape == (m, n) and A_p.shape == (n + m, n + m)
+    assert A_p.nnz == M_p.nnz + 2 * C_p.nnz
+    rng = np.random.default_rng(0)
+    for q in (model.q0, model.q0 + 1e-2 * jnp.asarray(rng.standard_normal(n))):
+        M, Cq = dense_matrices(model, q)
+        assert np.all(M_p.contains(*dense_nonzeros(M))), "M"
+        assert np.all(C_p.contains(*dense_nonzeros(Cq))), "C_q"
+        A = np.block([[np.asarray(M), np.asarray(Cq).T], [np.asarray(Cq), np.zeros((m, m))]])
+        assert np.all(A_p.contains(*dense_nonzeros(A))), "eq. 5"
+
+
+def test_mesh_mass_pattern_is_banded_and_linear_in_elements():
+    """M = m ⊗ I: each of the d directions couples the 2·slots nodal unknowns of an element,
+    shared nodes overlapping — (n_el·(2s)² − (n_el − 1)·s²)·d entries."""
+    for n_el in (2, 8, 32):
+        model = tj.scenes.flexible_pendulum(n_elements=n_el, element="cable")
+        s, d = 2, 3
+        assert patterns.mass_pattern(model).nnz == (n_el * (2 * s) ** 2 - (n_el - 1) * s**2) * d
+    chol = tj.scenes.flexible_pendulum(n_elements=8, element="cable", cholesky=True)
+    assert patterns.mass_pattern(chol).nnz == chol.n_coordinates
+
+
+def test_pattern_rejects_out_of_range_entries():
+    with pytest.raises(ValueError, match="outside"):
+        patterns.Pattern.from_pairs((2, 2), [0, 2], [0, 0])
