@@ -1,0 +1,88 @@
+"""Banded Cholesky factorization and solves, in JAX (issue 5 groundwork).
+
+Our own kernel, because JAX has none: `jax.scipy.linalg` has no banded solver, and
+`jax.experimental.sparse.linalg.spsolve` neither vmaps nor runs natively on the CPU. The ANCF
+scalar mass matrix m of a mesh (M = m ⊗ I) is symmetric positive definite and banded with
+half-bandwidth b = 2·slots − 1 in node order, so it factors in O(N b²) and solves in O(N b)
+— linear in the number of elements — and, being constant, it factors once per simulation.
+
+Storage is LAPACK's lower band form: `band[i, k] = A[i, i − k]` for k = 0 … b (the entries
+outside the matrix, k > i, must be zero). The loops are `lax.scan`s over rows carrying a
+window of the last b rows, so everything here is jit-able, vmap-able and differentiable
+(forward and reverse mode, through the scans).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+
+def to_band(A, b: int):
+    """Lower band storage of a dense symmetric matrix (for tests and small models)."""
+    n = A.shape[0]
+    i = np.arange(n)[:, None]
+    k = np.arange(b + 1)[None, :]
+    j = i - k
+    return jnp.where(j >= 0, A[i, np.clip(j, 0, n - 1)], 0.0)
+
+
+def cholesky(band):
+    """The lower Cholesky factor L (A = L Lᵀ) of an SPD band matrix, in band storage."""
+    n, w = band.shape
+    b = w - 1
+    dtype = band.dtype
+    if b == 0:  # diagonal
+        return jnp.sqrt(band)
+    # window[r] holds row i − b + r of L in band storage; rows before 0 are the identity's,
+    # so that the (zero) entries of A outside the matrix give zero entries of L.
+    window0 = jnp.zeros((b, w), dtype).at[:, 0].set(1.0)
+
+    def row(window, a_row):
+        new = jnp.zeros(w, dtype)
+        for k in range(b, 0, -1):  # L[i, i−k] for k = b … 1, left to right
+            # Σ over l = i−b … j−1 of L[i, l] L[j, l], j = i − k. L[i, l] is new[i − l];
+            # L[j, l] is window row (b − k) at offset j − l.
+            m = b - k  # number of earlier columns in the band of row i left of j
+            s = jnp.dot(new[k + 1 : k + 1 + m][::-1], window[b - k, 1 : 1 + m][::-1]) if m else 0.0
+            new = new.at[k].set((a_row[k] - s) / window[b - k, 0])
+        d = a_row[0] - jnp.sum(new[1:] ** 2)
+        new = new.at[0].set(jnp.sqrt(d))
+        return jnp.concatenate([window[1:], new[None]]), new
+
+    _, L = lax.scan(row, window0, band)
+    return L
+
+
+def solve(L, rhs):
+    """Solve A x = rhs with A = L Lᵀ (band factor from `cholesky`); rhs (n,) or (n, r)."""
+    if rhs.ndim == 2:
+        return jax.vmap(lambda r: solve(L, r), in_axes=1, out_axes=1)(rhs)
+    n, w = L.shape
+    b = w - 1
+    dtype = rhs.dtype
+    if b == 0:  # diagonal
+        return rhs / L[:, 0] ** 2
+
+    # Forward: y_i = (r_i − Σ_k L[i, i−k] y_{i−k}) / L[i, i]; carry the last b values of y.
+    def forward(prev, args):
+        l_row, r = args
+        y = (r - jnp.dot(l_row[1:], prev[::-1])) / l_row[0]
+        return jnp.concatenate([prev[1:], y[None]]), y
+
+    _, y = lax.scan(forward, jnp.zeros(b, dtype), (L, rhs))
+
+    # Backward: x_i = (y_i − Σ_k L[i+k, i] x_{i+k}) / L[i, i], with L[i+k, i] = L_band[i+k, k].
+    i = np.arange(n)[:, None]
+    k = np.arange(1, b + 1)[None, :]
+    below = jnp.where(i + k < n, L[np.clip(i + k, 0, n - 1), k], 0.0)  # (n, b): L[i+k, i]
+
+    def backward(nxt, args):
+        col, yi, d = args
+        x = (yi - jnp.dot(col, nxt)) / d
+        return jnp.concatenate([x[None], nxt[:-1]]), x
+
+    _, x = lax.scan(backward, jnp.zeros(b, dtype), (below, y, L[:, 0]), reverse=True)
+    return x
