@@ -68,3 +68,29 @@ def test_range_space_solve_matches_dense_augmented():
     x0, mu0 = range_space.solve_augmented(lambda B: banded.solve(L, B), Cq[:0], rq, rc[:0])
     np.testing.assert_allclose(x0, jnp.linalg.solve(A, rq), rtol=1e-10)
     assert mu0.shape == (0,)
+
+
+@pytest.mark.parametrize("element, cholesky", [
+    ("planar_cable", False), ("cable", True),
+    pytest.param("beam", False, marks=pytest.mark.slow),
+])  # fmt: skip
+def test_sparse_path_matches_dense_path(element, cholesky):
+    """TLISMNI(linear_solver="sparse") — eq. 5 by the range-space method with the banded mesh
+    mass factor — gives the dense path's trajectory to round-off."""
+    model = tj.scenes.flexible_pendulum(n_elements=3, element=element, cholesky=cholesky)
+    dt = 1e-4 if element == "beam" else 2.5e-4
+    runs = [tj.simulate(model, tj.TLISMNI(linear_solver=s), 0.0, 20 * dt, dt)
+            for s in ("dense", "sparse")]  # fmt: skip
+    scale = float(jnp.max(jnp.abs(runs[0].qdd)))
+    np.testing.assert_allclose(runs[1].q, runs[0].q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(runs[1].qdd, runs[0].qdd, rtol=0, atol=1e-9 * scale)
+    direct = model.mass_solve(model.q0, jnp.ones(model.n_coordinates))
+    np.testing.assert_allclose(model.mass_matrix(model.q0) @ direct, 1.0, rtol=1e-9)
+
+
+def test_sparse_path_refuses_euler_parameter_bodies():
+    model = tj.scenes.rigid_pendulum()
+    with pytest.raises(ValueError, match="linear_solver='dense'"):
+        tj.simulate(model, tj.TLISMNI(linear_solver="sparse"), 0.0, 0.01, 1e-3)
+    with pytest.raises(ValueError, match="'dense' or 'sparse'"):
+        tj.TLISMNI(linear_solver="lu")

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
-from .._linalg import dense
+from .._linalg import dense, range_space
 from .._misc import tol_floor
 from .._results import RESULTS
 from .._system import kinematics as kin
@@ -76,19 +76,24 @@ def _inf_norm(x):
     return jnp.max(jnp.abs(x), initial=0.0)
 
 
-def _solve_eq5(model, alpha, t, q, qd, Cq, history):
+def _solve_eq5(model, alpha, t, q, qd, Cq, history, linear_solver="dense"):
     """Eq. 5, or the literal eq. 11 of HHT: with μ = (1+α)λ,
     [[M, C_qᵀ], [C_q, 0]] [q̈; μ] = [(1+α)Q + α(C_qᵀλ − Q)_n ; Q_d].
-    Returns q̈, λ and the force residual C_qᵀλ − Q (eq. 11's history term)."""
-    M = model.mass_matrix(q)
+    Returns q̈, λ and the force residual C_qᵀλ − Q (eq. 11's history term).
+    `linear_solver`: "dense" (LU of the augmented matrix) or "sparse" (the range-space
+    method with M solved block by block, `Model.mass_solve`)."""
     Q = model.generalized_forces(t, q, qd)
     Qd = kin.acceleration_rhs(model, q, qd, t)
-    qdd, mu = dense.solve_augmented(M, Cq, (1 + alpha) * Q + alpha * history, Qd)
+    rhs = (1 + alpha) * Q + alpha * history
+    if linear_solver == "sparse":
+        qdd, mu = range_space.solve_augmented(lambda B: model.mass_solve(q, B), Cq, rhs, Qd)
+    else:
+        qdd, mu = dense.solve_augmented(model.mass_matrix(q), Cq, rhs, Qd)
     lam = mu / (1 + alpha)
     return qdd, lam, Cq.T @ lam - Q
 
 
-def _accelerations(model, integrator, t, q, qd, Cq, dep, ind, history):
+def _accelerations(model, integrator, t, q, qd, Cq, dep, ind, history, linear_solver):
     """Step 6: the accelerations and multipliers at (q, q̇), and the new HHT history.
 
     Newmark: eq. 5. HHT, state-space form (default): the eq.-5 accelerations q̄̈ with the
@@ -98,8 +103,8 @@ def _accelerations(model, integrator, t, q, qd, Cq, dep, ind, history):
     HHT, form "eq11": the paper's eq. 11 literally (see `HHT`)."""
     alpha = integrator.alpha
     if alpha != 0 and integrator.form == "eq11":
-        return _solve_eq5(model, alpha, t, q, qd, Cq, history)
-    qbar, lam, _ = _solve_eq5(model, 0.0, t, q, qd, Cq, history)
+        return _solve_eq5(model, alpha, t, q, qd, Cq, history, linear_solver)
+    qbar, lam, _ = _solve_eq5(model, 0.0, t, q, qd, Cq, history, linear_solver)
     if alpha == 0:
         return qbar, lam, qbar
     # α P (q̄̈ − q̄̈_n), with P the projection onto C_q x = 0 that keeps the independent part.
@@ -138,6 +143,11 @@ class TLISMNI(eqx.Module):
           when the partition was chosen.
         - `"never"`: the initial partition throughout (fails where it becomes singular).
     - `rank_tol`: relative pivot below which C_q counts as rank deficient (initialization).
+    - `linear_solver`: how eq. 5 is solved. `"dense"` (default): LU of the augmented matrix.
+      `"sparse"`: the range-space method — M solved block by block (banded Cholesky for
+      ANCF meshes, dense per planar body; `Model.mass_solve`), then the m × m Schur
+      complement; M is never formed. Needs M positive definite (not 3-D bodies in Euler
+      parameters). Work in progress (issue 5): the band factor is recomputed each solve.
 
     Tolerances are floored at a few ulps of the model's dtype, so float32 runs never ask for
     convergence below round-off.
@@ -153,6 +163,7 @@ class TLISMNI(eqx.Module):
     repartition: str = eqx.field(default="every_step", static=True)
     repartition_ratio: float = eqx.field(default=0.1, static=True)
     rank_tol: float = eqx.field(default=1e-9, static=True)
+    linear_solver: str = eqx.field(default="dense", static=True)
 
     def __check_init__(self):
         if not (self.rtol >= 0 and self.atol >= 0 and self.rtol + self.atol > 0):
@@ -168,6 +179,9 @@ class TLISMNI(eqx.Module):
             )
         if not (0 < self.repartition_ratio < 1):
             raise ValueError("TLISMNI needs 0 < repartition_ratio < 1.")
+        if self.linear_solver not in ("dense", "sparse"):
+            raise ValueError("TLISMNI(linear_solver=...) must be 'dense' or 'sparse'; got "
+                             f"{self.linear_solver!r}.")
 
     # ---- tolerances scaled to the dtype --------------------------------------------------------
     def _constraint_tol(self, q):
@@ -259,7 +273,7 @@ class TLISMNI(eqx.Module):
         qd = self._dependent_velocities(model, q, qd_pred, t1, Cq, dep, ind)
         # Step 6 (eq. 5 / 11).
         qdd, lam, history = _accelerations(model, self.integrator, t1, q, qd, Cq, dep, ind,
-                                           state.history)  # fmt: skip
+                                           state.history, self.linear_solver)  # fmt: skip
         return q, qd, qdd, lam, history, n_inner, inner_ok
 
     # ---- the outer loop ------------------------------------------------------------------------
@@ -387,7 +401,8 @@ class TLISMNI(eqx.Module):
 
         v = kin.velocity_residual(model, q, qd, t0)
         qd = qd - Cq.T @ dense.solve_dependent(Cq @ Cq.T, v)
-        qdd, lam, residual = _solve_eq5(model, 0.0, t0, q, qd, Cq, jnp.zeros_like(q))
+        qdd, lam, residual = _solve_eq5(model, 0.0, t0, q, qd, Cq, jnp.zeros_like(q),
+                                         self.linear_solver)
         dep, ind, rcond = self._partition(Cq)
         if self.integrator.alpha == 0 or self.integrator.form != "eq11":
             residual = qdd

@@ -332,6 +332,21 @@ class ANCFMesh(eqx.Module):
         m = jnp.zeros((self.n_scalar, self.n_scalar), self.e0.dtype)
         return m.at[sidx[:, :, None], sidx[:, None, :]].add(self.element_mass_scalar())
 
+    def mass_band(self) -> Float[Array, "k b"]:
+        """The scalar mass matrix m in lower band storage (`_linalg/banded.py`), half-bandwidth
+        2·slots − 1, assembled from the element matrices without forming m."""
+        k = self.element.slots
+        conn = self.connectivity.array
+        sidx = (conn[:, :, None] * k + np.arange(k)[None, None, :]).reshape(conn.shape[0], 2 * k)
+        rows = np.broadcast_to(sidx[:, :, None], (conn.shape[0], 2 * k, 2 * k))
+        offsets = rows - sidx[:, None, :]
+        lower = offsets >= 0  # static: the entries on and below the diagonal
+        if offsets.max() > 2 * k - 1:
+            raise ValueError("mass_band needs elements whose two nodes are numbered "
+                             "consecutively (as add_beam builds them).")  # fmt: skip
+        band = jnp.zeros((self.n_scalar, 2 * k), self.e0.dtype)
+        return band.at[rows[lower], offsets[lower]].add(self.element_mass_scalar()[lower])
+
     def cholesky_factor(self):
         """Lower-triangular L with m = L Lᵀ (the scalar mass matrix)."""
         return jnp.linalg.cholesky(self.mass_scalar())

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .._linalg import banded
 from .ancf import ANCFMesh
 from .bodies import RigidBodies
 from .forces import AbstractForce
@@ -131,6 +132,32 @@ class Model(eqx.Module):
             idx = m.index.array.reshape(-1)
             M = M.at[idx[:, None], idx[None, :]].add(m.mass_matrix().astype(q.dtype))
         return M
+
+    def mass_solve(self, q, B):
+        """Solve M X = B (B of shape (n,) or (n, r)) block by block, never forming M: dense
+        per-body blocks, a banded Cholesky factor of each mesh's scalar mass matrix
+        (M = m ⊗ I_d), the identity for meshes in Cholesky coordinates. M must be positive
+        definite: not so for 3-D bodies in Euler parameters (their 4 × 4 block is singular
+        along p, fixed only by the normalization constraint); those need the dense path."""
+        if self.bodies is not None and self.bodies.n_constraints:
+            raise ValueError("mass_solve (linear_solver='sparse') needs a positive definite "
+                             "mass matrix; 3-D rigid bodies in Euler parameters have none. "
+                             "Use TLISMNI(linear_solver='dense').")  # fmt: skip
+        vector = B.ndim == 1
+        B = B[:, None] if vector else B
+        X = jnp.zeros_like(B)
+        if self.bodies is not None:
+            idx = self.bodies.index.array
+            X = X.at[idx].set(jnp.linalg.solve(self.bodies.mass_blocks(q), B[idx]))
+        for m in self.meshes:
+            idx = m.index.array.reshape(-1)
+            if m.cholesky:
+                X = X.at[idx].set(B[idx])
+                continue
+            Bm = B[idx].reshape(m.n_scalar, -1)  # rows: scalar unknowns; columns: d × r
+            Xm = banded.solve(banded.cholesky(m.mass_band()), Bm)
+            X = X.at[idx].set(Xm.reshape(idx.size, -1))
+        return X[:, 0] if vector else X
 
     def _mesh_potential(self, q):
         """Strain energy and gravity potential of the meshes, as a function of q."""
