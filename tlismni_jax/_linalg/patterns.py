@@ -73,20 +73,21 @@ def _blocks(groups):
 def mass_pattern(model) -> Pattern:
     """The pattern of M (n × n)."""
     n = model.n_coordinates
-    groups = []
-    if model.bodies is not None:
-        groups += list(model.bodies.index.array)
+    body_rows, body_cols = _blocks([] if model.bodies is None else model.bodies.index.array)
+    rows, cols = [body_rows], [body_cols]
     for mesh in model.meshes:
         index = mesh.index.array  # (nodes, slots·d)
-        if mesh.cholesky:
-            groups += [[i] for i in index.reshape(-1)]
+        if mesh.cholesky:  # M = I on the block
+            rows.append(index.reshape(-1))
+            cols.append(index.reshape(-1))
             continue
-        d = mesh.element.dim
-        per_dir = index.reshape(index.shape[0], mesh.element.slots, d)
-        for a, b in mesh.connectivity.array:  # host-side, over elements, once per model
-            element = per_dir[[a, b]].reshape(-1, d)  # (2·slots, d)
-            groups += [element[:, k] for k in range(d)]
-    return Pattern.from_pairs((n, n), *_blocks(groups))
+        d, k = mesh.element.dim, mesh.element.slots
+        # per element: its 2·slots nodal unknowns in each direction, (n_el, 2·slots, d)
+        el = index.reshape(-1, k, d)[mesh.connectivity.array].reshape(-1, 2 * k, d)
+        shape = (el.shape[0], 2 * k, 2 * k, d)
+        rows.append(np.broadcast_to(el[:, :, None, :], shape).reshape(-1))
+        cols.append(np.broadcast_to(el[:, None, :, :], shape).reshape(-1))
+    return Pattern.from_pairs((n, n), np.concatenate(rows), np.concatenate(cols))
 
 
 def _cholesky_reach(model):
