@@ -44,14 +44,18 @@ def test_vmap_over_mass_leaves_the_motion_unchanged():
 
 
 def test_forward_mode_derivative_matches_finite_differences():
-    """d z(T1)/d L by jax.jacfwd through the loops vs a central difference of the whole
-    simulation (step 1e-6: truncation ~1e-12, round-off ~1e-10/1e-6). The loops' tolerance
-    (1e-8 relative) bounds the agreement; issue 4 replaces this by implicit differentiation."""
-    f = lambda L: _final_z(tj.scenes.rigid_pendulum(length=L))  # noqa: E731
+    """d z(T1)/d L by jax.jacfwd (implicit differentiation of each converged step) vs a
+    central difference of the whole simulation. With the loops converged to the round-off
+    floor (rtol = atol = 1e-12) a step of 1e-5 leaves truncation ~1e-10 and solver noise
+    ~1e-13/1e-5 = 1e-8: bound 1e-6 relative. (At the default 1e-8 tolerance the noise,
+    ~1e-8/ε, made this comparison depend on the iteration counts of the two runs.)"""
+    solver = tj.TLISMNI(rtol=1e-12, atol=1e-12, inner_tol=1e-14)
+    f = lambda L: tj.simulate(tj.scenes.rigid_pendulum(length=L), solver, 0.0, T1,  # noqa: E731
+                              DT).q[-1, 2]  # fmt: skip
     d_ad = jax.jacfwd(f)(0.4)
-    eps = 1e-6
+    eps = 1e-5
     d_fd = (f(0.4 + eps) - f(0.4 - eps)) / (2 * eps)
-    np.testing.assert_allclose(d_ad, d_fd, rtol=1e-5)
+    np.testing.assert_allclose(d_ad, d_fd, rtol=1e-6)
 
 
 def test_float32_runs():

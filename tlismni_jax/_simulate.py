@@ -80,9 +80,13 @@ def _leaf_names(tree):
 
 
 def check_values(model, q0=None, qd0=None):
-    """NaN/Inf in parameters or the initial state, and non-physical masses or materials:
-    `ValueError` naming the leaf when the values are concrete; `eqx.error_if` checks when
-    traced."""
+    """Wrong shapes of q0/q̇0 (`ValueError`); NaN/Inf in parameters or the initial state,
+    and non-physical masses or materials: `ValueError` naming the leaf when the values are
+    concrete; `eqx.error_if` checks when traced."""
+    n = model.n_coordinates
+    for name, v in (("q0", q0), ("qd0", qd0)):
+        if v is not None and jnp.shape(v) != (n,):
+            raise ValueError(f"{name} must have shape ({n},); got {jnp.shape(v)}.")
     tree = {"model": model, "q0": q0, "qd0": qd0}
     bodies = model.bodies
     checks = []  # (predicate thunk, message)
@@ -290,10 +294,6 @@ def simulate(
     if checkpoint is not None and not (isinstance(checkpoint, int) and checkpoint >= 1):
         raise ValueError(f"checkpoint must be None or an integer >= 1; got {checkpoint!r}.")
     t0, dt, n_steps, last_dt = _time_grid(t0, t1, dt)
-    n = model.n_coordinates
-    for name, v in (("q0", q0), ("qd0", qd0)):
-        if v is not None and jnp.shape(v) != (n,):
-            raise ValueError(f"{name} must have shape ({n},); got {jnp.shape(v)}.")
     model = check_values(model, q0, qd0)
     state0, result = initial_state(model, solver, t0, q0, qd0)
     state0 = check_init_result(result, state0)

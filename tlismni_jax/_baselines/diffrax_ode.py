@@ -82,7 +82,7 @@ def _complete(model, tl, t, q, qd, dep, ind):
     guess of that solve (its derivative with respect to it is zero: `TLISMNI._inner_loop`)."""
     q, Cq, _, ok = tl._inner_loop(model, q, t, dep)
     qd = TLISMNI._dependent_velocities(model, q, qd, t, Cq, dep, ind)
-    qdd, lam, _ = _solve_eq5(model, 0.0, t, q, qd, Cq, jnp.zeros_like(q))
+    qdd, lam, _ = _solve_eq5(model, 0.0, t, q, qd, Cq, jnp.zeros_like(q), tl.linear_solver)
     return q, qd, qdd, lam, Cq, ok
 
 
@@ -213,10 +213,6 @@ def simulate_diffrax(
     if not (isinstance(max_steps, int) and max_steps >= 1):
         raise ValueError(f"max_steps must be an integer >= 1; got {max_steps!r}.")
     ts = _check_times(t0, t1, ts)
-    n = model.n_coordinates
-    for name, v in (("q0", q0), ("qd0", qd0)):
-        if v is not None and jnp.shape(v) != (n,):
-            raise ValueError(f"{name} must have shape ({n},); got {jnp.shape(v)}.")
 
     model = check_values(model, q0, qd0)
     dtype = model.dtype
