@@ -38,6 +38,7 @@ import pytest
 from helpers import central_difference_gradient, timoshenko_cantilever_frequencies
 
 import tlismni_jax as tj
+from tlismni_jax._linalg import banded
 
 jax.config.update("jax_enable_x64", True)
 
@@ -555,7 +556,7 @@ def test_cholesky_mass_matrix_and_storage(pendulum, pendulum_cholesky):
     np.testing.assert_array_equal(np.asarray(_mass_matrix(model_c)), np.eye(n))
     mesh = model_c.meshes[0]
     L, m = (np.asarray(a) for a in eqx.filter_jit(
-        lambda me: (me.cholesky_factor(), me.mass_scalar()))(mesh))  # fmt: skip
+        lambda me: (banded.from_band(me.cholesky_factor()), me.mass_scalar()))(mesh))
     np.testing.assert_allclose(L @ L.T, m, rtol=0, atol=1e-14 * np.abs(m).max())
     plain, chol = tj.system_nonzeros(model), tj.system_nonzeros(model_c)
     assert chol["mass_matrix"] == n

@@ -92,5 +92,96 @@ def test_sparse_path_refuses_euler_parameter_bodies():
     model = tj.scenes.rigid_pendulum()
     with pytest.raises(ValueError, match="linear_solver='dense'"):
         tj.simulate(model, tj.TLISMNI(linear_solver="sparse"), 0.0, 0.01, 1e-3)
-    with pytest.raises(ValueError, match="'dense' or 'sparse'"):
+    with pytest.raises(ValueError, match="'auto', 'dense' or 'sparse'"):
         tj.TLISMNI(linear_solver="lu")
+
+
+def test_triangular_halves_and_band_storage_match_dense():
+    """`solve_lower`/`solve_upper` are L⁻¹ and L⁻ᵀ, `matmul_upper` is Lᵀ, `from_band`
+    inverts `to_band` — against dense triangular algebra, to round-off."""
+    A = random_spd_band(23, 3, seed=4)
+    L = banded.cholesky(banded.to_band(A, 3))
+    Ld = banded.from_band(L)
+    np.testing.assert_allclose(Ld @ Ld.T, A, rtol=0, atol=1e-13 * float(jnp.max(A)))
+    np.testing.assert_array_equal(banded.to_band(Ld, 3), L)
+    r = jnp.asarray(np.random.default_rng(5).standard_normal((23, 2)))
+    np.testing.assert_allclose(banded.solve_lower(L, r), jnp.linalg.solve(Ld, r), rtol=1e-12)
+    np.testing.assert_allclose(banded.solve_upper(L, r), jnp.linalg.solve(Ld.T, r), rtol=1e-12)
+    np.testing.assert_allclose(banded.matmul_upper(L, r), Ld.T @ r, rtol=1e-13)
+    np.testing.assert_allclose(banded.solve_upper(L, banded.matmul_upper(L, r[:, 0])), r[:, 0],
+                               rtol=1e-12)  # fmt: skip
+
+
+def test_reverse_mode_constraint_jacobian_equals_forward_mode():
+    """With m = 2 constraints against n = 16 coordinates C_q comes from m reverse passes;
+    it is the same matrix as n forward passes (jax.jacfwd), to round-off."""
+    from tlismni_jax._system import kinematics
+
+    model = tj.scenes.flexible_pendulum(n_elements=3, element="planar_cable", cholesky=True)
+    q = model.q0 + 1e-2 * jnp.sin(jnp.arange(model.n_coordinates))
+    both = jax.jit(lambda m, q: (kinematics.constraints_and_jacobian(m, q, 0.0),
+                                 (m.constraints(q, 0.0), jax.jacfwd(m.constraints)(q, 0.0))))
+    (C, Cq), (C_ref, Cq_fwd) = both(model, q)
+    assert Cq.shape == (2, 16)
+    np.testing.assert_allclose(Cq, Cq_fwd, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(C, C_ref, rtol=0, atol=0)
+
+
+def test_auto_picks_the_path_by_structure_and_size():
+    auto = tj.TLISMNI()
+    small = tj.scenes.flexible_pendulum(n_elements=2, element="planar_cable")  # n = 12
+    big = tj.scenes.flexible_pendulum(n_elements=16, element="planar_cable")  # n = 68
+    assert small.n_coordinates < tj.SPARSE_FROM <= big.n_coordinates
+    assert auto.linear_solver_for(small) == "dense"
+    assert auto.linear_solver_for(big) == "sparse"
+    assert auto.linear_solver_for(tj.scenes.rigid_pendulum()) == "dense"  # Euler parameters
+    assert tj.TLISMNI(linear_solver="dense").linear_solver_for(big) == "dense"
+    assert tj.TLISMNI(linear_solver="sparse").linear_solver_for(small) == "sparse"
+
+
+def test_factor_once_gives_the_numbers_of_refactoring():
+    """`reuse_factorization` (the default) factors the mesh mass matrix at init and carries
+    the factor in the state; refactoring in every solve gives the same trajectory (the same
+    arithmetic, so to the last bits up to XLA's fusion choices)."""
+    model = tj.scenes.flexible_pendulum(n_elements=3, element="planar_cable")
+    runs = [tj.simulate(model, tj.TLISMNI(linear_solver="sparse", reuse_factorization=r),
+                        0.0, 5e-3, 2.5e-4) for r in (True, False)]  # fmt: skip
+    np.testing.assert_allclose(runs[0].q, runs[1].q, rtol=0, atol=1e-15)
+    state, _ = tj.TLISMNI(linear_solver="sparse").init(model, 0.0)
+    assert len(state.factors) == 1 and state.factors[0].shape == (model.meshes[0].n_scalar, 4)
+    assert tj.TLISMNI(linear_solver="dense").init(model, 0.0)[0].factors == ()
+
+
+def _shapes(jaxpr):
+    """Every intermediate shape of a jaxpr, sub-jaxprs (loops, conds, calls) included."""
+    from jax.extend import core
+
+    for eqn in jaxpr.eqns:
+        yield from (v.aval.shape for v in eqn.outvars if hasattr(v.aval, "shape"))
+        for p in eqn.params.values():
+            for sub in p if isinstance(p, (tuple, list)) else (p,):
+                if isinstance(sub, core.ClosedJaxpr):
+                    yield from _shapes(sub.jaxpr)
+                elif isinstance(sub, core.Jaxpr):
+                    yield from _shapes(sub)
+
+
+def test_no_n_by_n_array_in_a_sparse_step_of_a_256_element_beam():
+    """Issue 5's structural test: in the jaxpr of one sparse-path step (and of `init`) of a
+    256-element fully parameterized 3-D beam (n = 3084) no intermediate has n² or more
+    entries. The dense path's jaxpr, traced the same way, has its n × n mass matrix — the
+    check can fail. (Tracing only: nothing is compiled or run.)"""
+    model = tj.scenes.flexible_pendulum(n_elements=256, element="beam")
+    n = model.n_coordinates
+    assert n == 3084
+
+    def big_shapes(linear_solver):
+        solver = tj.TLISMNI(linear_solver=linear_solver)
+        init = jax.make_jaxpr(lambda m: solver.init(m, 0.0))(model)
+        state = jax.eval_shape(lambda m: solver.init(m, 0.0)[0], model)
+        step = jax.make_jaxpr(lambda m, s: solver.step(m, s, 1e-5))(model, state)
+        shapes = set(_shapes(init.jaxpr)) | set(_shapes(step.jaxpr))
+        return {s for s in shapes if np.prod(s, dtype=float) >= n * n}
+
+    assert big_shapes("sparse") == set()
+    assert (n, n) in big_shapes("dense")

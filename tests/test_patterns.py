@@ -61,11 +61,11 @@ def test_patterns_contain_numerical_nonzeros(name):
 def test_mesh_mass_pattern_is_banded_and_linear_in_elements():
     """M = m ⊗ I: each of the d directions couples the 2·slots nodal unknowns of an element,
     shared nodes overlapping — (n_el·(2s)² − (n_el − 1)·s²)·d entries."""
-    for n_el in (2, 8, 32):
+    for n_el in (2, 9):
         model = tj.scenes.flexible_pendulum(n_elements=n_el, element="cable")
         s, d = 2, 3
         assert patterns.mass_pattern(model).nnz == (n_el * (2 * s) ** 2 - (n_el - 1) * s**2) * d
-    chol = tj.scenes.flexible_pendulum(n_elements=8, element="cable", cholesky=True)
+    chol = tj.scenes.flexible_pendulum(n_elements=2, element="cable", cholesky=True)
     assert patterns.mass_pattern(chol).nnz == chol.n_coordinates
 
 

@@ -82,7 +82,8 @@ def _complete(model, tl, t, q, qd, dep, ind):
     guess of that solve (its derivative with respect to it is zero: `TLISMNI._inner_loop`)."""
     q, Cq, _, ok = tl._inner_loop(model, q, t, dep)
     qd = TLISMNI._dependent_velocities(model, q, qd, t, Cq, dep, ind)
-    qdd, lam, _ = _solve_eq5(model, 0.0, t, q, qd, Cq, jnp.zeros_like(q), tl.linear_solver)
+    qdd, lam, _ = _solve_eq5(model, 0.0, t, q, qd, Cq, jnp.zeros_like(q),
+                            tl.linear_solver_for(model))
     return q, qd, qdd, lam, Cq, ok
 
 

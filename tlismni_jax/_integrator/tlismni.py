@@ -48,7 +48,9 @@ class State(eqx.Module):
     `history` is what HHT-α carries to the next step: the eq.-5 accelerations q̄̈ at this time
     (state-space form), or (C_qᵀλ − Q) here (the literal eq. 11).
     `dep`/`ind` are the current coordinate partition and `rcond_ref` the conditioning of the
-    dependent block when the partition was chosen.
+    dependent block when the partition was chosen. `factors` is what the sparse path
+    factored once at `init` and reuses in every step (`Model.mass_factors`; empty on the
+    dense path): the mass matrix is constant, so each eq.-5 solve is back substitution only.
     """
 
     t: Float[Array, ""]
@@ -60,6 +62,7 @@ class State(eqx.Module):
     dep: Int[Array, " m"]
     ind: Int[Array, " n_m"]
     rcond_ref: Float[Array, ""]
+    factors: tuple = ()
 
 
 class StepStats(eqx.Module):
@@ -72,28 +75,36 @@ class StepStats(eqx.Module):
     outer_error: Float[Array, ""]
 
 
+SPARSE_FROM = 64
+"""`linear_solver="auto"` takes the sparse path from this many coordinates (with a mesh).
+The measured crossover (`python benchmarks/scaling.py`, time per step, planar cable
+pendulum): see the README's scaling table."""
+
+
 def _inf_norm(x):
     return jnp.max(jnp.abs(x), initial=0.0)
 
 
-def _solve_eq5(model, alpha, t, q, qd, Cq, history, linear_solver="dense"):
+def _solve_eq5(model, alpha, t, q, qd, Cq, history, linear_solver="dense", factors=None):
     """Eq. 5, or the literal eq. 11 of HHT: with μ = (1+α)λ,
     [[M, C_qᵀ], [C_q, 0]] [q̈; μ] = [(1+α)Q + α(C_qᵀλ − Q)_n ; Q_d].
     Returns q̈, λ and the force residual C_qᵀλ − Q (eq. 11's history term).
     `linear_solver`: "dense" (LU of the augmented matrix) or "sparse" (the range-space
-    method with M solved block by block, `Model.mass_solve`)."""
+    method with M solved block by block, `Model.mass_solve`, by back substitution with
+    `factors` when given)."""
     Q = model.generalized_forces(t, q, qd)
     Qd = kin.acceleration_rhs(model, q, qd, t)
     rhs = (1 + alpha) * Q + alpha * history
     if linear_solver == "sparse":
-        qdd, mu = range_space.solve_augmented(lambda B: model.mass_solve(q, B), Cq, rhs, Qd)
+        solve_M = lambda B: model.mass_solve(q, B, factors or None)  # noqa: E731
+        qdd, mu = range_space.solve_augmented(solve_M, Cq, rhs, Qd)
     else:
         qdd, mu = dense.solve_augmented(model.mass_matrix(q), Cq, rhs, Qd)
     lam = mu / (1 + alpha)
     return qdd, lam, Cq.T @ lam - Q
 
 
-def _accelerations(model, integrator, t, q, qd, Cq, dep, ind, history, linear_solver):
+def _accelerations(model, integrator, t, q, qd, Cq, dep, ind, history, linear_solver, factors):
     """Step 6: the accelerations and multipliers at (q, q̇), and the new HHT history.
 
     Newmark: eq. 5. HHT, state-space form (default): the eq.-5 accelerations q̄̈ with the
@@ -103,8 +114,8 @@ def _accelerations(model, integrator, t, q, qd, Cq, dep, ind, history, linear_so
     HHT, form "eq11": the paper's eq. 11 literally (see `HHT`)."""
     alpha = integrator.alpha
     if alpha != 0 and integrator.form == "eq11":
-        return _solve_eq5(model, alpha, t, q, qd, Cq, history, linear_solver)
-    qbar, lam, _ = _solve_eq5(model, 0.0, t, q, qd, Cq, history, linear_solver)
+        return _solve_eq5(model, alpha, t, q, qd, Cq, history, linear_solver, factors)
+    qbar, lam, _ = _solve_eq5(model, 0.0, t, q, qd, Cq, history, linear_solver, factors)
     if alpha == 0:
         return qbar, lam, qbar
     # α P (q̄̈ − q̄̈_n), with P the projection onto C_q x = 0 that keeps the independent part.
@@ -143,11 +154,18 @@ class TLISMNI(eqx.Module):
           when the partition was chosen.
         - `"never"`: the initial partition throughout (fails where it becomes singular).
     - `rank_tol`: relative pivot below which C_q counts as rank deficient (initialization).
-    - `linear_solver`: how eq. 5 is solved. `"dense"` (default): LU of the augmented matrix.
-      `"sparse"`: the range-space method — M solved block by block (banded Cholesky for
-      ANCF meshes, dense per planar body; `Model.mass_solve`), then the m × m Schur
-      complement; M is never formed. Needs M positive definite (not 3-D bodies in Euler
-      parameters). Work in progress (issue 5): the band factor is recomputed each solve.
+    - `linear_solver`: how eq. 5 is solved.
+        - `"dense"`: LU of the (n + m) augmented matrix. Best for small systems.
+        - `"sparse"`: the range-space method — M solved block by block (banded Cholesky for
+          ANCF meshes, dense per planar body; `Model.mass_solve`), then the m × m Schur
+          complement; M is never formed and the cost per solve is linear in n. Needs M
+          positive definite (not 3-D bodies in Euler parameters).
+        - `"auto"` (default): sparse for a model with a flexible mesh and at least
+          `SPARSE_FROM` coordinates, when M allows it; dense otherwise
+          (`TLISMNI.linear_solver_for`).
+    - `reuse_factorization`: on the sparse path, factor the (constant) mesh mass matrices
+      once at `init` and reuse the factors in every solve (`State.factors`); False
+      refactors in every solve (slower, the same numbers; for measuring the saving).
 
     Tolerances are floored at a few ulps of the model's dtype, so float32 runs never ask for
     convergence below round-off.
@@ -163,7 +181,8 @@ class TLISMNI(eqx.Module):
     repartition: str = eqx.field(default="every_step", static=True)
     repartition_ratio: float = eqx.field(default=0.1, static=True)
     rank_tol: float = eqx.field(default=1e-9, static=True)
-    linear_solver: str = eqx.field(default="dense", static=True)
+    linear_solver: str = eqx.field(default="auto", static=True)
+    reuse_factorization: bool = eqx.field(default=True, static=True)
 
     def __check_init__(self):
         if not (self.rtol >= 0 and self.atol >= 0 and self.rtol + self.atol > 0):
@@ -179,9 +198,23 @@ class TLISMNI(eqx.Module):
             )
         if not (0 < self.repartition_ratio < 1):
             raise ValueError("TLISMNI needs 0 < repartition_ratio < 1.")
-        if self.linear_solver not in ("dense", "sparse"):
-            raise ValueError("TLISMNI(linear_solver=...) must be 'dense' or 'sparse'; got "
-                             f"{self.linear_solver!r}.")
+        if self.linear_solver not in ("auto", "dense", "sparse"):
+            raise ValueError("TLISMNI(linear_solver=...) must be 'auto', 'dense' or 'sparse'; "
+                             f"got {self.linear_solver!r}.")
+
+    # ---- the linear solver for eq. 5 ----------------------------------------------------------
+    def linear_solver_for(self, model) -> str:
+        """`"dense"` or `"sparse"`: the path eq. 5 takes for `model` (a static choice).
+        `"auto"` takes the sparse path for a model with a flexible mesh, a positive
+        definite M and at least `SPARSE_FROM` coordinates (the measured crossover)."""
+        if self.linear_solver == "sparse" and not model.mass_solvable:
+            raise ValueError("TLISMNI(linear_solver='sparse') needs a positive definite mass "
+                             "matrix; 3-D rigid bodies in Euler parameters have none. Use "
+                             "linear_solver='dense' (or 'auto').")  # fmt: skip
+        if self.linear_solver != "auto":
+            return self.linear_solver
+        big = model.n_coordinates >= SPARSE_FROM
+        return "sparse" if model.meshes and model.mass_solvable and big else "dense"
 
     # ---- tolerances scaled to the dtype --------------------------------------------------------
     def _constraint_tol(self, q):
@@ -273,7 +306,8 @@ class TLISMNI(eqx.Module):
         qd = self._dependent_velocities(model, q, qd_pred, t1, Cq, dep, ind)
         # Step 6 (eq. 5 / 11).
         qdd, lam, history = _accelerations(model, self.integrator, t1, q, qd, Cq, dep, ind,
-                                           state.history, self.linear_solver)  # fmt: skip
+                                           state.history, self.linear_solver_for(model),
+                                           state.factors)  # fmt: skip
         return q, qd, qdd, lam, history, n_inner, inner_ok
 
     # ---- the outer loop ------------------------------------------------------------------------
@@ -324,7 +358,7 @@ class TLISMNI(eqx.Module):
         result = RESULTS.where(finite, result, RESULTS.nonfinite)
 
         new_state = State(state.t + h, c["q"], c["qd"], c["qdd"], c["lam"], c["history"], dep,
-                          ind, rcond_ref)  # fmt: skip
+                          ind, rcond_ref, state.factors)  # fmt: skip
         stats = StepStats(c["k"], c["n_inner"], repartitioned, result, c["err"])
         return new_state, stats
 
@@ -401,15 +435,19 @@ class TLISMNI(eqx.Module):
 
         v = kin.velocity_residual(model, q, qd, t0)
         qd = qd - Cq.T @ dense.solve_dependent(Cq @ Cq.T, v)
+        linear_solver = self.linear_solver_for(model)
+        factors = ()
+        if linear_solver == "sparse" and self.reuse_factorization:
+            factors = model.mass_factors()
         qdd, lam, residual = _solve_eq5(model, 0.0, t0, q, qd, Cq, jnp.zeros_like(q),
-                                         self.linear_solver)
+                                         linear_solver, factors)
         dep, ind, rcond = self._partition(Cq)
         if self.integrator.alpha == 0 or self.integrator.form != "eq11":
             residual = qdd
 
         result = RESULTS.where(position_ok, RESULTS.successful, RESULTS.inconsistent_initial_state)
         result = RESULTS.where(rank_ok, result, RESULTS.rank_deficient)
-        return State(t0, q, qd, qdd, lam, residual, dep, ind, rcond), result
+        return State(t0, q, qd, qdd, lam, residual, dep, ind, rcond, factors), result
 
 
 # ---- implicit differentiation of the loops (see implicit.py) ------------------------------------

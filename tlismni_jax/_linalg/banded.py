@@ -29,6 +29,16 @@ def to_band(A, b: int):
     return jnp.where(j >= 0, A[i, np.clip(j, 0, n - 1)], 0.0)
 
 
+def from_band(band):
+    """The dense lower-triangular matrix of a band-stored one (for tests and small models)."""
+    n, w = band.shape
+    i = np.arange(n)[:, None]
+    k = np.arange(w)[None, :]
+    j = i - k
+    rows, cols = np.broadcast_to(i, j.shape)[j >= 0], j[j >= 0]
+    return jnp.zeros((n, n), band.dtype).at[rows, cols].set(band[j >= 0])
+
+
 def cholesky(band):
     """The lower Cholesky factor L (A = L Lᵀ) of an SPD band matrix, in band storage."""
     n, w = band.shape
@@ -56,33 +66,70 @@ def cholesky(band):
     return L
 
 
-def solve(L, rhs):
-    """Solve A x = rhs with A = L Lᵀ (band factor from `cholesky`); rhs (n,) or (n, r)."""
-    if rhs.ndim == 2:
-        return jax.vmap(lambda r: solve(L, r), in_axes=1, out_axes=1)(rhs)
-    n, w = L.shape
-    b = w - 1
-    dtype = rhs.dtype
-    if b == 0:  # diagonal
-        return rhs / L[:, 0] ** 2
+def _columns(f):
+    """Apply a vector kernel `f(L, r)` to each column of a 2-D right-hand side."""
 
-    # Forward: y_i = (r_i − Σ_k L[i, i−k] y_{i−k}) / L[i, i]; carry the last b values of y.
+    def g(L, rhs):
+        if rhs.ndim == 2:
+            return jax.vmap(lambda r: f(L, r), in_axes=1, out_axes=1)(rhs)
+        return f(L, rhs)
+
+    return g
+
+
+@_columns
+def solve_lower(L, rhs):
+    """Solve L y = rhs (forward substitution); rhs (n,) or (n, r)."""
+    b = L.shape[1] - 1
+    if b == 0:
+        return rhs / L[:, 0]
+
+    # y_i = (r_i − Σ_k L[i, i−k] y_{i−k}) / L[i, i]; carry the last b values of y.
     def forward(prev, args):
         l_row, r = args
         y = (r - jnp.dot(l_row[1:], prev[::-1])) / l_row[0]
         return jnp.concatenate([prev[1:], y[None]]), y
 
-    _, y = lax.scan(forward, jnp.zeros(b, dtype), (L, rhs))
+    _, y = lax.scan(forward, jnp.zeros(b, rhs.dtype), (L, rhs))
+    return y
 
-    # Backward: x_i = (y_i − Σ_k L[i+k, i] x_{i+k}) / L[i, i], with L[i+k, i] = L_band[i+k, k].
+
+def _below(L):
+    """(n, b) with entry [i, k−1] = L[i+k, i]: column i of L below the diagonal."""
+    n, w = L.shape
     i = np.arange(n)[:, None]
-    k = np.arange(1, b + 1)[None, :]
-    below = jnp.where(i + k < n, L[np.clip(i + k, 0, n - 1), k], 0.0)  # (n, b): L[i+k, i]
+    k = np.arange(1, w)[None, :]
+    return jnp.where(i + k < n, L[np.clip(i + k, 0, n - 1), k], 0.0)
 
+
+@_columns
+def solve_upper(L, rhs):
+    """Solve Lᵀ x = rhs (back substitution); rhs (n,) or (n, r)."""
+    b = L.shape[1] - 1
+    if b == 0:
+        return rhs / L[:, 0]
+
+    # x_i = (r_i − Σ_k L[i+k, i] x_{i+k}) / L[i, i]; carry the next b values of x.
     def backward(nxt, args):
-        col, yi, d = args
-        x = (yi - jnp.dot(col, nxt)) / d
+        col, r, d = args
+        x = (r - jnp.dot(col, nxt)) / d
         return jnp.concatenate([x[None], nxt[:-1]]), x
 
-    _, x = lax.scan(backward, jnp.zeros(b, dtype), (below, y, L[:, 0]), reverse=True)
+    _, x = lax.scan(backward, jnp.zeros(b, rhs.dtype), (_below(L), rhs, L[:, 0]), reverse=True)
     return x
+
+
+@_columns
+def matmul_upper(L, x):
+    """Lᵀ x: (Lᵀx)_i = Σ_k L[i+k, i] x_{i+k} (no loop: a gather and a sum)."""
+    n = L.shape[0]
+    b = L.shape[1] - 1
+    i = np.arange(n)[:, None]
+    k = np.arange(1, b + 1)[None, :]
+    ahead = jnp.where(i + k < n, x[np.clip(i + k, 0, n - 1)], 0.0)
+    return L[:, 0] * x + jnp.sum(_below(L) * ahead, axis=1)
+
+
+def solve(L, rhs):
+    """Solve A x = rhs with A = L Lᵀ (band factor from `cholesky`); rhs (n,) or (n, r)."""
+    return solve_upper(L, solve_lower(L, rhs))

@@ -53,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .._linalg import banded
 from .._misc import Index
 
 # ---- shape functions ---------------------------------------------------------------------------
@@ -256,16 +257,15 @@ class ANCFMesh(eqx.Module):
         """Physical nodal coordinates from this mesh's block of q (undoing Cholesky)."""
         el = self.element
         P = q_mesh.reshape(self.n_scalar, el.dim)
-        if self.cholesky:
-            L = self.cholesky_factor()
-            P = jax.scipy.linalg.solve_triangular(L.T, P, lower=False)
+        if self.cholesky:  # e = L⁻ᵀ p, by banded back substitution
+            P = banded.solve_upper(self.cholesky_factor(), P)
         return P.reshape(self.n_nodes, el.slots, el.dim)
 
     def from_nodal(self, nodal) -> Float[Array, " n"]:
         """This mesh's block of q from physical nodal coordinates."""
         P = nodal.reshape(self.n_scalar, self.element.dim)
-        if self.cholesky:
-            P = self.cholesky_factor().T @ P
+        if self.cholesky:  # p = Lᵀ e
+            P = banded.matmul_upper(self.cholesky_factor(), P)
         return P.reshape(-1)
 
     # ---- geometry of one element -------------------------------------------------------------
@@ -347,9 +347,11 @@ class ANCFMesh(eqx.Module):
         band = jnp.zeros((self.n_scalar, 2 * k), self.e0.dtype)
         return band.at[rows[lower], offsets[lower]].add(self.element_mass_scalar()[lower])
 
-    def cholesky_factor(self):
-        """Lower-triangular L with m = L Lᵀ (the scalar mass matrix)."""
-        return jnp.linalg.cholesky(self.mass_scalar())
+    def cholesky_factor(self) -> Float[Array, "k b"]:
+        """The lower Cholesky factor L of the scalar mass matrix, m = L Lᵀ, in band storage
+        (`_linalg/banded.py`; L has m's half-bandwidth). The mass matrix is constant, so
+        this depends on the model only."""
+        return banded.cholesky(self.mass_band())
 
     def mass_matrix(self) -> Float[Array, "n n"]:
         """This mesh's (constant) block of the mass matrix: m ⊗ I_d, or I in Cholesky

@@ -133,30 +133,45 @@ class Model(eqx.Module):
             M = M.at[idx[:, None], idx[None, :]].add(m.mass_matrix().astype(q.dtype))
         return M
 
-    def mass_solve(self, q, B):
+    @property
+    def mass_solvable(self) -> bool:
+        """Whether `mass_solve` applies: M is positive definite block by block. Not so for
+        3-D rigid bodies in Euler parameters (their 4 × 4 block is singular along p, fixed
+        only by the normalization constraint)."""
+        return self.bodies is None or self.bodies.n_constraints == 0
+
+    def mass_factors(self) -> tuple:
+        """What `mass_solve` factors, computed once: for each mesh the banded Cholesky
+        factor of its (constant) scalar mass matrix, None for a mesh in Cholesky
+        coordinates (M = I). A pure function of the model, so its derivative reaches the
+        mesh's density and geometry."""
+        return tuple(None if m.cholesky else m.cholesky_factor() for m in self.meshes)
+
+    def mass_solve(self, q, B, factors=None):
         """Solve M X = B (B of shape (n,) or (n, r)) block by block, never forming M: dense
-        per-body blocks, a banded Cholesky factor of each mesh's scalar mass matrix
-        (M = m ⊗ I_d), the identity for meshes in Cholesky coordinates. M must be positive
-        definite: not so for 3-D bodies in Euler parameters (their 4 × 4 block is singular
-        along p, fixed only by the normalization constraint); those need the dense path."""
-        if self.bodies is not None and self.bodies.n_constraints:
+        per-body blocks, the banded Cholesky factor of each mesh's scalar mass matrix
+        (M = m ⊗ I_d; back substitution only when `factors` from `mass_factors` is given,
+        factored here otherwise), the identity for meshes in Cholesky coordinates.
+        Needs `mass_solvable`."""
+        if not self.mass_solvable:
             raise ValueError("mass_solve (linear_solver='sparse') needs a positive definite "
                              "mass matrix; 3-D rigid bodies in Euler parameters have none. "
                              "Use TLISMNI(linear_solver='dense').")  # fmt: skip
+        if factors is None:
+            factors = self.mass_factors()
         vector = B.ndim == 1
         B = B[:, None] if vector else B
         X = jnp.zeros_like(B)
         if self.bodies is not None:
             idx = self.bodies.index.array
             X = X.at[idx].set(jnp.linalg.solve(self.bodies.mass_blocks(q), B[idx]))
-        for m in self.meshes:
+        for m, L in zip(self.meshes, factors, strict=True):
             idx = m.index.array.reshape(-1)
             if m.cholesky:
                 X = X.at[idx].set(B[idx])
                 continue
             Bm = B[idx].reshape(m.n_scalar, -1)  # rows: scalar unknowns; columns: d × r
-            Xm = banded.solve(banded.cholesky(m.mass_band()), Bm)
-            X = X.at[idx].set(Xm.reshape(idx.size, -1))
+            X = X.at[idx].set(banded.solve(L, Bm).reshape(idx.size, -1))
         return X[:, 0] if vector else X
 
     def _mesh_potential(self, q):

@@ -1,6 +1,6 @@
 """Constraint Jacobians and right-hand sides, all by automatic differentiation of C(q, t).
 
-    C_q  = ∂C/∂q                          (jacfwd)
+    C_q  = ∂C/∂q                          (m reverse or n forward passes, fewer wins)
     C_t  = ∂C/∂t                          (a jvp in t)
     C_q q̇ + C_t = d/dτ C(q + τq̇, t + τ)|₀              (eq. 3, one jvp)
     Q_d  = −d²/dτ² C(q + τq̇, t + τ)|₀                  (eq. 4: C_q q̈ = Q_d, a jvp of a jvp)
@@ -17,9 +17,20 @@ import jax.numpy as jnp
 
 
 def constraints_and_jacobian(model, q, t):
-    """(C, C_q) at (q, t) from one forward-mode pass."""
-    f = lambda x: (model.constraints(x, t),) * 2  # noqa: E731
-    Cq, C = jax.jacfwd(f, has_aux=True)(q)
+    """(C, C_q) at (q, t). C_q (m × n) is m vector–Jacobian products (reverse mode) when
+    the constraints are fewer than half the coordinates — a flexible body hanging from a few
+    joints: m = 3 against thousands — and n Jacobian–vector products (forward mode)
+    otherwise. Forward mode would push an n × n identity of tangents through C; reverse
+    mode pulls an m × m one back."""
+    m, n = model.n_constraints, q.shape[-1]
+    f = lambda x: model.constraints(x, t)  # noqa: E731
+    if m == 0:
+        return f(q), jnp.zeros((0, n), q.dtype)
+    if 2 * m < n:
+        C, pullback = jax.vjp(f, q)
+        (Cq,) = jax.vmap(pullback)(jnp.eye(m, dtype=q.dtype))
+        return C, Cq
+    Cq, C = jax.jacfwd(lambda x: (f(x),) * 2, has_aux=True)(q)
     return C, Cq
 
 
