@@ -2,6 +2,7 @@
 
     python benchmarks/scaling.py [--quick] [--elements planar_cable planar_beam]
                                  [--sizes 8 16 ... 1024] [--dense-max 256] [--steps 20]
+                                 [--name scaling]
 
 The flexible pendulum (`tj.scenes.flexible_pendulum`) with N = 8, 16, …, 1024 elements of
 the gradient-deficient cable and of the fully parameterized beam (planar by default; `cable`
@@ -119,9 +120,12 @@ def plot(rows, elements, path):
                     ax.loglog([x["n_elements"] for x in r], [x[key] for x in r], styles[p],
                               label=f"{element}, {p}")  # fmt: skip
         if key != "compile_s":
-            ns = np.array([64, 1024])
-            ref = min(x[key] for x in rows if x["path"] == "sparse" and x["n_elements"] == 64)
-            ax.loglog(ns, ref * ns / 64, "k:", lw=1, label="∝ N")
+            sp = [x for x in rows if x["path"] == "sparse"]
+            n0 = min((x["n_elements"] for x in sp if x["n_elements"] >= 64),
+                     default=max(x["n_elements"] for x in sp))  # fmt: skip
+            ref = min(x[key] for x in sp if x["n_elements"] == n0)
+            ns = np.array([n0, max(x["n_elements"] for x in sp)])
+            ax.loglog(ns, ref * ns / n0, "k:", lw=1, label="∝ N")
         ax.set_xlabel("elements N")
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
@@ -141,6 +145,7 @@ def main(argv=None):
     ap.add_argument("--dense-max", type=int, default=256)
     ap.add_argument("--refactor-max", type=int, default=1024)
     ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--name", default="scaling", help="results file name (without suffix)")
     args = ap.parse_args(argv)
     if args.quick:
         args.sizes, args.steps = [8, 16, 32], 5
@@ -184,10 +189,10 @@ def main(argv=None):
                 device=str(jax.devices()[0]), jax=jax.__version__, steps=args.steps)  # fmt: skip
     for x in rows:
         x.pop("q_end")
-    (OUT / "scaling.json").write_text(json.dumps(dict(meta=meta, rows=rows, summary=summary),
+    (OUT / f"{args.name}.json").write_text(json.dumps(dict(meta=meta, rows=rows, summary=summary),
                                                  indent=1))  # fmt: skip
-    plot(rows, args.elements, OUT / "scaling.png")
-    print(f"\nwrote {OUT / 'scaling.json'} and {OUT / 'scaling.png'}")
+    plot(rows, args.elements, OUT / f"{args.name}.png")
+    print(f"\nwrote {OUT / args.name}.json and {OUT / args.name}.png")
 
 
 if __name__ == "__main__":

@@ -88,10 +88,18 @@ def test_sparse_path_matches_dense_path(element, cholesky):
     np.testing.assert_allclose(model.mass_matrix(model.q0) @ direct, 1.0, rtol=1e-9)
 
 
-def test_sparse_path_refuses_euler_parameter_bodies():
+def test_sparse_path_shifts_euler_parameter_blocks():
+    """3-D bodies: M's Euler-parameter block is singular; the sparse path solves with
+    M_b + w ∇c∇cᵀ of the normalization row and the matching right-hand side, which leaves
+    eq. 5's solution unchanged — the seed's 3-D pendulum runs as on the dense path (to
+    round-off amplified by the outer loop's 1e-8 tolerance; measured 1e-15)."""
     model = tj.scenes.rigid_pendulum()
-    with pytest.raises(ValueError, match="linear_solver='dense'"):
-        tj.simulate(model, tj.TLISMNI(linear_solver="sparse"), 0.0, 0.01, 1e-3)
+    runs = [tj.simulate(model, tj.TLISMNI(linear_solver=s), 0.0, 0.05, 1e-3)
+            for s in ("dense", "sparse")]  # fmt: skip
+    np.testing.assert_allclose(runs[1].q, runs[0].q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(runs[1].lam, runs[0].lam, rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="normalization_shift"):
+        model.mass_solve(model.q0, jnp.ones(model.n_coordinates))
     with pytest.raises(ValueError, match="'auto', 'dense' or 'sparse'"):
         tj.TLISMNI(linear_solver="lu")
 

@@ -96,7 +96,15 @@ def _solve_eq5(model, alpha, t, q, qd, Cq, history, linear_solver="dense", facto
     Qd = kin.acceleration_rhs(model, q, qd, t)
     rhs = (1 + alpha) * Q + alpha * history
     if linear_solver == "sparse":
-        solve_M = lambda B: model.mass_solve(q, B, factors or None)  # noqa: E731
+        # 3-D bodies: M + C_nᵀWC_n for the normalization rows C_n (positive definite) and
+        # r + C_nᵀW(Q_d)_n; the same solution, since C_n q̈ = (Q_d)_n.
+        shift = model.normalization_shift(q, Cq)
+        if shift is not None:
+            w, grad_c = shift
+            k = w.shape[0]
+            idx = model.bodies.index.array
+            rhs = rhs.at[idx].add((w * Qd[:k])[:, None] * grad_c)
+        solve_M = lambda B: model.mass_solve(q, B, factors or None, shift)  # noqa: E731
         qdd, mu = range_space.solve_augmented(solve_M, Cq, rhs, Qd)
     else:
         qdd, mu = dense.solve_augmented(model.mass_matrix(q), Cq, rhs, Qd)
@@ -158,8 +166,9 @@ class TLISMNI(eqx.Module):
         - `"dense"`: LU of the (n + m) augmented matrix. Best for small systems.
         - `"sparse"`: the range-space method — M solved block by block (banded Cholesky for
           ANCF meshes, dense per planar body; `Model.mass_solve`), then the m × m Schur
-          complement; M is never formed and the cost per solve is linear in n. Needs M
-          positive definite (not 3-D bodies in Euler parameters).
+          complement; M is never formed and the cost per solve is linear in n. 3-D bodies'
+          Euler-parameter blocks (singular) are shifted by their normalization rows,
+          M_b + w ∇c∇cᵀ (`Model.normalization_shift`), which leaves the solution unchanged.
         - `"auto"` (default): sparse for a model with a flexible mesh and at least
           `SPARSE_FROM` coordinates, when M allows it; dense otherwise
           (`TLISMNI.linear_solver_for`).
@@ -205,16 +214,14 @@ class TLISMNI(eqx.Module):
     # ---- the linear solver for eq. 5 ----------------------------------------------------------
     def linear_solver_for(self, model) -> str:
         """`"dense"` or `"sparse"`: the path eq. 5 takes for `model` (a static choice).
-        `"auto"` takes the sparse path for a model with a flexible mesh, a positive
-        definite M and at least `SPARSE_FROM` coordinates (the measured crossover)."""
-        if self.linear_solver == "sparse" and not model.mass_solvable:
-            raise ValueError("TLISMNI(linear_solver='sparse') needs a positive definite mass "
-                             "matrix; 3-D rigid bodies in Euler parameters have none. Use "
-                             "linear_solver='dense' (or 'auto').")  # fmt: skip
+        `"auto"` takes the sparse path for a model with a flexible mesh and at least
+        `SPARSE_FROM` coordinates (the measured crossover), the dense path otherwise: rigid
+        bodies alone gain nothing from it (their blocks are dense and the m × m Schur
+        complement is as large as the system)."""
         if self.linear_solver != "auto":
             return self.linear_solver
         big = model.n_coordinates >= SPARSE_FROM
-        return "sparse" if model.meshes and model.mass_solvable and big else "dense"
+        return "sparse" if model.meshes and big else "dense"
 
     # ---- tolerances scaled to the dtype --------------------------------------------------------
     def _constraint_tol(self, q):

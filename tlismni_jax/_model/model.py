@@ -17,6 +17,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from .._linalg import banded
@@ -133,12 +134,21 @@ class Model(eqx.Module):
             M = M.at[idx[:, None], idx[None, :]].add(m.mass_matrix().astype(q.dtype))
         return M
 
-    @property
-    def mass_solvable(self) -> bool:
-        """Whether `mass_solve` applies: M is positive definite block by block. Not so for
-        3-D rigid bodies in Euler parameters (their 4 × 4 block is singular along p, fixed
-        only by the normalization constraint)."""
-        return self.bodies is None or self.bodies.n_constraints == 0
+    def normalization_shift(self, q, Cq):
+        """What makes the Euler-parameter blocks of M positive definite for `mass_solve`,
+        or None (no 3-D bodies). A body's 4 × 4 block in p is singular along p (only the
+        normalization constraint c_b(q) = p·p − 1 fixes that direction), so `mass_solve`
+        factors M_b + w_b ∇c_b ∇c_bᵀ instead, w_b = tr M_b / (n_c |∇c_b|²) for a block of
+        M_b's size. Returns (w, ∇c) with ∇c the bodies' normalization rows of C_q
+        (`constraints` puts them first), gathered per body: shapes (nb,), (nb, n_c)."""
+        if self.bodies is None or not self.bodies.n_constraints:
+            return None
+        idx = self.bodies.index.array
+        k = self.bodies.n_constraints
+        grad_c = Cq[:k][np.arange(k)[:, None], idx]
+        blocks = self.bodies.mass_blocks(q)
+        trace = jnp.trace(blocks, axis1=1, axis2=2)
+        return trace / (idx.shape[1] * jnp.sum(grad_c**2, axis=1)), grad_c
 
     def mass_factors(self) -> tuple:
         """What `mass_solve` factors, computed once: for each mesh the banded Cholesky
@@ -147,16 +157,17 @@ class Model(eqx.Module):
         mesh's density and geometry."""
         return tuple(None if m.cholesky else m.cholesky_factor() for m in self.meshes)
 
-    def mass_solve(self, q, B, factors=None):
+    def mass_solve(self, q, B, factors=None, shift=None):
         """Solve M X = B (B of shape (n,) or (n, r)) block by block, never forming M: dense
         per-body blocks, the banded Cholesky factor of each mesh's scalar mass matrix
         (M = m ⊗ I_d; back substitution only when `factors` from `mass_factors` is given,
         factored here otherwise), the identity for meshes in Cholesky coordinates.
-        Needs `mass_solvable`."""
-        if not self.mass_solvable:
-            raise ValueError("mass_solve (linear_solver='sparse') needs a positive definite "
-                             "mass matrix; 3-D rigid bodies in Euler parameters have none. "
-                             "Use TLISMNI(linear_solver='dense').")  # fmt: skip
+        With 3-D bodies M is singular and `shift = normalization_shift(q, C_q)` is needed:
+        the bodies' blocks are then M_b + w_b ∇c_b ∇c_bᵀ."""
+        euler = self.bodies is not None and self.bodies.n_constraints > 0
+        if euler and shift is None:
+            raise ValueError("mass_solve: 3-D rigid bodies in Euler parameters have a singular "
+                             "mass matrix; pass shift=model.normalization_shift(q, Cq).")
         if factors is None:
             factors = self.mass_factors()
         vector = B.ndim == 1
@@ -164,7 +175,11 @@ class Model(eqx.Module):
         X = jnp.zeros_like(B)
         if self.bodies is not None:
             idx = self.bodies.index.array
-            X = X.at[idx].set(jnp.linalg.solve(self.bodies.mass_blocks(q), B[idx]))
+            blocks = self.bodies.mass_blocks(q)
+            if euler:
+                w, grad_c = shift
+                blocks = blocks + w[:, None, None] * grad_c[:, :, None] * grad_c[:, None, :]
+            X = X.at[idx].set(jnp.linalg.solve(blocks, B[idx]))
         for m, L in zip(self.meshes, factors, strict=True):
             idx = m.index.array.reshape(-1)
             if m.cholesky:
