@@ -193,3 +193,21 @@ def test_no_n_by_n_array_in_a_sparse_step_of_a_256_element_beam():
 
     assert big_shapes("sparse") == set()
     assert (n, n) in big_shapes("dense")
+
+
+def test_gradient_through_the_sparse_path_equals_the_dense_one():
+    """Reverse mode through sparse-path steps (implicit differentiation of the loops, then the
+    banded scans and the factor computed at init) gives the dense path's gradient — itself
+    checked against finite differences in test_gradients.py — with respect to E and ρ of a
+    2-element planar cable, to round-off amplified by the loops' 1e-8 tolerances."""
+
+    def loss(p, linear_solver):
+        model = tj.scenes.flexible_pendulum(n_elements=2, element="planar_cable", young=p[0],
+                                            density=p[1])  # fmt: skip
+        sol = tj.simulate(model, tj.TLISMNI(linear_solver=linear_solver), 0.0, 2e-3, 5e-4)
+        return jnp.sum(sol.q[-1] ** 2) + 1e-6 * jnp.sum(sol.lam[-1] ** 2)
+
+    p = jnp.array([2e7, 7800.0])
+    g = {s: jax.jit(jax.grad(loss), static_argnums=1)(p, s) for s in ("dense", "sparse")}
+    np.testing.assert_allclose(g["sparse"], g["dense"], rtol=1e-7)
+    assert np.all(np.abs(np.asarray(g["dense"])) > 0)
