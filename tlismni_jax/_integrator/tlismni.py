@@ -172,6 +172,18 @@ class TLISMNI(eqx.Module):
         - `"auto"` (default): sparse for a model with a flexible mesh and at least
           `SPARSE_FROM` coordinates, when M allows it; dense otherwise
           (`TLISMNI.linear_solver_for`).
+    - `outer`: the outer loop on the accelerations (eq. 8 in the independent ones, a).
+        - `"fixed_point"` (default, the paper's): a ← G(a), one outer iteration (steps
+          3–6). Converges only while h is small against the highest natural period
+          (contraction ≈ βh²ω²_max).
+        - `"newton"`: Newton's method on a − G(a) = 0, with the Jacobian G_a by forward-mode
+          autodiff through one iteration (n − m directions; the inner loop differentiates
+          implicitly) and a dense (n − m) solve per iteration. Quadratic convergence and no
+          step-size limit from stiffness; its cost per iteration grows as (n − m)², so it is
+          for small and medium systems (a Newton matrix with the sparse structure
+          M + βh²K + γhD is issue 7's).
+        - `"modified_newton"`: the Jacobian from the step's first iteration, kept for the
+          rest of the step (linear convergence, cheaper iterations).
     - `reuse_factorization`: on the sparse path, factor the (constant) mesh mass matrices
       once at `init` and reuse the factors in every solve (`State.factors`); False
       refactors in every solve (slower, the same numbers; for measuring the saving).
@@ -191,6 +203,7 @@ class TLISMNI(eqx.Module):
     repartition_ratio: float = eqx.field(default=0.1, static=True)
     rank_tol: float = eqx.field(default=1e-9, static=True)
     linear_solver: str = eqx.field(default="auto", static=True)
+    outer: str = eqx.field(default="fixed_point", static=True)
     reuse_factorization: bool = eqx.field(default=True, static=True)
 
     def __check_init__(self):
@@ -207,6 +220,9 @@ class TLISMNI(eqx.Module):
             )
         if not (0 < self.repartition_ratio < 1):
             raise ValueError("TLISMNI needs 0 < repartition_ratio < 1.")
+        if self.outer not in ("fixed_point", "newton", "modified_newton"):
+            raise ValueError("TLISMNI(outer=...) must be 'fixed_point', 'newton' or "
+                             f"'modified_newton'; got {self.outer!r}.")
         if self.linear_solver not in ("auto", "dense", "sparse"):
             raise ValueError("TLISMNI(linear_solver=...) must be 'auto', 'dense' or 'sparse'; "
                              f"got {self.linear_solver!r}.")
@@ -332,21 +348,51 @@ class TLISMNI(eqx.Module):
             ok = c["inner_ok"] & c["finite"]
             return (~_converged(c)) & (c["k"] < self.max_outer_iterations) & ok
 
+        def G(a, c):
+            """One outer iteration from the independent accelerations a: (G(a), outputs)."""
+            qdd_k = c["qdd"].at[ind].set(a, unique_indices=True)
+            out = self._iterate(model, state, h, dep, ind, qdd_k, c["q"], c["k"])
+            return out[2][ind], out
+
+        def next_point(a, c):
+            """The next independent accelerations to evaluate at, and the outputs at a."""
+            if self.outer == "fixed_point":
+                g, out = G(a, c)
+                return g, out, c["jac"]
+            if self.outer == "newton":
+                J, out = jax.jacfwd(G, has_aux=True)(a, c)
+                jac = jnp.eye(a.shape[0], dtype=a.dtype) - J
+            else:  # modified Newton: I − G_a from the step's first iteration, kept
+                def fresh():
+                    J, out = jax.jacfwd(G, has_aux=True)(a, c)
+                    return jnp.eye(a.shape[0], dtype=a.dtype) - J, out
+
+                def kept():
+                    return c["jac"], G(a, c)[1]
+
+                jac, out = lax.cond(c["k"] == 0, fresh, kept)
+            # Newton on F(a) = a − G(a) = 0:  a ← a + (I − G_a)⁻¹ (G(a) − a).
+            return a + jnp.linalg.solve(jac, out[2][ind] - a), out, jac
+
         def body(c):
-            q, qd, qdd, lam, history, n_inner, inner_ok = self._iterate(
-                model, state, h, dep, ind, c["qdd"], c["q"], c["k"])
+            a_next, out, jac = next_point(c["a"], c)
+            q, qd, qdd, lam, history, n_inner, inner_ok = out
             finite = jnp.all(jnp.isfinite(qdd)) & jnp.all(jnp.isfinite(lam))
             return dict(
                 qdd=qdd, lam=lam, q=q, qd=qd, history=history, k=c["k"] + 1,
                 n_inner=c["n_inner"] + n_inner, err=error(qdd, lam, c["qdd"], c["lam"]),
                 err_prev=c["err"], err_prev2=c["err_prev"], inner_ok=inner_ok, finite=finite,
+                a=a_next, jac=jac,
             )  # fmt: skip
 
         inf = jnp.array(jnp.inf, dtype)
+        n_ind = ind.shape[0]
+        jac0 = jnp.zeros((n_ind, n_ind) if self.outer != "fixed_point" else (0, 0), dtype)
         init = dict(
             qdd=state.qdd, lam=state.lam, q=state.q, qd=state.qd,
             history=state.history, k=jnp.array(0), n_inner=jnp.array(0), err=inf,
             err_prev=inf, err_prev2=inf, inner_ok=jnp.array(True), finite=jnp.array(True),
+            a=state.qdd[ind], jac=jac0,
         )  # fmt: skip
         return lax.while_loop(cond, body, init)
 
