@@ -14,7 +14,6 @@ window of the last b rows, so everything here is jit-able, vmap-able and differe
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
@@ -66,31 +65,25 @@ def cholesky(band):
     return L
 
 
-def _columns(f):
-    """Apply a vector kernel `f(L, r)` to each column of a 2-D right-hand side."""
-
-    def g(L, rhs):
-        if rhs.ndim == 2:
-            return jax.vmap(lambda r: f(L, r), in_axes=1, out_axes=1)(rhs)
-        return f(L, rhs)
-
-    return g
+def _diag(L, rhs):
+    """L's diagonal, broadcast against the rows of rhs ((n,) or (n, r))."""
+    return L[:, 0].reshape((-1,) + (1,) * (rhs.ndim - 1))
 
 
-@_columns
 def solve_lower(L, rhs):
-    """Solve L y = rhs (forward substitution); rhs (n,) or (n, r)."""
+    """Solve L y = rhs (forward substitution); rhs (n,) or (n, r), all columns in one
+    sweep (the carry holds b rows of them)."""
     b = L.shape[1] - 1
     if b == 0:
-        return rhs / L[:, 0]
+        return rhs / _diag(L, rhs)
 
-    # y_i = (r_i − Σ_k L[i, i−k] y_{i−k}) / L[i, i]; carry the last b values of y.
+    # y_i = (r_i − Σ_k L[i, i−k] y_{i−k}) / L[i, i]; carry the last b rows of y.
     def forward(prev, args):
         l_row, r = args
-        y = (r - jnp.dot(l_row[1:], prev[::-1])) / l_row[0]
+        y = (r - jnp.tensordot(l_row[1:], prev[::-1], axes=1)) / l_row[0]
         return jnp.concatenate([prev[1:], y[None]]), y
 
-    _, y = lax.scan(forward, jnp.zeros(b, rhs.dtype), (L, rhs))
+    _, y = lax.scan(forward, jnp.zeros((b,) + rhs.shape[1:], rhs.dtype), (L, rhs))
     return y
 
 
@@ -102,32 +95,34 @@ def _below(L):
     return jnp.where(i + k < n, L[np.clip(i + k, 0, n - 1), k], 0.0)
 
 
-@_columns
 def solve_upper(L, rhs):
-    """Solve Lᵀ x = rhs (back substitution); rhs (n,) or (n, r)."""
+    """Solve Lᵀ x = rhs (back substitution); rhs (n,) or (n, r), all columns in one sweep."""
     b = L.shape[1] - 1
     if b == 0:
-        return rhs / L[:, 0]
+        return rhs / _diag(L, rhs)
 
-    # x_i = (r_i − Σ_k L[i+k, i] x_{i+k}) / L[i, i]; carry the next b values of x.
+    # x_i = (r_i − Σ_k L[i+k, i] x_{i+k}) / L[i, i]; carry the next b rows of x.
     def backward(nxt, args):
         col, r, d = args
-        x = (r - jnp.dot(col, nxt)) / d
+        x = (r - jnp.tensordot(col, nxt, axes=1)) / d
         return jnp.concatenate([x[None], nxt[:-1]]), x
 
-    _, x = lax.scan(backward, jnp.zeros(b, rhs.dtype), (_below(L), rhs, L[:, 0]), reverse=True)
+    init = jnp.zeros((b,) + rhs.shape[1:], rhs.dtype)
+    _, x = lax.scan(backward, init, (_below(L), rhs, L[:, 0]), reverse=True)
     return x
 
 
-@_columns
 def matmul_upper(L, x):
-    """Lᵀ x: (Lᵀx)_i = Σ_k L[i+k, i] x_{i+k} (no loop: a gather and a sum)."""
+    """Lᵀ x: (Lᵀx)_i = Σ_k L[i+k, i] x_{i+k} (no loop: a gather and a sum); x (n,) or
+    (n, r)."""
     n = L.shape[0]
     b = L.shape[1] - 1
     i = np.arange(n)[:, None]
     k = np.arange(1, b + 1)[None, :]
-    ahead = jnp.where(i + k < n, x[np.clip(i + k, 0, n - 1)], 0.0)
-    return L[:, 0] * x + jnp.sum(_below(L) * ahead, axis=1)
+    valid = (i + k < n).reshape((n, b) + (1,) * (x.ndim - 1))
+    ahead = jnp.where(valid, x[np.clip(i + k, 0, n - 1)], 0.0)  # (n, b, ...)
+    below = _below(L).reshape((n, b) + (1,) * (x.ndim - 1))
+    return _diag(L, x) * x + jnp.sum(below * ahead, axis=1)
 
 
 def solve(L, rhs):
