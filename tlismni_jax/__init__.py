@@ -14,6 +14,8 @@ if _os.environ.get("TLISMNI_JAX_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)
 
 from . import scenes as scenes
+from ._adaptive import AdaptiveSolution as AdaptiveSolution
+from ._adaptive import simulate_adaptive as simulate_adaptive
 from ._analysis import area_ratio as area_ratio
 from ._analysis import beam_position as beam_position
 from ._analysis import constraint_residuals as constraint_residuals

@@ -18,6 +18,15 @@ class RESULTS(eqx.Enumeration):
         "A non-finite value (NaN or Inf) appeared in the step. Reduce `dt` or check the "
         "model's forces and parameters."
     )
+    step_size_too_small = (
+        "The adaptive step size fell below `dt_min`: the error estimate or the loops keep "
+        "rejecting steps. Loosen rtol/atol, lower dt_min, or check the model for stiffness "
+        "the fixed-point outer loop cannot follow (TLISMNI(outer='newton'))."
+    )
+    max_steps_reached = (
+        "The adaptive integration reached `max_steps` attempted steps before t1. Raise "
+        "max_steps or loosen rtol/atol."
+    )
     rank_deficient = (
         "The constraint Jacobian C_q is rank deficient: the model has redundant or "
         "conflicting constraints. Remove the redundant joints or equations."

@@ -1,0 +1,77 @@
+"""Adaptive TLISMNI steps (`tj.simulate_adaptive`; section 5, item 4).
+
+References: a fixed-step run at h = 2.5e-5 with the loops converged to 1e-12 (its own error,
+O(h²), is ~1e-8 m against the errors ≥ 1e-6 m checked here). The estimator is the local
+error of Newmark's position update, O(h³), so the trapezoidal rule's global error scales
+as tol^(2/3): a 100× tighter tolerance gives 21.5× less error (measured 23 and 21 at
+1e-4 → 1e-6 → 1e-8).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tlismni_jax as tj
+
+T1 = 0.5
+TS = np.linspace(0.1, T1, 5)
+LOOPS = tj.TLISMNI(rtol=1e-11, atol=1e-11)
+
+
+@pytest.fixture(scope="module")
+def pendulum():
+    model = tj.scenes.rigid_pendulum()
+    ref = tj.simulate(model, tj.TLISMNI(rtol=1e-12, atol=1e-12), 0.0, T1, 2.5e-5,
+                      saveat=tj.SaveAt(every=4000))  # fmt: skip
+    np.testing.assert_allclose(ref.ts, np.concatenate([[0.0], TS]), atol=1e-12)
+    runs = {tol: tj.simulate_adaptive(model, LOOPS, 0.0, T1, rtol=tol, atol=tol, ts=TS)
+            for tol in (1e-5, 1e-7)}  # fmt: skip
+    return model, ref, runs
+
+
+def test_error_follows_the_tolerance(pendulum):
+    model, ref, runs = pendulum
+    err = {tol: float(jnp.max(jnp.abs(s.q - ref.q[1:]))) for tol, s in runs.items()}
+    ratio = err[1e-5] / err[1e-7]
+    assert 8 < ratio < 60, err  # tol^(2/3): 21.5
+    assert int(runs[1e-7].num_accepted_steps) > 3 * int(runs[1e-5].num_accepted_steps)
+    for s in runs.values():
+        assert s.result == tj.RESULTS.successful
+        np.testing.assert_array_equal(s.ts, TS)  # saved exactly at the requested times
+        res = tj.constraint_residuals(model, s)
+        assert float(np.max(res["position"])) < 1e-11
+        assert float(np.max(res["velocity"])) < 1e-10
+
+
+def test_the_controller_finds_the_fixed_point_step_limit_of_a_stiff_cable():
+    """From dt0 = 1e-2 (40× what the fixed-point outer loop tolerates on this cable) failed
+    attempts are rejected and retried smaller; the cap below the failed size keeps them rare
+    (measured 14 failures for 121 accepted steps). Newton's outer loop has no such limit and
+    no failed attempt."""
+    model = tj.scenes.flexible_pendulum(n_elements=3, element="planar_cable")
+    runs = {outer: tj.simulate_adaptive(model, tj.TLISMNI(outer=outer), 0.0, 0.05, rtol=1e-5,
+                                        atol=1e-5, dt0=1e-2)
+            for outer in ("fixed_point", "newton")}  # fmt: skip
+    fixed, newton = runs["fixed_point"], runs["newton"]
+    assert fixed.result == tj.RESULTS.successful and newton.result == tj.RESULTS.successful
+    assert 0 < int(fixed.num_failed_attempts) < 0.25 * int(fixed.num_accepted_steps)
+    assert float(fixed.step_sizes_max) < 1e-3
+    assert int(newton.num_failed_attempts) == 0
+    assert float(newton.step_sizes_max) > float(fixed.step_sizes_max)
+    # Both carry the global error a 1e-5 local tolerance allows over ~60–120 steps
+    # (measured difference 1.3e-4 m in the cable's coordinates).
+    np.testing.assert_allclose(newton.q[-1], fixed.q[-1], rtol=0, atol=1e-3)
+
+
+def test_bad_arguments_name_the_fix():
+    model = tj.scenes.rigid_pendulum()
+    with pytest.raises(ValueError, match="end at t1"):
+        tj.simulate_adaptive(model, None, 0.0, 1.0, ts=[0.5])
+    with pytest.raises(ValueError, match="not both zero"):
+        tj.simulate_adaptive(model, None, 0.0, 1.0, rtol=0.0, atol=0.0)
+    with pytest.raises(ValueError, match="β = 1/6"):
+        tj.simulate_adaptive(model, tj.TLISMNI(integrator=tj.Newmark(beta=1 / 6)), 0.0, 1.0)
+    with pytest.raises(tj.SimulationError, match="max_steps"):
+        tj.simulate_adaptive(model, None, 0.0, 1.0, max_steps=3)

@@ -1,0 +1,208 @@
+"""Error check and step-size selection for TLISMNI (section 5, item 4): `simulate_adaptive`.
+
+Local error estimate (Zienkiewicz and Xie, Earthquake Eng. Struct. Dyn. 20, 1991). Newmark's
+position update is exact through the h² term; its local error is the h³ term,
+
+    e = (β − 1/6) h³ q⃛ ≈ (β − 1/6) h² (q̈_{n+1} − q̈_n),
+
+available from the two accelerations a step has anyway: no extra force evaluation. It is
+measured in the mixed norm max_i |e_i| / (atol + rtol·max(|q_n,i|, |q_{n+1},i|)) and a step
+is accepted when that is ≤ 1. As e = O(h³), the next step is h·min(5, max(0.2, 0.9·err^(−1/3)))
+(at most h/2 after a rejection). A step whose loops fail (the outer fixed point does not
+contract at this h, the inner Newton loop does not converge, a non-finite value) is rejected
+too and retried with h/4, and later steps are capped just below the failed size (the cap
+relaxing by 2% per accepted step): that is how the controller finds the step size the
+fixed-point outer loop needs on a stiff system. Everything runs in one `lax.while_loop`;
+rejected steps are retried inside it. Steps are shortened to land exactly on the save times.
+
+The trapezoidal rule's global error is then O(tol^(2/3)) (local O(h³), global O(h²)).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jaxtyping import Array, Float, Int
+
+from ._integrator.tlismni import TLISMNI, State
+from ._misc import is_concrete
+from ._results import RESULTS
+from ._simulate import SimulationError, check_init_result, check_values, initial_state
+
+
+class AdaptiveSolution(eqx.Module):
+    """The result of `simulate_adaptive`.
+
+    **Fields:** `ts`, `q`, `qd`, `qdd`, `lam` at the save times (as in [`Solution`][], so
+    `tj.energies` and `tj.constraint_residuals` take it); `num_accepted_steps`,
+    `num_rejected_steps` (error too large or loops failed), `num_failed_attempts` (the part
+    of the rejections whose loops failed); `outer_iterations`: summed over all attempts (each
+    is one evaluation of eq. 5, i.e. of the forces); `step_sizes_min`/`max` over accepted
+    steps; `result`; `t_fail` (the time the integration stopped at, NaN on success);
+    `final_state`.
+    """
+
+    ts: Float[Array, " S"]
+    q: Float[Array, "S n"]
+    qd: Float[Array, "S n"]
+    qdd: Float[Array, "S n"]
+    lam: Float[Array, "S m"]
+    num_accepted_steps: Int[Array, ""]
+    num_rejected_steps: Int[Array, ""]
+    num_failed_attempts: Int[Array, ""]
+    outer_iterations: Int[Array, ""]
+    step_sizes_min: Float[Array, ""]
+    step_sizes_max: Float[Array, ""]
+    result: RESULTS
+    t_fail: Float[Array, ""]
+    final_state: State
+
+
+def _error_norm(beta, h, old: State, new: State, rtol, atol):
+    e = (beta - 1.0 / 6.0) * h**2 * (new.qdd - old.qdd)
+    scale = atol + rtol * jnp.maximum(jnp.abs(old.q), jnp.abs(new.q))
+    return jnp.max(jnp.abs(e) / scale)
+
+
+@eqx.filter_jit
+def _integrate_adaptive(model, solver, state0, ts, rtol, atol, dt0, dt_min, max_steps: int):
+    dtype = state0.q.dtype
+    beta = solver.integrator.beta
+    S = ts.shape[0]
+    out0 = jax.tree.map(lambda x: jnp.zeros((S,) + x.shape, x.dtype),
+                        (state0.q, state0.qd, state0.qdd, state0.lam))  # fmt: skip
+
+    def save(out, i, s):
+        return jax.tree.map(lambda o, x: o.at[i].set(x), out, (s.q, s.qd, s.qdd, s.lam))
+
+    # Save times equal to t0 are filled from the initial state.
+    i0 = jnp.sum(ts <= state0.t)
+    out0 = jax.tree.map(lambda o, x: jnp.where((ts <= state0.t).reshape((-1,) + (1,) * x.ndim),
+                                               x[None], o),
+                        out0, (state0.q, state0.qd, state0.qdd, state0.lam))  # fmt: skip
+    zero, inf = jnp.array(0), jnp.array(jnp.inf, dtype)
+    init = dict(state=state0, h=jnp.asarray(dt0, dtype), i=i0, out=out0, acc=zero, rej=zero,
+                fail=zero, outer=zero, hmin=inf, hmax=-inf, result=RESULTS.successful,
+                cap=inf)
+
+    def cond(c):
+        running = (c["i"] < S) & (c["result"] == RESULTS.successful)
+        return running & (c["acc"] + c["rej"] < max_steps)
+
+    def body(c):
+        state, h = c["state"], c["h"]
+        t_save = ts[jnp.minimum(c["i"], S - 1)]
+        gap = t_save - state.t
+        lands = h >= gap * (1 - 1e-12)
+        h_try = jnp.where(lands, gap, h)
+        new, stats = solver.step(model, state, h_try)
+        ok = stats.result == RESULTS.successful
+        err = jnp.where(ok, _error_norm(beta, h_try, state, new, rtol, atol), inf)
+        accept = ok & (err <= 1)
+        factor = jnp.clip(0.9 * err ** (-1.0 / 3.0), 0.2, 5.0)
+        factor = jnp.where(ok, jnp.where(accept, factor, jnp.minimum(factor, 0.5)), 0.25)
+        # A failed attempt caps later steps just below its size; the cap relaxes by 2% per
+        # accepted step, so the controller probes the loops' limit rarely, not every step.
+        cap = jnp.where(ok, jnp.where(accept, 1.02 * c["cap"], c["cap"]), 0.8 * h_try)
+        h_next = h_try * factor
+        h_next = jnp.where(accept & lands, jnp.maximum(h_next, h), h_next)  # clipped, not small
+        h_next = jnp.minimum(h_next, cap)
+        state = jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, state)
+        saved = accept & lands
+        out = jax.tree.map(lambda a, b: jnp.where(saved, a, b), save(c["out"], c["i"], new),
+                           c["out"])  # fmt: skip
+        result = RESULTS.where(h_next < dt_min, RESULTS.step_size_too_small, c["result"])
+        return dict(state=state, h=h_next, i=c["i"] + saved.astype(int), out=out,
+                    acc=c["acc"] + accept, rej=c["rej"] + (~accept), fail=c["fail"] + (~ok),
+                    outer=c["outer"] + stats.outer_iterations,
+                    hmin=jnp.where(accept, jnp.minimum(c["hmin"], h_try), c["hmin"]),
+                    hmax=jnp.where(accept, jnp.maximum(c["hmax"], h_try), c["hmax"]),
+                    result=result, cap=cap)  # fmt: skip
+
+    c = lax.while_loop(cond, body, init)
+    result = RESULTS.where((c["i"] < S) & (c["result"] == RESULTS.successful),
+                           RESULTS.max_steps_reached, c["result"])  # fmt: skip
+    t_fail = jnp.where(result == RESULTS.successful, jnp.nan, c["state"].t)
+    q, qd, qdd, lam = c["out"]
+    return AdaptiveSolution(ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, num_accepted_steps=c["acc"],
+                            num_rejected_steps=c["rej"], num_failed_attempts=c["fail"],
+                            outer_iterations=c["outer"], step_sizes_min=c["hmin"],
+                            step_sizes_max=c["hmax"], result=result, t_fail=t_fail,
+                            final_state=c["state"])  # fmt: skip
+
+
+def simulate_adaptive(
+    model,
+    solver: TLISMNI | None = None,
+    t0=0.0,
+    t1=1.0,
+    *,
+    rtol: float = 1e-6,
+    atol: float = 1e-6,
+    ts=None,
+    dt0=None,
+    dt_min=None,
+    max_steps: int = 100_000,
+    q0=None,
+    qd0=None,
+    throw: bool = True,
+) -> AdaptiveSolution:
+    """Integrate with TLISMNI steps whose size a local error estimate controls (the module
+    docstring gives the estimator and the controller).
+
+    **Arguments:**
+
+    - `model`, `solver` (default `TLISMNI()`), `t0`, `t1`: as in [`simulate`][]. The solver's
+      own `rtol`/`atol` are the loops' tolerances; keep them well below the ones here.
+    - `rtol`, `atol`: the local error tolerance on the coordinates (mixed absolute/relative).
+    - `ts`: times to save, increasing in (t0, t1], t1 included; default `[t1]`. A time equal
+      to t0 saves the initial state.
+    - `dt0`: the first step tried (default (t1 − t0)/100); `dt_min`: the run fails with
+      `RESULTS.step_size_too_small` when the step would fall below it (default
+      1e-12·(t1 − t0)).
+    - `max_steps`: cap on attempted steps (accepted + rejected).
+    - `q0`, `qd0`, `throw`: as in `simulate`.
+
+    **Returns:** an [`AdaptiveSolution`][].
+    """
+    solver = TLISMNI() if solver is None else solver
+    for name, v in (("t0", t0), ("t1", t1), ("rtol", rtol), ("atol", atol)):
+        if not is_concrete(v) or np.ndim(v) != 0 or not np.isfinite(float(v)):
+            raise ValueError(f"{name} must be a finite Python or NumPy scalar; got {v!r}.")
+    t0, t1 = float(t0), float(t1)
+    if t1 <= t0:
+        raise ValueError(f"t1 must be > t0; got t0={t0}, t1={t1}.")
+    if rtol < 0 or atol < 0 or rtol + atol == 0:
+        raise ValueError("simulate_adaptive needs rtol >= 0, atol >= 0, not both zero.")
+    if abs(solver.integrator.beta - 1.0 / 6.0) < 1e-12:
+        raise ValueError("The error estimate (β − 1/6)h²Δq̈ vanishes for β = 1/6 (the linear "
+                         "acceleration method); use β = 1/4 (trapezoidal) or HHT.")
+    dt0 = (t1 - t0) / 100 if dt0 is None else float(dt0)
+    dt_min = 1e-12 * (t1 - t0) if dt_min is None else float(dt_min)
+    if not (dt0 > 0 and dt_min > 0):
+        raise ValueError(f"dt0 and dt_min must be > 0; got dt0={dt0}, dt_min={dt_min}.")
+    ts = np.array([t1]) if ts is None else np.asarray(ts, dtype=float)
+    if ts.ndim != 1 or ts.size == 0 or not np.all(np.isfinite(ts)):
+        raise ValueError("ts must be a non-empty 1-D array of finite times.")
+    if np.any(np.diff(ts) <= 0) or ts[0] < t0 or ts[-1] != t1:
+        raise ValueError(f"ts must increase strictly from within [t0, t1] = [{t0}, {t1}] and "
+                         f"end at t1; got [{ts[0]}, ..., {ts[-1]}].")  # fmt: skip
+    model = check_values(model, q0, qd0)
+    state0, result = initial_state(model, solver, t0, q0, qd0)
+    state0 = check_init_result(result, state0)
+    # Tolerances and step bounds as arrays: a new value reuses the compiled loop.
+    rtol, atol, dt0, dt_min = (jnp.asarray(v, model.dtype) for v in (rtol, atol, dt0, dt_min))
+    sol = _integrate_adaptive(model, solver, state0, jnp.asarray(ts, model.dtype), rtol, atol,
+                              dt0, dt_min, max_steps)  # fmt: skip
+    if throw:
+        failed = sol.result != RESULTS.successful
+        if is_concrete(sol):
+            if bool(failed):
+                steps = int(sol.num_accepted_steps + sol.num_rejected_steps)
+                raise SimulationError(sol.result, steps, float(sol.t_fail))
+        else:
+            sol = sol.result.error_if(sol, failed)
+    return sol
