@@ -1,7 +1,7 @@
 """Adaptive TLISMNI steps (`tj.simulate_adaptive`; section 5, item 4).
 
-References: a fixed-step run at h = 2.5e-5 with the loops converged to 1e-12 (its own error,
-O(h²), is ~1e-8 m against the errors ≥ 1e-6 m checked here). The estimator is the local
+References: a fixed-step run at h = 1e-4 with the loops converged to 1e-12 (its own error,
+O(h²), is ~1e-8 m against the errors ≥ 1e-5 m checked here). The estimator is the local
 error of Newmark's position update, O(h³), so the trapezoidal rule's global error scales
 as tol^(2/3): a 100× tighter tolerance gives 21.5× less error (measured 23 and 21 at
 1e-4 → 1e-6 → 1e-8).
@@ -23,8 +23,8 @@ LOOPS = tj.TLISMNI(rtol=1e-11, atol=1e-11)
 @pytest.fixture(scope="module")
 def pendulum():
     model = tj.scenes.rigid_pendulum()
-    ref = tj.simulate(model, tj.TLISMNI(rtol=1e-12, atol=1e-12), 0.0, T1, 2.5e-5,
-                      saveat=tj.SaveAt(every=4000))  # fmt: skip
+    ref = tj.simulate(model, tj.TLISMNI(rtol=1e-12, atol=1e-12), 0.0, T1, 1e-4,
+                      saveat=tj.SaveAt(every=1000))  # fmt: skip
     np.testing.assert_allclose(ref.ts, np.concatenate([[0.0], TS]), atol=1e-12)
     runs = {tol: tj.simulate_adaptive(model, LOOPS, 0.0, T1, rtol=tol, atol=tol, ts=TS)
             for tol in (1e-5, 1e-7)}  # fmt: skip
