@@ -26,6 +26,8 @@ from ._analysis import natural_frequencies as natural_frequencies
 from ._analysis import static_equilibrium as static_equilibrium
 from ._analysis import system_nonzeros as system_nonzeros
 from ._analysis import zero_crossings as zero_crossings
+from ._baselines.adams import AdamsSolution as AdamsSolution
+from ._baselines.adams import simulate_adams as simulate_adams
 from ._baselines.diffrax_ode import DiffraxSolution as DiffraxSolution
 from ._baselines.diffrax_ode import simulate_diffrax as simulate_diffrax
 from ._fit import FitResult as FitResult

@@ -1,0 +1,164 @@
+"""The explicit Adams baseline (`simulate_adams`, section 6's comparison method) on the seed's
+3-D rigid pendulum (`tj.scenes.rigid_pendulum()`, released horizontal, 0.3 s: about a quarter
+period, over which the partition chosen at t0 stays nonsingular).
+
+Reference: the adaptive mode at rtol = atol = 1e-13. Measured outside the suite against
+`tj.simulate_diffrax` with Dopri8 at rtol = atol = 1e-12 (an independent integrator of the same
+ODE): within 6.7e-13 in q and 5.3e-12 in q̇ at t1, far below every error tested here. It is the
+same compiled program as the adaptive runs (traced tolerances), which saves the 9 s that
+compiling Dopri8 takes; that the fixed mode converges to it at exactly its order is itself a
+check of both.
+
+Compile time dominates (5–9 s per program on 2 cores): each (order, number of steps) of the
+fixed mode is one program, the adaptive mode one more, so the runs are module-scoped fixtures
+shared by the tests.
+"""
+
+from __future__ import annotations
+
+import diffrax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tlismni_jax as tj
+
+T = 0.3
+TS = np.linspace(0.0, T, 5)  # on the grid of every fixed step below
+N = (40, 80)  # steps per run in the convergence test
+ORDERS = (2, 4)
+
+
+def pendulum():
+    return tj.scenes.rigid_pendulum()
+
+
+def error(sol, ref):
+    """max |q − q_ref|, |q̇ − q̇_ref| over all coordinates at t1."""
+    return max(np.max(np.abs(np.asarray(sol.q[-1]) - ref[0])),
+               np.max(np.abs(np.asarray(sol.qd[-1]) - ref[1])))  # fmt: skip
+
+
+def adaptive(tol):
+    return tj.simulate_adams(pendulum(), t1=T, ts=TS, rtol=jnp.asarray(tol),
+                             atol=jnp.asarray(tol))  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def adaptive_runs():
+    return {tol: adaptive(tol) for tol in (1e-6, 1e-8, 1e-13)}
+
+
+@pytest.fixture(scope="module")
+def reference(adaptive_runs):
+    sol = adaptive_runs[1e-13]
+    return np.asarray(sol.q[-1]), np.asarray(sol.qd[-1])
+
+
+@pytest.fixture(scope="module")
+def fixed_runs():
+    return {(k, n): tj.simulate_adams(pendulum(), t1=T, dt=T / n, order=k, ts=TS)
+            for k in ORDERS for n in N}  # fmt: skip
+
+
+@pytest.mark.parametrize("k", ORDERS)
+def test_fixed_step_mode_converges_at_its_order(fixed_runs, reference, k):
+    """Halving h (0.3/40 → 0.3/80) divides the error at t1 by 2^k (reference: the adaptive
+    mode at 1e-13). Measured: observed orders 2.10 (k = 2: errors 1.4e-3, 3.3e-4) and 4.12
+    (k = 4: 5.6e-6, 3.2e-7). The bound ±0.25 on log2(e_h / e_{h/2}) − k: the next term of
+    the error expansion is O(h ω) smaller, h ω ≈ 0.05 (ω ≈ 7 rad/s at the bottom of the
+    swing), which shifts the observed order by about 0.1 at these steps. The force
+    evaluations are 1 (at t0) + k(k−1) (start-up block) + 2 per later step."""
+    e = [error(fixed_runs[k, n], reference) for n in N]
+    p = np.log2(e[0] / e[1])
+    assert abs(p - k) < 0.25, (k, e, p)
+    for n in N:
+        sol = fixed_runs[k, n]
+        assert sol.result == tj.RESULTS.successful
+        assert int(sol.num_steps) == n and int(sol.num_rejected_steps) == 0
+        assert int(sol.num_force_evaluations) == 1 + k * (k - 1) + 2 * (n - (k - 1))
+
+
+@pytest.mark.parametrize("mode", ["fixed", "adaptive"])
+def test_constraints_hold_at_the_saved_times(fixed_runs, adaptive_runs, mode):
+    """Position, velocity and acceleration constraints at every saved time: within the inner
+    loop's tolerance (1e-12) and round-off. Reference: C = 0, C_q q̇ + C_t = 0,
+    C_q q̈ = Q_d exactly (`tj.constraint_residuals`); energies are finite and defined."""
+    sol = fixed_runs[4, N[1]] if mode == "fixed" else adaptive_runs[1e-8]
+    np.testing.assert_allclose(sol.ts, TS, rtol=0, atol=1e-15)
+    for level, r in tj.constraint_residuals(pendulum(), sol).items():
+        assert float(np.max(r)) <= 1e-11, (level, np.max(r))
+    energy = tj.energies(pendulum(), sol)
+    total, kinetic = np.asarray(energy["total"]), np.asarray(energy["kinetic"])
+    assert np.all(np.isfinite(total))
+    assert np.max(np.abs(total - total[0])) < 1e-3 * np.max(kinetic)
+
+
+def test_adaptive_mode_meets_tighter_tolerances_with_more_steps(adaptive_runs, reference):
+    """rtol = atol 1e-6 → 1e-8: the error at t1 (reference: the adaptive mode at 1e-13,
+    checked against Dopri8) falls at least 10× and the run takes more steps (measured:
+    errors 5.8e-5 and 1.5e-7, 47 and 52 steps, 0 and 3 rejections, final orders 4 and 6).
+    Rejections are counted, and each attempt costs one evaluation plus one more when
+    accepted (a smooth run: no Newton failures)."""
+    loose, tight = adaptive_runs[1e-6], adaptive_runs[1e-8]
+    e_loose, e_tight = error(loose, reference), error(tight, reference)
+    assert e_tight < 0.1 * e_loose, (e_loose, e_tight)
+    assert e_loose < 1e-4 and e_tight < 1e-6, (e_loose, e_tight)
+    assert int(tight.num_steps) > int(loose.num_steps)
+    assert int(loose.num_rejected_steps) + int(tight.num_rejected_steps) > 0
+    for sol in (loose, tight):
+        assert sol.result == tj.RESULTS.successful and float(sol.t_final) == T
+        acc, rej = int(sol.num_steps), int(sol.num_rejected_steps)
+        assert int(sol.num_force_evaluations) == 1 + 2 * acc + rej
+        assert 1 <= int(sol.order) <= 12
+
+
+def test_running_out_of_steps_is_a_result_code():
+    """The adaptive mode capped at 3 step attempts stops short of t1 with
+    `RESULTS.max_steps_reached` (and `throw=True` raises it as one SimulationError)."""
+    kwargs = dict(t1=T, rtol=jnp.asarray(1e-8), atol=jnp.asarray(1e-8), max_steps=3)
+    sol = tj.simulate_adams(pendulum(), throw=False, **kwargs)
+    assert sol.result == tj.RESULTS.max_steps_reached and float(sol.t_final) < T
+    with pytest.raises(tj.SimulationError, match="max_steps"):
+        tj.simulate_adams(pendulum(), **kwargs)
+
+
+def test_failed_newton_solve_is_a_result_code_and_one_error():
+    """With `max_inner_iterations=1`, Newton on eq. 9 (nonlinear: the Euler-parameter
+    normalization and rotation) cannot converge from the previous configuration after a
+    step of 0.1 s (reference: the result-code contract of `_results.py`). `throw=False`
+    returns the code, with NaN at the save time t1 never reached; `throw=True` raises one
+    `SimulationError` naming step 0 and t = 0."""
+    kwargs = dict(t1=T, dt=0.1, order=1, tlismni=tj.TLISMNI(max_inner_iterations=1))
+    sol = tj.simulate_adams(pendulum(), throw=False, **kwargs)
+    assert sol.result == tj.RESULTS.inner_max_iterations
+    assert int(sol.num_steps) == 0 and float(sol.t_final) == 0.0
+    assert np.all(np.isnan(np.asarray(sol.q)))
+    with pytest.raises(tj.SimulationError, match=r"inner Newton loop.*step 0, from t = 0 s"):
+        tj.simulate_adams(pendulum(), **kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(), "Pass dt"),
+        (dict(rtol=1e-6), "needs both rtol and atol"),
+        (dict(dt=0.01, order=0), "order must be an integer in 1..12"),
+        (dict(dt=0.01, order=13), "order must be an integer in 1..12"),
+        (dict(rtol=1e-6, atol=1e-6, max_order=0), "max_order must be an integer"),
+        (dict(dt=0.03), "dt must divide"),
+        (dict(dt=-0.01), "dt must be > 0"),
+        (dict(dt=0.05, order=6), "needs at least 5 steps"),
+        (dict(dt=0.01, ts=[0.015]), "step grid"),
+        (dict(dt=0.01, ts=[0.05, 0.02]), "non-decreasing"),
+        (dict(rtol=1e-6, atol=1e-6, ts=[0.2]), r"ts must lie in \[t0, t1\]"),
+        (dict(rtol=-1.0, atol=1e-6), "rtol must be a finite scalar >= 0"),
+        (dict(rtol=0.0, atol=0.0), "not both be zero"),
+        (dict(dt=0.01, max_steps=5), "exceed max_steps"),
+        (dict(dt=0.01, tlismni=diffrax.Tsit5()), "tlismni must be a tlismni_jax.TLISMNI"),
+    ],
+)
+def test_bad_input(kwargs, match):
+    """Misuse fails before anything is compiled, with a message naming the fix."""
+    with pytest.raises(ValueError, match=match):
+        tj.simulate_adams(pendulum(), t1=0.1, **kwargs)

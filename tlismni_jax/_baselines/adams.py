@@ -1,0 +1,574 @@
+"""Baseline: explicit Adams predictor–corrector on the independent coordinates (section 6).
+
+The paper compares TLISMNI with an explicit Adams method. As in `diffrax_ode`, coordinate
+partitioning (section 4, step 1) reduces eqs. 1–2 to the ODE of the independent coordinates
+
+    y = [q_i, q̇_i],   y' = f(t, y) = [q̇_i, q̈_i(t, q_i, q̇_i)],
+
+and every evaluation of f is one call of `diffrax_ode._complete`: the inner Newton loop (eq. 9,
+`TLISMNI._inner_loop`) for q_d, the velocity solve (eq. 10) for q̇_d, and eq. 5 for q̈ and λ —
+one force evaluation each. The dependent parts are never integrated: the full q, q̇ of the
+latest evaluation are only the Newton starting guess of the next. At the saved times the state
+is completed once more (as in the diffrax baseline), so the returned q, q̇, q̈ satisfy the
+constraints at position, velocity and acceleration level to the inner tolerance / round-off.
+
+The partition is the one `TLISMNI.init` chooses at t0, fixed for the whole run (as in
+`simulate_diffrax`); it must stay nonsingular along the trajectory (C_qd invertible). It does
+for the planar pendulums and for the seed's 3-D rigid pendulum over a quarter period; not
+over long runs of the latter, whose Euler parameters force TLISMNI to re-partition.
+
+**Fixed-step, fixed-order mode** (`dt`, `order` = k): PECE with the Adams–Bashforth k-step
+predictor (order k) and the Adams–Moulton corrector of order k (the implicit (k−1)-step
+formula on t_{n+1}, …, t_{n−k+2}), both evaluated:
+
+    P: y^P = y_n + h Σ_{j<k} β*_j f_{n−j}      E: f^P = f(t_{n+1}, y^P)
+    C: y_{n+1} = y_n + h (β_0 f^P + Σ_{1≤j<k} β_j f_{n+1−j})      E: f_{n+1} = f(t_{n+1}, y_{n+1})
+
+Two force evaluations per step; global order k (the classical ABM pairs, e.g. AB4–AM4 for
+k = 4). The k most recent derivatives live in a (k, 2 n_i) array in the `lax.scan` carry.
+*Start-up*: the first k − 1 steps are one block, solved by Picard iteration of the
+collocation formulas y_j = y_0 + h Σ_i W_ji f_i (W: integrals over [0, j] of the Lagrange basis
+on the nodes 0, …, k−1) — k sweeps, each evaluating f at the k − 1 new points in parallel.
+Each sweep gains one power of h, so after k sweeps the start values are within O(h^{k+1}) of
+the exact solution and the start-up does not lower the global order for any k (a ramp from
+order 1 would cap it at 2, a classical RK4 start at 5). Cost: k(k−1) force evaluations, once.
+
+**Adaptive mode** (`rtol`, `atol`): variable step size and order in the manner of
+Shampine–Gordon's DE/STEP, inside one `lax.while_loop` (rejected steps are retried there):
+
+- the same PECE pair, at order k, on the actual (variable) past times: the coefficients are
+  the integrals of the Lagrange basis on the past nodes (Gauss–Legendre, exact), which is
+  the quadrature DE's modified divided differences compute recursively (same polynomials,
+  another algebra; O(k²) per coefficient set here, with k ≤ 12 that is immaterial);
+- local error estimates at orders k−1, k and k+1 from differences of correctors of
+  consecutive orders built on the same data (E_k = ‖y^C_{k+1} − y^C_k‖, in the weighted RMS
+  norm with weights atol + rtol·max(|y_n|, |y_{n+1}|)); a step is accepted when E_k ≤ 1;
+- order: lowered when E_{k−1} ≤ E_k, raised when E_{k+1} < E_k after k + 1 steps at
+  constant h (DE also consults E_{k−2}; not done here); a start phase raises the order and
+  doubles h every step from order 1 until the first failure or order reduction, as DE does;
+- step: doubled when 2^{k+1} E ≤ 0.5, kept when E ≤ 0.5, else reduced by
+  max(0.5, min(0.9, (0.5/E)^{1/(k+1)})); after a rejection halved (quartered, with order 1,
+  from the third consecutive one). A failed Newton solve or a non-finite value in an
+  evaluation counts as a rejection; the run fails (with that code; `nonfinite` when the
+  error test alone drove the step down) only when the step underflows (h < 16 eps |t|).
+- Unlike DE, the step advances with the order-k corrector (no local extrapolation) and
+  the save times `ts` are served by the method's interpolant (the step's order-k
+  polynomial in f, integrated: accurate to the local error); the last step is shortened
+  to land on t1 exactly.
+
+Measured on the seed's rigid pendulum (0.3 s, `tests/test_adams.py`): the fixed mode's
+observed orders are 1.03, 2.10, 4.12 for k = 1, 2, 4; the adaptive mode's error at t1 falls
+from 5.8e-5 to 1.4e-9 as rtol = atol goes from 1e-6 to 1e-10, in 47 → 58 steps (orders up to
+12), about 2 evaluations per step.
+
+Differentiation: the fixed mode is a `lax.scan` of differentiable evaluations (the Newton
+solve by the implicit function theorem), so reverse mode can go through it; the adaptive
+mode's `lax.while_loop` supports forward mode only. Neither is tested for gradients.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jaxtyping import Array, Float, Int
+
+from .._integrator.tlismni import TLISMNI
+from .._misc import is_concrete
+from .._results import RESULTS
+from .._simulate import SimulationError, check_init_result, check_values, initial_state
+from .diffrax_ode import _check_times, _complete
+
+_MAX_ORDER = 12
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(8)  # exact for the degree ≤ 13 integrands
+_GL_X, _GL_W = 0.5 * (_GL_X + 1.0), 0.5 * _GL_W  # on [0, 1]
+
+
+class AdamsSolution(eqx.Module):
+    """A trajectory from `simulate_adams`.
+
+    **Fields:**
+
+    - `ts`: saved times, `(S,)`.
+    - `q`, `qd`, `qdd`: coordinates, velocities and accelerations at `ts`, `(S, n)`, with the
+      dependent parts solved from the constraints (eqs. 9, 10 and 5). NaN at the times a
+      failed run did not reach.
+    - `lam`: Lagrange multipliers at `ts`, `(S, m)`.
+    - `num_steps`: accepted steps (fixed mode: all steps, the start-up block included).
+    - `num_rejected_steps`: rejected step attempts (always 0 in fixed mode).
+    - `num_force_evaluations`: evaluations of f (each one eq.-9 Newton solve, eq. 10 and
+      eq. 5), the initial one at t0 included, the completions at `ts` not. Fixed mode:
+      1 + k(k−1) + 2 (n_steps − k + 1), the count of a run that completes.
+    - `order`: the order in use at the end (fixed mode: `order`).
+    - `t_final`: the time the integration reached (t1 unless it stopped early).
+    - `result`: a [`RESULTS`][] code (`successful`, `inner_max_iterations` or `nonfinite`).
+
+    The fields `ts`, `q`, `qd`, `qdd` are those of a [`Solution`][], so `tj.beam_position`,
+    `tj.energies` and `tj.constraint_residuals` take an `AdamsSolution` too.
+    """
+
+    ts: Float[Array, " S"]
+    q: Float[Array, "S n"]
+    qd: Float[Array, "S n"]
+    qdd: Float[Array, "S n"]
+    lam: Float[Array, "S m"]
+    num_steps: Int[Array, ""]
+    num_rejected_steps: Int[Array, ""]
+    num_force_evaluations: Int[Array, ""]
+    order: Int[Array, ""]
+    t_final: Float[Array, ""]
+    result: RESULTS
+
+
+# ---- the quadrature coefficients -------------------------------------------------------------
+
+
+def _weights(s, k, theta):
+    """w_j = ∫_0^θ L_j(u) du for the Lagrange basis L_j on the first `k` nodes of `s` (in
+    units of the step, the current time at 0); zero for j ≥ k. `k` and `θ` may be traced.
+    Then y(t_n + θh) = y_n + h Σ_j w_j f_j integrates the polynomial through (s_j, f_j)."""
+    K = s.shape[0]
+    j = jnp.arange(K)
+    active = j < k
+    mask = active[None, :] & (j[:, None] != j[None, :])  # [j, l]: l ≠ j, l active
+    denom = jnp.where(mask, s[:, None] - s[None, :], 1.0)
+    u = theta * jnp.asarray(_GL_X, s.dtype)
+    factor = jnp.where(mask[None], (u[:, None, None] - s[None, None, :]) / denom[None], 1.0)
+    w = theta * (jnp.asarray(_GL_W, s.dtype) @ jnp.prod(factor, axis=-1))
+    return jnp.where(active, w, 0.0)
+
+
+# ---- one evaluation of f -------------------------------------------------------------------
+
+
+def _evaluate(model, tl, t, y, q, qd, dep, ind):
+    """f(t, y) = (q̇_i, q̈_i) for y = (q_i, q̇_i), with the full (q, q̇) of the previous
+    evaluation as the Newton guess. Returns (f, full q, full q̇, result code)."""
+    ni = ind.shape[0]
+    q = q.at[ind].set(y[:ni], unique_indices=True)
+    qd = qd.at[ind].set(y[ni:], unique_indices=True)
+    q, qd, qdd, _, _, ok = _complete(model, tl, t, q, qd, dep, ind)
+    f = jnp.concatenate([qd[ind], qdd[ind]])
+    finite = jnp.all(jnp.isfinite(f)) & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
+    code = RESULTS.where(ok, RESULTS.successful, RESULTS.inner_max_iterations)
+    code = RESULTS.where(finite, code, RESULTS.nonfinite)
+    return f, q, qd, code
+
+
+def _first_failure(a, b):
+    return RESULTS.where(a == RESULTS.successful, b, a)
+
+
+def _finish(model, tl, ts, buf_q, buf_qd, dep, ind):
+    """The full consistent state at the saved times (a no-op Newton solve where the saved
+    configuration is already complete), NaN where nothing was saved."""
+    complete = lambda t, q, qd: _complete(model, tl, t, q, qd, dep, ind)  # noqa: E731
+    q, qd, qdd, lam, _, _ = jax.vmap(complete)(ts, buf_q, buf_qd)
+    saved = jnp.all(jnp.isfinite(buf_q), axis=1)[:, None]
+    nan = jnp.array(jnp.nan, q.dtype)
+    return (jnp.where(saved, q, nan), jnp.where(saved, qd, nan), jnp.where(saved, qdd, nan),
+            jnp.where(saved, lam, nan))  # fmt: skip
+
+
+# ---- fixed step, fixed order -----------------------------------------------------------------
+
+
+class _FixedCarry(eqx.Module):
+    y: Array
+    q: Array
+    qd: Array
+    F: Array  # (k, 2 n_i): f_n, f_{n-1}, ..., f_{n-k+1}
+    buf_q: Array
+    buf_qd: Array
+    result: RESULTS
+    t_final: Array
+    num_steps: Array
+
+
+def _any_failure(codes):
+    """The first failure among a batch of result codes, or `successful`."""
+    bad = codes != RESULTS.successful
+    first = jax.tree.map(lambda v: v[jnp.argmax(bad)], codes)
+    return RESULTS.where(jnp.any(bad), first, RESULTS.successful)
+
+
+def _store(buf_q, buf_qd, hit, q, qd):
+    return (jnp.where(hit[:, None], q[None], buf_q), jnp.where(hit[:, None], qd[None], buf_qd))
+
+
+@eqx.filter_jit
+def _solve_fixed(model, tl, state0, h, n_steps: int, k: int, ts, save_index):
+    dep, ind = state0.dep, state0.ind
+    dtype = state0.q.dtype
+    t0 = state0.t
+    q0, qd0 = state0.q, state0.qd
+    y0 = jnp.concatenate([q0[ind], qd0[ind]])
+    f0 = jnp.concatenate([qd0[ind], state0.qdd[ind]])
+    S = ts.shape[0]
+    nan = jnp.full((S, q0.shape[0]), jnp.nan, dtype)
+    buf_q, buf_qd = _store(nan, nan, save_index == 0, q0, qd0)
+    evaluate = lambda t, y, q, qd: _evaluate(model, tl, t, y, q, qd, dep, ind)  # noqa: E731
+
+    if k > 1:  # start-up block: Picard iteration on the collocation formulas
+        nodes = jnp.arange(k, dtype=dtype)
+        W = jnp.stack([_weights(nodes, k, float(j)) for j in range(1, k)])  # (k-1, k)
+        tj = t0 + h * jnp.arange(1, k, dtype=dtype)
+
+        def sweep(c, _):
+            Fs, Q, QD, _, _ = c
+            Y = y0 + h * (W @ Fs)
+            f, Q, QD, codes = jax.vmap(evaluate)(tj, Y, Q, QD)
+            code = _any_failure(codes)
+            return (jnp.concatenate([f0[None], f]), Q, QD, Y, code), None
+
+        Q = jnp.broadcast_to(q0, (k - 1, q0.shape[0]))
+        QD = jnp.broadcast_to(qd0, (k - 1, q0.shape[0]))
+        c0 = (jnp.broadcast_to(f0, (k, f0.shape[0])), Q, QD, jnp.zeros((k - 1, y0.shape[0]),
+              dtype), RESULTS.successful)  # fmt: skip
+        (Fs, Q, QD, Y, result), _ = lax.scan(sweep, c0, None, length=k)
+        for j in range(1, k):
+            buf_q, buf_qd = _store(buf_q, buf_qd, save_index == j, Q[j - 1], QD[j - 1])
+        ok = result == RESULTS.successful
+        carry = _FixedCarry(Y[-1], Q[-1], QD[-1], Fs[::-1], buf_q, buf_qd, result,
+                            jnp.where(ok, t0 + (k - 1) * h, t0),
+                            jnp.where(ok, k - 1, 0).astype(jnp.int32))  # fmt: skip
+    else:
+        carry = _FixedCarry(y0, q0, qd0, f0[None], buf_q, buf_qd, RESULTS.successful, t0,
+                            jnp.array(0, jnp.int32))  # fmt: skip
+
+    zero = jnp.zeros((), dtype)
+    wP = _weights(-jnp.arange(k, dtype=dtype), k, 1.0 + zero)  # nodes 0, −1, …, −(k−1)
+    wC = _weights(1.0 - jnp.arange(k, dtype=dtype), k, 1.0 + zero)  # 1, 0, …, −(k−2)
+
+    def step(c: _FixedCarry, i):
+        t_new = t0 + (i + 1) * h
+        yP = c.y + h * (wP @ c.F)
+        fP, qP, qdP, code1 = evaluate(t_new, yP, c.q, c.qd)
+        yC = c.y + h * (wC @ jnp.concatenate([fP[None], c.F[:-1]]))
+        fC, qC, qdC, code2 = evaluate(t_new, yC, qP, qdP)
+        good = (c.result == RESULTS.successful) & (_first_failure(code1, code2)
+                                                   == RESULTS.successful)  # fmt: skip
+        result = RESULTS.where(c.result == RESULTS.successful, _first_failure(code1, code2),
+                               c.result)  # fmt: skip
+        keep = lambda a, b: jnp.where(good, a, b)  # noqa: E731
+        buf_q, buf_qd = _store(c.buf_q, c.buf_qd, good & (save_index == i + 1), qC, qdC)
+        return _FixedCarry(keep(yC, c.y), keep(qC, c.q), keep(qdC, c.qd),
+                           keep(jnp.concatenate([fC[None], c.F[:-1]]), c.F), buf_q, buf_qd,
+                           result, keep(t_new, c.t_final), c.num_steps + good), None  # fmt: skip
+
+    carry, _ = lax.scan(step, carry, jnp.arange(k - 1, n_steps))
+    q, qd, qdd, lam = _finish(model, tl, ts, carry.buf_q, carry.buf_qd, dep, ind)
+    i32 = lambda x: jnp.array(x, jnp.int32)  # noqa: E731
+    return AdamsSolution(
+        ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, num_steps=carry.num_steps,
+        num_rejected_steps=i32(0), order=i32(k), t_final=carry.t_final, result=carry.result,
+        num_force_evaluations=i32(1 + k * (k - 1) + 2 * (n_steps - (k - 1))),
+    )  # fmt: skip
+
+
+# ---- variable step, variable order ------------------------------------------------------------
+
+
+class _Carry(eqx.Module):
+    t: Array
+    h: Array
+    k: Array
+    y: Array
+    q: Array
+    qd: Array
+    F: Array  # (K, 2 n_i): f at the K most recent accepted times, newest first
+    T: Array  # (K,): those times
+    n_hist: Array  # how many of them are valid
+    phase1: Array
+    n_const: Array  # steps taken with the current h
+    fails: Array  # consecutive rejections
+    num_steps: Array
+    num_rejected: Array
+    nfe: Array
+    save_i: Array
+    buf_q: Array
+    buf_qd: Array
+    result: RESULTS
+
+
+def _rms(x):
+    return jnp.sqrt(jnp.mean(x**2)) if x.shape[0] else jnp.zeros((), x.dtype)
+
+
+def _save_until(ts, t_hi, save_i, buf_q, buf_qd, at):
+    """Fill the save slots with ts ≤ t_hi, from `at(t) -> (q, q̇)` (full)."""
+    S = ts.shape[0]
+
+    def cond(c):
+        i, _, _ = c
+        return (i < S) & (ts[jnp.minimum(i, S - 1)] <= t_hi)
+
+    def body(c):
+        i, bq, bqd = c
+        q, qd = at(ts[i])
+        return i + 1, bq.at[i].set(q), bqd.at[i].set(qd)
+
+    return lax.while_loop(cond, body, (save_i, buf_q, buf_qd))
+
+
+@eqx.filter_jit
+def _solve_adaptive(model, tl, state0, t1, h0, rtol, atol, K: int, max_steps: int, ts):
+    dep, ind = state0.dep, state0.ind
+    dtype = state0.q.dtype
+    ni = ind.shape[0]
+    t0, q0, qd0 = state0.t, state0.q, state0.qd
+    y0 = jnp.concatenate([q0[ind], qd0[ind]])
+    f0 = jnp.concatenate([qd0[ind], state0.qdd[ind]])
+    evaluate = lambda t, y, q, qd: _evaluate(model, tl, t, y, q, qd, dep, ind)  # noqa: E731
+    eps = jnp.finfo(dtype).eps
+
+    def full(y, q, qd):
+        return q.at[ind].set(y[:ni]), qd.at[ind].set(y[ni:])
+
+    if h0 is None:  # a first order-1 step of about 1% of the scale of y over that of y'
+        wt = atol + rtol * jnp.abs(y0)
+        d0, d1 = _rms(y0 / wt), _rms(f0 / wt)
+        h0 = jnp.where((d0 < 1e-5) | (d1 < 1e-5), 1e-6, 0.01 * d0 / jnp.maximum(d1, 1e-300))
+    h0 = jnp.minimum(jnp.asarray(h0, dtype), t1 - t0)
+
+    S = ts.shape[0]
+    nan = jnp.full((S, q0.shape[0]), jnp.nan, dtype)
+    save_i, buf_q, buf_qd = _save_until(ts, t0, jnp.array(0), nan, nan, lambda t: (q0, qd0))
+    i32 = lambda x: jnp.array(x, jnp.int32)  # noqa: E731
+    c0 = _Carry(
+        t=t0, h=h0, k=i32(1), y=y0, q=q0, qd=qd0,
+        F=jnp.zeros((K, y0.shape[0]), dtype).at[0].set(f0), T=jnp.full((K,), t0, dtype),
+        n_hist=i32(1), phase1=jnp.array(True), n_const=i32(0), fails=i32(0), num_steps=i32(0),
+        num_rejected=i32(0), nfe=i32(1), save_i=save_i, buf_q=buf_q, buf_qd=buf_qd,
+        result=RESULTS.successful,
+    )  # fmt: skip
+
+    def cond(c: _Carry):
+        return ((c.t < t1) & (c.result == RESULTS.successful)
+                & (c.num_steps + c.num_rejected < max_steps))  # fmt: skip
+
+    def body(c: _Carry):
+        k = c.k
+        last = c.h >= t1 - c.t
+        h = jnp.where(last, t1 - c.t, c.h)
+        t_new = jnp.where(last, t1, c.t + h)
+        sP = (c.T - c.t) / h
+        yP = c.y + h * (_weights(sP, k, 1.0) @ c.F)
+        fP, qP, qdP, code1 = evaluate(t_new, yP, c.q, c.qd)
+        sC = jnp.concatenate([jnp.ones((1,), dtype), sP])
+        Fc = jnp.concatenate([fP[None], c.F])
+        orders = jnp.clip(k + jnp.arange(-1, 3), 1, K + 1)  # k−1, k, k+1, k+2
+        yC = c.y + h * (jax.vmap(lambda m: _weights(sC, m, 1.0))(orders) @ Fc)
+        y_k = yC[1]
+        scale = atol + rtol * jnp.maximum(jnp.abs(c.y), jnp.abs(y_k))
+        E = jax.vmap(lambda d: _rms(d / scale))(yC[1:] - yC[:-1])  # E_{k−1}, E_k, E_{k+1}
+        inf = jnp.array(jnp.inf, dtype)
+        ok1 = (code1 == RESULTS.successful) & jnp.all(jnp.isfinite(E[1]))
+        E_km1 = jnp.where(ok1 & (k > 1), E[0], inf)
+        E_k = jnp.where(ok1, E[1], inf)
+        has_kp1 = ok1 & (k + 1 <= c.n_hist) & (k < K)
+        E_kp1 = jnp.where(has_kp1, E[2], inf)
+        try_accept = E_k <= 1
+
+        def second(_):
+            return evaluate(t_new, y_k, qP, qdP)
+
+        def skip(_):
+            return c.F[0], c.q, c.qd, RESULTS.successful
+
+        fC, qC, qdC, code2 = lax.cond(try_accept, second, skip, None)
+        accept = try_accept & (code2 == RESULTS.successful)
+        code = _first_failure(code1, code2)
+
+        # accepted: order and step for the next step
+        lower = (k > 1) & (E_km1 <= E_k)
+        start = c.phase1 & ~lower & (k < K)
+        up = ~lower & ~start & has_kp1 & (E_kp1 < E_k) & (c.n_const >= k + 1)
+        k_acc = k - lower.astype(k.dtype) + (start | up).astype(k.dtype)
+        E_new = jnp.where(lower, E_km1, jnp.where(up, E_kp1, E_k))
+        p = (k_acc + 1).astype(dtype)
+        shrink = jnp.maximum(0.5, jnp.minimum(0.9, (0.5 / E_new) ** (1 / p)))
+        h_acc = jnp.where(start | (2**p * E_new <= 0.5), 2 * h,
+                          jnp.where(E_new <= 0.5, h, h * shrink))  # fmt: skip
+        # rejected
+        fails = c.fails + 1
+        k_rej = jnp.where(fails >= 3, 1, jnp.where(lower, k - 1, k))
+        h_rej = h * jnp.where(fails >= 3, 0.25, 0.5)
+        underflow = ~accept & (h_rej < 16 * eps * jnp.maximum(jnp.abs(c.t), jnp.abs(t1)))
+        fail_code = RESULTS.where(code == RESULTS.successful, RESULTS.nonfinite, code)
+
+        save_i, buf_q, buf_qd = lax.cond(
+            accept,
+            lambda: _save_until(ts, t_new, c.save_i, c.buf_q, c.buf_qd, lambda t: full(
+                jnp.where(t >= t_new, y_k, c.y + h * (_weights(sC, k, (t - c.t) / h) @ Fc)),
+                qC, qdC)),
+            lambda: (c.save_i, c.buf_q, c.buf_qd),
+        )  # fmt: skip
+        sel = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
+        h_next = sel(h_acc, h_rej)
+        return _Carry(
+            t=sel(t_new, c.t), h=h_next, k=sel(k_acc, k_rej).astype(k.dtype), y=sel(y_k, c.y),
+            q=sel(qC, c.q), qd=sel(qdC, c.qd),
+            F=sel(jnp.concatenate([fC[None], c.F[:-1]]), c.F),
+            T=sel(jnp.concatenate([t_new[None], c.T[:-1]]), c.T),
+            n_hist=sel(jnp.minimum(c.n_hist + 1, K), c.n_hist),
+            phase1=c.phase1 & accept & start,
+            n_const=jnp.where(accept & (h_next == h), c.n_const + 1, 0),
+            fails=sel(0, fails), num_steps=c.num_steps + accept,
+            num_rejected=c.num_rejected + ~accept, nfe=c.nfe + 1 + try_accept,
+            save_i=save_i, buf_q=buf_q, buf_qd=buf_qd,
+            result=RESULTS.where(underflow, fail_code, c.result),
+        )  # fmt: skip
+
+    c = lax.while_loop(cond, body, c0)
+    result = RESULTS.where((c.t < t1) & (c.result == RESULTS.successful),
+                           RESULTS.max_steps_reached, c.result)  # fmt: skip
+    c = eqx.tree_at(lambda c: c.result, c, result)
+    q, qd, qdd, lam = _finish(model, tl, ts, c.buf_q, c.buf_qd, dep, ind)
+    return AdamsSolution(
+        ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, num_steps=c.num_steps,
+        num_rejected_steps=c.num_rejected, num_force_evaluations=c.nfe, order=c.k,
+        t_final=c.t, result=c.result,
+    )  # fmt: skip
+
+
+# ---- public entry point -----------------------------------------------------------------------
+
+
+def _check_order(name, v):
+    if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+            and 1 <= v <= _MAX_ORDER):  # fmt: skip
+        raise ValueError(f"{name} must be an integer in 1..{_MAX_ORDER}; got {v!r}.")
+    return int(v)
+
+
+def _check_tolerance(name, v):
+    if is_concrete(v):
+        if np.ndim(v) != 0 or not np.isfinite(float(v)) or float(v) < 0:
+            raise ValueError(f"{name} must be a finite scalar >= 0; got {v!r}.")
+
+
+def simulate_adams(
+    model,
+    t0=0.0,
+    t1=1.0,
+    dt=None,
+    *,
+    ts=None,
+    order: int = 4,
+    rtol=None,
+    atol=None,
+    max_order: int = _MAX_ORDER,
+    max_steps: int = 100_000,
+    q0=None,
+    qd0=None,
+    throw: bool = True,
+    tlismni: TLISMNI | None = None,
+) -> AdamsSolution:
+    """Integrate a multibody model with an explicit Adams predictor–corrector (PECE) on the
+    independent coordinates (the module docstring gives the formulation).
+
+    **Arguments:**
+
+    - `model`: a [`Model`][].
+    - `t0`, `t1`: the time interval.
+    - `dt`: fixed-step mode (no `rtol`/`atol`): the step, a Python/NumPy scalar dividing
+      t1 − t0 (the number of steps is static). Adaptive mode: the initial step (optional;
+      default from the scales of y and y' at t0).
+    - `ts`: times to save, non-decreasing in [t0, t1]; default `[t1]`. In fixed-step mode they
+      must lie on the step grid t0 + j·dt.
+    - `order`: the order k of the fixed-step mode, 1 ≤ k ≤ 12 (the adaptive mode ignores it).
+    - `rtol`, `atol`: the adaptive mode's tolerances (both, not both zero; JAX arrays reuse
+      one compilation across tolerances).
+    - `max_order`: the adaptive mode's highest order, 1..12 (the fixed mode ignores it).
+    - `max_steps`: cap on the step attempts (adaptive) or on the steps (fixed mode).
+    - `q0`, `qd0`: initial coordinates and velocities (default: the model's), made
+      consistent with the constraints as in `simulate`.
+    - `throw`: raise [`SimulationError`][] when an evaluation fails (inner Newton loop or a
+      non-finite value, `max_steps` reached before t1); with
+      `False`, check `result` and `t_final`.
+    - `tlismni`: the [`TLISMNI`][] whose `init` gives the consistent initial state and the
+      partition, and whose inner loop (`inner_tol`, `max_inner_iterations`) solves eq. 9;
+      default `TLISMNI()`.
+
+    **Returns:** an [`AdamsSolution`][].
+    """
+    tl = TLISMNI() if tlismni is None else tlismni
+    if not isinstance(tl, TLISMNI):
+        raise ValueError(f"tlismni must be a tlismni_jax.TLISMNI; got {type(tl).__name__}.")
+    adaptive = rtol is not None or atol is not None
+    if adaptive and (rtol is None or atol is None):
+        raise ValueError("The adaptive mode needs both rtol and atol (e.g. rtol=1e-8, "
+                         "atol=1e-8); for the fixed-step mode pass dt and neither.")  # fmt: skip
+    if not adaptive and dt is None:
+        raise ValueError("Pass dt (fixed-step, fixed-order mode) or rtol and atol (adaptive "
+                         "mode).")  # fmt: skip
+    order = _check_order("order", order)
+    max_order = _check_order("max_order", max_order)
+    if not (isinstance(max_steps, (int, np.integer)) and max_steps >= 1):
+        raise ValueError(f"max_steps must be an integer >= 1; got {max_steps!r}.")
+    ts = _check_times(t0, t1, ts)
+    model = check_values(model, q0, qd0)
+    dtype = model.dtype
+
+    if adaptive:
+        _check_tolerance("rtol", rtol)
+        _check_tolerance("atol", atol)
+        if is_concrete(rtol, atol) and float(rtol) + float(atol) <= 0:
+            raise ValueError("rtol and atol must not both be zero.")
+        if dt is not None and is_concrete(dt) and not (np.ndim(dt) == 0 and float(dt) > 0):
+            raise ValueError(f"dt (the initial step) must be a scalar > 0; got {dt!r}.")
+        t0a, t1a = jnp.asarray(t0, dtype), jnp.asarray(t1, dtype)
+        state0, result = initial_state(model, tl, t0a, q0, qd0)
+        state0 = check_init_result(result, state0)
+        h0 = None if dt is None else jnp.asarray(dt, dtype)
+        sol = _solve_adaptive(model, tl, state0, t1a, h0, jnp.asarray(rtol, dtype),
+                              jnp.asarray(atol, dtype), max_order, int(max_steps),
+                              ts.astype(dtype))  # fmt: skip
+    else:
+        for name, v in (("t0", t0), ("t1", t1), ("dt", dt)):
+            if not is_concrete(v) or np.ndim(v) != 0 or not math.isfinite(float(v)):
+                raise ValueError(f"{name} must be a finite Python or NumPy scalar in the "
+                                 "fixed-step mode (the number of steps is static).")  # fmt: skip
+        t0f, t1f, dtf = float(t0), float(t1), float(dt)
+        if dtf <= 0:
+            raise ValueError(f"dt must be > 0; got dt={dtf}.")
+        n_steps = max(1, round((t1f - t0f) / dtf))
+        if abs(n_steps * dtf - (t1f - t0f)) > 1e-9 * (t1f - t0f):
+            raise ValueError(f"dt must divide t1 − t0 = {t1f - t0f} in the fixed-step mode; "
+                             f"use dt = (t1 − t0)/N, e.g. {(t1f - t0f) / n_steps!r}.")  # fmt: skip
+        if n_steps < order - 1:
+            raise ValueError(f"order {order} needs at least {order - 1} steps (its start-up "
+                             f"block); got {n_steps}. Reduce dt or the order.")  # fmt: skip
+        if n_steps > max_steps:
+            raise ValueError(f"{n_steps} steps exceed max_steps = {max_steps}; raise "
+                             "max_steps or increase dt.")  # fmt: skip
+        h = (t1f - t0f) / n_steps
+        if not is_concrete(ts):
+            raise ValueError("ts must be concrete in the fixed-step mode (saved by step "
+                             "index).")  # fmt: skip
+        a = np.asarray(ts, dtype=float)
+        idx = np.rint((a - t0f) / h).astype(np.int64)
+        if np.any(np.abs(t0f + idx * h - a) > 1e-9 * (t1f - t0f)):
+            raise ValueError("In the fixed-step mode ts must lie on the step grid t0 + j·dt; "
+                             "move them there, or use the adaptive mode (rtol, atol) for "
+                             "arbitrary save times.")  # fmt: skip
+        t0a = jnp.asarray(t0f, dtype)
+        state0, result = initial_state(model, tl, t0a, q0, qd0)
+        state0 = check_init_result(result, state0)
+        ts_grid = jnp.asarray(t0f + idx * h, dtype)
+        sol = _solve_fixed(model, tl, state0, jnp.asarray(h, dtype), n_steps, order, ts_grid,
+                           jnp.asarray(idx, jnp.int32))  # fmt: skip
+
+    if throw:
+        failed = sol.result != RESULTS.successful
+        if is_concrete(sol):
+            if bool(failed):
+                raise SimulationError(sol.result, int(sol.num_steps), float(sol.t_final))
+        else:
+            sol = sol.result.error_if(sol, failed)
+    return sol
