@@ -1,0 +1,240 @@
+"""Work-precision: error against a high-accuracy reference versus run time and force evaluations.
+
+    python benchmarks/work_precision.py [--quick] [--scenes rigid cable]
+
+Scenes (both planar, so that the ODE baselines' partition, fixed at t0, stays nonsingular):
+
+- `rigid`: the seed's bar (0.4 × 0.02 m, steel) on a pin at one end, released horizontal,
+  2 s (the 3-D pendulum's plane swing: the same CG motion). Error: max over the trajectory
+  (every 0.01 s) of the CG position error, m.
+- `cable`: the flexible pendulum with 8 planar cable elements (E = 2×10⁷), 1 s. Error: max
+  over the trajectory (every 0.01 s) of the tip position error, m.
+
+Reference: the explicit Adams method at rtol = atol = 1e-12 (rigid; checked against diffrax's
+Dopri8 in tests/test_adams.py) or diffrax Dopri8 at rtol = atol = 1e-11 (cable).
+
+Methods: TLISMNI with Newmark (trapezoidal) and HHT (α = −0.1) over a range of fixed dt, with
+the fixed-point and the Newton outer loop, and adaptive (`simulate_adaptive`) over a range of
+tolerances; the explicit Adams method adaptive (`simulate_adams`, variable step and order)
+and fixed (order 4); diffrax's Tsit5, Dopri8 (explicit) and Kvaerno5 (implicit) on the same
+independent-coordinate ODE (`simulate_diffrax`). Each run is timed after compilation (second
+call; compile = first call − second call). Force evaluations: one per eq.-5 solve (TLISMNI:
+outer iterations; Adams: its count; diffrax: steps × stages, rejected steps included).
+
+Prints a table and writes benchmarks/results/work_precision.{json,png}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import tlismni_jax as tj
+
+OUT = Path(__file__).resolve().parent / "results"
+SAVE_DT = 0.01
+
+
+def planar_pendulum():
+    b = tj.ModelBuilder(dim=2, gravity=(0.0, -9.81))
+    bar = b.add_box("bar", size=(0.4, 0.02), density=7800.0, position=(0.2, 0.0))
+    b.add_revolute(b.ground, bar, (0.0, 0.0), name="pin")
+    return b.build()
+
+
+SCENES = {
+    # name: (model builder, t1, observable(model, sol) -> (S, d))
+    "rigid": (planar_pendulum, 2.0,
+              lambda m, s: np.asarray(s.q)[:, :2]),
+    "cable": (lambda: tj.scenes.flexible_pendulum(n_elements=8, element="planar_cable"), 1.0,
+              lambda m, s: np.asarray(tj.beam_position(m, s, xi=1.0))),
+}  # fmt: skip
+
+
+def timed(fn):
+    """(result, compile s, run s): the first call compiles, the second is timed."""
+    t = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t
+    t = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    run = time.perf_counter() - t
+    return out, max(first - run, 0.0), run
+
+
+def diffrax_evals(sol, stages):
+    return int(sol.num_steps) * stages
+
+
+def methods(scene, quick):
+    """(label, family, parameter, callable returning (solution, force evaluations))."""
+    build, t1, _ = SCENES[scene]
+    model = build()
+    ts = np.round(np.arange(0, t1 + 1e-12, SAVE_DT), 10)
+    ts_after = ts[1:]
+    out = []
+    if scene == "rigid":
+        dts = [4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4] if not quick else [2e-3, 1e-3]
+        newton_dts = []
+    else:
+        dts = [2.5e-5, 1.25e-5] if not quick else [2.5e-5]
+        newton_dts = [1e-3, 5e-4, 2.5e-4, 1.25e-4] if not quick else [5e-4]
+    tols = [1e-4, 1e-6, 1e-8, 1e-10] if not quick else [1e-5, 1e-7]
+
+    def tl_fixed(solver, dt):
+        every = int(round(SAVE_DT / dt))
+
+        def run():
+            s = tj.simulate(model, solver, 0.0, t1, dt, saveat=tj.SaveAt(every=every))
+            return s, int(np.sum(s.outer_iterations))
+
+        return run
+
+    for name, integ in (("Newmark", tj.Newmark()), ("HHT -0.1", tj.HHT(alpha=-0.1))):
+        for dt in dts:
+            out.append((f"TLISMNI {name}", "tlismni", dt, tl_fixed(tj.TLISMNI(integ), dt)))
+        for dt in newton_dts:
+            out.append((f"TLISMNI {name} Newton", "tlismni", dt,
+                        tl_fixed(tj.TLISMNI(integ, outer="newton"), dt)))  # fmt: skip
+    outer = "newton" if scene == "cable" else "fixed_point"
+    for tol in tols:
+        def adaptive(tol=tol):
+            s = tj.simulate_adaptive(model, tj.TLISMNI(rtol=1e-11, atol=1e-11, outer=outer),
+                                     0.0, t1, rtol=tol, atol=tol, ts=ts_after)  # fmt: skip
+            return s, int(s.outer_iterations)
+
+        out.append((f"TLISMNI adaptive ({outer})", "tlismni", tol, adaptive))
+    for tol in tols:
+        def adams(tol=tol):
+            s = tj.simulate_adams(model, 0.0, t1, ts=ts, rtol=jnp.asarray(tol),
+                                  atol=jnp.asarray(tol))  # fmt: skip
+            return s, int(s.num_force_evaluations)
+
+        out.append(("Adams adaptive", "adams", tol, adams))
+    if scene == "rigid":
+        for dt in ([2e-3, 1e-3, 5e-4] if not quick else [1e-3]):
+            def adams_fixed(dt=dt):
+                s = tj.simulate_adams(model, 0.0, t1, dt=dt, order=4, ts=ts)
+                return s, int(s.num_force_evaluations)
+
+            out.append(("Adams order 4, fixed", "adams", dt, adams_fixed))
+    for solver, stages, label in ((diffrax.Tsit5(), 6, "diffrax Tsit5"),
+                                  (diffrax.Dopri8(), 12, "diffrax Dopri8"),
+                                  (diffrax.Kvaerno5(), 7, "diffrax Kvaerno5")):  # fmt: skip
+        for tol in tols:
+            if label.endswith("Kvaerno5") and tol < 1e-8:
+                continue  # its Newton solves dominate; two points show the trend
+
+            def dfx(solver=solver, tol=tol, stages=stages):
+                ctrl = diffrax.PIDController(rtol=jnp.asarray(tol), atol=jnp.asarray(tol))
+                s = tj.simulate_diffrax(model, solver, 0.0, t1, None, ts=ts,
+                                        stepsize_controller=ctrl, max_steps=2_000_000)  # fmt: skip
+                return s, diffrax_evals(s, stages)
+
+            out.append((label, "diffrax", tol, dfx))
+    return model, ts, out
+
+
+def reference(scene, model, ts):
+    _, t1, observe = SCENES[scene]
+    if scene == "rigid":
+        s = tj.simulate_adams(model, 0.0, t1, ts=ts, rtol=jnp.asarray(1e-12),
+                              atol=jnp.asarray(1e-12))  # fmt: skip
+    else:
+        ctrl = diffrax.PIDController(rtol=1e-11, atol=1e-11)
+        s = tj.simulate_diffrax(model, diffrax.Dopri8(), 0.0, t1, None, ts=ts,
+                                stepsize_controller=ctrl, max_steps=5_000_000)  # fmt: skip
+    return observe(model, s)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
+    args = ap.parse_args(argv)
+    rows = []
+    for scene in args.scenes:
+        model, ts, runs = methods(scene, args.quick)
+        _, t1, observe = SCENES[scene]
+        t = time.perf_counter()
+        ref = reference(scene, model, ts)
+        print(f"{scene}: reference in {time.perf_counter() - t:.1f} s", flush=True)
+        for label, family, param, fn in runs:
+            try:
+                (sol, evals), compile_s, run_s = timed(fn)
+                y = observe(model, sol)
+                r = ref[-y.shape[0]:]  # adaptive TLISMNI saves from the first step on
+                err = float(np.max(np.linalg.norm(y - r, axis=-1)))
+            except Exception as e:  # a failed run is a data point too
+                print(f"  {label:28s} {param:9.2e} failed: {type(e).__name__}: {e}"[:160])
+                continue
+            row = dict(scene=scene, method=label, family=family, param=param, error=err,
+                       run_s=run_s, compile_s=compile_s, force_evaluations=evals)  # fmt: skip
+            rows.append(row)
+            print(f"  {label:28s} {param:9.2e}  error {err:9.2e} m  run {run_s:8.4f} s  "
+                  f"compile {compile_s:6.2f} s  evals {evals:9d}", flush=True)  # fmt: skip
+
+    print("\nspeed ratio to adaptive Adams at matched accuracy (run time of Adams interpolated "
+          "at the method's error / the method's run time; > 1: faster than Adams)")
+    summary = {}
+    for scene in args.scenes:
+        adams = sorted((r for r in rows if r["scene"] == scene and r["method"] == "Adams adaptive"),
+                       key=lambda r: r["error"])  # fmt: skip
+        if len(adams) < 2:
+            continue
+        le, lt = np.log([r["error"] for r in adams]), np.log([r["run_s"] for r in adams])
+        for r in rows:
+            if r["scene"] != scene or r["method"] == "Adams adaptive":
+                continue
+            if not (le[0] <= np.log(r["error"]) <= le[-1]):
+                continue  # outside Adams' measured range: no interpolation
+            t_adams = float(np.exp(np.interp(np.log(r["error"]), le, lt)))
+            ratio = t_adams / r["run_s"]
+            summary.setdefault(scene, []).append(dict(method=r["method"], param=r["param"],
+                                                      error=r["error"], ratio=ratio))  # fmt: skip
+            print(f"  {scene:6s} {r['method']:28s} {r['param']:9.2e} error {r['error']:9.2e}"
+                  f"  × {ratio:6.2f}")  # fmt: skip
+
+    OUT.mkdir(exist_ok=True)
+    meta = dict(machine=platform.machine(), device=str(jax.devices()[0]), jax=jax.__version__)
+    (OUT / "work_precision.json").write_text(json.dumps(dict(meta=meta, rows=rows,
+                                                             summary=summary), indent=1))
+    plot(rows, args.scenes, OUT / "work_precision.png")
+    print(f"\nwrote {OUT / 'work_precision.json'} and {OUT / 'work_precision.png'}")
+
+
+def plot(rows, scenes, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(scenes), 2, figsize=(12, 4.5 * len(scenes)), squeeze=False)
+    for i, scene in enumerate(scenes):
+        labels = sorted({r["method"] for r in rows if r["scene"] == scene})
+        for label in labels:
+            r = sorted((x for x in rows if x["scene"] == scene and x["method"] == label),
+                       key=lambda x: x["error"])  # fmt: skip
+            for ax, key in zip(axes[i], ("run_s", "force_evaluations"), strict=True):
+                ax.loglog([x["error"] for x in r], [x[key] for x in r], "o-", label=label)
+        for ax, key in zip(axes[i], ("run time after compile (s)", "force evaluations"),
+                           strict=True):  # fmt: skip
+            ax.set_xlabel("max error over the trajectory (m)")
+            ax.set_ylabel(key)
+            ax.set_title(scene)
+            ax.grid(True, which="both", alpha=0.3)
+        axes[i][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+if __name__ == "__main__":
+    main()
