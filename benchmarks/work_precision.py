@@ -82,7 +82,7 @@ def methods(scene, quick):
     ts_after = ts[1:]
     out = []
     if scene == "rigid":
-        dts = [4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4] if not quick else [2e-3, 1e-3]
+        dts = [2e-3, 1e-3, 5e-4, 2.5e-4, 1.25e-4] if not quick else [2e-3, 1e-3]
         newton_dts = []
     else:
         dts = [2.5e-5, 1.25e-5] if not quick else [2.5e-5]
@@ -91,6 +91,7 @@ def methods(scene, quick):
 
     def tl_fixed(solver, dt):
         every = int(round(SAVE_DT / dt))
+        assert abs(every * dt - SAVE_DT) < 1e-12, "dt must divide the save interval"
 
         def run():
             s = tj.simulate(model, solver, 0.0, t1, dt, saveat=tj.SaveAt(every=every))
@@ -130,8 +131,8 @@ def methods(scene, quick):
                                   (diffrax.Dopri8(), 12, "diffrax Dopri8"),
                                   (diffrax.Kvaerno5(), 7, "diffrax Kvaerno5")):  # fmt: skip
         for tol in tols:
-            if label.endswith("Kvaerno5") and tol < 1e-8:
-                continue  # its Newton solves dominate; two points show the trend
+            if label.endswith("Kvaerno5") and tol < 1e-6:
+                continue  # its Newton solves dominate (72 s at 1e-6 on the cable): two points
 
             def dfx(solver=solver, tol=tol, stages=stages):
                 ctrl = diffrax.PIDController(rtol=jnp.asarray(tol), atol=jnp.asarray(tol))
