@@ -30,7 +30,7 @@ from jaxtyping import Array, Float, Int
 from ._integrator.tlismni import TLISMNI, State
 from ._misc import is_concrete
 from ._results import RESULTS
-from ._simulate import SimulationError, check_init_result, check_values, initial_state
+from ._simulate import check_init_result, check_values, initial_state, raise_if_failed
 
 
 class AdaptiveSolution(eqx.Module):
@@ -197,12 +197,5 @@ def simulate_adaptive(
     rtol, atol, dt0, dt_min = (jnp.asarray(v, model.dtype) for v in (rtol, atol, dt0, dt_min))
     sol = _integrate_adaptive(model, solver, state0, jnp.asarray(ts, model.dtype), rtol, atol,
                               dt0, dt_min, max_steps)  # fmt: skip
-    if throw:
-        failed = sol.result != RESULTS.successful
-        if is_concrete(sol):
-            if bool(failed):
-                steps = int(sol.num_accepted_steps + sol.num_rejected_steps)
-                raise SimulationError(sol.result, steps, float(sol.t_fail))
-        else:
-            sol = sol.result.error_if(sol, failed)
-    return sol
+    steps = sol.num_accepted_steps + sol.num_rejected_steps
+    return raise_if_failed(sol, steps, sol.t_fail) if throw else sol

@@ -301,14 +301,19 @@ def simulate(
         sol = _integrate_with_progress(model, solver, state0, dt, last_dt, n_steps, saveat)
     else:
         sol = _integrate(model, solver, state0, dt, last_dt, n_steps, saveat, checkpoint)
-    if throw:
-        failed = sol.result != RESULTS.successful
-        if is_concrete(sol):
-            if bool(failed):
-                raise SimulationError(sol.result, int(sol.failed_step), float(sol.t_fail))
-        else:
-            sol = sol.result.error_if(sol, failed)
-    return sol
+    return raise_if_failed(sol, sol.failed_step, sol.t_fail) if throw else sol
+
+
+def raise_if_failed(sol, step, t):
+    """`throw=True` for every integrator: a failed run raises one `SimulationError` (naming
+    `step` and the time `t` it failed at) when the solution is concrete, or is marked by
+    `eqx.error_if` under jit."""
+    failed = sol.result != RESULTS.successful
+    if is_concrete(sol):
+        if bool(failed):
+            raise SimulationError(sol.result, int(step), float(t))
+        return sol
+    return sol.result.error_if(sol, failed)
 
 
 def _integrate_with_progress(model, solver, state0, dt, last_dt, n_steps, saveat, n_chunks=20):

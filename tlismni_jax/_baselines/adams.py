@@ -80,7 +80,7 @@ from jaxtyping import Array, Float, Int
 from .._integrator.tlismni import TLISMNI
 from .._misc import is_concrete
 from .._results import RESULTS
-from .._simulate import SimulationError, check_init_result, check_values, initial_state
+from .._simulate import check_init_result, check_values, initial_state, raise_if_failed
 from .diffrax_ode import _check_times, _complete
 
 _MAX_ORDER = 12
@@ -564,11 +564,4 @@ def simulate_adams(
         sol = _solve_fixed(model, tl, state0, jnp.asarray(h, dtype), n_steps, order, ts_grid,
                            jnp.asarray(idx, jnp.int32))  # fmt: skip
 
-    if throw:
-        failed = sol.result != RESULTS.successful
-        if is_concrete(sol):
-            if bool(failed):
-                raise SimulationError(sol.result, int(sol.num_steps), float(sol.t_final))
-        else:
-            sol = sol.result.error_if(sol, failed)
-    return sol
+    return raise_if_failed(sol, sol.num_steps, sol.t_final) if throw else sol
