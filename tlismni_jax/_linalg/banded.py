@@ -1,4 +1,4 @@
-"""Banded Cholesky factorization and solves, in JAX (issue 5 groundwork).
+"""Banded Cholesky factorization and triangular solves, in JAX (the sparse path of eq. 5).
 
 Our own kernel, because JAX has none: `jax.scipy.linalg` has no banded solver, and
 `jax.experimental.sparse.linalg.spsolve` neither vmaps nor runs natively on the CPU. The ANCF
