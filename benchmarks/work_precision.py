@@ -59,14 +59,20 @@ SCENES = {
 }  # fmt: skip
 
 
-def timed(fn):
-    """(result, compile s, run s): the first call compiles, the second is timed."""
+def timed(fn, repeat=1, budget_s=float("inf")):
+    """(result, compile s, run s): the first call compiles, the next `repeat` are timed (the
+    fastest counts; they stop early once they have taken `budget_s` together)."""
     t = time.perf_counter()
     jax.block_until_ready(fn())
     first = time.perf_counter() - t
-    t = time.perf_counter()
-    out = jax.block_until_ready(fn())
-    run = time.perf_counter() - t
+    run, spent = float("inf"), 0.0
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        dt = time.perf_counter() - t
+        run, spent = min(run, dt), spent + dt
+        if spent >= budget_s:
+            break
     return out, max(first - run, 0.0), run
 
 

@@ -20,6 +20,7 @@ import diffrax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.integrate
 
 import tlismni_jax as tj
 
@@ -113,6 +114,48 @@ def test_adaptive_mode_meets_tighter_tolerances_with_more_steps(adaptive_runs, r
         assert 1 <= int(sol.order) <= 12
 
 
+def plane_swing_cg_height(ts):
+    """The seed bar's swing from the horizontal as the 1-DOF ODE I_O θ̈ = m g d cos θ (d = L/2,
+    I_O = m (L² + H²)/12 + m d²), by scipy's DOP853 at rtol 1e-12: the CG height −d sin θ."""
+    L, H, g = 0.4, 0.02, 9.81
+    d = L / 2
+    w2 = g * d / ((L**2 + H**2) / 12 + d**2)
+    r = scipy.integrate.solve_ivp(lambda t, y: [y[1], w2 * np.cos(y[0])], (ts[0], ts[-1]),
+                                  [0.0, 0.0], t_eval=ts, rtol=1e-12, atol=1e-14,
+                                  method="DOP853")  # fmt: skip
+    return -d * np.sin(r.y[0])
+
+
+def test_repartitioning_carries_the_3d_pendulum_through_the_swing(adaptive_runs):
+    """Over 1 s (past the bottoms of the swing at T/4 ≈ 0.31 s and 3T/4 ≈ 0.92 s) the partition
+    chosen at t0 degrades and the CG height (reference: the plane 1-DOF ODE, scipy at 1e-12)
+    is off by 1.1e-4 m at rtol = atol = 1e-10 (measured) although every Newton solve
+    converges; with `repartition="every_step"` the run switches coordinates twice (once per
+    bottom) and the error is 1.1e-10 m, as on the planar pendulum (4e-10 over 2 s at this
+    tolerance). Bounds: 1e-8 m (90× the measured error, still 10⁴× below the fixed
+    partition's) and 1e-6 m the other way. Constraints hold at every saved time in the
+    partition of its step (1e-11, the inner tolerance), and the evaluation count is that of
+    a run without switches (1 + 2 per accepted step + 1 per rejection: a switch costs none).
+    The fixed-partition run reuses `adaptive_runs`' program (traced t1 and tolerances)."""
+    del adaptive_runs  # only so that its program is compiled first
+    t1, tol = 1.0, jnp.asarray(1e-10)
+    ts = np.linspace(0.0, t1, 5)  # the shape of TS: the same compiled programs
+    z_ref = plane_swing_cg_height(ts)
+    iz = pendulum().coordinate_names().index("bar.z")
+    fixed = tj.simulate_adams(pendulum(), t1=t1, ts=ts, rtol=tol, atol=tol)
+    switching = tj.simulate_adams(pendulum(), t1=t1, ts=ts, rtol=tol, atol=tol,
+                                  repartition="every_step")  # fmt: skip
+    e_fixed = np.max(np.abs(np.asarray(fixed.q)[:, iz] - z_ref))
+    e_switch = np.max(np.abs(np.asarray(switching.q)[:, iz] - z_ref))
+    assert e_switch < 1e-8 < 1e-6 < e_fixed, (e_switch, e_fixed)
+    assert int(fixed.num_repartitions) == 0 and int(switching.num_repartitions) == 2
+    for level, r in tj.constraint_residuals(pendulum(), switching).items():
+        assert float(np.max(r)) <= 1e-11, (level, np.max(r))
+    acc, rej = int(switching.num_steps), int(switching.num_rejected_steps)
+    assert int(switching.num_force_evaluations) == 1 + 2 * acc + rej
+    assert switching.result == tj.RESULTS.successful and float(switching.t_final) == t1
+
+
 def test_running_out_of_steps_is_a_result_code():
     """The adaptive mode capped at 3 step attempts stops short of t1 with
     `RESULTS.max_steps_reached` (and `throw=True` raises it as one SimulationError)."""
@@ -156,6 +199,8 @@ def test_failed_newton_solve_is_a_result_code_and_one_error():
         (dict(rtol=0.0, atol=0.0), "not both be zero"),
         (dict(dt=0.01, max_steps=5), "exceed max_steps"),
         (dict(dt=0.01, tlismni=diffrax.Tsit5()), "tlismni must be a tlismni_jax.TLISMNI"),
+        (dict(rtol=1e-6, atol=1e-6, repartition="often"), "'never' or 'every_step'"),
+        (dict(dt=0.01, repartition="every_step"), "needs the adaptive mode"),
     ],
 )
 def test_bad_input(kwargs, match):

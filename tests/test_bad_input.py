@@ -122,7 +122,7 @@ def test_redundant_constraints_are_detected():
     b.add_spherical(b.ground, bar, point=(0, 0, 0))
     b.add_revolute(b.ground, bar, point=(0, 0, 0), axis=(0, 1, 0))
     with pytest.raises(ValueError, match="redundant or conflicting"):
-        b.build()
+        b.build(redundant="error")  # the default removes them (tests/test_hard_configurations)
 
 
 def test_redundant_planar_constraints_are_detected():
@@ -131,7 +131,7 @@ def test_redundant_planar_constraints_are_detected():
     b.add_revolute(b.ground, bar, point=(0, 0))
     b.add_revolute(b.ground, bar, point=(0, 0))
     with pytest.raises(ValueError, match="redundant or conflicting"):
-        b.build()
+        b.build(redundant="error")
 
 
 def test_conflicting_constraints_cannot_be_made_consistent():

@@ -3,7 +3,9 @@
 The `paper` run is short and is made once per module: the rigid pendulum to t1 = 1.4 s with
 h = 4 ms (350 steps; both zero crossings of the CG x coordinate, at T/4 ≈ 0.306 s and
 3T/4 ≈ 0.917 s, are inside), the flexible pendulum to 20 ms with h = 1e-4 s (200 steps, saved
-every 1 ms; about a third of the first bending period 2π/28 rad/s ≈ 0.22 s).
+every 1 ms; about a third of the first bending period 2π/28 rad/s ≈ 0.22 s). Each example
+also runs the explicit Adams baseline (`simulate_adams`, adaptive, rtol = atol = 3e-7): on the
+rigid pendulum with the partition chosen afresh every step, on the 8-element beam.
 """
 
 import contextlib
@@ -23,7 +25,8 @@ from tlismni_jax import cli  # noqa: E402
 
 DT, T1 = 4e-3, 1.4
 FLEX_DT, FLEX_T1 = 1e-4, 0.02
-FLEX_RUNS = ("beam6_newmark", "beam8_newmark", "beam8_hht_alpha_-0.1")
+FLEX_RUNS = ("beam6_newmark", "beam8_newmark", "beam8_hht_alpha_-0.1")  # TLISMNI
+ADAMS_RUN = "beam8_adams"
 FLEX_FIGURES = ["fig4_area_ratio.png", "fig5_area_ratio_methods.png", "fig6_midpoint_measure.png",
                 "fig7_midpoint_deflection.png", "fig_flex_energy_balance.png"]  # fmt: skip
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -49,7 +52,8 @@ def test_paper_writes_figures_and_results(paper):
     sec = results["examples"]["rigid_pendulum"]
     assert sec["figures"] == ["fig2_cg_vertical.png", "fig3_energy_balance.png"]
     assert sec["period_exact_s"] == pytest.approx(tj.scenes.rigid_pendulum_period())
-    assert set(sec["methods"]) == {"newmark", "hht_alpha_-0.1"}
+    assert set(sec["methods"]) == {"newmark", "hht_alpha_-0.1", "adams"}
+    assert sec["adams_tol"] == cli.ADAMS_TOL == 3e-7
 
 
 @pytest.mark.parametrize("method", ["newmark", "hht_alpha_-0.1"])
@@ -77,12 +81,51 @@ def test_paper_accuracy(paper, method):
     assert 1 <= m["outer_iterations_mean"] < 10
     assert m["inner_iterations_mean"] >= 1 and m["inner_iterations_mean_without_predictor"] >= 1
     assert m["compile_time_s"] >= 0 and m["run_time_s"] > 0
+    # Counts: fixed steps, none rejected; one eq.-5 solve per outer iteration.
+    assert m["steps_accepted"] == m["n_steps"] and m["steps_rejected"] == 0
+    assert m["force_evaluations"] == pytest.approx(m["outer_iterations_mean"] * m["n_steps"])
+    # CG height against the plane 1-DOF reference: the O(h²) phase error of the swing,
+    # measured 8.8e-5 m (Newmark) and 1.1e-4 m (HHT) at h = 4 ms over 1.4 s.
+    assert m["cg_z_max_deviation_from_reference_m"] < 3e-4
+
+
+def test_paper_adams_rigid(paper):
+    """The explicit Adams baseline on the 3-D pendulum (Fig. 2's triangles): adaptive,
+    rtol = atol = 3e-7, the partition chosen afresh every step."""
+    sec = paper[1]["examples"]["rigid_pendulum"]
+    m, newmark = sec["methods"]["adams"], sec["methods"]["newmark"]
+    assert "error" not in m
+    # CG height against the plane 1-DOF ODE (scipy at 1e-12): measured 3.6e-6 m over 1.4 s
+    # (6.4e-6 over 2 s, where TLISMNI at h = 1 ms gives 8.1e-6: the tolerance was chosen for
+    # that match). 2e-5 m leaves a factor 5; at this coarse h = 4 ms TLISMNI's O(h²) error is
+    # 16x larger than it is at 1 ms, so Adams must be the more accurate run here.
+    err = m["cg_z_max_deviation_from_reference_m"]
+    assert err < 2e-5 and err < newmark["cg_z_max_deviation_from_reference_m"]
+    # Period from the two zero crossings: a time error of ~err / (CG speed at the bottom,
+    # ω d ≈ 1.2 m/s) ≈ 3e-6 s, 2.5e-6 of T; measured −3.1e-6 relative. Bound 2e-5.
+    assert abs(m["period_rel_error"]) < 2e-5
+    assert m["period_s"] == pytest.approx(2 * np.diff(m["x_zero_crossings_s"])[0])
+    # Energy: not conserved by construction, but the local errors are held to the tolerance:
+    # measured 7.4e-6 of m g L/2 (TLISMNI's trapezoidal rule here: 7.9e-5). Bound 5e-5.
+    assert m["energy_error_rel_mgL2"] < 5e-5
+    # The saved states are completed on the constraints (inner tolerance 1e-12, round-off).
+    res = m["constraint_residual_max"]
+    assert res["position"] < 1e-11 and res["velocity"] < 1e-11 and res["acceleration"] < 1e-11
+    # Counts: each attempt evaluates its predictor, and its corrector when the error test
+    # passes (a smooth run: no failed Newton solve), plus the evaluation at t0. The
+    # partition changes at each bottom of the swing, T/4 ≈ 0.31 s and 3T/4 ≈ 0.92 s.
+    acc, rej = m["steps_accepted"], m["steps_rejected"]
+    assert acc == m["n_steps"] >= 1 and rej >= 0
+    assert m["force_evaluations"] == 1 + 2 * acc + rej
+    assert m["repartitions"] == 2 and 1 <= m["order_final"] <= 12
+    assert m["compile_time_s"] >= 0 and m["run_time_s"] > 0
 
 
 def test_paper_prints_summary(paper):
     text = paper[2]
     assert "rigid_pendulum" in text and "Newmark" in text and "HHT" in text
     assert "T err" in text and "results.json" in text
+    assert "explicit Adams PECE, tol 3e-07" in text and "evals" in text and "z err" in text
 
 
 def test_paper_flexible_writes_figures_and_results(paper):
@@ -99,7 +142,7 @@ def test_paper_flexible_writes_figures_and_results(paper):
     assert (p["young"], p["poisson"], p["element"], p["n_elements"]) == (2e7, 0.3, "beam", [6, 8])
     assert p["mass_kg"] == pytest.approx(7800 * 0.4 * 0.02 * 0.02)
     assert p["m_g_L_over_2_J"] == pytest.approx(p["mass_kg"] * 9.81 * 0.2)
-    assert list(sec["runs"]) == list(FLEX_RUNS)
+    assert list(sec["runs"]) == [*FLEX_RUNS, ADAMS_RUN]
     keys = {"label", "integrator", "n_elements", "n_coordinates", "n_constraints", "quadrature",
             "poisson_remedy", "omega_max_rad_s", "h_omega_max", "outer_rate_estimate",
             "energy_error_max_J", "energy_error_rel_mgL2", "constraint_residual_max",
@@ -107,7 +150,8 @@ def test_paper_flexible_writes_figures_and_results(paper):
             "inner_iterations_max", "n_steps", "compile_time_s", "run_time_s",
             "midpoint_deflection_max_abs_m", "area_ratio_min", "area_ratio_max",
             "tip_position_t1_m", "figures"}  # fmt: skip
-    for key, m in sec["runs"].items():
+    for key in FLEX_RUNS:
+        m = sec["runs"][key]
         assert keys <= set(m), (key, keys - set(m))
         assert "error" not in m and "warning" not in m, key
         n_el = m["n_elements"]
@@ -119,6 +163,8 @@ def test_paper_flexible_writes_figures_and_results(paper):
     shown = {f for m in sec["runs"].values() for f in m["figures"]}
     assert shown == set(FLEX_FIGURES)
     assert "fig5_area_ratio_methods.png" in sec["runs"]["beam8_hht_alpha_-0.1"]["figures"]
+    assert sec["runs"][ADAMS_RUN]["figures"] == ["fig5_area_ratio_methods.png",
+                                                  "fig7_midpoint_deflection.png"]  # fmt: skip
 
 
 @pytest.mark.parametrize("run", FLEX_RUNS)
@@ -133,6 +179,9 @@ def test_paper_flexible_physics(paper, run):
     assert m["h_omega_max"] < 2 and m["outer_rate_estimate"] < 0.55
     assert 1 <= m["outer_iterations_mean"] <= m["outer_iterations_max"] <= 25
     assert m["outer_iterations_max"] < m["max_outer_iterations"]
+    # Counts: fixed steps, none rejected; one eq.-5 solve per outer iteration.
+    assert m["steps_accepted"] == m["n_steps"] and m["steps_rejected"] == 0
+    assert m["force_evaluations"] == pytest.approx(m["outer_iterations_mean"] * m["n_steps"])
     assert m["inner_iterations_max"] < m["max_inner_iterations"]
     # Energy: no dissipation (Newmark) or only HHT's O(h²)-small damping of the vibrations. By
     # 20 ms the bar exchanges 0.022 J of potential energy; the trapezoidal rule's error
@@ -186,12 +235,46 @@ def test_paper_flexible_meshes_and_methods_agree(paper):
     assert hht["energy_error_max_J"] > nm["energy_error_max_J"]
 
 
+def test_paper_flexible_adams(paper):
+    """The explicit Adams baseline on the 8-element beam (Figs. 5 and 7's triangles)."""
+    sec = paper[1]["examples"]["flexible_pendulum"]
+    m, nm = sec["runs"][ADAMS_RUN], sec["runs"]["beam8_newmark"]
+    mgl2 = sec["parameters"]["m_g_L_over_2_J"]
+    assert "error" not in m and m["n_saved"] == 21 and m["n_coordinates"] == 108
+    # No exact reference: Adams and TLISMNI must agree. TLISMNI's own methods differ by
+    # 9e-9 m at the tip (Newmark vs HHT); Adams against Newmark, measured: tip 7.0e-8 m,
+    # δ 6.2e-8 m, area ratio 1.6e-8. Bounds 1e-6 (as for Newmark vs HHT above).
+    d = m["difference_from_beam8_newmark"]
+    assert d["tip_position_max_m"] < 1e-6 and d["midpoint_deflection_max_m"] < 1e-6
+    assert d["area_ratio_max"] < 1e-6
+    assert m["midpoint_deflection_t1_m"] == pytest.approx(nm["midpoint_deflection_t1_m"],
+                                                          rel=1e-3)  # fmt: skip
+    # Energy held by the error control (measured 1.0e-8 of m g L/2; the bound of the
+    # TLISMNI runs above, 1e-7); the linear joint constraint holds to round-off.
+    assert m["energy_error_rel_mgL2"] < 1e-7
+    assert m["energy_error_max_J"] == pytest.approx(m["energy_error_rel_mgL2"] * mgl2)
+    res = m["constraint_residual_max"]
+    assert res["position"] < 1e-12 and res["velocity"] < 1e-12 and res["acceleration"] < 1e-12
+    # The explicit method's step is set by the beam's highest (axial) mode, not by the
+    # tolerance: the same tolerance takes 12 ms steps on the rigid pendulum, here the mean
+    # step is 4.3e-5 s, h·ω_max ≈ 0.59 (measured). Beyond h·ω_max ~ 1 the PECE pair is
+    # unstable on these undamped modes; a mean above 2 would mean the highest mode is not
+    # resolved, below 0.1 that the step control wastes steps.
+    assert 0.1 < m["mean_step_s"] * nm["omega_max_rad_s"] < 2
+    assert m["mean_step_s"] == pytest.approx(FLEX_T1 / m["n_steps"])
+    # Counts: predictor per attempt, corrector per passed error test, one at t0.
+    acc, rej = m["steps_accepted"], m["steps_rejected"]
+    assert acc == m["n_steps"] and m["force_evaluations"] == 1 + 2 * acc + rej
+    assert m["compile_time_s"] >= 0 and m["run_time_s"] > 0
+
+
 def test_paper_flexible_prints_summary(paper):
     text = paper[2]
     assert "== flexible_pendulum" in text and "hω_max" in text and "|δ|max mm" in text
-    for run in FLEX_RUNS:
+    for run in (*FLEX_RUNS, ADAMS_RUN):
         assert run in text
     assert ", ".join(FLEX_FIGURES) in text
+    assert "beam8_adams − beam8_newmark: tip" in text
 
 
 def test_paper_flexible_warns_and_records_failures(paper, tmp_path, capsys, monkeypatch):
@@ -205,6 +288,7 @@ def test_paper_flexible_warns_and_records_failures(paper, tmp_path, capsys, monk
 
     monkeypatch.setattr(cli, "_flex_omega_max", lambda model: 2.0e4)
     monkeypatch.setattr(cli, "_timed_simulate", failing)
+    monkeypatch.setattr(cli, "_timed_adams", failing)
     cfg = cli.PaperConfig(out=tmp_path, flex_dt=FLEX_DT, flex_t1=FLEX_T1)
     sec = cli._jsonable(cli.example_flexible_pendulum(cfg))
     err = capsys.readouterr().err
@@ -212,12 +296,15 @@ def test_paper_flexible_warns_and_records_failures(paper, tmp_path, capsys, monk
     rates = {"beam6_newmark": 1.0, "beam8_newmark": 1.0, "beam8_hht_alpha_-0.1": 1.089}
     for key, m in sec["runs"].items():
         assert "outer loop" in m["error"] and "step 7" in m["error"], key
+        assert m["figures"] == []
+        if key == ADAMS_RUN:  # no outer loop, no warning
+            assert "warning" not in m and "outer_rate_estimate" not in m
+            continue
         assert m["outer_rate_estimate"] == pytest.approx(rates[key])
         assert "--flex-dt <=" in m["warning"] and f"flexible pendulum {key}: " in err
-        assert m["figures"] == []
     buf = io.StringIO()
     cli._print_summary({"examples": {"flexible_pendulum": sec}}, file=buf)
-    assert buf.getvalue().count("FAILED: ") == 3
+    assert buf.getvalue().count("FAILED: ") == 4
 
 
 def test_paper_flex_dt_too_large_exits_2(tmp_path, capsys):

@@ -1,5 +1,6 @@
-"""Outer-loop strategies (`TLISMNI(outer=...)`): the paper's fixed-point iteration against
-Newton's method on eq. 8 with the Jacobian from autodiff (issue 7 groundwork).
+"""Outer-loop strategies (`TLISMNI(outer=...)`): the paper's fixed-point iteration, Anderson
+mixing, and Newton's method on eq. 8 — with the structured Newton matrix M + βh²K + γhD
+bordered by C_q (dense and banded), or the exact Jacobian of one iteration by autodiff.
 
 Reference: both solve the same nonlinear system of eq. 8 per step, so where both converge
 their trajectories agree to the outer tolerance (1e-8 relative on q̈, a few 1e-11 m in q over
@@ -24,27 +25,44 @@ def cable():
     return tj.scenes.flexible_pendulum(n_elements=3, element="planar_cable")
 
 
-def run(model, outer, dt):
-    return tj.simulate(model, tj.TLISMNI(outer=outer), 0.0, STEPS * dt, dt, throw=False)
+def run(model, outer, dt, **kw):
+    return tj.simulate(model, tj.TLISMNI(outer=outer, **kw), 0.0, STEPS * dt, dt, throw=False)
 
 
 def test_newton_solves_the_same_steps_in_fewer_iterations(cable):
-    fixed, newton = (run(cable, o, 2.5e-4) for o in ("fixed_point", "newton"))
-    assert fixed.result == tj.RESULTS.successful and newton.result == tj.RESULTS.successful
-    np.testing.assert_allclose(newton.q, fixed.q, rtol=0, atol=1e-10)
-    # measured: 3 against 5–7 outer iterations per step (8.1 on average over 0.1 s)
-    assert float(jnp.mean(newton.outer_iterations)) < 0.6 * float(jnp.mean(fixed.outer_iterations))
+    """Every strategy solves the same eq. 8: trajectories agree to the outer tolerance. The
+    structured matrix takes 3 iterations per step (so do the banded path and the exact
+    Jacobian of one iteration, measured), against 5–7 for the fixed point; Anderson 5.7
+    against 5.8."""
+    fixed = run(cable, "fixed_point", 2.5e-4)
+    assert fixed.result == tj.RESULTS.successful
+    runs = {
+        "newton dense": run(cable, "newton", 2.5e-4, linear_solver="dense"),
+        "anderson": run(cable, "anderson", 2.5e-4),
+    }
+    for name, sol in runs.items():
+        assert sol.result == tj.RESULTS.successful, name
+        np.testing.assert_allclose(sol.q, fixed.q, rtol=0, atol=1e-10, err_msg=name)
+    mean = lambda s: float(jnp.mean(s.outer_iterations))  # noqa: E731
+    assert mean(runs["newton dense"]) < 0.6 * mean(fixed)
+    assert mean(runs["anderson"]) <= mean(fixed)
 
 
 def test_newton_converges_where_the_fixed_point_diverges(cable):
     """dt = 4e-3, 16× the fixed point's limit: it fails (a result code, not a silent NaN);
-    Newton and modified Newton converge, with the constraints held to the inner tolerance
-    and the trapezoidal rule's energy error small against the energy exchanged (measured
-    ~1e-4 of it)."""
+    Newton (the banded structured matrix, and the exact Jacobian of one iteration) and
+    modified Newton converge, with the constraints held to the inner tolerance and the
+    trapezoidal rule's energy error small against the energy exchanged (measured ~1e-4 of
+    it)."""
     dt = 4e-3
     assert run(cable, "fixed_point", dt).result != tj.RESULTS.successful
-    for outer in ("newton", "modified_newton"):
-        sol = run(cable, outer, dt)
+    variants = {
+        "newton banded": dict(outer="newton", linear_solver="sparse"),
+        "newton iteration": dict(outer="newton", newton_jacobian="iteration"),
+        "modified_newton": dict(outer="modified_newton"),
+    }
+    for outer, kw in variants.items():
+        sol = tj.simulate(cable, tj.TLISMNI(**kw), 0.0, STEPS * dt, dt, throw=False)
         assert sol.result == tj.RESULTS.successful, outer
         res = tj.constraint_residuals(cable, sol)
         assert float(np.max(res["position"])) < 1e-11
@@ -56,5 +74,38 @@ def test_newton_converges_where_the_fixed_point_diverges(cable):
 
 
 def test_outer_strategy_is_validated():
-    with pytest.raises(ValueError, match="'fixed_point', 'newton' or 'modified_newton'"):
-        tj.TLISMNI(outer="anderson")
+    with pytest.raises(ValueError, match="'fixed_point', 'anderson', 'newton' or"):
+        tj.TLISMNI(outer="broyden")
+    with pytest.raises(ValueError, match="'structured' or 'iteration'"):
+        tj.TLISMNI(newton_jacobian="finite_differences")
+    with pytest.raises(ValueError, match="anderson_depth"):
+        tj.TLISMNI(anderson_depth=0)
+
+
+def test_failure_names_the_loop_its_residual_step_and_time(cable):
+    """The fixed point at 16× its step limit diverges: one SimulationError naming the outer
+    loop, its last finite increment (in tolerance units, > 1) and the step; throw=False
+    returns the same as data, with the state frozen at the last good step."""
+    dt = 4e-3
+    sol = run(cable, "fixed_point", dt)
+    assert sol.result == tj.RESULTS.outer_diverged
+    assert int(sol.failed_step) == 0 and float(sol.t_fail) == 0.0
+    assert float(sol.failure_residual) > 1
+    np.testing.assert_array_equal(sol.q[-1], sol.q[0])
+    message = r"diverged.*outer loop: last increment .*\(step 0,"
+    with pytest.raises(tj.SimulationError, match=message) as e:
+        tj.simulate(cable, tj.TLISMNI(), 0.0, STEPS * dt, dt)
+    assert e.value.step == 0 and e.value.residual > 1
+
+
+def test_newton_hht_converges_for_a_steel_cable_at_dt_1e_3():
+    """Issue 7's target on the planar cable: E = 2×10¹¹ (steel), HHT α = −0.1, dt = 1e-3 —
+    h·ω_max ≈ 100× the fixed point's limit. Newton (banded structured matrix) converges
+    every step; the constraints hold to the inner tolerance; the fixed point fails."""
+    steel = tj.scenes.flexible_pendulum(n_elements=3, element="planar_cable", young=2e11)
+    kw = dict(integrator=tj.HHT(alpha=-0.1), linear_solver="sparse")
+    sol = run(steel, "newton", 1e-3, **kw)
+    assert sol.result == tj.RESULTS.successful
+    assert float(np.max(tj.constraint_residuals(steel, sol)["position"])) < 1e-11
+    assert float(jnp.max(sol.outer_iterations)) <= 10
+    assert run(steel, "fixed_point", 1e-3, **kw).result != tj.RESULTS.successful

@@ -30,6 +30,8 @@ from ._baselines.adams import AdamsSolution as AdamsSolution
 from ._baselines.adams import simulate_adams as simulate_adams
 from ._baselines.diffrax_ode import DiffraxSolution as DiffraxSolution
 from ._baselines.diffrax_ode import simulate_diffrax as simulate_diffrax
+from ._disk import load_results as load_results
+from ._disk import simulate_to_disk as simulate_to_disk
 from ._fit import FitResult as FitResult
 from ._fit import fit as fit
 from ._integrator.newmark import HHT as HHT
@@ -45,10 +47,17 @@ from ._model.builder import MeshHandle as MeshHandle
 from ._model.builder import ModelBuilder as ModelBuilder
 from ._model.builder import make_consistent as make_consistent
 from ._model.model import Model as Model
+from ._model.redundancy import ConstraintRedundancy as ConstraintRedundancy
+from ._model.redundancy import RedundantConstraintsWarning as RedundantConstraintsWarning
+from ._model.redundancy import redundant_constraints as redundant_constraints
+from ._model.redundancy import remove_redundant_constraints as remove_redundant_constraints
 from ._results import RESULTS as RESULTS
 from ._saveat import SaveAt as SaveAt
 from ._simulate import SimulationError as SimulationError
 from ._simulate import simulate as simulate
 from ._solution import Solution as Solution
+from ._sweep import SweepError as SweepError
+from ._sweep import SweepSolution as SweepSolution
+from ._sweep import sweep as sweep
 
 __version__ = "0.1.0"

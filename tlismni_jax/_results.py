@@ -14,6 +14,12 @@ class RESULTS(eqx.Enumeration):
         "The inner Newton loop (eq. 9, dependent coordinates) did not converge within "
         "`max_inner_iterations`. Reduce `dt`, or check for a singular configuration."
     )
+    outer_diverged = (
+        "The outer loop diverged (increments far above the tolerance, then non-finite values): "
+        "the paper's "
+        "fixed point contracts only while βh²ω²_max < 1, so `dt` is too large for this "
+        "stiffness. Use TLISMNI(outer='newton'), or reduce `dt`."
+    )
     nonfinite = (
         "A non-finite value (NaN or Inf) appeared in the step. Reduce `dt` or check the "
         "model's forces and parameters."
@@ -29,9 +35,17 @@ class RESULTS(eqx.Enumeration):
     )
     rank_deficient = (
         "The constraint Jacobian C_q is rank deficient: the model has redundant or "
-        "conflicting constraints. Remove the redundant joints or equations."
+        "conflicting constraints. ModelBuilder.build() removes consistent redundant equations "
+        "(and names them); for a model made otherwise call "
+        "tlismni_jax.remove_redundant_constraints(model, q0), or remove the redundant joints."
     )
     inconsistent_initial_state = (
         "The initial state could not be projected onto the position constraints C(q, t0) = 0: "
         "no nearby configuration satisfies the joints. Check the joint definitions and q0."
+    )
+    redundant_constraints_violated = (
+        "The equations removed as redundant (model.redundant_constraint_names()) do not hold at "
+        "the projected initial configuration: there they are not combinations of the kept "
+        "ones (conflicting constraints, or an initial state far from the one the redundancy "
+        "was decided at). Call tlismni_jax.remove_redundant_constraints(model, q0) with this q0."
     )

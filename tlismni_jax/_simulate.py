@@ -27,15 +27,24 @@ class SimulationError(RuntimeError):
     """A step failed (its loops hit their caps or produced non-finite values).
 
     **Attributes:** `result` (the RESULTS item), `step` (index of the failed step), `t` (the
-    time the failed step started from), `reason` (the message of `result`).
+    time the failed step started from), `reason` (the message of `result`), `residual` (the
+    failing loop's residual: the outer loop's last increment in units of its tolerance, or
+    the inner loop's ‖C‖∞; None where the integrator does not report it).
     """
 
-    def __init__(self, result, step, t):
+    def __init__(self, result, step, t, residual=None):
         self.result, self.step, self.t = result, step, t
         self.reason = RESULTS[result]
+        self.residual = residual
+        where = ""
+        if residual is not None:
+            if result == RESULTS.inner_max_iterations:
+                where = f" [inner loop: ‖C‖∞ = {residual:.3g}]"
+            elif result in (RESULTS.outer_max_iterations, RESULTS.outer_diverged):
+                where = f" [outer loop: last increment {residual:.3g} × tolerance]"
         super().__init__(
-            f"{self.reason} (step {step}, from t = {t:.6g} s). Pass throw=False to get the "
-            "partial solution."
+            f"{self.reason}{where} (step {step}, from t = {t:.6g} s). Pass throw=False to get "
+            "the partial solution."
         )
 
 
@@ -145,6 +154,7 @@ class _Carry(eqx.Module):
     result: RESULTS
     failed_step: jax.Array
     t_fail: jax.Array
+    residual: jax.Array
     i: jax.Array
 
 
@@ -154,12 +164,15 @@ def _step(model, solver, t0, dt, last_dt, n_steps, carry: _Carry):
     ok = carry.result == RESULTS.successful
 
     def attempt(state):
-        return solver.step(model, state, h)
+        # Under vmap (tlismni_jax.sweep) cond becomes select and a failed member runs this
+        # branch too, its result discarded: with h = 0 its loops converge at once instead of
+        # repeating the failed step to their caps in every later step, for the whole batch.
+        return solver.step(model, state, jnp.where(ok, h, jnp.zeros_like(h)))
 
     def skip(state):
         zero = jnp.array(0)
-        return state, StepStats(zero, zero, jnp.array(False), RESULTS.successful,
-                                jnp.zeros((), state.q.dtype))  # fmt: skip
+        z = jnp.zeros((), state.q.dtype)
+        return state, StepStats(zero, zero, jnp.array(False), RESULTS.successful, z, z)
 
     new_state, stats = lax.cond(ok, attempt, skip, carry.state)
     # Times from the grid t0 + (i+1) dt, not by accumulating dt (no drift in ts).
@@ -173,9 +186,17 @@ def _step(model, solver, t0, dt, last_dt, n_steps, carry: _Carry):
         result=result,
         failed_step=jnp.where(failed_now, carry.i, carry.failed_step),
         t_fail=jnp.where(failed_now, carry.state.t, carry.t_fail),
+        residual=jnp.where(failed_now, _failure_residual(stats), carry.residual),
         i=carry.i + 1,
     )
     return new, (stats.outer_iterations, stats.inner_iterations, stats.repartitioned)
+
+
+def _failure_residual(stats):
+    """The failing loop's residual: ‖C‖∞ for the inner loop, the outer increment (in units
+    of the tolerance) otherwise."""
+    inner = stats.result == RESULTS.inner_max_iterations
+    return jnp.where(inner, stats.constraint_residual, stats.outer_error)
 
 
 def _snapshot(state: State):
@@ -204,8 +225,8 @@ def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
     """`n_steps` steps from `state0` (the last of length `last_dt`), saving per `saveat`;
     with `checkpoint`, the time loop is checkpointed every `checkpoint` steps (`_scan`)."""
     dtype = state0.q.dtype
-    carry = _Carry(state0, RESULTS.successful, jnp.array(-1), jnp.array(jnp.nan, dtype),
-                   jnp.array(0))  # fmt: skip
+    nan = jnp.array(jnp.nan, dtype)
+    carry = _Carry(state0, RESULTS.successful, jnp.array(-1), nan, nan, jnp.array(0))
     dt, last_dt = jnp.asarray(dt, dtype), jnp.asarray(last_dt, dtype)
     step = lambda c, _: _step(model, solver, state0.t, dt, last_dt, n_steps, c)  # noqa: E731
 
@@ -232,7 +253,7 @@ def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
     return Solution(ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, outer_iterations=stats[0],
                     inner_iterations=stats[1], repartitioned=stats[2], result=carry.result,
                     failed_step=carry.failed_step, t_fail=carry.t_fail,
-                    final_state=carry.state)  # fmt: skip
+                    final_state=carry.state, failure_residual=carry.residual)  # fmt: skip
 
 
 @eqx.filter_jit
@@ -301,17 +322,20 @@ def simulate(
         sol = _integrate_with_progress(model, solver, state0, dt, last_dt, n_steps, saveat)
     else:
         sol = _integrate(model, solver, state0, dt, last_dt, n_steps, saveat, checkpoint)
-    return raise_if_failed(sol, sol.failed_step, sol.t_fail) if throw else sol
+    if throw:
+        return raise_if_failed(sol, sol.failed_step, sol.t_fail, sol.failure_residual)
+    return sol
 
 
-def raise_if_failed(sol, step, t):
+def raise_if_failed(sol, step, t, residual=None):
     """`throw=True` for every integrator: a failed run raises one `SimulationError` (naming
     `step` and the time `t` it failed at) when the solution is concrete, or is marked by
     `eqx.error_if` under jit."""
     failed = sol.result != RESULTS.successful
     if is_concrete(sol):
         if bool(failed):
-            raise SimulationError(sol.result, int(step), float(t))
+            r = None if residual is None else float(residual)
+            raise SimulationError(sol.result, int(step), float(t), r)
         return sol
     return sol.result.error_if(sol, failed)
 
@@ -364,4 +388,5 @@ def _concatenate(pieces):
         outer_iterations=cat("outer_iterations"), inner_iterations=cat("inner_iterations"),
         repartitioned=cat("repartitioned"), result=first.result,
         failed_step=first.failed_step, t_fail=first.t_fail, final_state=last.final_state,
+        failure_residual=first.failure_residual,
     )  # fmt: skip

@@ -24,6 +24,9 @@ class Solution(eqx.Module):
       when none failed). After a failure the state is frozen: later saved values repeat the
       last good state.
     - `final_state`: the integrator state at the end, to continue a run.
+    - `failure_residual`: the failed step's residual — the inner loop's ‖C‖∞ when it
+      failed, else the outer loop's last increment in units of its tolerance (NaN when
+      no step failed; None from code that does not record it).
     """
 
     ts: Float[Array, " S"]
@@ -38,6 +41,7 @@ class Solution(eqx.Module):
     failed_step: Int[Array, ""]
     t_fail: Float[Array, ""]
     final_state: State
+    failure_residual: Float[Array, ""] | None = None
 
     @property
     def n_steps(self) -> int:

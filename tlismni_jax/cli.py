@@ -8,6 +8,10 @@
                    [--integrator newmark|hht] [--alpha -0.05] [--tol 1e-8] [--every 1]
         Run one of `tlismni_jax.scenes.SCENES` and save the trajectory as an npz file (numeric
         arrays and string arrays only: it loads with `np.load(..., allow_pickle=False)`).
+    tlismni simulate SCENE --out DIR --chunk-steps K [--resume] [the options above]
+        The same run written to DIR chunk by chunk (`tlismni_jax.simulate_to_disk`: one npz
+        per K steps and manifest.json); a run killed midway continues from its last chunk
+        with --resume. Read it back with `tlismni_jax.load_results(DIR)`.
     tlismni fit --fit NAME=GUESS [--fit ...] --out DIR [--scene flexible_pendulum]
                 [--fixed NAME=VALUE ...] [--dt 1.25e-4] [--observe tip|q]
                 [--data FILE.npz | --truth NAME=VALUE ... [--noise 1e-5] [--seed 0]
@@ -31,6 +35,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -76,6 +81,43 @@ def _timed_simulate(model, solver, t0, t1, dt, **kwargs):
     return sol, max(times[0] - times[1], 0.0), times[1]
 
 
+def _timed_adams(model, t0, t1, ts, tol, repartition="never"):
+    """The adaptive explicit Adams baseline (`simulate_adams`, rtol = atol = `tol`) saved at
+    `ts`, timed without a second full run: a first call over [t0, t0 + 1e-6 (t1 − t0)] with as
+    many save times compiles the same program (times and tolerances are traced; a few steps),
+    then the run. Returns (solution, compile_time_s, run_time_s)."""
+    import jax
+    import jax.numpy as jnp
+
+    import tlismni_jax as tj
+
+    ts = np.asarray(ts, dtype=float)
+    kwargs = dict(rtol=jnp.asarray(tol), atol=jnp.asarray(tol), repartition=repartition)
+    short = t0 + 1e-6 * (t1 - t0)
+    start = time.perf_counter()
+    jax.block_until_ready(tj.simulate_adams(model, t0, short, ts=np.full_like(ts, short),
+                                            **kwargs).q)  # fmt: skip
+    t_compile = time.perf_counter() - start
+    start = time.perf_counter()
+    sol = tj.simulate_adams(model, t0, t1, ts=ts, **kwargs)
+    jax.block_until_ready(sol.q)
+    return sol, t_compile, time.perf_counter() - start
+
+
+class _Trajectory(NamedTuple):
+    """The saved states of a solution of any method (TLISMNI, Adams): what the post-processing
+    reads, as one pytree type, so that its compiled programs serve every method."""
+
+    ts: Any
+    q: Any
+    qd: Any
+    qdd: Any
+
+
+def _trajectory(sol):
+    return _Trajectory(sol.ts, sol.q, sol.qd, sol.qdd)
+
+
 def pendulum_period(ts, x, xd):
     """Period of a pendulum released from rest with its CG at x > 0 (x = 0 at the pivot): x
     crosses zero at T/4 and 3T/4, so T = 2 (t₂ − t₁). Returns (T or None when fewer than two
@@ -119,6 +161,14 @@ def _jsonable(x):
 # ---- `tlismni paper` ---------------------------------------------------------------------------
 
 
+#: rtol = atol of the explicit Adams baseline (section 6's comparison method) in `tlismni
+#: paper`: the loosest of 1e-6, 3e-7 and 1e-7 whose CG-height error on the rigid pendulum
+#: (0–2 s) is below TLISMNI's at the default h = 1e-3 (measured: 6.4e-6 m, against 8.1e-6 m
+#: for Newmark; 1e-6 gives 1.6e-5 m). On the flexible pendulum the explicit method's step is
+#: bounded by stability (h ω_max ≲ 1), not by this tolerance.
+ADAMS_TOL = 3e-7
+
+
 @dataclass(frozen=True)
 class PaperConfig:
     out: Path
@@ -127,6 +177,7 @@ class PaperConfig:
     t0: float = 0.0
     flex_dt: float = 1e-4
     flex_t1: float = 1.0
+    adams_tol: float = ADAMS_TOL
 
 
 def _methods():
@@ -155,10 +206,36 @@ def _reference_pendulum(ts, length, height, g):
     return -d * np.sin(r.y[0])
 
 
+def _rigid_metrics(model, ts, q, qd, sol, T_exact, mgl2, ix, iz, z_ref):
+    """Period, energy, constraint and CG-height errors of a rigid-pendulum run (any method)."""
+    import tlismni_jax as tj
+
+    period, crossings = pendulum_period(ts, q[:, ix], qd[:, ix])
+    traj = _trajectory(sol)
+    E = {k: np.asarray(v) for k, v in tj.energies(model, traj).items()}
+    R = {k: np.asarray(v) for k, v in tj.constraint_residuals(model, traj).items()}
+    dE = np.max(np.abs(E["total"] - E["total"][0]))
+    metrics = dict(
+        period_s=period,
+        period_exact_s=T_exact,
+        period_rel_error=None if period is None else (period - T_exact) / T_exact,
+        x_zero_crossings_s=crossings[:2].tolist(),
+        energy_error_max_J=dE,
+        energy_error_rel_mgL2=dE / mgl2,
+        energy_final_minus_initial_J=E["total"][-1] - E["total"][0],
+        constraint_residual_max={k: np.max(v) for k, v in R.items()},
+        cg_z_max_deviation_from_reference_m=np.max(np.abs(q[:, iz] - z_ref)),
+    )
+    return metrics, E
+
+
 def example_rigid_pendulum(cfg: PaperConfig) -> dict:
     """Section 6, first example (Figs. 2–3): the rigid bar on a spherical joint, released from
-    the horizontal, with both integrators. Writes fig2_cg_vertical.png and
-    fig3_energy_balance.png; returns this example's section of results.json."""
+    the horizontal, with both integrators and the explicit Adams baseline (`simulate_adams`,
+    adaptive, rtol = atol = `cfg.adams_tol`, the partition chosen afresh every step: the Euler
+    parameters' initial partition degrades at the bottom of the swing). Writes
+    fig2_cg_vertical.png (TLISMNI and Adams) and fig3_energy_balance.png (TLISMNI); returns
+    this example's section of results.json."""
     import tlismni_jax as tj
 
     params = dict(length=0.4, width=0.02, height=0.02, density=7800.0, g=9.81)
@@ -170,7 +247,9 @@ def example_rigid_pendulum(cfg: PaperConfig) -> dict:
     names = model.coordinate_names()
     ix, iz = names.index("bar.x"), names.index("bar.z")
 
-    methods, curves = {}, {}
+    n_steps = max(1, round((cfg.t1 - cfg.t0) / cfg.dt))
+    ts_saved = cfg.t0 + cfg.dt * np.arange(n_steps + 1)  # every step, as the TLISMNI runs save
+    methods, curves, adams_curve = {}, {}, None
     for key, label, integrator in _methods():
         m = {"label": label, "integrator": repr(integrator)}
         methods[key] = m
@@ -185,22 +264,16 @@ def example_rigid_pendulum(cfg: PaperConfig) -> dict:
             m["error"] = str(e)
             continue
         ts, q, qd = np.asarray(sol.ts), np.asarray(sol.q), np.asarray(sol.qd)
-        period, crossings = pendulum_period(ts, q[:, ix], qd[:, ix])
-        E = {k: np.asarray(v) for k, v in tj.energies(model, sol).items()}
-        R = {k: np.asarray(v) for k, v in tj.constraint_residuals(model, sol).items()}
-        dE = np.max(np.abs(E["total"] - E["total"][0]))
+        ts_saved = ts
         z_ref = _reference_pendulum(ts, params["length"], params["height"], params["g"])
+        metrics, E = _rigid_metrics(model, ts, q, qd, sol, T_exact, mgl2, ix, iz, z_ref)
+        outer = np.asarray(sol.outer_iterations)
         m.update(
-            period_s=period,
-            period_exact_s=T_exact,
-            period_rel_error=None if period is None else (period - T_exact) / T_exact,
-            x_zero_crossings_s=crossings[:2].tolist(),
-            energy_error_max_J=dE,
-            energy_error_rel_mgL2=dE / mgl2,
-            energy_final_minus_initial_J=E["total"][-1] - E["total"][0],
-            constraint_residual_max={k: np.max(v) for k, v in R.items()},
-            cg_z_max_deviation_from_reference_m=np.max(np.abs(q[:, iz] - z_ref)),
-            outer_iterations_mean=np.mean(np.asarray(sol.outer_iterations)),
+            **metrics,
+            steps_accepted=sol.n_steps,
+            steps_rejected=0,
+            force_evaluations=int(np.sum(outer)),
+            outer_iterations_mean=np.mean(outer),
             inner_iterations_mean=np.mean(np.asarray(sol.inner_iterations)),
             inner_iterations_mean_without_predictor=np.mean(np.asarray(sol_np.inner_iterations)),
             outer_iterations_mean_without_predictor=np.mean(np.asarray(sol_np.outer_iterations)),
@@ -211,7 +284,34 @@ def example_rigid_pendulum(cfg: PaperConfig) -> dict:
         )
         curves[key] = dict(label=label, ts=ts, z=q[:, iz], z_ref=z_ref, E=E)
 
-    figures = _rigid_pendulum_figures(cfg, curves, mgl2) if curves else []
+    label = f"explicit Adams PECE, tol {cfg.adams_tol:g}"
+    m = {"label": label, "integrator": f"simulate_adams(rtol=atol={cfg.adams_tol:g}, "
+         "repartition='every_step')", "tolerance": cfg.adams_tol}  # fmt: skip
+    methods["adams"] = m
+    try:
+        sol, t_compile, t_run = _timed_adams(model, cfg.t0, cfg.t1,
+                                             np.minimum(ts_saved, cfg.t1), cfg.adams_tol,
+                                             repartition="every_step")  # fmt: skip
+    except tj.SimulationError as e:
+        m["error"] = str(e)
+    else:
+        ts, q, qd = np.asarray(sol.ts), np.asarray(sol.q), np.asarray(sol.qd)
+        z_ref = _reference_pendulum(ts, params["length"], params["height"], params["g"])
+        metrics, E = _rigid_metrics(model, ts, q, qd, sol, T_exact, mgl2, ix, iz, z_ref)
+        m.update(
+            **metrics,
+            steps_accepted=int(sol.num_steps),
+            steps_rejected=int(sol.num_rejected_steps),
+            force_evaluations=int(sol.num_force_evaluations),
+            order_final=int(sol.order),
+            repartitions=int(sol.num_repartitions),
+            n_steps=int(sol.num_steps),
+            compile_time_s=t_compile,
+            run_time_s=t_run,
+        )
+        adams_curve = dict(label=label, ts=ts, z=q[:, iz], z_ref=z_ref)
+
+    figures = _rigid_pendulum_figures(cfg, curves, mgl2, adams_curve) if curves else []
     return {
         "description": "Rigid pendulum (section 6, Figs. 2-3): 0.4 x 0.02 x 0.02 m steel bar "
         "(7800 kg/m^3) on a spherical joint, released from the horizontal under gravity.",
@@ -224,12 +324,28 @@ def example_rigid_pendulum(cfg: PaperConfig) -> dict:
         "coordinate q[:, 0] (at T/4 and 3T/4), located by cubic Hermite interpolation of (q, qd)",
         "reference": "CG height from the plane 1-DOF ODE I_O th'' = m g (L/2) cos th, "
         "scipy DOP853 at rtol 1e-12",
+        "adams": "section 6's comparison method: explicit Adams predictor-corrector (PECE) on "
+        "the independent coordinates (tlismni_jax.simulate_adams), variable step and order "
+        "(Shampine-Gordon), rtol = atol = adams_tol, the coordinate partition chosen afresh "
+        "after every step (the one chosen at t0 degrades at the bottom of the swing), saved "
+        "at the TLISMNI runs' times",
+        "adams_tol": cfg.adams_tol,
+        "counts": "steps_accepted / steps_rejected: time steps (TLISMNI: fixed h, none "
+        "rejected); force_evaluations: eq.-5 solves (forces, mass matrix and constraint "
+        "Jacobian evaluated, the augmented system solved): TLISMNI the sum over the steps of "
+        "its outer iterations, Adams one per predictor and per corrector evaluation (the "
+        "initial one at t0 included)",
+        "timing": "compile_time_s: first call minus the timed call (Adams: the first call, "
+        "over 1e-6 of the interval with the same shapes: compilation and a few steps); "
+        "run_time_s: the timed call, after compilation",
         "figures": figures,
         "methods": methods,
     }
 
 
-def _rigid_pendulum_figures(cfg: PaperConfig, curves: dict, mgl2: float):
+def _rigid_pendulum_figures(cfg: PaperConfig, curves: dict, mgl2: float, adams=None):
+    """Fig. 2 (TLISMNI's `curves` and the Adams run `adams`, when it ran) and Fig. 3
+    (TLISMNI)."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -247,8 +363,17 @@ def _rigid_pendulum_figures(cfg: PaperConfig, curves: dict, mgl2: float):
     for (key, c), ls in zip(curves.items(), styles):
         ax.plot(c["ts"], c["z"], ls, lw=1.3, label=f"TLISMNI, {c['label']}")
         ax_err.plot(c["ts"], 1e3 * (c["z"] - c["z_ref"]), ls, lw=1.0, label=c["label"])
+    if adams is not None:  # the paper's triangles
+        every = max(1, len(adams["ts"]) // 40)
+        ax.plot(adams["ts"], adams["z"], "^", color="tab:green", ms=4, markevery=every,
+                label=adams["label"])  # fmt: skip
+        ax_err.plot(adams["ts"], 1e3 * (adams["z"] - adams["z_ref"]), "-", color="tab:green",
+                    lw=1.0, marker="^", ms=3, markevery=every, label="explicit Adams")  # fmt: skip
     ax.set_ylabel("CG vertical position z (m)")
-    ax.set_title(f"Fig. 2 — rigid pendulum, CG vertical position (h = {cfg.dt:g} s)")
+    ax.set_title("Fig. 2 — rigid pendulum, CG vertical position\n"
+                 f"(TLISMNI h = {cfg.dt:g} s"
+                 + (f"; explicit Adams, adaptive, tol {cfg.adams_tol:g})" if adams else ")"),
+                 fontsize=10)  # fmt: skip
     ax.grid(alpha=0.3)
     ax.legend(loc="upper right", fontsize=8)
     ax_err.set_xlabel("time t (s)")
@@ -366,7 +491,7 @@ def _flex_omega_max(model) -> float:
 def _flex_outputs(model, sol):
     """Energies, constraint residuals, the area ratio at the joint (xi = 0), the signed
     mid-point deflection (normal +y) and the tip position at the saved times, as NumPy."""
-    out = _flex_programs()[1](model, sol)
+    out = _flex_programs()[1](model, _trajectory(sol))
     return {k: {kk: np.asarray(vv) for kk, vv in v.items()} if isinstance(v, dict)
             else np.asarray(v) for k, v in out.items()}  # fmt: skip
 
@@ -383,8 +508,10 @@ def example_flexible_pendulum(cfg: PaperConfig) -> dict:
     """Section 6, second example (Figs. 4–7): the rigid pendulum's bar made flexible
     (E = 2e7 N/m², ν = 0.3), meshed with 6 and 8 fully parameterized ANCF beam elements, on a
     spherical joint at node 0, released from the horizontal. Runs 6 and 8 elements with
-    Newmark and 8 with HHT α = −0.1 (the paper's second method, an explicit Adams
-    predictor–corrector, is not implemented yet). Writes fig4_area_ratio.png,
+    Newmark, 8 with HHT α = −0.1, and 8 with the paper's second method, the explicit Adams
+    predictor–corrector (`simulate_adams`, adaptive, rtol = atol = `cfg.adams_tol`; the
+    joint's constraint is linear, so the partition chosen at t0 holds). Writes
+    fig4_area_ratio.png,
     fig5_area_ratio_methods.png, fig6_midpoint_measure.png, fig7_midpoint_deflection.png and
     fig_flex_energy_balance.png; returns this example's section of results.json."""
     import tlismni_jax as tj
@@ -453,6 +580,9 @@ def example_flexible_pendulum(cfg: PaperConfig) -> dict:
         outer, inner = np.asarray(sol.outer_iterations), np.asarray(sol.inner_iterations)
         k_max = int(np.argmax(np.abs(delta)))
         m.update(
+            steps_accepted=sol.n_steps,
+            steps_rejected=0,
+            force_evaluations=int(np.sum(outer)),
             energy_error_max_J=dE,
             energy_error_rel_mgL2=dE / mgl2,
             energy_final_minus_initial_J=E["total"][-1] - E["total"][0],
@@ -478,8 +608,10 @@ def example_flexible_pendulum(cfg: PaperConfig) -> dict:
         )
         short = {"newmark": "Newmark (trapezoidal)", "hht_alpha_-0.1": "HHT α=−0.1"}[mkey]
         curves[key] = dict(label=f"{n_el} elements, {short}", n_el=n_el, method=mkey,
-                           model=model, ts=ts, q=q, E=E, area_ratio=ar, delta=delta)  # fmt: skip
+                           model=model, ts=ts, q=q, E=E, area_ratio=ar, delta=delta,
+                           tip=out["tip"])  # fmt: skip
 
+    _flexible_adams(cfg, models[8], mesh_info[8], every, mgl2, runs, curves)
     figures, shown = _flexible_pendulum_figures(cfg, curves, mgl2) if curves else ([], {})
     for key, m in runs.items():
         m["figures"] = shown.get(key, [])
@@ -488,8 +620,12 @@ def example_flexible_pendulum(cfg: PaperConfig) -> dict:
         "0.4 x 0.02 x 0.02 m bar made flexible (E = 2e7 N/m^2, nu = 0.3, 7800 kg/m^3), fully "
         "parameterized ANCF beam elements (12 coordinates per node), spherical joint at node 0 "
         "to ground at the origin, released from rest in the horizontal under gravity (-z). "
-        "The paper compares TLISMNI with an explicit Adams method (not implemented yet); here "
-        "the two methods are trapezoidal Newmark and HHT alpha = -0.1.",
+        "TLISMNI with trapezoidal Newmark (6 and 8 elements) and HHT alpha = -0.1 (8), and the "
+        "paper's comparison method, the explicit Adams predictor-corrector (8 elements, "
+        "tlismni_jax.simulate_adams, adaptive step and order, rtol = atol = adams_tol, saved "
+        "at the TLISMNI runs' times). There is no exact reference: beam8_adams records its "
+        "differences from beam8_newmark.",
+        "adams_tol": cfg.adams_tol,
         "parameters": {**params, "element": "beam", "n_elements": sorted(models),
                        "mass_kg": mass, "m_g_L_over_2_J": mgl2},  # fmt: skip
         "t0": cfg.t0,
@@ -512,6 +648,62 @@ def example_flexible_pendulum(cfg: PaperConfig) -> dict:
     }
 
 
+def _flexible_adams(cfg, model, mesh_info, every, mgl2, runs, curves):
+    """The flexible example's explicit Adams run (8 elements): adds `runs["beam8_adams"]` and
+    its curves, with its differences from the 8-element Newmark run when that ran."""
+    import tlismni_jax as tj
+
+    label = f"8 elements, explicit Adams PECE (adaptive, tol {cfg.adams_tol:g})"
+    m = {"label": label, "n_elements": 8, "method": "adams", "tolerance": cfg.adams_tol,
+         "integrator": f"simulate_adams(rtol=atol={cfg.adams_tol:g})", **mesh_info}  # fmt: skip
+    runs["beam8_adams"] = m
+    n_steps = max(1, round((cfg.flex_t1 - cfg.t0) / cfg.flex_dt))
+    ref = curves.get("beam8_newmark")
+    ts = ref["ts"] if ref is not None else cfg.t0 + cfg.flex_dt * np.arange(0, n_steps + 1,
+                                                                             every)  # fmt: skip
+    try:
+        sol, t_compile, t_run = _timed_adams(model, cfg.t0, cfg.flex_t1,
+                                             np.minimum(ts, cfg.flex_t1), cfg.adams_tol)
+    except tj.SimulationError as e:
+        m["error"] = str(e)
+        return
+    ts, q = np.asarray(sol.ts), np.asarray(sol.q)
+    out = _flex_outputs(model, sol)
+    E, R, ar, delta, tip = out["E"], out["R"], out["area_ratio"], out["delta"], out["tip"]
+    dE = np.max(np.abs(E["total"] - E["total"][0]))
+    k_max = int(np.argmax(np.abs(delta)))
+    m.update(
+        energy_error_max_J=dE,
+        energy_error_rel_mgL2=dE / mgl2,
+        energy_final_minus_initial_J=E["total"][-1] - E["total"][0],
+        strain_energy_max_J=np.max(E["strain"]),
+        constraint_residual_max={k: np.max(v) for k, v in R.items()},
+        steps_accepted=int(sol.num_steps),
+        steps_rejected=int(sol.num_rejected_steps),
+        force_evaluations=int(sol.num_force_evaluations),
+        order_final=int(sol.order),
+        n_steps=int(sol.num_steps),
+        mean_step_s=(ts[-1] - ts[0]) / int(sol.num_steps),
+        n_saved=len(ts),
+        compile_time_s=t_compile,
+        run_time_s=t_run,
+        midpoint_deflection_max_abs_m=np.abs(delta[k_max]),
+        midpoint_deflection_max_abs_t_s=ts[k_max],
+        midpoint_deflection_t1_m=delta[-1],
+        area_ratio_min=np.min(ar),
+        area_ratio_max=np.max(ar),
+        tip_position_t1_m=tip[-1],
+    )
+    if ref is not None:
+        m["difference_from_beam8_newmark"] = {
+            "tip_position_max_m": np.max(np.linalg.norm(tip - ref["tip"], axis=-1)),
+            "midpoint_deflection_max_m": np.max(np.abs(delta - ref["delta"])),
+            "area_ratio_max": np.max(np.abs(ar - ref["area_ratio"])),
+        }
+    curves["beam8_adams"] = dict(label=label, n_el=8, method="adams", model=model, ts=ts, q=q,
+                                 E=E, area_ratio=ar, delta=delta, tip=tip)  # fmt: skip
+
+
 def _pick(curves, *keys):
     """The first of `keys` that ran, else any run (None when nothing ran)."""
     for k in keys:
@@ -531,7 +723,14 @@ def _flexible_pendulum_figures(cfg: PaperConfig, curves: dict, mgl2: float):
     h = f"h = {cfg.flex_dt:g} s"
     style = {"beam6_newmark": dict(color="tab:orange", ls="--", lw=1.3),
              "beam8_newmark": dict(color="tab:blue", ls="-", lw=1.5),
-             "beam8_hht_alpha_-0.1": dict(color="tab:red", ls="-.", lw=1.3)}  # fmt: skip
+             "beam8_hht_alpha_-0.1": dict(color="tab:red", ls="-.", lw=1.3),
+             "beam8_adams": dict(color="tab:green", ls=":", lw=1.3, marker="^", ms=4)}  # fmt: skip
+
+    def styled(k, c):  # the paper's triangles for Adams, about 30 along the curve
+        st = dict(style[k])
+        if "marker" in st:
+            st["markevery"] = max(1, len(c["ts"]) // 30)
+        return st
 
     def save(fig, name, keys):
         fig.tight_layout()
@@ -562,16 +761,16 @@ def _flexible_pendulum_figures(cfg: PaperConfig, curves: dict, mgl2: float):
         area_axes(ax)
         save(fig, "fig4_area_ratio.png", keys)
 
-    # Fig. 5: the same, two methods (8 elements).
-    keys = [k for k in ("beam8_newmark", "beam8_hht_alpha_-0.1") if k in curves]
+    # Fig. 5: the same, the methods (8 elements): TLISMNI and explicit Adams.
+    keys = [k for k in ("beam8_newmark", "beam8_hht_alpha_-0.1", "beam8_adams") if k in curves]
     if keys:
         fig, ax = plt.subplots(figsize=(8, 4.2))
         for k in keys:
             c = curves[k]
-            ax.plot(c["ts"], c["area_ratio"], **style[k], label=c["label"])
-        ax.set_title("Fig. 5 — area ratio at the joint, two methods: Newmark vs HHT α=−0.1\n"
-                     f"(8 elements, {h}; the paper's explicit Adams method is not implemented "
-                     "yet)", fontsize=10)  # fmt: skip
+            ax.plot(c["ts"], c["area_ratio"], **styled(k, c), label=c["label"])
+        ax.set_title("Fig. 5 — area ratio at the joint: TLISMNI and the explicit Adams method\n"
+                     f"(8 elements; TLISMNI Newmark and HHT α=−0.1 at {h}, Adams adaptive, tol "
+                     f"{cfg.adams_tol:g})", fontsize=10)  # fmt: skip
         area_axes(ax)
         save(fig, "fig5_area_ratio_methods.png", keys)
 
@@ -627,21 +826,21 @@ def _flexible_pendulum_figures(cfg: PaperConfig, curves: dict, mgl2: float):
     save(fig, "fig6_midpoint_measure.png", [key])
 
     # Fig. 7: mid-point deflection, two methods (8 elements), 6 elements thin.
-    keys = [k for k in ("beam8_newmark", "beam8_hht_alpha_-0.1", "beam6_newmark")
+    keys = [k for k in ("beam8_newmark", "beam8_hht_alpha_-0.1", "beam8_adams", "beam6_newmark")
             if k in curves]  # fmt: skip
     fig, ax = plt.subplots(figsize=(8, 4.2))
     for k in keys:
         c = curves[k]
-        st = dict(style[k], lw=0.8) if k == "beam6_newmark" else style[k]
+        st = dict(style[k], lw=0.8) if k == "beam6_newmark" else styled(k, c)
         ax.plot(c["ts"], 1e3 * c["delta"], **st, label=c["label"])
     # Early times: the material away from the joint is still in free fall (end B at g, the
     # chord's mid-point at g/2), so the mid-point leaves the chord as δ ≈ g t²/4.
     t_early = np.linspace(0.0, min(cfg.flex_t1, 0.025), 30)
     ax.plot(t_early, 1e3 * 9.81 * t_early**2 / 4, ":", color="0.4", lw=1.2,
             label="early-time free fall g t²/4")  # fmt: skip
-    ax.set_title("Fig. 7 — mid-point transverse deformation, two methods: Newmark vs HHT "
-                 f"α=−0.1\n(8 elements, {h}; 6 elements thin; the paper's explicit Adams "
-                 "method is not implemented yet)", fontsize=10)  # fmt: skip
+    ax.set_title("Fig. 7 — mid-point transverse deformation: TLISMNI and explicit Adams\n"
+                 f"(8 elements; TLISMNI Newmark and HHT α=−0.1 at {h}, Adams adaptive, tol "
+                 f"{cfg.adams_tol:g}; 6 elements thin)", fontsize=10)  # fmt: skip
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("mid-point deflection δ (mm), along e_y × chord")
     ax.grid(alpha=0.3)
@@ -695,6 +894,7 @@ def _print_summary(results, file=None):
     cols = [
         ("method", 34, lambda m: m.get("label", "")),
         ("T err", 10, lambda m: _fmt(m.get("period_rel_error"), ".2e")),
+        ("z err m", 8, lambda m: _fmt(m.get("cg_z_max_deviation_from_reference_m"), ".1e")),
         ("max|dE| J", 10, lambda m: _fmt(m.get("energy_error_max_J"), ".2e")),
         ("/mgL/2", 9, lambda m: _fmt(m.get("energy_error_rel_mgL2"), ".1e")),
         ("res pos", 9, lambda m: _fmt(m.get("constraint_residual_max", {}).get("position"),
@@ -707,6 +907,8 @@ def _print_summary(results, file=None):
         ("inner", 6, lambda m: _fmt(m.get("inner_iterations_mean"), ".2f")),
         ("inner*", 6, lambda m: _fmt(m.get("inner_iterations_mean_without_predictor"), ".2f")),
         ("steps", 6, lambda m: _fmt(m.get("n_steps"), "d")),
+        ("rej", 4, lambda m: _fmt(m.get("steps_rejected"), "d")),
+        ("evals", 6, lambda m: _fmt(m.get("force_evaluations"), "d")),
         ("compile", 8, lambda m: _fmt(m.get("compile_time_s"), ".2f")),
         ("run s", 7, lambda m: _fmt(m.get("run_time_s"), ".3f")),
     ]
@@ -730,10 +932,12 @@ def _print_summary(results, file=None):
                            enumerate(cols)), file=file)  # fmt: skip
         if sec.get("figures"):
             print("figures: " + ", ".join(sec["figures"]), file=file)
-        print("T err: (T_sim − T_exact)/T_exact; dE: total energy − initial; res: max "
-              "constraint residual (inf-norm); outer/inner: mean iterations per step; inner*: "
-              "inner without the dependent-coordinate predictor; compile/run in s.",
-              file=file)  # fmt: skip
+        print("T err: (T_sim − T_exact)/T_exact; z err: max |CG height − reference| (plane "
+              "1-DOF ODE); dE: total energy − initial; res: max constraint residual (inf-norm); "
+              "outer/inner: mean iterations per step; inner*: inner without the "
+              "dependent-coordinate predictor; steps: accepted, rej: rejected; evals: force "
+              "evaluations (eq.-5 solves: TLISMNI's outer iterations, Adams' predictor and "
+              "corrector evaluations); compile/run in s.", file=file)  # fmt: skip
 
 
 def _print_runs(name, sec, file):
@@ -749,6 +953,8 @@ def _print_runs(name, sec, file):
         ("max", 3, lambda k, m: _fmt(m.get("outer_iterations_max"), "d")),
         ("inner", 5, lambda k, m: _fmt(m.get("inner_iterations_mean"), ".1f")),
         ("steps", 6, lambda k, m: _fmt(m.get("n_steps"), "d")),
+        ("rej", 4, lambda k, m: _fmt(m.get("steps_rejected"), "d")),
+        ("evals", 7, lambda k, m: _fmt(m.get("force_evaluations"), "d")),
         ("|δ|max mm", 9, lambda k, m: _fmt(None if "midpoint_deflection_max_abs_m" not in m
                                            else 1e3 * m["midpoint_deflection_max_abs_m"],
                                            ".3f")),
@@ -774,8 +980,16 @@ def _print_runs(name, sec, file):
     print("hω_max: step × highest natural frequency (outer-loop rate ≈ (1+α)β(hω_max)², "
           "converges below 1); res max: largest constraint residual over the three levels; "
           "outer: mean (and max) outer iterations per step; inner: mean inner iterations; "
+          "steps: accepted, rej: rejected; evals: force evaluations (eq.-5 solves); "
           "δ: mid-point deflection from the chord; dA/A: cross-section area ratio at the joint.",
           file=file)  # fmt: skip
+    adams = sec["runs"].get("beam8_adams", {})
+    if d := adams.get("difference_from_beam8_newmark"):
+        w = sec["runs"].get("beam8_newmark", {}).get("omega_max_rad_s", float("nan"))
+        print(f"beam8_adams − beam8_newmark: tip {d['tip_position_max_m']:.2e} m, δ "
+              f"{d['midpoint_deflection_max_m']:.2e} m, dA/A {d['area_ratio_max']:.2e} (max over "
+              f"the saved times); Adams' mean step {adams['mean_step_s']:.3g} s "
+              f"(h·ω_max ≈ {adams['mean_step_s'] * w:.2f})", file=file)  # fmt: skip
 
 
 def cmd_paper(args, parser=None) -> int:
@@ -817,6 +1031,8 @@ def cmd_paper(args, parser=None) -> int:
 def cmd_simulate(args, parser) -> int:
     import tlismni_jax as tj
 
+    from ._disk import MANIFEST
+
     if args.t1 <= args.t0:
         parser.error(f"--t1 must be greater than --t0; got t0={args.t0}, t1={args.t1}")
     try:
@@ -824,11 +1040,22 @@ def cmd_simulate(args, parser) -> int:
         solver = tj.TLISMNI(integrator=integrator, rtol=args.tol, atol=args.tol)
     except ValueError as e:
         parser.error(str(e))
+    chunked = args.chunk_steps is not None
+    if args.resume and not chunked:
+        parser.error("--resume continues a chunked run: give --chunk-steps too")
+    if chunked and not args.resume and (Path(args.out) / MANIFEST).exists():
+        parser.error(f"{args.out} already holds a run: pass --resume to continue it, or "
+                     "choose another --out directory")  # fmt: skip
     model = tj.scenes.SCENES[args.scene]()
     try:
         saveat = tj.SaveAt(every=args.every)
-        sol = tj.simulate(model, solver, args.t0, args.t1, args.dt, saveat=saveat, throw=True,
-                          progress=True)  # fmt: skip
+        if chunked:
+            sol = tj.simulate_to_disk(model, solver, args.t0, args.t1, args.dt,
+                                      directory=args.out, chunk_steps=args.chunk_steps,
+                                      saveat=saveat, resume=True, progress=True)  # fmt: skip
+        else:
+            sol = tj.simulate(model, solver, args.t0, args.t1, args.dt, saveat=saveat,
+                              throw=True, progress=True)  # fmt: skip
     except tj.SimulationError as e:
         print(f"tlismni simulate: simulation failed at step {e.step} (t = {e.t:.6g} s): "
               f"{e.reason}", file=sys.stderr)  # fmt: skip
@@ -855,13 +1082,14 @@ def cmd_simulate(args, parser) -> int:
         "residual_acceleration": R["acceleration"],
     }
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
-    arrays["coordinate_names"] = np.array(model.coordinate_names(), dtype=np.str_)
-    arrays["constraint_names"] = np.array(model.constraint_names(), dtype=np.str_)
     out = Path(args.out)
-    if out.suffix != ".npz":
-        out = out.with_name(out.name + ".npz")  # what np.savez would do; report the real name
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(out, **arrays)
+    if not chunked:
+        arrays["coordinate_names"] = np.array(model.coordinate_names(), dtype=np.str_)
+        arrays["constraint_names"] = np.array(model.constraint_names(), dtype=np.str_)
+        if out.suffix != ".npz":
+            out = out.with_name(out.name + ".npz")  # what np.savez would do; the real name
+        out.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(out, **arrays)
     dE = float(np.max(np.abs(arrays["total"] - arrays["total"][0])))
     res = max(float(np.max(arrays[f"residual_{k}"])) for k in
               ("position", "velocity", "acceleration"))  # fmt: skip
@@ -869,7 +1097,8 @@ def cmd_simulate(args, parser) -> int:
           f"mean outer/inner iterations {arrays['outer_iterations'].mean():.2f}/"
           f"{arrays['inner_iterations'].mean():.2f}, max |dE| {dE:.3e} J, "
           f"max constraint residual {res:.2e}")  # fmt: skip
-    print(f"wrote {out}")
+    print(f"wrote {out}" + (f" ({len(list(out.glob('chunk_*.npz')))} chunks and "
+                            f"{MANIFEST})" if chunked else ""))  # fmt: skip
     return 0
 
 
@@ -1169,9 +1398,10 @@ def build_parser() -> argparse.ArgumentParser:
         "paper",
         help="run the paper's section-6 examples; write figures and results.json",
         description="Run the paper's section-6 examples that exist so far: the rigid pendulum "
-        "(Newmark trapezoidal and HHT α=−0.1; fig2_cg_vertical.png, fig3_energy_balance.png) "
-        "and the flexible pendulum (ANCF beam, 6 and 8 elements with Newmark, 8 with HHT "
-        "α=−0.1; fig4_area_ratio.png, fig5_area_ratio_methods.png, fig6_midpoint_measure.png, "
+        "(Newmark trapezoidal, HHT α=−0.1 and the explicit Adams method; fig2_cg_vertical.png, "
+        "fig3_energy_balance.png) and the flexible pendulum (ANCF beam, 6 and 8 elements with "
+        "Newmark, 8 with HHT α=−0.1 and with explicit Adams; fig4_area_ratio.png, "
+        "fig5_area_ratio_methods.png, fig6_midpoint_measure.png, "
         "fig7_midpoint_deflection.png, fig_flex_energy_balance.png). Writes the figures and "
         "results.json to DIR and prints summary tables.",
     )
@@ -1206,7 +1436,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="outer-loop tolerance (sets rtol and atol), default 1e-8")  # fmt: skip
     p.add_argument("--every", type=_positive_int, default=1,
                    help="save every N-th step, default 1")  # fmt: skip
-    p.add_argument("--out", required=True, metavar="FILE.npz", help="output file")
+    p.add_argument("--out", required=True, metavar="FILE.npz|DIR",
+                   help="output file; with --chunk-steps, a directory")  # fmt: skip
+    p.add_argument("--chunk-steps", type=_positive_int, default=None, metavar="K",
+                   help="write the run to the --out directory in chunks of K steps (one npz "
+                   "each and manifest.json; K a multiple of --every), so that a killed run "
+                   "can be resumed")  # fmt: skip
+    p.add_argument("--resume", action="store_true",
+                   help="continue the chunked run in the --out directory from its last "
+                   "complete chunk (the settings must be the same)")  # fmt: skip
 
     p = sub.add_parser(
         "fit",

@@ -12,10 +12,30 @@ latest evaluation are only the Newton starting guess of the next. At the saved t
 is completed once more (as in the diffrax baseline), so the returned q, q̇, q̈ satisfy the
 constraints at position, velocity and acceleration level to the inner tolerance / round-off.
 
-The partition is the one `TLISMNI.init` chooses at t0, fixed for the whole run (as in
-`simulate_diffrax`); it must stay nonsingular along the trajectory (C_qd invertible). It does
-for the planar pendulums and for the seed's 3-D rigid pendulum over a quarter period; not
-over long runs of the latter, whose Euler parameters force TLISMNI to re-partition.
+The partition is the one `TLISMNI.init` chooses at t0, fixed for the whole run by default (as
+in `simulate_diffrax`); it must then stay nonsingular along the trajectory (C_qd invertible).
+It does for the planar pendulums and for the seed's 3-D rigid pendulum over a quarter period;
+not over long runs of the latter, whose Euler parameters force TLISMNI to re-partition: near
+the bottom of the swing the dependent block degrades, and although Newton still converges,
+the reduced ODE there is nearly singular and the error jumps (at rtol = atol = 1e-10, from
+5e-11 m in the CG height before 0.3 s to 3e-4 m over 2 s).
+
+**Re-partitioning** (adaptive mode, `repartition="every_step"`): after each accepted step the
+partition is chosen afresh at the new configuration (full pivoting of C_q, as in
+`TLISMNI.init`), and where it differs the integration goes on in the new independent
+coordinates without a restart. The Adams formulas are linear in the derivatives, so the
+history of any coordinate is the same slice of the full history: the run keeps the full
+(q̇, q̈) of its last K accepted steps (complete, consistent values), and the new y and its
+history are gathered from them and from the complete state at the switch (no extra
+evaluation; one m × n elimination per step). Order, step and error control carry on. Each
+saved time is completed in the partition of the step that served it. On the 3-D pendulum
+over 2 s the partition changes 3 times (TLISMNI's every-step partition changes at 0.31, 0.92
+and 1.53 s, the bottoms of the swing), and the CG height's
+error at rtol = atol = 1e-6, 1e-8, 1e-10, 1e-12 is 1.6e-5, 6.1e-8, 5.7e-10, 1.2e-11 m
+(against the plane 1-DOF reference), what the planar pin pendulum gives at the same
+tolerances. (Switching only once the block's conditioning has fallen to 0.1 of its value
+at the choice, TLISMNI's `"on_ill_conditioning"` criterion, was tried: the errors were
+10–100× larger, the nearly singular stretch before each switch amplifying them.)
 
 **Fixed-step, fixed-order mode** (`dt`, `order` = k): PECE with the Adams–Bashforth k-step
 predictor (order k) and the Adams–Moulton corrector of order k (the implicit (k−1)-step
@@ -55,6 +75,11 @@ Shampine–Gordon's DE/STEP, inside one `lax.while_loop` (rejected steps are ret
   the save times `ts` are served by the method's interpolant (the step's order-k
   polynomial in f, integrated: accurate to the local error); the last step is shortened
   to land on t1 exactly.
+- Each iteration of the loop makes exactly one evaluation, for the predictor, the
+  corrector or the completion of a save time the last step passed (`stage`). XLA compiles
+  every call site of the model's functions apart, and one site instead of three halves the
+  compile time (measured: 10.0 → 4.7 CPU-s on the 3-D pendulum, 20 → 14 on the 8-element
+  beam); the results are the same.
 
 Measured on the seed's rigid pendulum (0.3 s, `tests/test_adams.py`): the fixed mode's
 observed orders are 1.03, 2.10, 4.12 for k = 1, 2, 4; the adaptive mode's error at t1 falls
@@ -104,6 +129,7 @@ class AdamsSolution(eqx.Module):
       eq. 5), the initial one at t0 included, the completions at `ts` not. Fixed mode:
       1 + k(k−1) + 2 (n_steps − k + 1), the count of a run that completes.
     - `order`: the order in use at the end (fixed mode: `order`).
+    - `num_repartitions`: changes of the partition (0 unless `repartition="every_step"`).
     - `t_final`: the time the integration reached (t1 unless it stopped early).
     - `result`: a [`RESULTS`][] code (`successful`, `inner_max_iterations` or `nonfinite`).
 
@@ -122,6 +148,7 @@ class AdamsSolution(eqx.Module):
     order: Int[Array, ""]
     t_final: Float[Array, ""]
     result: RESULTS
+    num_repartitions: Int[Array, ""]
 
 
 # ---- the quadrature coefficients -------------------------------------------------------------
@@ -145,17 +172,23 @@ def _weights(s, k, theta):
 # ---- one evaluation of f -------------------------------------------------------------------
 
 
-def _evaluate(model, tl, t, y, q, qd, dep, ind):
+def _evaluate_full(model, tl, t, y, q, qd, dep, ind):
     """f(t, y) = (q̇_i, q̈_i) for y = (q_i, q̇_i), with the full (q, q̇) of the previous
-    evaluation as the Newton guess. Returns (f, full q, full q̇, result code)."""
+    evaluation as the Newton guess. Returns (f, full q, q̇, q̈, λ, C_q, result code)."""
     ni = ind.shape[0]
     q = q.at[ind].set(y[:ni], unique_indices=True)
     qd = qd.at[ind].set(y[ni:], unique_indices=True)
-    q, qd, qdd, _, _, ok = _complete(model, tl, t, q, qd, dep, ind)
+    q, qd, qdd, lam, Cq, ok = _complete(model, tl, t, q, qd, dep, ind)
     f = jnp.concatenate([qd[ind], qdd[ind]])
     finite = jnp.all(jnp.isfinite(f)) & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
     code = RESULTS.where(ok, RESULTS.successful, RESULTS.inner_max_iterations)
     code = RESULTS.where(finite, code, RESULTS.nonfinite)
+    return f, q, qd, qdd, lam, Cq, code
+
+
+def _evaluate(model, tl, t, y, q, qd, dep, ind):
+    """`_evaluate_full` without q̈, λ and C_q: (f, full q, full q̇, result code)."""
+    f, q, qd, _, _, _, code = _evaluate_full(model, tl, t, y, q, qd, dep, ind)
     return f, q, qd, code
 
 
@@ -267,10 +300,31 @@ def _solve_fixed(model, tl, state0, h, n_steps: int, k: int, ts, save_index):
         ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, num_steps=carry.num_steps,
         num_rejected_steps=i32(0), order=i32(k), t_final=carry.t_final, result=carry.result,
         num_force_evaluations=i32(1 + k * (k - 1) + 2 * (n_steps - (k - 1))),
+        num_repartitions=i32(0),
     )  # fmt: skip
 
 
 # ---- variable step, variable order ------------------------------------------------------------
+
+
+class _Attempt(eqx.Module):
+    t0: Array  # the step from t0 to t1 = t0 + h, at order k, from y0
+    t1: Array
+    h: Array
+    k: Array
+    y0: Array
+    yk: Array  # the order-k corrector
+    Fc: Array  # (K + 1, 2 n_i): f^P and the history: the nodes `sC` of the interpolant
+    sC: Array
+    q: Array  # the Newton guess: the predictor's (stage 1), the accepted state's (stage 2)
+    qd: Array
+    dep: Array  # the partition the step was taken in
+    ind: Array
+    k_acc: Array  # order, step and start-phase flag after acceptance
+    h_acc: Array
+    start: Array
+    k_rej: Array  # order and step after a rejection
+    h_rej: Array
 
 
 class _Carry(eqx.Module):
@@ -289,76 +343,97 @@ class _Carry(eqx.Module):
     num_steps: Array
     num_rejected: Array
     nfe: Array
-    save_i: Array
-    buf_q: Array
-    buf_qd: Array
     result: RESULTS
+    dep: Array  # the current partition
+    ind: Array
+    num_repartitions: Array
+    G: Array  # (K, 2n) with re-partitioning, else (K, 0): the full (q̇, q̈) behind F
+    # The one evaluation of a loop iteration serves `stage`: 0 the predictor of a new
+    # attempt, 1 its corrector, 2 the completion of a save time the last step passed.
+    stage: Array
+    a: _Attempt  # the attempt in progress (stage 1) or the step just taken (stage 2)
+    save_i: Array  # the next save slot
+    buf_q: Array  # (S, n) each: the complete state at the saved times
+    buf_qd: Array
+    buf_qdd: Array
+    buf_lam: Array
 
 
 def _rms(x):
     return jnp.sqrt(jnp.mean(x**2)) if x.shape[0] else jnp.zeros((), x.dtype)
 
 
-def _save_until(ts, t_hi, save_i, buf_q, buf_qd, at):
-    """Fill the save slots with ts ≤ t_hi, from `at(t) -> (q, q̇)` (full)."""
-    S = ts.shape[0]
-
-    def cond(c):
-        i, _, _ = c
-        return (i < S) & (ts[jnp.minimum(i, S - 1)] <= t_hi)
-
-    def body(c):
-        i, bq, bqd = c
-        q, qd = at(ts[i])
-        return i + 1, bq.at[i].set(q), bqd.at[i].set(qd)
-
-    return lax.while_loop(cond, body, (save_i, buf_q, buf_qd))
+def _start_step(y, f, rtol, atol):
+    """A first order-1 step of about 1% of the scale of y over that of y'."""
+    wt = atol + rtol * jnp.abs(y)
+    d0, d1 = _rms(y / wt), _rms(f / wt)
+    return jnp.where((d0 < 1e-5) | (d1 < 1e-5), 1e-6, 0.01 * d0 / jnp.maximum(d1, 1e-300))
 
 
 @eqx.filter_jit
-def _solve_adaptive(model, tl, state0, t1, h0, rtol, atol, K: int, max_steps: int, ts):
-    dep, ind = state0.dep, state0.ind
+def _solve_adaptive(model, tl, state0, t1, h0, rtol, atol, K: int, max_steps: int, ts,
+                    repartition: str = "never"):  # fmt: skip
+    # One `_evaluate_full` per loop iteration (predictor, corrector or the completion of a
+    # save time, by `stage`): XLA compiles each call site of the model's functions apart, so
+    # one site instead of three (predictor, corrector, and the completions at the saved
+    # times) cuts the compile time by about half.
+    dep0, ind0 = state0.dep, state0.ind
     dtype = state0.q.dtype
-    ni = ind.shape[0]
+    ni = ind0.shape[0]
     t0, q0, qd0 = state0.t, state0.q, state0.qd
-    y0 = jnp.concatenate([q0[ind], qd0[ind]])
-    f0 = jnp.concatenate([qd0[ind], state0.qdd[ind]])
-    evaluate = lambda t, y, q, qd: _evaluate(model, tl, t, y, q, qd, dep, ind)  # noqa: E731
+    y0 = jnp.concatenate([q0[ind0], qd0[ind0]])
+    f0 = jnp.concatenate([qd0[ind0], state0.qdd[ind0]])
+    n = q0.shape[0]
     eps = jnp.finfo(dtype).eps
+    i32 = lambda x: jnp.array(x, jnp.int32)  # noqa: E731
+    ok = RESULTS.successful
 
-    def full(y, q, qd):
-        return q.at[ind].set(y[:ni]), qd.at[ind].set(y[ni:])
-
-    if h0 is None:  # a first order-1 step of about 1% of the scale of y over that of y'
-        wt = atol + rtol * jnp.abs(y0)
-        d0, d1 = _rms(y0 / wt), _rms(f0 / wt)
-        h0 = jnp.where((d0 < 1e-5) | (d1 < 1e-5), 1e-6, 0.01 * d0 / jnp.maximum(d1, 1e-300))
+    if h0 is None:
+        h0 = _start_step(y0, f0, rtol, atol)
     h0 = jnp.minimum(jnp.asarray(h0, dtype), t1 - t0)
 
     S = ts.shape[0]
-    nan = jnp.full((S, q0.shape[0]), jnp.nan, dtype)
-    save_i, buf_q, buf_qd = _save_until(ts, t0, jnp.array(0), nan, nan, lambda t: (q0, qd0))
-    i32 = lambda x: jnp.array(x, jnp.int32)  # noqa: E731
+    at_t0 = (ts <= t0)[:, None]  # the initial state is complete: saved as it is
+    buf = [jnp.where(at_t0, x[None], jnp.nan) for x in (q0, qd0, state0.qdd, state0.lam)]
+    zero = jnp.zeros((), dtype)
+    a0 = _Attempt(
+        t0=t0, t1=t0, h=zero, k=i32(1), y0=y0, yk=y0, Fc=jnp.zeros((K + 1, 2 * ni), dtype),
+        sC=jnp.zeros((K + 1,), dtype), q=q0, qd=qd0, dep=dep0, ind=ind0, k_acc=i32(1),
+        h_acc=zero, start=jnp.array(False), k_rej=i32(1), h_rej=zero,
+    )  # fmt: skip
     c0 = _Carry(
         t=t0, h=h0, k=i32(1), y=y0, q=q0, qd=qd0,
         F=jnp.zeros((K, y0.shape[0]), dtype).at[0].set(f0), T=jnp.full((K,), t0, dtype),
         n_hist=i32(1), phase1=jnp.array(True), n_const=i32(0), fails=i32(0), num_steps=i32(0),
-        num_rejected=i32(0), nfe=i32(1), save_i=save_i, buf_q=buf_q, buf_qd=buf_qd,
-        result=RESULTS.successful,
+        num_rejected=i32(0), nfe=i32(1), result=ok, dep=dep0, ind=ind0,
+        num_repartitions=i32(0),
+        G=(jnp.zeros((K, 0), dtype) if repartition == "never"
+           else jnp.zeros((K, 2 * n), dtype).at[0].set(jnp.concatenate([qd0, state0.qdd]))),
+        stage=i32(0), a=a0, save_i=jnp.sum(at_t0).astype(jnp.int32), buf_q=buf[0],
+        buf_qd=buf[1], buf_qdd=buf[2], buf_lam=buf[3],
     )  # fmt: skip
 
     def cond(c: _Carry):
-        return ((c.t < t1) & (c.result == RESULTS.successful)
-                & (c.num_steps + c.num_rejected < max_steps))  # fmt: skip
+        attempt = (c.t < t1) & (c.num_steps + c.num_rejected < max_steps)
+        return (c.result == ok) & ((c.stage != 0) | attempt)
 
-    def body(c: _Carry):
-        k = c.k
-        last = c.h >= t1 - c.t
-        h = jnp.where(last, t1 - c.t, c.h)
-        t_new = jnp.where(last, t1, c.t + h)
-        sP = (c.T - c.t) / h
-        yP = c.y + h * (_weights(sP, k, 1.0) @ c.F)
-        fP, qP, qdP, code1 = evaluate(t_new, yP, c.q, c.qd)
+    def reject(c: _Carry, code):
+        """The attempt failed (error test or a failed evaluation, `code`)."""
+        a = c.a
+        underflow = a.h_rej < 16 * eps * jnp.maximum(jnp.abs(c.t), jnp.abs(t1))
+        fail_code = RESULTS.where(code == ok, RESULTS.nonfinite, code)
+        return eqx.tree_at(
+            lambda c: (c.h, c.k, c.phase1, c.n_const, c.fails, c.num_rejected, c.result,
+                       c.stage),
+            c, (a.h_rej, a.k_rej, jnp.array(False), i32(0), c.fails + 1, c.num_rejected + 1,
+                RESULTS.where(underflow, fail_code, c.result), i32(0)),
+        )  # fmt: skip
+
+    def predicted(c: _Carry, ev):
+        """Stage 0: the error test on the correctors built on f^P; then the corrector's
+        evaluation (stage 1) or a rejection."""
+        fP, qP, qdP, _, _, _, code1 = ev
+        k, h, sP = c.a.k, c.a.h, (c.T - c.t) / c.a.h
         sC = jnp.concatenate([jnp.ones((1,), dtype), sP])
         Fc = jnp.concatenate([fP[None], c.F])
         orders = jnp.clip(k + jnp.arange(-1, 3), 1, K + 1)  # k−1, k, k+1, k+2
@@ -367,24 +442,12 @@ def _solve_adaptive(model, tl, state0, t1, h0, rtol, atol, K: int, max_steps: in
         scale = atol + rtol * jnp.maximum(jnp.abs(c.y), jnp.abs(y_k))
         E = jax.vmap(lambda d: _rms(d / scale))(yC[1:] - yC[:-1])  # E_{k−1}, E_k, E_{k+1}
         inf = jnp.array(jnp.inf, dtype)
-        ok1 = (code1 == RESULTS.successful) & jnp.all(jnp.isfinite(E[1]))
+        ok1 = (code1 == ok) & jnp.all(jnp.isfinite(E[1]))
         E_km1 = jnp.where(ok1 & (k > 1), E[0], inf)
         E_k = jnp.where(ok1, E[1], inf)
         has_kp1 = ok1 & (k + 1 <= c.n_hist) & (k < K)
         E_kp1 = jnp.where(has_kp1, E[2], inf)
-        try_accept = E_k <= 1
-
-        def second(_):
-            return evaluate(t_new, y_k, qP, qdP)
-
-        def skip(_):
-            return c.F[0], c.q, c.qd, RESULTS.successful
-
-        fC, qC, qdC, code2 = lax.cond(try_accept, second, skip, None)
-        accept = try_accept & (code2 == RESULTS.successful)
-        code = _first_failure(code1, code2)
-
-        # accepted: order and step for the next step
+        # order and step after acceptance
         lower = (k > 1) & (E_km1 <= E_k)
         start = c.phase1 & ~lower & (k < K)
         up = ~lower & ~start & has_kp1 & (E_kp1 < E_k) & (c.n_const >= k + 1)
@@ -394,45 +457,108 @@ def _solve_adaptive(model, tl, state0, t1, h0, rtol, atol, K: int, max_steps: in
         shrink = jnp.maximum(0.5, jnp.minimum(0.9, (0.5 / E_new) ** (1 / p)))
         h_acc = jnp.where(start | (2**p * E_new <= 0.5), 2 * h,
                           jnp.where(E_new <= 0.5, h, h * shrink))  # fmt: skip
-        # rejected
+        # after a rejection
         fails = c.fails + 1
         k_rej = jnp.where(fails >= 3, 1, jnp.where(lower, k - 1, k))
         h_rej = h * jnp.where(fails >= 3, 0.25, 0.5)
-        underflow = ~accept & (h_rej < 16 * eps * jnp.maximum(jnp.abs(c.t), jnp.abs(t1)))
-        fail_code = RESULTS.where(code == RESULTS.successful, RESULTS.nonfinite, code)
+        a = eqx.tree_at(
+            lambda a: (a.yk, a.Fc, a.sC, a.q, a.qd, a.k_acc, a.h_acc, a.start, a.k_rej,
+                       a.h_rej),
+            c.a, (y_k, Fc, sC, qP, qdP, k_acc.astype(k.dtype), h_acc, start,
+                  k_rej.astype(k.dtype), h_rej),
+        )  # fmt: skip
+        c = eqx.tree_at(lambda c: (c.a, c.nfe), c, (a, c.nfe + 1))
+        try_accept = E_k <= 1
+        return lax.cond(try_accept, lambda c: eqx.tree_at(lambda c: c.stage, c, i32(1)),
+                        lambda c: reject(c, code1), c)  # fmt: skip
 
-        save_i, buf_q, buf_qd = lax.cond(
-            accept,
-            lambda: _save_until(ts, t_new, c.save_i, c.buf_q, c.buf_qd, lambda t: full(
-                jnp.where(t >= t_new, y_k, c.y + h * (_weights(sC, k, (t - c.t) / h) @ Fc)),
-                qC, qdC)),
-            lambda: (c.save_i, c.buf_q, c.buf_qd),
+    def corrected(c: _Carry, ev):
+        """Stage 1: the corrector's evaluation; accept the step (then complete the save
+        times it passed, stage 2) or reject it."""
+        fC, qC, qdC, qddC, _, CqC, code2 = ev
+        c = eqx.tree_at(lambda c: c.nfe, c, c.nfe + 1)
+        a = c.a
+
+        def accept(c: _Carry):
+            h_next = a.h_acc
+            c = eqx.tree_at(
+                lambda c: (c.t, c.h, c.k, c.y, c.q, c.qd, c.F, c.T, c.n_hist, c.phase1,
+                           c.n_const, c.fails, c.num_steps, c.a.q, c.a.qd),
+                c, (a.t1, h_next, a.k_acc, a.yk, qC, qdC,
+                    jnp.concatenate([fC[None], c.F[:-1]]),
+                    jnp.concatenate([a.t1[None], c.T[:-1]]), jnp.minimum(c.n_hist + 1, K),
+                    c.phase1 & a.start, jnp.where(h_next == a.h, c.n_const + 1, 0), i32(0),
+                    c.num_steps + 1, qC, qdC),
+            )  # fmt: skip
+            pending = (c.save_i < S) & (ts[jnp.minimum(c.save_i, S - 1)] <= a.t1)
+            c = eqx.tree_at(lambda c: c.stage, c, jnp.where(pending, 2, 0).astype(jnp.int32))
+            if repartition == "never":
+                return c
+            G = jnp.concatenate([jnp.concatenate([qdC, qddC])[None], c.G[:-1]])
+            c = eqx.tree_at(lambda c: c.G, c, G)
+            dep2, ind2, _ = tl._partition(CqC)  # "every_step"
+            changed = jnp.any(jnp.sort(dep2) != jnp.sort(c.dep)) & (a.t1 < t1)
+
+            def switch(c):
+                # the accepted state is complete; y and the history in the new coordinates
+                # are slices of it and of the full history G
+                y2 = jnp.concatenate([qC[ind2], qdC[ind2]])
+                return eqx.tree_at(
+                    lambda c: (c.dep, c.ind, c.y, c.F, c.num_repartitions),
+                    c, (dep2, ind2, y2, G[:, jnp.concatenate([ind2, n + ind2])],
+                        c.num_repartitions + 1),
+                )  # fmt: skip
+
+            return lax.cond(changed, switch, lambda c: c, c)
+
+        return lax.cond(code2 == ok, accept, lambda c: reject(c, code2), c)
+
+    def completed(c: _Carry, ev):
+        """Stage 2: the complete state at save slot `save_i`; more slots, or a new attempt."""
+        _, q, qd, qdd, lam, _, _ = ev
+        i = c.save_i
+        c = eqx.tree_at(
+            lambda c: (c.buf_q, c.buf_qd, c.buf_qdd, c.buf_lam, c.save_i),
+            c, (c.buf_q.at[i].set(q), c.buf_qd.at[i].set(qd), c.buf_qdd.at[i].set(qdd),
+                c.buf_lam.at[i].set(lam), i + 1),
         )  # fmt: skip
-        sel = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
-        h_next = sel(h_acc, h_rej)
-        return _Carry(
-            t=sel(t_new, c.t), h=h_next, k=sel(k_acc, k_rej).astype(k.dtype), y=sel(y_k, c.y),
-            q=sel(qC, c.q), qd=sel(qdC, c.qd),
-            F=sel(jnp.concatenate([fC[None], c.F[:-1]]), c.F),
-            T=sel(jnp.concatenate([t_new[None], c.T[:-1]]), c.T),
-            n_hist=sel(jnp.minimum(c.n_hist + 1, K), c.n_hist),
-            phase1=c.phase1 & accept & start,
-            n_const=jnp.where(accept & (h_next == h), c.n_const + 1, 0),
-            fails=sel(0, fails), num_steps=c.num_steps + accept,
-            num_rejected=c.num_rejected + ~accept, nfe=c.nfe + 1 + try_accept,
-            save_i=save_i, buf_q=buf_q, buf_qd=buf_qd,
-            result=RESULTS.where(underflow, fail_code, c.result),
-        )  # fmt: skip
+        pending = (i + 1 < S) & (ts[jnp.minimum(i + 1, S - 1)] <= c.a.t1)
+        return eqx.tree_at(lambda c: c.stage, c, jnp.where(pending, 2, 0).astype(jnp.int32))
+
+    def body(c: _Carry):
+        # stage 0: set up the attempt (step, predictor)
+        last = c.h >= t1 - c.t
+        h = jnp.where(last, t1 - c.t, c.h)
+        t_new = jnp.where(last, t1, c.t + h)
+        yP = c.y + h * (_weights((c.T - c.t) / h, c.k, 1.0) @ c.F)
+        new = eqx.tree_at(lambda a: (a.t0, a.t1, a.h, a.k, a.y0, a.dep, a.ind),
+                          c.a, (c.t, t_new, h, c.k, c.y, c.dep, c.ind))  # fmt: skip
+        a = jax.tree.map(lambda x, y: jnp.where(c.stage == 0, x, y), new, c.a)
+        c = eqx.tree_at(lambda c: c.a, c, a)
+        # stage 2: the save time and the step's interpolant there (its order-k polynomial
+        # in f, integrated; the corrector itself at the step's end)
+        t_s = ts[jnp.minimum(c.save_i, S - 1)]
+        theta = (t_s - a.t0) / jnp.where(a.h > 0, a.h, 1.0)
+        y_s = jnp.where(t_s >= a.t1, a.yk, a.y0 + a.h * (_weights(a.sC, a.k, theta) @ a.Fc))
+
+        # the one evaluation
+        def pick(x0, x1, x2):
+            return jnp.where(c.stage == 0, x0, jnp.where(c.stage == 1, x1, x2))
+
+        t_e = pick(t_new, a.t1, t_s)
+        y_e = pick(yP, a.yk, y_s)
+        q_e, qd_e = pick(c.q, a.q, a.q), pick(c.qd, a.qd, a.qd)
+        dep_e, ind_e = pick(c.dep, c.dep, a.dep), pick(c.ind, c.ind, a.ind)
+        ev = _evaluate_full(model, tl, t_e, y_e, q_e, qd_e, dep_e, ind_e)
+        return lax.switch(c.stage, [predicted, corrected, completed], c, ev)
 
     c = lax.while_loop(cond, body, c0)
-    result = RESULTS.where((c.t < t1) & (c.result == RESULTS.successful),
-                           RESULTS.max_steps_reached, c.result)  # fmt: skip
-    c = eqx.tree_at(lambda c: c.result, c, result)
-    q, qd, qdd, lam = _finish(model, tl, ts, c.buf_q, c.buf_qd, dep, ind)
+    result = RESULTS.where((c.t < t1) & (c.result == ok), RESULTS.max_steps_reached,
+                           c.result)  # fmt: skip
     return AdamsSolution(
-        ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, num_steps=c.num_steps,
+        ts=ts, q=c.buf_q, qd=c.buf_qd, qdd=c.buf_qdd, lam=c.buf_lam, num_steps=c.num_steps,
         num_rejected_steps=c.num_rejected, num_force_evaluations=c.nfe, order=c.k,
-        t_final=c.t, result=c.result,
+        t_final=c.t, result=result, num_repartitions=c.num_repartitions,
     )  # fmt: skip
 
 
@@ -464,6 +590,7 @@ def simulate_adams(
     atol=None,
     max_order: int = _MAX_ORDER,
     max_steps: int = 100_000,
+    repartition: str = "never",
     q0=None,
     qd0=None,
     throw: bool = True,
@@ -486,6 +613,11 @@ def simulate_adams(
       one compilation across tolerances).
     - `max_order`: the adaptive mode's highest order, 1..12 (the fixed mode ignores it).
     - `max_steps`: cap on the step attempts (adaptive) or on the steps (fixed mode).
+    - `repartition`: `"never"` (the partition chosen at t0 throughout) or, in the adaptive
+      mode, `"every_step"`: chosen again after each accepted step, the run going on in the
+      new coordinates where it changes (the module docstring: **Re-partitioning**). Needed
+      where the initial partition degrades, as for the Euler parameters of the 3-D pendulum
+      beyond a quarter swing.
     - `q0`, `qd0`: initial coordinates and velocities (default: the model's), made
       consistent with the constraints as in `simulate`.
     - `throw`: raise [`SimulationError`][] when an evaluation fails (inner Newton loop or a
@@ -509,6 +641,11 @@ def simulate_adams(
                          "mode).")  # fmt: skip
     order = _check_order("order", order)
     max_order = _check_order("max_order", max_order)
+    if repartition not in ("never", "every_step"):
+        raise ValueError(f"repartition must be 'never' or 'every_step'; got {repartition!r}.")
+    if repartition != "never" and not adaptive:
+        raise ValueError(f"repartition={repartition!r} needs the adaptive mode (rtol, atol); "
+                         "the fixed mode keeps the partition chosen at t0.")  # fmt: skip
     if not (isinstance(max_steps, (int, np.integer)) and max_steps >= 1):
         raise ValueError(f"max_steps must be an integer >= 1; got {max_steps!r}.")
     ts = _check_times(t0, t1, ts)
@@ -522,13 +659,16 @@ def simulate_adams(
             raise ValueError("rtol and atol must not both be zero.")
         if dt is not None and is_concrete(dt) and not (np.ndim(dt) == 0 and float(dt) > 0):
             raise ValueError(f"dt (the initial step) must be a scalar > 0; got {dt!r}.")
-        t0a, t1a = jnp.asarray(t0, dtype), jnp.asarray(t1, dtype)
-        state0, result = initial_state(model, tl, t0a, q0, qd0)
+        t1a = jnp.asarray(t1, dtype)
+        # a concrete t0 as the Python float `simulate` and `make_consistent` pass: the
+        # compiled initialization (4–10 s per model) is then theirs, not a second one
+        t0i = float(t0) if is_concrete(t0) else jnp.asarray(t0, dtype)
+        state0, result = initial_state(model, tl, t0i, q0, qd0)
         state0 = check_init_result(result, state0)
         h0 = None if dt is None else jnp.asarray(dt, dtype)
         sol = _solve_adaptive(model, tl, state0, t1a, h0, jnp.asarray(rtol, dtype),
                               jnp.asarray(atol, dtype), max_order, int(max_steps),
-                              ts.astype(dtype))  # fmt: skip
+                              ts.astype(dtype), repartition)  # fmt: skip
     else:
         for name, v in (("t0", t0), ("t1", t1), ("dt", dt)):
             if not is_concrete(v) or np.ndim(v) != 0 or not math.isfinite(float(v)):
@@ -557,8 +697,7 @@ def simulate_adams(
             raise ValueError("In the fixed-step mode ts must lie on the step grid t0 + j·dt; "
                              "move them there, or use the adaptive mode (rtol, atol) for "
                              "arbitrary save times.")  # fmt: skip
-        t0a = jnp.asarray(t0f, dtype)
-        state0, result = initial_state(model, tl, t0a, q0, qd0)
+        state0, result = initial_state(model, tl, t0f, q0, qd0)  # as `simulate` passes it
         state0 = check_init_result(result, state0)
         ts_grid = jnp.asarray(t0f + idx * h, dtype)
         sol = _solve_fixed(model, tl, state0, jnp.asarray(h, dtype), n_steps, order, ts_grid,

@@ -38,7 +38,7 @@ from .._linalg import dense, range_space
 from .._misc import tol_floor
 from .._results import RESULTS
 from .._system import kinematics as kin
-from . import implicit
+from . import implicit, newton
 from .newmark import AbstractNewmarkFamily, Newmark
 
 
@@ -66,13 +66,15 @@ class State(eqx.Module):
 
 
 class StepStats(eqx.Module):
-    """What one step cost and how it ended."""
+    """What one step cost and how it ended: `outer_error` is the last outer increment in
+    units of the tolerance (≤ 1 when converged), `constraint_residual` ‖C(q_{n+1})‖∞."""
 
     outer_iterations: Int[Array, ""]
     inner_iterations: Int[Array, ""]
     repartitioned: Bool[Array, ""]
     result: RESULTS
     outer_error: Float[Array, ""]
+    constraint_residual: Float[Array, ""]
 
 
 SPARSE_FROM = 64
@@ -175,15 +177,32 @@ class TLISMNI(eqx.Module):
     - `outer`: the outer loop on the accelerations (eq. 8 in the independent ones, a).
         - `"fixed_point"` (default, the paper's): a ← G(a), one outer iteration (steps
           3–6). Converges only while h is small against the highest natural period
-          (contraction ≈ βh²ω²_max).
-        - `"newton"`: Newton's method on a − G(a) = 0, with the Jacobian G_a by forward-mode
-          autodiff through one iteration (n − m directions; the inner loop differentiates
-          implicitly) and a dense (n − m) solve per iteration. Quadratic convergence and no
-          step-size limit from stiffness; its cost per iteration grows as (n − m)², so it is
-          for small and medium systems (a Newton matrix with the sparse structure
-          M + βh²K + γhD is issue 7's).
-        - `"modified_newton"`: the Jacobian from the step's first iteration, kept for the
-          rest of the step (linear convergence, cheaper iterations).
+          (contraction ≈ βh²ω²_max; `benchmarks/stability.py`).
+        - `"anderson"`: the same fixed point, accelerated by Anderson mixing over the last
+          `anderson_depth` iterates (no Jacobian; widens the convergent range of h a
+          little and saves iterations where the fixed point converges slowly).
+        - `"newton"`: Newton's method on a − G(a) = 0. With `newton_jacobian="structured"`
+          (default) each iteration solves with the Newton matrix M + βh²K + γhD of
+          structural dynamics bordered by C_q (`_integrator/newton.py`), K and D by
+          autodiff: assembled densely (`jax.jacfwd`) on the dense path, from the element
+          Hessians into each mesh's band on the sparse path — no step-size limit from
+          stiffness, and the cost of a banded factorization per iteration. With
+          `newton_jacobian="iteration"`, the exact G_a by forward mode through one
+          iteration (n − m directions, a dense (n − m) solve): for small systems.
+        - `"modified_newton"`: as `"newton"`, with the matrix (and its factorization) made
+          once at the start of the step and kept (section 5, item 1) while the iteration
+          contracts at least 4× per iteration, refreshed at the current iterate when it
+          does not: linear convergence, cheaper iterations. (With `"iteration"`, G_a from
+          the step's first iteration, kept.)
+    - `anderson_depth`: how many past iterates Anderson mixing uses.
+    - `newton_jacobian`: `"structured"` or `"iteration"` (see `outer`).
+    - `stall_factor`: how far above the tolerance an iteration that has stopped improving
+      (the round-off floor) is still accepted; None: 100 for the fixed point and Anderson,
+      1e4 for the Newton strategies. The floor of the accelerations grows with the
+      stiffness, as ε·ω²_max·|q|: measured ~50–400× the default tolerance for an
+      8-element steel (E = 2×10¹¹) beam at dt = 1e-3, where Newton's quadratic convergence
+      makes a stall unambiguous. A diverging iteration (growing increments) is never
+      accepted.
     - `reuse_factorization`: on the sparse path, factor the (constant) mesh mass matrices
       once at `init` and reuse the factors in every solve (`State.factors`); False
       refactors in every solve (slower, the same numbers; for measuring the saving).
@@ -205,6 +224,9 @@ class TLISMNI(eqx.Module):
     linear_solver: str = eqx.field(default="auto", static=True)
     outer: str = eqx.field(default="fixed_point", static=True)
     reuse_factorization: bool = eqx.field(default=True, static=True)
+    anderson_depth: int = eqx.field(default=5, static=True)
+    newton_jacobian: str = eqx.field(default="structured", static=True)
+    stall_factor: float | None = eqx.field(default=None, static=True)
 
     def __check_init__(self):
         if not (self.rtol >= 0 and self.atol >= 0 and self.rtol + self.atol > 0):
@@ -220,9 +242,15 @@ class TLISMNI(eqx.Module):
             )
         if not (0 < self.repartition_ratio < 1):
             raise ValueError("TLISMNI needs 0 < repartition_ratio < 1.")
-        if self.outer not in ("fixed_point", "newton", "modified_newton"):
-            raise ValueError("TLISMNI(outer=...) must be 'fixed_point', 'newton' or "
-                             f"'modified_newton'; got {self.outer!r}.")
+        if self.outer not in ("fixed_point", "anderson", "newton", "modified_newton"):
+            raise ValueError("TLISMNI(outer=...) must be 'fixed_point', 'anderson', 'newton' "
+                             f"or 'modified_newton'; got {self.outer!r}.")
+        if self.newton_jacobian not in ("structured", "iteration"):
+            raise ValueError("TLISMNI(newton_jacobian=...) must be 'structured' or 'iteration'; "
+                             f"got {self.newton_jacobian!r}.")
+        if not (isinstance(self.anderson_depth, int) and self.anderson_depth >= 1):
+            raise ValueError("TLISMNI(anderson_depth=...) must be an integer >= 1; "
+                             f"got {self.anderson_depth!r}.")
         if self.linear_solver not in ("auto", "dense", "sparse"):
             raise ValueError("TLISMNI(linear_solver=...) must be 'auto', 'dense' or 'sparse'; "
                              f"got {self.linear_solver!r}.")
@@ -238,6 +266,12 @@ class TLISMNI(eqx.Module):
             return self.linear_solver
         big = model.n_coordinates >= SPARSE_FROM
         return "sparse" if model.meshes and big else "dense"
+
+    @property
+    def _stall_limit(self) -> float:
+        if self.stall_factor is not None:
+            return float(self.stall_factor)
+        return 100.0 if self.outer in ("fixed_point", "anderson") else 1e4
 
     # ---- tolerances scaled to the dtype --------------------------------------------------------
     def _constraint_tol(self, q):
@@ -312,7 +346,7 @@ class TLISMNI(eqx.Module):
     def _iterate(self, model, state, h, dep, ind, qdd_k, q_prev, k):
         """One outer iteration from the accelerations q̈_k (only their independent part is
         used): Newmark (step 3), inner loop (step 4), velocities (step 5), eq. 5 (step 6).
-        Returns (q, q̇, q̈, λ, history, inner iterations, inner converged)."""
+        Returns (q, q̇, q̈, λ, history, inner iterations, inner converged, C_q at q)."""
         t1 = state.t + h
         # Step 3: independent coordinates and velocities from eqs. 6–7. The same formulas
         # predict the dependent ones for the first inner loop of the step (section 5,
@@ -331,9 +365,29 @@ class TLISMNI(eqx.Module):
         qdd, lam, history = _accelerations(model, self.integrator, t1, q, qd, Cq, dep, ind,
                                            state.history, self.linear_solver_for(model),
                                            state.factors)  # fmt: skip
-        return q, qd, qdd, lam, history, n_inner, inner_ok
+        return q, qd, qdd, lam, history, n_inner, inner_ok, Cq
 
     # ---- the outer loop ------------------------------------------------------------------------
+    def _outer_aux0(self, model, state, h, dep, ind, n_ind):
+        """The initial value of what a strategy carries from one outer iteration to the
+        next: nothing (fixed point, Newton), Anderson's history, or the kept matrix of
+        modified Newton."""
+        dtype = state.q.dtype
+        if self.outer == "anderson":
+            z = jnp.zeros((self.anderson_depth, n_ind), dtype)
+            return dict(dF=z, dG=z, f=jnp.zeros(n_ind, dtype), g=jnp.zeros(n_ind, dtype))
+        if self.outer != "modified_newton":
+            return jnp.zeros(0, dtype)  # (an array: the custom JVP's outputs must be arrays)
+        if self.newton_jacobian == "iteration":
+            return jnp.zeros((n_ind, n_ind), dtype)
+        # Modified Newton's matrix, at the converged state the step starts from (t_n, q_n,
+        # q̇_n, λ_n): the first iterate's multipliers come from the fixed-point map, which
+        # for a stiff system is far off, and the curvature of the constraints weighs them.
+        c_k, c_d = newton.coefficients(self.integrator, h)
+        Cq = kin.constraint_jacobian(model, state.q, state.t)
+        return newton.assemble(model, self.linear_solver_for(model), state.t, state.q, state.qd,
+                               state.lam, Cq, c_k, c_d)  # fmt: skip
+
     def _outer_loop(self, model, state, h, dep, ind):
         """Iterate `_iterate` to convergence (a `lax.while_loop`). Returns the loop's carry."""
         dtype = state.q.dtype
@@ -346,7 +400,7 @@ class TLISMNI(eqx.Module):
 
         def cond(c):
             ok = c["inner_ok"] & c["finite"]
-            return (~_converged(c)) & (c["k"] < self.max_outer_iterations) & ok
+            return (~_converged(c, self._stall_limit)) & (c["k"] < self.max_outer_iterations) & ok
 
         def G(a, c):
             """One outer iteration from the independent accelerations a: (G(a), outputs)."""
@@ -354,11 +408,56 @@ class TLISMNI(eqx.Module):
             out = self._iterate(model, state, h, dep, ind, qdd_k, c["q"], c["k"])
             return out[2][ind], out
 
+        linear_solver = self.linear_solver_for(model)
+        c_k, c_d = newton.coefficients(self.integrator, h)
+
+        def structured_matrix(out):
+            q, qd, _, lam = out[:4]
+            return newton.assemble(model, linear_solver, state.t + h, q, qd, lam, out[7],
+                                   c_k, c_d)  # fmt: skip
+
+        def structured_step(a, out, nm):
+            """a + Δ_i: the Newton correction with the matrix `nm` (`newton.correction`)."""
+            q, qd, _, lam = out[:4]
+            Kv = lambda v: newton.apply_stiffness(model, state.t + h, q, qd, lam, c_k, c_d, v)  # noqa: E731
+            return a + newton.correction(model, nm, out[7], dep, ind, out[2][ind] - a, Kv)
+
+        def anderson(a, g, aux, k):
+            """Anderson mixing (type II, depth `anderson_depth`) of the fixed point a ← g."""
+            f = g - a
+            dF, dG = aux["dF"], aux["dG"]
+            slot = (k - 1) % dF.shape[0]
+            push = k > 0
+            dF = jnp.where(push, dF.at[slot].set(f - aux["f"]), dF)
+            dG = jnp.where(push, dG.at[slot].set(g - aux["g"]), dG)
+            # γ = argmin ‖f − ΔFᵀγ‖ over the stored differences (unused rows are zero, and
+            # the minimum-norm solution gives them γ = 0).
+            gam = jnp.linalg.lstsq(dF.T, f)[0]
+            a_next = g - dG.T @ gam
+            a_next = jnp.where(jnp.all(jnp.isfinite(a_next)), a_next, g)
+            return a_next, dict(dF=dF, dG=dG, f=f, g=g)
+
         def next_point(a, c):
             """The next independent accelerations to evaluate at, and the outputs at a."""
             if self.outer == "fixed_point":
                 g, out = G(a, c)
-                return g, out, c["jac"]
+                return g, out, c["aux"]
+            if self.outer == "anderson":
+                g, out = G(a, c)
+                a_next, aux = anderson(a, g, c["aux"], c["k"])
+                return a_next, out, aux
+            if self.newton_jacobian == "structured":
+                _, out = G(a, c)
+                if self.outer == "newton":
+                    nm = structured_matrix(out)
+                else:  # modified Newton: the matrix at the step's start (aux0), kept
+                    # while the iteration contracts at least 4× per iteration, refreshed
+                    # at the current iterate when it does not (a stiff system amplifies
+                    # the matrix's error by βh²ω²_max).
+                    slow = (c["k"] >= 2) & ~(c["err"] <= 0.25 * c["err_prev"])
+                    nm = lax.cond(slow, lambda: structured_matrix(out), lambda: c["aux"])
+                kept = nm if self.outer != "newton" else c["aux"]
+                return structured_step(a, out, nm), out, kept
             if self.outer == "newton":
                 J, out = jax.jacfwd(G, has_aux=True)(a, c)
                 jac = jnp.eye(a.shape[0], dtype=a.dtype) - J
@@ -368,31 +467,31 @@ class TLISMNI(eqx.Module):
                     return jnp.eye(a.shape[0], dtype=a.dtype) - J, out
 
                 def kept():
-                    return c["jac"], G(a, c)[1]
+                    return c["aux"], G(a, c)[1]
 
                 jac, out = lax.cond(c["k"] == 0, fresh, kept)
             # Newton on F(a) = a − G(a) = 0:  a ← a + (I − G_a)⁻¹ (G(a) − a).
-            return a + jnp.linalg.solve(jac, out[2][ind] - a), out, jac
+            kept = jac if self.outer == "modified_newton" else c["aux"]
+            return a + jnp.linalg.solve(jac, out[2][ind] - a), out, kept
 
         def body(c):
-            a_next, out, jac = next_point(c["a"], c)
-            q, qd, qdd, lam, history, n_inner, inner_ok = out
+            a_next, out, aux = next_point(c["a"], c)
+            q, qd, qdd, lam, history, n_inner, inner_ok, _ = out
             finite = jnp.all(jnp.isfinite(qdd)) & jnp.all(jnp.isfinite(lam))
             return dict(
                 qdd=qdd, lam=lam, q=q, qd=qd, history=history, k=c["k"] + 1,
                 n_inner=c["n_inner"] + n_inner, err=error(qdd, lam, c["qdd"], c["lam"]),
                 err_prev=c["err"], err_prev2=c["err_prev"], inner_ok=inner_ok, finite=finite,
-                a=a_next, jac=jac,
+                a=a_next, aux=aux,
             )  # fmt: skip
 
         inf = jnp.array(jnp.inf, dtype)
         n_ind = ind.shape[0]
-        jac0 = jnp.zeros((n_ind, n_ind) if self.outer != "fixed_point" else (0, 0), dtype)
         init = dict(
             qdd=state.qdd, lam=state.lam, q=state.q, qd=state.qd,
             history=state.history, k=jnp.array(0), n_inner=jnp.array(0), err=inf,
             err_prev=inf, err_prev2=inf, inner_ok=jnp.array(True), finite=jnp.array(True),
-            a=state.qdd[ind], jac=jac0,
+            a=state.qdd[ind], aux=self._outer_aux0(model, state, h, dep, ind, n_ind),
         )  # fmt: skip
         return lax.while_loop(cond, body, init)
 
@@ -405,14 +504,23 @@ class TLISMNI(eqx.Module):
         dep, ind, rcond_ref, repartitioned = self._maybe_repartition(model, state, h)
         c = _outer_loop(model, state, h, dep, ind, solver=self)
 
-        result = RESULTS.where(_converged(c), RESULTS.successful, RESULTS.outer_max_iterations)
+        converged = _converged(c, self._stall_limit)
+        result = RESULTS.where(converged, RESULTS.successful, RESULTS.outer_max_iterations)
         result = RESULTS.where(c["inner_ok"], result, RESULTS.inner_max_iterations)
         finite = c["finite"] & jnp.all(jnp.isfinite(c["q"])) & jnp.all(jnp.isfinite(c["qd"]))
-        result = RESULTS.where(finite, result, RESULTS.nonfinite)
+        # Non-finite values while the increments are far above the tolerance (the relative
+        # measure saturates at 1/rtol as the accelerations blow up): the outer iteration
+        # diverged (the fixed point's contraction βh²ω²_max > 1); reported as such, with its
+        # last finite increment.
+        diverged = jnp.isfinite(c["err_prev"]) & (c["err_prev"] > 1e3)
+        broken = RESULTS.where(diverged, RESULTS.outer_diverged, RESULTS.nonfinite)
+        result = RESULTS.where(finite, result, broken)
+        err = jnp.where(jnp.isfinite(c["err"]), c["err"], c["err_prev"])
 
         new_state = State(state.t + h, c["q"], c["qd"], c["qdd"], c["lam"], c["history"], dep,
                           ind, rcond_ref, state.factors)  # fmt: skip
-        stats = StepStats(c["k"], c["n_inner"], repartitioned, result, c["err"])
+        res_c = _inf_norm(model.constraints(lax.stop_gradient(c["q"]), state.t + h))
+        stats = StepStats(c["k"], c["n_inner"], repartitioned, result, err, res_c)
         return new_state, stats
 
     # ---- consistent initial conditions --------------------------------------------------------
@@ -420,11 +528,23 @@ class TLISMNI(eqx.Module):
         """The point of C(q, t0) = 0 nearest to q0: q = q0 − C_q(q)ᵀw with C(q, t0) = 0.
 
         Minimum-norm Gauss–Newton steps q ← q − C_qᵀ(C_q C_qᵀ)⁻¹C reach the manifold
-        robustly (quadratically near it) but not at its nearest point; a few fixed-point
-        steps q ← q0 − C_qᵀ(C_q C_qᵀ)⁻¹[C + C_q(q0 − q)] then make q − q0 normal to it. A
-        consistent q0 passes through unchanged. The nearest point is what makes the result a
-        smooth function of q0 and the model, with the derivative of `_project_positions_jvp`.
-        Returns (q, w, converged)."""
+        robustly (quadratically near it) but not at its nearest point. Then q − q0 is made
+        normal to it:
+
+        - dense path: Newton's method on the optimality (KKT) conditions
+          F(q, w) = [q − q0 + C_q(q)ᵀw; C(q, t0)] = 0, whose matrix
+          [[I + ∇²(wᵀC), C_qᵀ], [C_q, 0]] carries the curvature of the manifold: quadratic
+          convergence from q0 far off the manifold (O(1) offsets, unnormalized Euler
+          parameters), where the fixed point below contracts by about |w|·curvature per step
+          and fails beyond the manifold's radius of curvature;
+        - sparse path (no dense n × n): fixed-point steps
+          q ← q0 − C_qᵀ(C_q C_qᵀ)⁻¹[C + C_q(q0 − q)], for q0 near the manifold.
+
+        A consistent q0 passes through unchanged. The nearest point is what makes the result
+        a smooth function of q0 and the model, with the derivative of
+        `_project_positions_jvp`. Returns (q, w, converged)."""
+        if self.linear_solver_for(model) == "dense" and model.n_constraints:
+            return self._project_newton(model, q0, t0, rank_ok)
         tol = self._constraint_tol(q0)
         step_tol = 8 * jnp.finfo(q0.dtype).eps * (1 + _inf_norm(q0))
 
@@ -458,13 +578,65 @@ class TLISMNI(eqx.Module):
         C = model.constraints(q, t0)
         return q, w, (_inf_norm(C) <= tol) & jnp.all(jnp.isfinite(q))
 
+    def _project_newton(self, model, q0, t0, rank_ok):
+        """`_project` on the dense path: Gauss–Newton onto the manifold, then Newton on the
+        KKT conditions of min ½|q − q0|² subject to C(q, t0) = 0."""
+        tol = self._constraint_tol(q0)
+        step_tol = 64 * jnp.finfo(q0.dtype).eps * (1 + _inf_norm(q0))
+        n = q0.shape[0]
+
+        def finite(q):
+            return jnp.all(jnp.isfinite(q)) & rank_ok
+
+        def gauss_newton(carry):
+            q, C, it = carry
+            _, Cq = kin.constraints_and_jacobian(model, q, t0)
+            q = q - Cq.T @ dense.solve_dependent(Cq @ Cq.T, C)
+            return q, model.constraints(q, t0), it + 1
+
+        def off(carry):
+            q, C, it = carry
+            return (_inf_norm(C) > tol) & (it < 50) & finite(q)
+
+        C0 = model.constraints(q0, t0)
+        q, _, _ = lax.while_loop(off, gauss_newton, (q0, C0, jnp.array(0)))
+        Cq = kin.constraint_jacobian(model, q, t0)
+        w = dense.solve_dependent(Cq @ Cq.T, Cq @ (q0 - q))  # least-squares multipliers
+
+        def reaction(x, w):  # C_q(x)ᵀw
+            return jax.vjp(lambda y: model.constraints(y, t0), x)[1](w)[0]
+
+        def kkt_newton(carry):
+            q, w, _, it = carry
+            C, Cq = kin.constraints_and_jacobian(model, q, t0)
+            H = jnp.eye(n, dtype=q.dtype) + jax.jacfwd(reaction)(q, w)
+            A = jnp.block([[H, Cq.T], [Cq, jnp.zeros((Cq.shape[0],) * 2, q.dtype)]])
+            dz = jnp.linalg.solve(A, -jnp.concatenate([q - q0 + Cq.T @ w, C]))
+            return q + dz[:n], w + dz[n:], _inf_norm(dz[:n]), it + 1
+
+        def moving(carry):
+            q, _, dq, it = carry
+            return (dq > step_tol) & (it < 50) & finite(q)
+
+        inf = jnp.array(jnp.inf, q0.dtype)
+        q, w, _, _ = lax.while_loop(moving, kkt_newton, (q, w, inf, jnp.array(0)))
+        C = model.constraints(q, t0)
+        return q, w, (_inf_norm(C) <= tol) & jnp.all(jnp.isfinite(q))
+
     def init(self, model, t0, q0=None, qd0=None) -> tuple[State, RESULTS]:
         """A consistent initial state from approximate q0, q̇0 (default: the model's).
 
         Positions are projected onto the nearest point of C(q, t0) = 0 (`_project`),
         velocities orthogonally onto C_q q̇ + C_t = 0, and q̈0, λ0 follow from eq. 5.
         The partition is chosen here. Returns the state and a result code
-        (`rank_deficient`, `inconsistent_initial_state` or `successful`).
+        (`rank_deficient`, `inconsistent_initial_state`, `redundant_constraints_violated` or
+        `successful`).
+
+        Redundant constraints are a static property of the model: a C_q without full row rank
+        here is `rank_deficient`. `remove_redundant_constraints` (and `ModelBuilder.build`)
+        decide on concrete values which equations to drop (`Model.constraint_rows`); for such
+        a model the dropped equations are checked at the projected configuration too, since
+        they follow from the kept ones only near the configuration they were decided at.
         """
         q = model.q0 if q0 is None else jnp.asarray(q0, model.dtype)
         qd = model.qd0 if qd0 is None else jnp.asarray(qd0, model.dtype)
@@ -499,19 +671,30 @@ class TLISMNI(eqx.Module):
             residual = qdd
 
         result = RESULTS.where(position_ok, RESULTS.successful, RESULTS.inconsistent_initial_state)
+        if model.constraint_rows is not None:
+            result = RESULTS.where(_dropped_rows_hold(model, q, t0, self._constraint_tol(q)),
+                                   result, RESULTS.redundant_constraints_violated)  # fmt: skip
         result = RESULTS.where(rank_ok, result, RESULTS.rank_deficient)
         return State(t0, q, qd, qdd, lam, residual, dep, ind, rcond, factors), result
+
+
+def _dropped_rows_hold(model, q, t, tol):
+    """Whether the equations removed as redundant hold at q (where the kept ones do, to
+    `tol`): they are then combinations of the kept ones there, satisfied to the kept
+    equations' residual times the combination coefficients — 10⁴·tol allows for those."""
+    C = lax.stop_gradient(model.all_constraints(q, t))[model.redundant_rows]
+    return _inf_norm(C) <= 1e4 * tol
 
 
 # ---- implicit differentiation of the loops (see implicit.py) ------------------------------------
 
 
-def _converged(c):
+def _converged(c, limit=100.0):
     """The outer loop's stopping test: within tolerance, or at the round-off floor — the
     increments were decreasing and have just stopped (a turn, not a trend: a divergence grows
-    monotonically), while within 100× of the tolerance."""
+    monotonically), while within `limit` × the tolerance (`TLISMNI.stall_factor`)."""
     turned = (c["err"] >= c["err_prev"]) & (c["err_prev"] < c["err_prev2"])
-    stalled = (c["k"] >= 3) & turned & (c["err"] <= 100)
+    stalled = (c["k"] >= 3) & turned & (c["err"] <= limit)
     return (c["err"] <= 1) | stalled
 
 

@@ -6,12 +6,15 @@
 - `solve_augmented`: eq. 5 (and eq. 11 with HHT) by a dense LU of the augmented matrix.
 - `dependent_block_rcond`: a cheap conditioning indicator of the dependent block C_qd, used to
   decide when to re-partition.
+- `independent_rows`: the numerical rank of C_q and a maximal set of independent equations
+  (host-side NumPy, for the static decision on redundant constraints).
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 
@@ -20,11 +23,15 @@ def full_pivot_partition(Cq):
 
     **Returns:** `(dep, ind, pivots)`: the m dependent column indices in pivot order, the
     n − m independent ones (ascending), and the absolute pivots (non-increasing for a
-    well-posed problem; a pivot ≈ 0 means C_q is rank deficient).
+    well-posed problem; a pivot ≈ 0 means C_q is rank deficient). More equations than
+    coordinates (m > n: redundant constraints) give pivots 0 for the rows beyond n.
     """
     m, n = Cq.shape
     if m == 0:  # an unconstrained system: every coordinate is independent
         return jnp.zeros(0, int), jnp.arange(n), jnp.zeros(0, Cq.dtype)
+    if m > n:  # rank ≤ n < m; the partition is meaningless, report the deficiency
+        dep, ind, piv = full_pivot_partition(Cq[:n])
+        return dep, ind, jnp.concatenate([piv, jnp.zeros(m - n, Cq.dtype)])
     rows = jnp.arange(m)
     cols = jnp.arange(n)
 
@@ -72,3 +79,41 @@ def solve_dependent(B, rhs):
     if B.shape[0] == 0:
         return rhs
     return jnp.linalg.solve(B, rhs)
+
+
+def independent_rows(Cq, rank_tol, first=0):
+    """A maximal set of linearly independent rows of C_q (m × n, any shape), by Gaussian
+    elimination with full pivoting on concrete values (NumPy; a static decision, never
+    traced). Elimination stops when the largest remaining entry is ≤ `rank_tol` times the
+    first pivot — the test `TLISMNI.init` applies to the pivots of `full_pivot_partition`.
+
+    The first `first` rows are eliminated first (each pivot is chosen among them while any
+    is left), so that they are kept whenever they are independent of each other: the
+    Euler-parameter normalizations, which `Model.normalization_shift` expects first.
+
+    **Returns:** `(rows, pivots)`: the kept row indices (ascending; their number is the
+    numerical rank) and the absolute pivots in elimination order.
+    """
+    A = np.array(Cq, dtype=float, copy=True)
+    m, n = A.shape
+    perm = np.arange(m)
+    pivots: list[float] = []
+    k, first = 0, min(first, m)
+    while k < min(m, n):
+        hi = first if k < first else m  # the priority rows first
+        block = np.abs(A[k:hi, k:])
+        i, j = np.unravel_index(np.argmax(block), block.shape)
+        i, j = i + k, j + k
+        p = abs(A[i, j])
+        if p == 0 or (pivots and p <= rank_tol * pivots[0]):
+            if k < first:  # a dependent priority row: go on with all rows
+                first = k
+                continue
+            break
+        A[[k, i]] = A[[i, k]]
+        perm[[k, i]] = perm[[i, k]]
+        A[:, [k, j]] = A[:, [j, k]]
+        A[k + 1:, k:] -= np.outer(A[k + 1:, k] / A[k, k], A[k, k:])
+        pivots.append(p)
+        k += 1
+    return np.sort(perm[:k]), np.array(pivots)

@@ -130,11 +130,18 @@ def constraint_pattern(model) -> Pattern:
             rows.append(np.repeat(np.arange(row, row + k), touched.size))
             cols.append(np.tile(touched, k))
             row += k
-    if row != m:
-        raise ValueError(f"internal: {row} constraint rows counted, the model has {m}.")
+    if row != model.n_all_constraints:
+        raise ValueError(f"internal: {row} constraint rows counted, the model has "
+                         f"{model.n_all_constraints}.")  # fmt: skip
     if not rows:
         return Pattern.from_pairs((m, n), [], [])
-    return Pattern.from_pairs((m, n), np.concatenate(rows), np.concatenate(cols))
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    if model.constraint_rows is not None:  # redundant equations removed: renumber the rest
+        new = np.full(row, -1)
+        new[model.constraint_rows.array] = np.arange(m)
+        keep = new[rows] >= 0
+        rows, cols = new[rows[keep]], cols[keep]
+    return Pattern.from_pairs((m, n), rows, cols)
 
 
 def augmented_pattern(model) -> Pattern:

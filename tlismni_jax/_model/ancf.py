@@ -462,6 +462,52 @@ class ANCFMesh(eqx.Module):
 
         return self.damping * jnp.sum(jax.vmap(one)(el, eld, e0, self._element_lengths()))
 
+    # ---- the outer loop's Newton matrix (`_integrator/newton.py`) ------------------------------
+    def newton_band(self, q_mesh, qd_mesh, c_k, c_d) -> Float[Array, "n b"]:
+        """M + c_K K + c_D D of this mesh in its physical nodal coordinates, in lower band
+        storage (half-bandwidth 2·slots·d − 1): element by element, the mass m_e ⊗ I_d, the
+        tangent stiffness K_e = ∂²U_e/∂e² and the damping matrix D_e = ∂²R_e/∂ė² (the
+        dissipation is quadratic in the rates), by `jax.hessian` vmapped over the elements,
+        scattered into the band. The damping force's dependence on the positions is left
+        out (it is O(c ė) against K)."""
+        k, d = self.element.slots, self.element.dim
+        el = self._elements(self.nodal(q_mesh))
+        eld = self._elements(self.nodal(qd_mesh))
+        e0 = self._elements(self.e0)
+        lengths = self._element_lengths()
+        size = 2 * k * d
+
+        def energy(x, e0_el, l):
+            e = x.reshape(2 * k, d)
+            return self._element_energy(lambda X: self._strain(e, e0_el, X, l), e0_el, l)
+
+        def rate_energy(xd, e, e0_el, l):
+            ed = xd.reshape(2 * k, d)
+
+            def rate(X):
+                return jax.jvp(lambda x: self._strain(x, e0_el, X, l), (e,), (ed,))[1]
+
+            return self.damping * self._element_energy(rate, e0_el, l)
+
+        flat = lambda a: a.reshape(a.shape[0], size)  # noqa: E731
+        A = c_k * jax.vmap(jax.hessian(energy))(flat(el), e0, lengths)
+        if self.damping is not None:
+            D = jax.vmap(jax.hessian(rate_energy))(flat(eld), el, e0, lengths)
+            A = A + c_d * D
+        eye = jnp.eye(d, dtype=A.dtype)
+        A = A + jax.vmap(lambda me: jnp.kron(me, eye))(self.element_mass_scalar())
+        # Element coordinates → mesh coordinates: node-major, slot, direction.
+        conn = self.connectivity.array
+        gidx = (conn[:, :, None] * (k * d) + np.arange(k * d)[None, None, :]).reshape(-1, size)
+        rows = np.broadcast_to(gidx[:, :, None], (conn.shape[0], size, size))
+        offsets = rows - gidx[:, None, :]
+        lower = offsets >= 0
+        if offsets.max() > size - 1:
+            raise ValueError("newton_band needs elements whose two nodes are numbered "
+                             "consecutively (as add_beam builds them).")  # fmt: skip
+        band = jnp.zeros((self.n_coordinates, size), A.dtype)
+        return band.at[rows[lower], offsets[lower]].add(A[lower])
+
     # ---- material points -------------------------------------------------------------------------
     def _locate(self, xi):
         """Element and local ξ of the mesh's parametric coordinate xi ∈ [0, 1] (static)."""

@@ -560,10 +560,18 @@ class ModelBuilder:
             ))  # fmt: skip
         return tuple(out)
 
-    def build(self, project: bool = True):
+    def build(self, project: bool = True, redundant: str = "remove"):
         """Assemble the [`Model`][]. With `project=True` (default) the initial state is made
-        consistent (positions and velocities projected onto the constraints); a model whose
-        constraints are redundant or cannot be met raises `ValueError`."""
+        consistent (positions and velocities projected onto the constraints, `make_consistent`);
+        constraints that cannot be met raise `ValueError` naming the conflicting equations.
+
+        `redundant`: what to do with redundant equations (rows of C_q that are combinations of
+        the others at the initial configuration, e.g. a planar four-bar built with 3-D
+        revolute joints): `"remove"` (default) drops them with a
+        `RedundantConstraintsWarning` that names them (`remove_redundant_constraints`);
+        `"error"` raises `ValueError` instead."""
+        if redundant not in ("remove", "error"):
+            raise ValueError(f"redundant must be 'remove' or 'error'; got {redundant!r}.")
         if not self._bodies and not self._meshes:
             raise ValueError("The model has no bodies; add one with add_body, add_box or "
                              "add_beam.")  # fmt: skip
@@ -589,7 +597,7 @@ class ModelBuilder:
         )  # fmt: skip
         model = eqx.tree_at(lambda m: (m.q0, m.qd0), model,
                             (model.from_physical(model.q0), model.from_physical(model.qd0)))
-        return make_consistent(model) if project else model
+        return make_consistent(model, redundant=redundant) if project else model
 
     def _group(self, cls, items, joint):
         names = tuple(name for name, _ in items)
@@ -677,13 +685,32 @@ def _check_mass_properties(name, mass, inertia):
         )
 
 
-def make_consistent(model, t0=0.0, solver=None):
+def make_consistent(model, t0=0.0, solver=None, redundant="remove"):
     """Return `model` with q0, q̇0 projected onto the position and velocity constraints at t0.
-    Raises `ValueError` (concrete inputs) when the constraints are redundant or cannot be met."""
+
+    With concrete values, a failed projection is analysed (`redundant_constraints`):
+    constraints that cannot be met raise `ValueError` naming the conflicting equations;
+    redundant equations are removed with a `RedundantConstraintsWarning`
+    (`redundant="remove"`) or raise `ValueError` (`"error"`). Traced values (a scene built
+    under `jax.vmap`) allow no such static decision: a failure is then a runtime error."""
     from .._integrator.tlismni import TLISMNI
+    from .._results import RESULTS
     from .._simulate import check_init_result, initial_state
+    from .redundancy import redundant_constraints, remove_redundant_constraints
 
     solver = TLISMNI() if solver is None else solver
-    state, result = initial_state(model, solver, t0, None, None)
+    concrete = is_concrete(model)
+    if concrete and model.n_constraints > model.n_coordinates:
+        result = RESULTS.rank_deficient  # more equations than coordinates: redundant
+    else:
+        state, result = initial_state(model, solver, t0, None, None)
+    if concrete and result != RESULTS.successful:
+        report = redundant_constraints(model, None, t0, solver.rank_tol)
+        if report.redundant and not report.conflicting and redundant == "error":
+            raise ValueError(f"{RESULTS[RESULTS.rank_deficient]}\nRedundant: "
+                             f"{', '.join(report.redundant)}.\n{report.describe()}")  # fmt: skip
+        if report.conflicting or report.redundant:
+            model = remove_redundant_constraints(model, None, t0, solver.rank_tol, stacklevel=4)
+            state, result = initial_state(model, solver, t0, None, None)
     state = check_init_result(result, state)
     return eqx.tree_at(lambda m: (m.q0, m.qd0), model, (state.q, state.qd))

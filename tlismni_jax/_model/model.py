@@ -21,6 +21,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._linalg import banded
+from .._misc import Index
 from .ancf import ANCFMesh
 from .bodies import RigidBodies
 from .forces import AbstractForce
@@ -43,6 +44,12 @@ class Model(eqx.Module):
     qd0: Float[Array, " n"]
     frame: AbstractFrame = eqx.field(static=True)
     meshes: tuple[ANCFMesh, ...] = ()
+    constraint_rows: Index | None = eqx.field(default=None, static=True)
+    """The equations of `all_constraints` that `constraints` keeps (static, ascending), or
+    None for all of them. Set by `remove_redundant_constraints` (and `ModelBuilder.build`)
+    when some equations are linear combinations of the others at the initial configuration;
+    the multipliers λ then belong to the kept equations (`constraint_names`), and
+    `full_multipliers` gives the dropped ones λ = 0."""
 
     # ---- sizes and names -------------------------------------------------------------------
     @property
@@ -50,9 +57,17 @@ class Model(eqx.Module):
         return int(self.q0.shape[-1])
 
     @property
-    def n_constraints(self) -> int:
+    def n_all_constraints(self) -> int:
+        """Every equation the bodies and joints define, redundant ones included."""
         rigid = self.bodies.n_constraints if self.bodies is not None else 0
         return rigid + sum(j.n_constraints for j in self.joints)
+
+    @property
+    def n_constraints(self) -> int:
+        """The equations in C(q, t): `n_all_constraints` less those removed as redundant."""
+        if self.constraint_rows is not None:
+            return len(self.constraint_rows)
+        return self.n_all_constraints
 
     @property
     def n_dof(self) -> int:
@@ -69,11 +84,42 @@ class Model(eqx.Module):
             out += mesh.coordinate_names()
         return out
 
-    def constraint_names(self) -> list[str]:
+    def all_constraint_names(self) -> list[str]:
+        """Names of every equation, redundant ones included (the order of `all_constraints`)."""
         out = [] if self.bodies is None else self.bodies.constraint_names()
         for j in self.joints:
             out += j.constraint_names()
         return out
+
+    def constraint_names(self) -> list[str]:
+        """Names of the equations of C(q, t), in order: those of the multipliers λ."""
+        names = self.all_constraint_names()
+        if self.constraint_rows is None:
+            return names
+        return [names[i] for i in self.constraint_rows.array]
+
+    @property
+    def redundant_rows(self) -> np.ndarray:
+        """Indices (into `all_constraints`) of the equations removed as redundant."""
+        if self.constraint_rows is None:
+            return np.zeros(0, np.int32)
+        return np.setdiff1d(np.arange(self.n_all_constraints), self.constraint_rows.array)
+
+    def redundant_constraint_names(self) -> list[str]:
+        """The equations removed as redundant (empty when none were)."""
+        names = self.all_constraint_names()
+        return [names[i] for i in self.redundant_rows]
+
+    def full_multipliers(self, lam: Float[Array, "... m"]) -> Float[Array, "... m_all"]:
+        """λ over every equation of `all_constraints`, the removed redundant ones given λ = 0.
+        The generalized reaction forces C_qᵀλ are the same with either; the split of a
+        joint's reaction among redundant equations is not determined by rigid-body dynamics,
+        and this is one admissible choice."""
+        if self.constraint_rows is None:
+            return lam
+        lam = jnp.asarray(lam)
+        out = jnp.zeros(lam.shape[:-1] + (self.n_all_constraints,), lam.dtype)
+        return out.at[..., self.constraint_rows.array].set(lam)
 
     def mesh(self, name: str) -> ANCFMesh:
         """The flexible mesh called `name`."""
@@ -113,13 +159,19 @@ class Model(eqx.Module):
         return [q[m.index.array.reshape(-1)] for m in self.meshes]
 
     # ---- the DAE's functions ----------------------------------------------------------------
-    def constraints(self, q: Float[Array, " n"], t) -> Float[Array, " m"]:
-        """C(q, t): Euler-parameter normalizations first, then the joints."""
+    def all_constraints(self, q: Float[Array, " n"], t) -> Float[Array, " m_all"]:
+        """Every equation: Euler-parameter normalizations first, then the joints."""
         q = self.physical(q)
         q_ext = self._extend(q)
         parts = [] if self.bodies is None else [self.bodies.constraints(q)]
         parts += [j.constraints(q_ext, t) for j in self.joints]
         return jnp.concatenate(parts) if parts else jnp.zeros((0,), q.dtype)
+
+    def constraints(self, q: Float[Array, " n"], t) -> Float[Array, " m"]:
+        """C(q, t): Euler-parameter normalizations first, then the joints; only the rows of
+        `constraint_rows` when redundant equations were removed."""
+        C = self.all_constraints(q, t)
+        return C if self.constraint_rows is None else C[self.constraint_rows.array]
 
     def mass_matrix(self, q) -> Float[Array, "n n"]:
         """The dense mass matrix (block diagonal over bodies and meshes; the dense path for

@@ -17,6 +17,7 @@ def rigid_pendulum(
     g=9.81,
     initial_angle=0.0,
     dtype=None,
+    angular_velocity=None,
 ):
     """A homogeneous bar (length × width × height, body axes x, y, z) hanging from ground by a
     spherical joint at the centre of one end face, released from rest.
@@ -24,6 +25,9 @@ def rigid_pendulum(
     The pivot is the origin, gravity is −z, the bar starts in the x–z plane at
     `initial_angle` below the horizontal +x axis (0: horizontal, the paper's case). The
     arguments may be JAX arrays (e.g. to `jax.vmap` over the initial angle).
+    `angular_velocity`: an initial global angular velocity ω (default zero: released from
+    rest); the centre of mass then moves with ω × r about the pivot, so that a spin about
+    the vertical gives a conical, genuinely 3-D motion.
     """
     b = ModelBuilder(dim=3, gravity=(0.0, 0.0, -g), dtype=dtype)
     c, s = jnp.cos(initial_angle), jnp.sin(initial_angle)
@@ -35,9 +39,19 @@ def rigid_pendulum(
         density=density,
         position=jnp.stack([half * c, 0.0 * c, 0.0 - half * s]) + 0.0,  # no −0.0
         orientation=rot,
+        **_spin(angular_velocity, jnp.stack([half * c, 0.0 * c, 0.0 - half * s])),
     )
     b.add_spherical(b.ground, bar, point=(0.0, 0.0, 0.0), name="pivot")
     return b.build()
+
+
+def _spin(omega, r):
+    """Initial velocities of a body turning with global angular velocity ω about the pivot
+    at the origin (none: at rest, the builder's default)."""
+    if omega is None:
+        return {}
+    omega = jnp.asarray(omega, jnp.result_type(float))
+    return dict(velocity=jnp.cross(omega, r), angular_velocity=omega)
 
 
 def rigid_pendulum_period(length=0.4, height=0.02, g=9.81, amplitude=np.pi / 2):

@@ -1,0 +1,175 @@
+"""`tj.sweep`: a batch of rigid pendulums over the initial angle in one compiled call, with one
+member that fails, against single runs, the exact period, and a run sharded over two devices.
+
+One sweep is compiled per module: 4 members, h = 4 ms to t1 = 1 s (250 steps; both zero
+crossings of the CG x coordinate, at T/4 and 3T/4 ≤ 0.92 s, are inside). Member 2 has
+g = 10⁷ m/s²: its ω h ≈ 24 (against 0.024 for the others) breaks the step-size limit of the
+loops and it fails at step 0.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+jax.config.update("jax_enable_x64", True)
+
+import tlismni_jax as tj  # noqa: E402
+
+DT, T1 = 4e-3, 1.0
+ANGLES = np.array([0.0, 0.8, 0.4, 1.4])  # rad below the horizontal
+G = np.array([9.81, 9.81, 1e7, 9.81])
+FAILING = 2
+FIELDS = ("ts", "q", "qd", "qdd", "lam", "outer_iterations", "inner_iterations")
+
+
+@pytest.fixture(scope="module")
+def swept():
+    params = {"initial_angle": ANGLES, "g": G}
+    return tj.sweep(tj.scenes.rigid_pendulum, params, None, 0.0, T1, DT)
+
+
+def test_members_equal_single_runs(swept):
+    assert swept.batch_size == len(ANGLES) and swept.q.shape[:2] == (4, round(T1 / DT) + 1)
+    for i in range(len(ANGLES)):
+        # The member's own model (built inside the sweep), run alone: the time loop under
+        # vmap against the single one. (An eager build costs seconds of op-by-op compiles.)
+        model = swept.member_model(i)
+        a = ANGLES[i]  # CG at L/2 along the bar, rotated by a about y: Euler parameters
+        q0 = [0.2 * np.cos(a), 0.0, -0.2 * np.sin(a), np.cos(a / 2), 0.0, np.sin(a / 2), 0.0]
+        np.testing.assert_allclose(model.q0, q0, rtol=0, atol=1e-15)
+        assert float(model.gravity[-1]) == -G[i]
+        single = tj.simulate(model, None, 0.0, T1, DT, throw=False)
+        member = swept.member(i)
+        # vmap keeps each member's iterations its own (converged members are frozen by
+        # select), so only the batched linear algebra could change round-off: 1e-12 on
+        # O(1) values (measured: bitwise equal), also for the failed member's frozen state.
+        for k in FIELDS:
+            np.testing.assert_allclose(getattr(member, k), getattr(single, k), rtol=0,
+                                       atol=1e-12, err_msg=f"member {i}, {k}")  # fmt: skip
+        assert int(member.result._value) == int(single.result._value)
+        assert int(member.failed_step) == int(single.failed_step)
+
+
+def test_failed_member_reported_alone(swept):
+    ok = np.asarray(swept.succeeded)
+    assert ok.tolist() == [i != FAILING for i in range(4)]
+    assert np.asarray(swept.failed_step).tolist() == [-1 if i != FAILING else 0 for i in range(4)]
+    assert np.isnan(np.asarray(swept.t_fail)[ok]).all() and swept.t_fail[FAILING] == 0.0
+    [(index, result, step, t)] = swept.failures()
+    assert (index, step, t) == (FAILING, 0, 0.0) and result != tj.RESULTS.successful
+    text = swept.summary()
+    assert text.startswith("sweep of 4 members: 3 succeeded, 1 failed")
+    assert f"member {FAILING} (initial_angle=0.4, g=1e+07)" in text and "step 0" in text
+    with pytest.raises(tj.SweepError, match=f"member {FAILING}") as info:
+        swept.raise_if_failed()
+    assert info.value.failed[0][0] == FAILING and info.value.solution is swept
+    # the failed member's state is frozen at the consistent initial state
+    np.testing.assert_array_equal(swept.q[FAILING, -1], swept.q[FAILING, 0])
+
+
+def test_period_per_member_matches_exact(swept):
+    # Each member's period from the two zero crossings of the CG x coordinate (T/4, 3T/4),
+    # against the elliptic-integral period at amplitude π/2 − θ₀ from the vertical. The
+    # trapezoidal rule lengthens the period of x'' = −ω²x by (ωh)²/12 + O(h⁴): 4.9e-5 with
+    # the bar's small-swing ω₀ = 6.06 rad/s. Large swings add a finite-amplitude term
+    # (measured ratio to (ω₀h)²/12: 1.31 at 90°, 1.33 at 44°, 1.10 at 10°), so the error
+    # must lie in [1, 1.5] (ω₀h)²/12; an O(h) or wrong-physics error is ≥ 1e-3.
+    L, height, g = 0.4, 0.02, 9.81
+    w0 = np.sqrt(g * L / 2 / ((L**2 + height**2) / 12 + L**2 / 4))
+    bound = (w0 * DT) ** 2 / 12
+    for i in np.nonzero(np.asarray(swept.succeeded))[0]:
+        ts, x, xd = (np.asarray(a) for a in (swept.ts[i], swept.q[i, :, 0], swept.qd[i, :, 0]))
+        c = tj.zero_crossings(ts, x, xd)
+        T = 2 * (c[1] - c[0])
+        exact = tj.scenes.rigid_pendulum_period(L, height, g, amplitude=np.pi / 2 - ANGLES[i])
+        assert bound <= (T - exact) / exact <= 1.5 * bound, (i, (T - exact) / exact / bound)
+
+
+_SHARDED = """\
+import json, sys
+import numpy as np
+import jax
+import tlismni_jax as tj
+params = {{"initial_angle": np.array({angles}), "g": np.array({g})}}
+sol = tj.sweep(tj.scenes.rigid_pendulum, params, None, 0.0, {t1}, {dt}, devices="all")
+three = tj.sweep(tj.scenes.rigid_pendulum, {{k: v[:3] for k, v in params.items()}}, None, 0.0,
+                 {t1}, {dt}, devices="all")  # padded to 4: the same program
+np.savez(sys.argv[1], **{{k: np.asarray(getattr(sol, k)) for k in {fields}}},
+         **{{"three_" + k: np.asarray(getattr(three, k)) for k in {fields}}},
+         result=np.asarray(sol.result._value))
+print(json.dumps({{"devices": len(jax.devices()),
+                  "q_devices": len(sol.q.sharding.device_set),
+                  "result_devices": len(sol.result._value.sharding.device_set),
+                  "batch_axis_sharded": sol.q.sharding.spec == jax.P("batch"),
+                  "shards": [list(s.data.shape) for s in sol.q.addressable_shards]}}))
+"""
+
+
+def test_sharded_over_two_devices_equals_unsharded(swept, tmp_path):
+    script = tmp_path / "sharded.py"
+    script.write_text(_SHARDED.format(angles=ANGLES.tolist(), g=G.tolist(), t1=T1, dt=DT,
+                                      fields=FIELDS))  # fmt: skip
+    # The flag must be set before jax initializes: a fresh interpreter.
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    out = tmp_path / "sharded.npz"
+    proc = subprocess.run([sys.executable, str(script), str(out)], env=env, capture_output=True,
+                          text=True, timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    info = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert info["devices"] == 2 and info["q_devices"] == 2 and info["result_devices"] == 2
+    assert info["batch_axis_sharded"]
+    assert info["shards"] == [[2, round(T1 / DT) + 1, 7]] * 2  # two members on each device
+    data = np.load(out, allow_pickle=False)
+    # Each device runs the same per-member program on its half of the batch: identical
+    # results (1e-14 would allow a different summation order in batched kernels; measured
+    # bitwise). B = 3 is padded to 4 with a copy of the last member, and stripped.
+    for k in FIELDS:
+        np.testing.assert_allclose(data[k], getattr(swept, k), rtol=0, atol=1e-14, err_msg=k)
+        np.testing.assert_allclose(data["three_" + k], getattr(swept, k)[:3], rtol=0,
+                                   atol=1e-14, err_msg=k)  # fmt: skip
+    np.testing.assert_array_equal(data["result"], np.asarray(swept.result._value))
+
+
+# ---- input errors (traced only, nothing compiled) ----------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(params={"initial_angle": np.zeros(3), "g": np.ones(2)}), "batch sizes disagree"),
+        (dict(params={"initial_angle": np.array([0.0, np.nan, 0.1])}), r"members \[1\]"),
+        (dict(params={"initial_angle": np.array([0, 1])}), "float array"),
+        (dict(params={"initial_angle": 0.3}), "leading batch axis"),
+        (dict(params={}), "Nothing to sweep"),
+        (dict(params={"g": np.ones(2)}, fixed={"g": 9.81}), "both swept and fixed"),
+        (dict(params={"g": np.ones(2)}, q0=np.zeros((2, 5))), r"shape \(7,\)"),
+        (dict(params={"g": np.ones(2)}, devices="gpu"), "devices must be"),
+    ],
+)
+def test_bad_input(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        tj.sweep(tj.scenes.rigid_pendulum, t1=0.01, dt=1e-3, **kwargs)
+
+
+def test_model_scene_takes_no_params(swept):
+    model = swept.member_model(0)
+    with pytest.raises(ValueError, match="no keywords to sweep"):
+        tj.sweep(model, {"g": np.ones(2)}, t1=0.01, dt=1e-3)
+
+
+@pytest.mark.slow
+def test_batch_of_initial_states_equals_single_runs():
+    """A Model and a (B, n) batch of q0: the initial angle set through q0 instead."""
+    model = tj.scenes.rigid_pendulum()
+    q0 = np.stack([np.asarray(tj.scenes.rigid_pendulum(initial_angle=a).q0) for a in ANGLES])
+    sol = tj.sweep(model, q0=q0, t1=0.2, dt=DT).raise_if_failed()
+    for i in range(len(ANGLES)):
+        single = tj.simulate(model, None, 0.0, 0.2, DT, q0=q0[i])
+        np.testing.assert_allclose(sol.q[i], single.q, rtol=0, atol=1e-12)

@@ -1,0 +1,158 @@
+"""The Newton matrix of the outer loop, M + c_K K + c_D D, and its solves (issue 7).
+
+The paper's outer loop is the fixed point a = G(a) of the independent accelerations a = q̈_i
+(one outer iteration, steps 3–6). Newton's method on F(a) = a − G(a) needs (I − G_a)⁻¹; with
+
+    G_a da = [S(−K̃ B da)]_i,   K̃ = c_K K + c_D D,   c_K = (1+α)βh²,  c_D = (1+α)γh,
+
+where S solves eq. 5 with zero constraint right-hand side, B = [I; −C_qd⁻¹C_qi] maps
+independent increments to full ones, K = −∂(Q − C_qᵀλ)/∂q (the tangent stiffness, with the
+constraint forces' curvature) and D = −∂Q/∂q̇, the Newton correction Δ (C_qΔ = 0, Δ_i the
+step in a) for the residual r = G(a) − a is, with ρ = B r,
+
+    [[M + K̃, C_qᵀ], [C_q, 0]] [z; μ] = [K̃ ρ; 0],      Δ = ρ − z.
+
+(Substitute Δ = B Δ_i into (I − G_a)Δ_i = r: Δ + S(K̃Δ) = ρ, and write z = S(K̃Δ).) This is
+the Newton matrix of implicit structural dynamics, M + βh²K + γhD, bordered by the
+constraints; the terms dropped are those of the velocity-level constraint derivatives
+(O(h) relative to what is kept), so the iteration converges superlinearly in practice.
+
+K̃ρ is one forward-mode product (exact, every coupling included). The matrix M + K̃ is
+assembled where the solve needs it:
+
+- dense path: by `jax.jacfwd` (n directions), factored by LU — exact;
+- sparse path: block diagonal in the blocks of `Model.mass_solve` — each mesh's element
+  tangent stiffness and damping matrices by `jax.hessian` of the element energies, scattered
+  into the mesh's band (`ANCFMesh.newton_band`) and factored by the banded Cholesky kernel;
+  the rigid bodies' blocks keep M_b. Couplings between blocks (joints' curvature, springs
+  between bodies) enter only through K̃ρ: a quasi-Newton iteration whose contraction is set by
+  those couplings, not by the element stiffness that limits the fixed point.
+
+The 3-D bodies' Euler-parameter blocks are shifted by their normalization rows as in
+`Model.normalization_shift`; with a zero constraint right-hand side the solution is unchanged.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+
+from .._linalg import banded, range_space
+
+
+class NewtonMatrix(eqx.Module):
+    """A factored Newton matrix M + K̃ (shifted on the Euler-parameter blocks).
+
+    Dense path: `lu`, `piv` of the n × n matrix. Sparse path: `bodies` (the shifted body
+    blocks, or None) and `bands` (per mesh, the band Cholesky factor of M + K̃ in its
+    physical nodal coordinates).
+    """
+
+    lu: jax.Array | None = None
+    piv: jax.Array | None = None
+    bodies: jax.Array | None = None
+    bands: tuple = ()
+
+
+def coefficients(integrator, h):
+    """(c_K, c_D) = ((1+α)βh², (1+α)γh)."""
+    s = 1 + integrator.alpha
+    return s * integrator.beta * h**2, s * integrator.gamma * h
+
+
+def _reaction_force(model, t, lam):
+    """F(q, q̇) = Q − C_qᵀλ with C_qᵀλ as a vector–Jacobian product (no m × n Jacobian)."""
+
+    def F(q, qd):
+        Q = model.generalized_forces(t, q, qd)
+        if not model.n_constraints:
+            return Q
+        _, vjp = jax.vjp(lambda x: model.constraints(x, t), q)
+        return Q - vjp(lam)[0]
+
+    return F
+
+
+def apply_stiffness(model, t, q, qd, lam, c_k, c_d, v):
+    """K̃ v = −(c_K ∂F/∂q + c_D ∂F/∂q̇) v, one forward-mode product."""
+    F = _reaction_force(model, t, lam)
+    return -jax.jvp(F, (q, qd), (c_k * v, c_d * v))[1]
+
+
+def _euler_shift_dense(model, q, Cq, A):
+    shift = model.normalization_shift(q, Cq)
+    if shift is None:
+        return A
+    w, grad_c = shift
+    idx = model.bodies.index.array
+    blocks = w[:, None, None] * grad_c[:, :, None] * grad_c[:, None, :]
+    return A.at[idx[:, :, None], idx[:, None, :]].add(blocks)
+
+
+def assemble(model, linear_solver, t, q, qd, lam, Cq, c_k, c_d) -> NewtonMatrix:
+    """Form and factor M + K̃ for `linear_solver` ("dense" or "sparse")."""
+    if linear_solver == "dense":
+        F = _reaction_force(model, t, lam)
+        n = q.shape[0]
+        J = jax.jacfwd(lambda s: -F(q + c_k * s, qd + c_d * s))(jnp.zeros(n, q.dtype))
+        A = _euler_shift_dense(model, q, Cq, model.mass_matrix(q) + J)
+        lu, piv = jsl.lu_factor(A)
+        return NewtonMatrix(lu=lu, piv=piv)
+    bodies = None
+    if model.bodies is not None:
+        bodies = model.bodies.mass_blocks(q)
+        shift = model.normalization_shift(q, Cq)
+        if shift is not None:
+            w, grad_c = shift
+            bodies = bodies + w[:, None, None] * grad_c[:, :, None] * grad_c[:, None, :]
+    bands = []
+    for m in model.meshes:
+        idx = m.index.array.reshape(-1)
+        bands.append(banded.cholesky(m.newton_band(q[idx], qd[idx], c_k, c_d)))
+    return NewtonMatrix(bodies=bodies, bands=tuple(bands))
+
+
+def _solve_matrix(model, nm: NewtonMatrix, B):
+    """(M + K̃)⁻¹ B for B of shape (n, r)."""
+    if nm.lu is not None:
+        return jsl.lu_solve((nm.lu, nm.piv), B)
+    X = jnp.zeros_like(B)
+    if nm.bodies is not None:
+        idx = model.bodies.index.array
+        X = X.at[idx].set(jnp.linalg.solve(nm.bodies, B[idx]))
+    for m, L in zip(model.meshes, nm.bands, strict=True):
+        idx = m.index.array.reshape(-1)
+        Bm = B[idx]
+        d, r = m.element.dim, B.shape[1]
+        if m.cholesky:  # stored p = (Lᵀ⊗I)e: (M+K̃)_p⁻¹ = (Lᵀ⊗I)(M+K̃)_e⁻¹(L⊗I)
+            Lm = m.cholesky_factor()
+            Bm = _matmul_lower(Lm, Bm.reshape(m.n_scalar, d * r)).reshape(-1, r)
+        Xm = banded.solve(L, Bm)
+        if m.cholesky:
+            Xm = banded.matmul_upper(Lm, Xm.reshape(m.n_scalar, d * r)).reshape(-1, r)
+        X = X.at[idx].set(Xm)
+    return X
+
+
+def _matmul_lower(L, x):
+    """L x for a lower band factor L; x (n, r)."""
+    n, w = L.shape
+    i = jnp.arange(n)[:, None]
+    k = jnp.arange(w)[None, :]
+    behind = jnp.where((i - k >= 0)[..., None], x[jnp.clip(i - k, 0, n - 1)], 0.0)  # (n, w, r)
+    return jnp.sum(L[..., None] * behind, axis=1)
+
+
+def correction(model, nm: NewtonMatrix, Cq, dep, ind, r, Kv):
+    """The Newton step Δ_i for the residual r = G(a) − a (see the module docstring), given
+    `Kv(ρ)` = K̃ρ."""
+    rho = jnp.zeros(Cq.shape[1], r.dtype).at[ind].set(r, unique_indices=True)
+    if dep.shape[0]:
+        rho_d = jnp.linalg.solve(Cq[:, dep], -Cq[:, ind] @ r)
+        rho = rho.at[dep].set(rho_d, unique_indices=True)
+    rhs = Kv(rho)
+    z, _ = range_space.solve_augmented(lambda B: _solve_matrix(model, nm, B), Cq, rhs,
+                                       jnp.zeros(Cq.shape[0], r.dtype))  # fmt: skip
+    return (rho - z)[ind]

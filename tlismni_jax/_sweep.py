@@ -1,0 +1,354 @@
+"""`sweep`: a batch of simulations that differ in parameters or initial state, in one
+compiled call — `jax.vmap` of the whole of `simulate` (model construction, consistent
+initialization, the time loop), optionally sharded over several devices.
+
+Every member runs with `throw=False`: a member that fails carries its own result code,
+failed step and time, and the others are untouched (vmap keeps converged or failed members'
+carries fixed by `select`). Two consequences of vmapping `lax.while_loop`s, measured in
+`benchmarks/sweep.py`: each step's loops run until the slowest member of the batch has
+converged, and `lax.cond` becomes `select` (both branches are evaluated).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool
+
+from ._integrator.tlismni import TLISMNI
+from ._misc import is_concrete
+from ._model.model import Model
+from ._results import RESULTS
+from ._saveat import SaveAt
+from ._simulate import _integrate, _time_grid, check_values
+from ._solution import Solution
+
+_AXIS = "batch"
+
+
+class SweepError(RuntimeError):
+    """Members of a sweep failed. **Attributes:** `failed` (a list of
+    `(index, result, step, t)`, with `step = -1` for a failure of the initialization) and
+    `solution` (the whole [`SweepSolution`][], the members that succeeded included)."""
+
+    def __init__(self, solution: SweepSolution):
+        self.solution = solution
+        self.failed = solution.failures()
+        super().__init__(solution.summary(max_listed=10))
+
+
+class SweepSolution(eqx.Module):
+    """The batch of trajectories of a [`sweep`][]: the fields of [`Solution`][] with a
+    leading batch axis of size B (`q` is `(B, S, n)`, `result` holds B codes, ...).
+
+    **Fields:** `solution`: one batched `Solution`, whose fields `ts`, `q`, `qd`, `qdd`,
+    `lam`, `outer_iterations`, `inner_iterations`, `repartitioned`, `result`,
+    `failed_step`, `t_fail`, `final_state` are also attributes of the sweep solution;
+    `models`: the members' models, one batched `Model` (for post-processing under
+    `jax.vmap`, e.g. `jax.vmap(tj.midpoint_deflection)(sol.models, sol.q)`); `params`: the
+    swept parameters, `{name: (B, ...)}` (empty when only `q0`/`qd0` varied). A member
+    whose initialization failed (`RESULTS.inconsistent_initial_state` or `rank_deficient`)
+    has `failed_step = -1`, `t_fail = t0` and NaN trajectories.
+
+    **Methods:** `member(i)` (one member's `Solution`), `member_model(i)` (its `Model`),
+    `succeeded` (a `(B,)` mask), `failures()`, `summary()`, `raise_if_failed()`.
+    """
+
+    solution: Solution
+    models: Model
+    params: dict
+
+    ts = property(lambda self: self.solution.ts)
+    q = property(lambda self: self.solution.q)
+    qd = property(lambda self: self.solution.qd)
+    qdd = property(lambda self: self.solution.qdd)
+    lam = property(lambda self: self.solution.lam)
+    outer_iterations = property(lambda self: self.solution.outer_iterations)
+    inner_iterations = property(lambda self: self.solution.inner_iterations)
+    repartitioned = property(lambda self: self.solution.repartitioned)
+    result = property(lambda self: self.solution.result)
+    failed_step = property(lambda self: self.solution.failed_step)
+    t_fail = property(lambda self: self.solution.t_fail)
+    final_state = property(lambda self: self.solution.final_state)
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.failed_step.shape[0])
+
+    def __len__(self) -> int:
+        return self.batch_size
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.outer_iterations.shape[-1])
+
+    @property
+    def succeeded(self) -> Bool[Array, " B"]:
+        """Which members ran to t1 without a failure."""
+        return self.result == RESULTS.successful
+
+    def _index(self, i):
+        if not -self.batch_size <= i < self.batch_size:
+            raise IndexError(f"member {i} is out of range for a sweep of {self.batch_size}.")
+        return i
+
+    def member(self, i: int) -> Solution:
+        """Member `i`'s [`Solution`][] (what `simulate(..., throw=False)` returns for it)."""
+        i = self._index(i)
+        return jax.tree.map(lambda x: x[i], self.solution)
+
+    def member_model(self, i: int) -> Model:
+        """Member `i`'s `Model` (as its scene built it)."""
+        i = self._index(i)
+        return jax.tree.map(lambda x: x[i], self.models)
+
+    def failures(self) -> list[tuple[int, RESULTS, int, float]]:
+        """`(index, result, failed_step, t_fail)` of every failed member (concrete only)."""
+        codes = np.asarray(self.result._value)
+        ok = codes == np.asarray(RESULTS.successful._value)
+        steps, ts = np.asarray(self.failed_step), np.asarray(self.t_fail)
+        return [(int(i), jax.tree.map(lambda x: x[i], self.result), int(steps[i]), float(ts[i]))
+                for i in np.nonzero(~ok)[0]]  # fmt: skip
+
+    def _label(self, i):
+        parts = []
+        for k, v in self.params.items():
+            a = np.asarray(v[i])
+            parts.append(f"{k}={a.item():.6g}" if a.ndim == 0 else f"{k}={a.tolist()}")
+        return f"member {i}" + (f" ({', '.join(parts)})" if parts else "")
+
+    def summary(self, max_listed: int = 20) -> str:
+        """A line per failed member (up to `max_listed`) after a count, e.g.
+        `"sweep of 4 members: 3 succeeded, 1 failed\\n  member 3 (g=1e+07): The outer loop
+        ... (step 0, from t = 0 s)"`."""
+        failed = self.failures()
+        B = self.batch_size
+        lines = [f"sweep of {B} member{'s' * (B != 1)}: {B - len(failed)} succeeded, "
+                 f"{len(failed)} failed"]  # fmt: skip
+        for i, result, step, t in failed[:max_listed]:
+            where = "at initialization" if step < 0 else f"step {step}, from t = {t:.6g} s"
+            lines.append(f"  {self._label(i)}: {RESULTS[result]} ({where})")
+        if len(failed) > max_listed:
+            lines.append(f"  ... and {len(failed) - max_listed} more (sol.failures() lists all)")
+        return "\n".join(lines)
+
+    def raise_if_failed(self) -> SweepSolution:
+        """Raise [`SweepError`][] listing the failed members, if any; else return `self`."""
+        if not bool(np.all(np.asarray(self.succeeded))):
+            raise SweepError(self)
+        return self
+
+
+# ---- input handling ---------------------------------------------------------------------------
+
+
+def _batch_size(params, q0, qd0):
+    sizes = {}
+    for name, v in params.items():
+        shape = jnp.shape(v)
+        if len(shape) < 1:
+            raise ValueError(f"params[{name!r}] must have a leading batch axis (one value per "
+                             "member); put shared values in fixed=.")  # fmt: skip
+        if not jnp.issubdtype(jnp.result_type(v), jnp.inexact):
+            raise ValueError(f"params[{name!r}] must be a float array; integer or structural "
+                             "keywords (n_elements, element) go in fixed= (they fix the program's "
+                             "shapes).")  # fmt: skip
+        sizes[f"params[{name!r}]"] = shape[0]
+    for name, v in (("q0", q0), ("qd0", qd0)):
+        ndim = None if v is None else jnp.ndim(v)
+        if ndim == 2:
+            sizes[name] = jnp.shape(v)[0]
+        elif ndim not in (None, 1):
+            raise ValueError(f"{name} must have shape (n,) (shared) or (B, n) (one per member); "
+                             f"got {jnp.shape(v)}.")  # fmt: skip
+    if not sizes:
+        raise ValueError("Nothing to sweep: give params={name: (B,) array} and/or a batch of "
+                         "initial states q0/qd0 of shape (B, n).")  # fmt: skip
+    if len(set(sizes.values())) != 1:
+        raise ValueError(f"The batch sizes disagree: {sizes}. Every swept parameter and "
+                         "batched q0/qd0 needs the same leading size B.")  # fmt: skip
+    B = next(iter(sizes.values()))
+    if B < 1:
+        raise ValueError("The batch is empty (B = 0).")
+    return B
+
+
+def _check_finite(named):
+    """NaN/Inf in the swept inputs (concrete): a ValueError naming the members."""
+    for name, v in named:
+        if v is None or not is_concrete(v):
+            continue
+        a = np.asarray(v)
+        if a.ndim == 1 and name in ("q0", "qd0"):  # shared by all members
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"{name} contains NaN or Inf.")
+            continue
+        rows = np.nonzero(~np.isfinite(a.reshape(a.shape[0], -1)).all(axis=1))[0]
+        if rows.size:
+            raise ValueError(f"{name} is not finite for members {rows[:10].tolist()}"
+                             f"{' ...' * (rows.size > 10)}; every swept value must be finite.")
+
+
+def _resolve_devices(devices):
+    if devices is None:
+        return None
+    if isinstance(devices, str):
+        if devices != "all":
+            raise ValueError(f'devices must be None, "all" or a list of jax devices; got '
+                             f"{devices!r}.")  # fmt: skip
+        devices = jax.devices()
+    devices = list(devices)
+    if not devices:
+        raise ValueError("devices is empty.")
+    return jax.sharding.Mesh(np.array(devices), (_AXIS,))
+
+
+# ---- the compiled program ---------------------------------------------------------------------
+
+
+def _member(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, p, q0, qd0):
+    """One member: build, check (q0/qd0 shapes at trace time), initialize, integrate.
+    Returns (model, solution)."""
+    model = scene(**fixed, **p) if callable(scene) and not isinstance(scene, Model) else scene
+    model = check_values(model, q0, qd0)
+    state0, init_result = solver.init(model, t0, q0, qd0)
+    sol = _integrate(model, solver, state0, dt, last_dt, n_steps, saveat)
+    init_ok = init_result == RESULTS.successful
+    nan = lambda x: jnp.where(init_ok, x, jnp.nan)  # noqa: E731
+    return model, eqx.tree_at(
+        lambda s: (s.ts, s.q, s.qd, s.qdd, s.lam, s.result, s.failed_step, s.t_fail),
+        sol,
+        (nan(sol.ts), nan(sol.q), nan(sol.qd), nan(sol.qdd), nan(sol.lam),
+         RESULTS.where(init_ok, sol.result, init_result),
+         jnp.where(init_ok, sol.failed_step, -1),
+         jnp.where(init_ok, sol.t_fail, jnp.asarray(t0, sol.t_fail.dtype))),
+    )  # fmt: skip
+
+
+@eqx.filter_jit
+def _sweep_program(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, params, q0, qd0,
+                   mesh):  # fmt: skip
+    """vmap of `_member` over the batched inputs; with `mesh`, a `shard_map` over its one axis
+    around it (each device runs the vmapped program on its slice of the batch)."""
+    q_axis = None if q0 is None or q0.ndim == 1 else 0
+    qd_axis = None if qd0 is None or qd0.ndim == 1 else 0
+    # The unbatched array inputs travel as explicit arguments (replicated under shard_map).
+    shared_dyn, shared_static = eqx.partition((scene, fixed, solver), eqx.is_array)
+
+    def batch(shared_dyn, params, q0, qd0):
+        scene_, fixed_, solver_ = eqx.combine(shared_dyn, shared_static)
+        one = lambda p, a, b: _member(scene_, fixed_, solver_, t0, dt, last_dt, n_steps,  # noqa: E731
+                                      saveat, p, a, b)  # fmt: skip
+        return jax.vmap(one, in_axes=(0, q_axis, qd_axis))(params, q0, qd0)
+
+    if mesh is None:
+        return batch(shared_dyn, params, q0, qd0)
+    P = jax.sharding.PartitionSpec
+    spec = lambda axis: P(_AXIS) if axis == 0 else P()  # noqa: E731
+    sharded = jax.shard_map(batch, mesh=mesh,
+                            in_specs=(P(), P(_AXIS), spec(q_axis), spec(qd_axis)),
+                            out_specs=P(_AXIS), check_vma=False)  # fmt: skip
+    return sharded(shared_dyn, params, q0, qd0)
+
+
+def _pad(x, pad):
+    """Append `pad` copies of the last member (a valid model, unlike zeros)."""
+    return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+
+
+# ---- public entry point -----------------------------------------------------------------------
+
+
+def sweep(
+    scene: Callable[..., Model] | Model,
+    params: Mapping | None = None,
+    solver: TLISMNI | None = None,
+    t0=0.0,
+    t1=1.0,
+    dt=1e-3,
+    *,
+    saveat: SaveAt = SaveAt(),
+    q0=None,
+    qd0=None,
+    fixed: Mapping | None = None,
+    devices=None,
+    throw: bool = False,
+) -> SweepSolution:
+    """Simulate a batch of B scenes that differ in parameters and/or initial state, as one
+    compiled program (`jax.vmap` of [`simulate`][] per member).
+
+    **Arguments:**
+
+    - `scene`: builds a member's model, `scene(**fixed, **params_i) -> Model` — e.g.
+      `tlismni_jax.scenes.flexible_pendulum` — or a `Model` (then only `q0`/`qd0` vary).
+      The function is part of the compiled program's identity: pass the same function
+      object to reuse a compilation (a new lambda per call compiles anew).
+    - `params`: `{name: array (B, ...)}`: the swept float keywords of `scene`, one row per
+      member (for a grid, flatten it: `E, a = np.meshgrid(...); {"young": E.ravel(),
+      "initial_angle": a.ravel()}`).
+    - `solver`: default `TLISMNI()`, shared by all members.
+    - `t0`, `t1`, `dt`, `saveat`: as in `simulate` (the same time grid for every member).
+    - `q0`, `qd0`: initial coordinates/velocities overriding the models': shape `(n,)`
+      (shared) or `(B, n)` (one per member); made consistent per member.
+    - `fixed`: other keywords of `scene`, the same for all members. Integers and strings
+      (`n_elements`, `element`) belong here: they fix the program's shapes.
+    - `devices`: `None` (default): the default device. `"all"` or a list of devices: the
+      batch axis is sharded over a 1-D `jax.sharding.Mesh` of them (`shard_map` with
+      `PartitionSpec("batch")`, outputs `NamedSharding`-ed the same way); B is padded to a
+      multiple of the device count with copies of the last member, and the padding is
+      stripped. Results equal the unsharded run's. Several hosts: start every process with
+      `jax.distributed.initialize(coordinator_address, num_processes, process_id)` (or
+      without arguments on a managed cluster), then call `sweep(..., devices="all")` with
+      the same inputs on every process: `jax.devices()` then lists every host's devices and
+      each host runs its slice of the batch. The outputs are global arrays; gather them onto
+      every host with `jax.experimental.multihost_utils.process_allgather(sol)` before
+      `np.asarray` or `sol.member(i)`.
+    - `throw`: `False` (default): return every member, failed ones marked (`sol.succeeded`,
+      `sol.summary()`, `sol.raise_if_failed()`). `True`: raise [`SweepError`][] listing the
+      failed members (the whole solution is attached to it).
+
+    **Returns:** a [`SweepSolution`][].
+
+    Invalid values (a NaN parameter) are a `ValueError` naming the members; non-physical
+    ones (a negative density) fail the compiled checks of `simulate` for the whole batch.
+    Cost: every step's loops run until the slowest member of the batch has converged, so a
+    member that needs many iterations sets the pace of all; once a member has failed, its
+    later steps are of zero length (and discarded) and cost next to nothing.
+    """
+    solver = TLISMNI() if solver is None else solver
+    if not isinstance(saveat, SaveAt):
+        raise ValueError(f"saveat must be a tlismni_jax.SaveAt; got {type(saveat).__name__}.")
+    params = {} if params is None else dict(params)
+    fixed = {} if fixed is None else dict(fixed)
+    if isinstance(scene, Model):
+        if params or fixed:
+            raise ValueError("scene is a Model: there are no keywords to sweep; pass the scene "
+                             "function (e.g. tj.scenes.rigid_pendulum) to sweep parameters.")
+    elif callable(scene):
+        if clash := set(params) & set(fixed):
+            raise ValueError(f"keywords {sorted(clash)} are both swept and fixed.")
+    else:
+        raise ValueError(f"scene must be a function returning a Model, or a Model; got "
+                         f"{type(scene).__name__}.")  # fmt: skip
+    B = _batch_size(params, q0, qd0)
+    params = {k: jnp.asarray(v) for k, v in params.items()}
+    q0 = None if q0 is None else jnp.asarray(q0)
+    qd0 = None if qd0 is None else jnp.asarray(qd0)
+    _check_finite([*((f"params[{k!r}]", v) for k, v in params.items()), ("q0", q0), ("qd0", qd0)])
+    t0, dt, n_steps, last_dt = _time_grid(t0, t1, dt)
+
+    mesh = _resolve_devices(devices)
+    pad = 0 if mesh is None else -B % mesh.devices.size
+    padded = lambda v: v if v is None or v.ndim == 1 else _pad(v, pad)  # noqa: E731
+    run_params = {k: _pad(v, pad) for k, v in params.items()}
+    run_q0, run_qd0 = padded(q0), padded(qd0)
+    models, sol = _sweep_program(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat,
+                                 run_params, run_q0, run_qd0, mesh)  # fmt: skip
+    if pad:
+        models, sol = jax.tree.map(lambda x: x[:B], (models, sol))
+    out = SweepSolution(solution=sol, models=models, params=params)
+    return out.raise_if_failed() if throw else out
