@@ -62,6 +62,7 @@ def test_long_run_1000_periods(pendulum):
     _check_long_run(pendulum, 1000)
 
 
+@pytest.mark.slow  # the suite's time budget (15 min on 2 cores); run with -m slow
 def test_tolerance_1e_13_converges_and_agrees(pendulum):
     """rtol = atol = 1e-13 in float64 (a few hundred ulps of q̈ ~ 10 m/s²): every step
     converges (to the tolerance or the round-off floor), and the trajectory agrees with the

@@ -73,6 +73,7 @@ def test_rigid_pendulum_gradients_match_finite_differences(rigid):
     check(*rigid, RIGID_P, RIGID_NAMES, rel=[1e-4, 1e-4, 1e-4, 1e-3])
 
 
+@pytest.mark.slow  # the suite's time budget (15 min on 2 cores); run with -m slow
 def test_hht_checkpointed_gradient_matches_finite_difference():
     """HHT carries the eq.-5 accelerations of the previous step, so the history term is
     differentiated too; `checkpoint` recomputes steps in the backward pass."""

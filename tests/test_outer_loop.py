@@ -48,6 +48,7 @@ def test_newton_solves_the_same_steps_in_fewer_iterations(cable):
     assert mean(runs["anderson"]) <= mean(fixed)
 
 
+@pytest.mark.slow  # the suite's time budget (15 min on 2 cores); run with -m slow
 def test_newton_converges_where_the_fixed_point_diverges(cable):
     """dt = 4e-3, 16× the fixed point's limit: it fails (a result code, not a silent NaN);
     Newton (the banded structured matrix, and the exact Jacobian of one iteration) and
