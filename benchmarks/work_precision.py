@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -76,6 +77,32 @@ def timed(fn, repeat=1, budget_s=float("inf")):
     return out, max(first - run, 0.0), run
 
 
+#: Error levels (m) of the matched-accuracy table.
+LEVELS = (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8)
+
+
+def time_at(rows, scene, method, error):
+    """A method's run time at `error`: linear interpolation of log(run time) against
+    log(error) between its measured points (sorted by error); None outside their range (no
+    extrapolation) or with fewer than two points."""
+    r = sorted((r for r in rows if r["scene"] == scene and r["method"] == method),
+               key=lambda r: r["error"])  # fmt: skip
+    le = np.log([x["error"] for x in r])
+    if len(r) < 2 or not le[0] <= np.log(error) <= le[-1]:
+        return None
+    return float(np.exp(np.interp(np.log(error), le, np.log([x["run_s"] for x in r]))))
+
+
+def matched_accuracy(rows, scene, levels=LEVELS, reference="Adams adaptive"):
+    """{method: [its run time / the reference's run time at each error level, or None]}."""
+    t_ref = [time_at(rows, scene, reference, e) for e in levels]
+    out = {}
+    for method in dict.fromkeys(r["method"] for r in rows if r["scene"] == scene):
+        ts = [time_at(rows, scene, method, e) for e in levels]
+        out[method] = [None if t is None or tr is None else t / tr for t, tr in zip(ts, t_ref)]
+    return out
+
+
 def diffrax_evals(sol, stages):
     return int(sol.num_steps) * stages
 
@@ -119,7 +146,7 @@ def methods(scene, quick):
             return s, int(s.outer_iterations)
 
         out.append((f"TLISMNI adaptive ({outer})", "tlismni", tol, adaptive))
-    for tol in tols:
+    for tol in ([1e-3] if not quick else []) + tols:  # 1e-3: the table's loosest level
         def adams(tol=tol):
             s = tj.simulate_adams(model, 0.0, t1, ts=ts, rtol=jnp.asarray(tol),
                                   atol=jnp.asarray(tol))  # fmt: skip
@@ -176,7 +203,9 @@ def main(argv=None):
         print(f"{scene}: reference in {time.perf_counter() - t:.1f} s", flush=True)
         for label, family, param, fn in runs:
             try:
-                (sol, evals), compile_s, run_s = timed(fn)
+                # the fastest of up to 3 timed calls (a loaded machine's spikes), one when
+                # a call takes 2 s or more
+                (sol, evals), compile_s, run_s = timed(fn, repeat=3, budget_s=2.0)
                 y = observe(model, sol)
                 r = ref[-y.shape[0]:]  # adaptive TLISMNI saves from the first step on
                 err = float(np.max(np.linalg.norm(y - r, axis=-1)))
@@ -210,10 +239,23 @@ def main(argv=None):
             print(f"  {scene:6s} {r['method']:28s} {r['param']:9.2e} error {r['error']:9.2e}"
                   f"  × {ratio:6.2f}")  # fmt: skip
 
+    print("\nrun time / adaptive Adams' run time at matched accuracy (each method's log run "
+          "time interpolated linearly in log error between its measured points, no "
+          "extrapolation: '-' outside its range; > 1: slower than Adams)")
+    matched = {}
+    for scene in args.scenes:
+        matched[scene] = table = matched_accuracy(rows, scene)
+        print(f"  {scene:6s} {'error (m) ≈':28s}" + "".join(f"{e:>8.0e}" for e in LEVELS))
+        for method, ratios in table.items():
+            print(f"         {method:28s}" + "".join("       -" if x is None else f"{x:8.2f}"
+                                                  for x in ratios))  # fmt: skip
+
     OUT.mkdir(exist_ok=True)
-    meta = dict(machine=platform.machine(), device=str(jax.devices()[0]), jax=jax.__version__)
+    meta = dict(machine=platform.machine(), device=str(jax.devices()[0]), jax=jax.__version__,
+                cpu_count=os.cpu_count(), load_average_1_5_15=os.getloadavg())
     (OUT / "work_precision.json").write_text(json.dumps(dict(meta=meta, rows=rows,
-                                                             summary=summary), indent=1))
+                                                             summary=summary, levels=LEVELS,
+                                                             matched=matched), indent=1))
     plot(rows, args.scenes, OUT / "work_precision.png")
     print(f"\nwrote {OUT / 'work_precision.json'} and {OUT / 'work_precision.png'}")
 

@@ -217,8 +217,9 @@ def simulate_diffrax(
 
     model = check_values(model, q0, qd0)
     dtype = model.dtype
+    # a concrete t0 as the Python float `simulate` passes: its compiled initialization is reused
+    state0, result = initial_state(model, tl, float(t0) if is_concrete(t0) else t0, q0, qd0)
     t0, t1 = jnp.asarray(t0, dtype), jnp.asarray(t1, dtype)
-    state0, result = initial_state(model, tl, t0, q0, qd0)
     state0 = check_init_result(result, state0)
     dt0 = None if dt0 is None else jnp.asarray(dt0, dtype)
     return _solve(model, tl, state0, solver, t0, t1, dt0, ts.astype(dtype), stepsize_controller,
