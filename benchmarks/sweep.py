@@ -2,7 +2,7 @@
 
     python benchmarks/sweep.py [--quick] [--max-batch 4096] [--scenes rigid flexible]
                                [--steps-rigid 200] [--steps-flexible 100] [--loop-calls 16]
-                               [--name sweep]
+                               [--host-devices N] [--name sweep]
 
 Scenes:
 
@@ -26,6 +26,13 @@ of several runs is the estimate least disturbed by them, and the speed-up is als
 CPU seconds of this process (all threads), which the other jobs disturb less still.
 Throughput is system-steps per second: B × steps / run time.
 
+`--host-devices N` splits the CPU into N XLA devices
+(`XLA_FLAGS=--xla_force_host_platform_device_count=N`, set before JAX starts) and runs the
+sweep with `devices="all"`: the batch is sharded over them, one core each. The loop of single
+runs stays on one device — it has one member at a time to give each core. One XLA:CPU device
+runs a program's small operations on one core, so on a multi-core CPU this is how a sweep
+uses the other cores.
+
 vmap of `lax.while_loop` runs every member's loops until the slowest member of the batch
 has converged (converged members are frozen by select), and `lax.cond` becomes `select`:
 the table reports the mean outer iterations per member-step and the mean over steps of the
@@ -40,15 +47,24 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
-import numpy as np
+# --host-devices must reach XLA before JAX starts its CPU backend.
+_pre = argparse.ArgumentParser(add_help=False)
+_pre.add_argument("--host-devices", type=int, default=1)
+HOST_DEVICES = _pre.parse_known_args(sys.argv[1:])[0].host_devices
+if HOST_DEVICES > 1:
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_"
+                               f"device_count={HOST_DEVICES}").strip()  # fmt: skip
 
-import tlismni_jax as tj
+import equinox as eqx  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import tlismni_jax as tj  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results"
 SCENES = {
@@ -116,8 +132,10 @@ def measure_loop(single, angles):
 def measure_sweep(cfg, steps, B):
     dt = cfg["dt"]
     params = {"initial_angle": jnp.linspace(*ANGLES, B)}
+    devices = "all" if HOST_DEVICES > 1 else None
     call = lambda: tj.sweep(cfg["scene"], params, None, 0.0, steps * dt, dt,  # noqa: E731
-                            fixed=cfg["fixed"], saveat=tj.SaveAt(t1_only=True))  # fmt: skip
+                            fixed=cfg["fixed"], saveat=tj.SaveAt(t1_only=True),
+                            devices=devices)  # fmt: skip
     sol, compile_s, first, _ = timed(call)
     runs, cpus = [], []
     while not runs or (sum(runs) < REPEAT_BELOW_S and len(runs) < 3):  # the best of 1-3
@@ -144,6 +162,8 @@ def main():
     ap.add_argument("--steps-rigid", type=int, default=200)
     ap.add_argument("--steps-flexible", type=int, default=100)
     ap.add_argument("--loop-calls", type=int, default=16)
+    ap.add_argument("--host-devices", type=int, default=1,
+                    help="shard the sweep over N CPU devices (one core each)")
     ap.add_argument("--name", default="sweep")
     args = ap.parse_args()
     max_batch = min(args.max_batch, 16) if args.quick else args.max_batch
@@ -208,7 +228,8 @@ def main():
                         "cpu_count": os.cpu_count(), "devices": [str(d) for d in jax.devices()],
                         "jax": jax.__version__, "load_average_start": load_start,
                         "load_average_end": load_end},
-            "command": "python benchmarks/sweep.py" + (" --quick" if args.quick else ""),
+            "command": "python " + " ".join(["benchmarks/sweep.py", *sys.argv[1:]]),
+            "host_devices": HOST_DEVICES,
             "angles_rad": ANGLES, "loop_calls": args.loop_calls}  # fmt: skip
     path = OUT / f"{args.name}.json"
     path.write_text(json.dumps({**meta, "results": results}, indent=2) + "\n")

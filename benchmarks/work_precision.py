@@ -118,7 +118,7 @@ def methods(scene, quick):
         dts = [2e-3, 1e-3, 5e-4, 2.5e-4, 1.25e-4] if not quick else [2e-3, 1e-3]
         newton_dts = []
     else:
-        dts = [2.5e-5, 1.25e-5] if not quick else [2.5e-5]
+        dts = [1e-4, 5e-5, 2.5e-5, 1.25e-5] if not quick else [2.5e-5]  # fixed point: hω < 2
         newton_dts = [1e-3, 5e-4, 2.5e-4, 1.25e-4] if not quick else [5e-4]
     tols = [1e-4, 1e-6, 1e-8, 1e-10] if not quick else [1e-5, 1e-7]
 

@@ -1,34 +1,89 @@
 """Suite-wide settings: float64, enabled explicitly as the package does on import.
 
-No persistent XLA compilation cache by default: CI runs on a clean clone, where a cache could
-only share programs between the xdist workers and the processes the tests start. To reuse
-compilations between local runs, opt in by setting `JAX_COMPILATION_CACHE_DIR` yourself.
-Compiled programs are released after each test module (`_release_compiled_programs`)."""
+Compilation dominates the suite's time on CPU, so compiled programs are shared as widely as
+memory allows:
+
+- **In memory**, between the modules of one xdist worker: the programs are released only when
+  the process nears Linux's cap on memory maps (`_release_compiled_programs`).
+- **On disk**, between the workers and the processes the tests start (notebook kernels, CLI
+  subprocesses): a persistent XLA compilation cache in a fresh temporary directory per run,
+  removed at the end. CI runs on a clean clone, so nothing is carried over between runs; to
+  keep a cache between local runs, set `JAX_COMPILATION_CACHE_DIR` yourself (it is then
+  used and kept).
+"""
 
 import gc
 import os
+import shutil
+import tempfile
 
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
-if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-    jax.config.update(
-        "jax_persistent_cache_min_compile_time_secs",
-        float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")),
-    )
+
+_OWN_CACHE = "TLISMNI_TEST_OWN_XLA_CACHE"  # set when the run created (and will remove) the dir
+if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    # The xdist controller imports this module before it starts the workers, which inherit
+    # the environment: all of them, and their subprocesses, share this directory.
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="tlismni-jax-xla-cache-")
+    os.environ[_OWN_CACHE] = os.environ["JAX_COMPILATION_CACHE_DIR"]
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update(
+    "jax_persistent_cache_min_compile_time_secs",
+    float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")),
+)
+
+
+def pytest_unconfigure(config):
+    """The process that created the cache directory removes it (the controller under xdist:
+    its workers have finished by then)."""
+    own = os.environ.get(_OWN_CACHE)
+    if own and not hasattr(config, "workerinput"):
+        shutil.rmtree(own, ignore_errors=True)
+
+
+MAP_BUDGET = 20_000
+"""Release compiled programs once the process holds more memory maps than this: a third of
+Linux's default cap (vm.max_map_count = 65530), leaving room for the next module."""
+
+
+def _memory_maps():
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:  # not Linux: release after every module, as before
+        return None
 
 
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
-    """Free every compiled program after each test module. XLA's CPU backend maps each
-    executable's code into memory in many pieces (measured: ~600 memory maps per compiled
-    `simulate`, ~4000 per gradient program), and Linux caps a process at vm.max_map_count =
-    65530 maps. An xdist worker that runs many modules reached it: XLA then aborted while
-    compiling (SIGABRT) or segfaulted while loading an executable — the worker crashes of
-    stop 11 and of this session. `jax.clear_caches()` returns the maps (3294 → 847 after
-    three compilations); modules share compiled functions within themselves only."""
+    """Free the compiled programs after a test module when the process nears the cap on
+    memory maps. XLA's CPU backend maps each executable's code into memory in many pieces
+    (measured: ~600 memory maps per compiled `simulate`, ~4000 per gradient program), and Linux
+    caps a process at vm.max_map_count = 65530 maps. An xdist worker that ran many modules
+    reached it (stop 11): XLA then aborted while compiling (SIGABRT) or segfaulted while loading
+    an executable. `jax.clear_caches()` returns the maps (3294 → 847 after three compilations).
+    Releasing only past `MAP_BUDGET` keeps programs (and the small ones compiled for eager
+    operations) shared between modules until then."""
     yield
-    jax.clear_caches()
-    gc.collect()
+    maps = _memory_maps()
+    if maps is None or maps > MAP_BUDGET:
+        jax.clear_caches()
+        gc.collect()
+
+
+HEAVY_FIRST = (
+    "test_notebooks.py", "test_cli.py", "test_joints_forces.py", "test_banded.py",
+    "test_ancf.py", "test_gradients.py", "test_diffrax_baseline.py", "test_adams.py",
+)  # fmt: skip
+"""The modules that take longest (1.5–3 min each on 2 cores, `--durations`): run first.
+`--dist loadfile` hands whole modules to the workers in collection order, so a long module
+collected last would leave one worker running it alone at the end (the longest-first rule
+for scheduling jobs on a few machines)."""
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within modules

@@ -839,8 +839,8 @@ def _flexible_pendulum_figures(cfg: PaperConfig, curves: dict, mgl2: float):
     ax.plot(t_early, 1e3 * 9.81 * t_early**2 / 4, ":", color="0.4", lw=1.2,
             label="early-time free fall g t²/4")  # fmt: skip
     ax.set_title("Fig. 7 — mid-point transverse deformation: TLISMNI and explicit Adams\n"
-                 f"(8 elements; TLISMNI Newmark and HHT α=−0.1 at {h}, Adams adaptive, tol "
-                 f"{cfg.adams_tol:g}; 6 elements thin)", fontsize=10)  # fmt: skip
+                 f"(8 elements; TLISMNI {h}, Adams adaptive, tol {cfg.adams_tol:g}; 6 elements "
+                 "thin)", fontsize=10)  # fmt: skip
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("mid-point deflection δ (mm), along e_y × chord")
     ax.grid(alpha=0.3)
