@@ -30,8 +30,9 @@ Throughput is system-steps per second: B × steps / run time.
 (`XLA_FLAGS=--xla_force_host_platform_device_count=N`, set before JAX starts) and runs the
 sweep with `devices="all"`: the batch is sharded over them, one core each. The loop of single
 runs stays on one device — it has one member at a time to give each core. One XLA:CPU device
-runs a program's small operations on one core, so on a multi-core CPU this is how a sweep
-uses the other cores.
+runs a program's small operations on one core, so this is how a sweep would use the other
+cores; but with jaxlib 0.10.2 the sharded program hangs in XLA:CPU above small batches (2
+devices: rigid from B = 320, flexible from B = 16), so pass `--max-batch 256 --scenes rigid`.
 
 vmap of `lax.while_loop` runs every member's loops until the slowest member of the batch
 has converged (converged members are frozen by select), and `lax.cond` becomes `select`:

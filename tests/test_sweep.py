@@ -57,6 +57,17 @@ def test_members_equal_single_runs(swept):
         assert int(member.failed_step) == int(single.failed_step)
 
 
+def test_chunked_batch_equals_one_vmap(swept):
+    """`chunk_size=3` runs the 4 members as a `lax.map` over a chunk of 3 (the failing
+    member inside it) and a remainder of 1: each member's arithmetic is unchanged, so the
+    results equal the one-vmap sweep's bit for bit (measured), failure included."""
+    params = {"initial_angle": ANGLES, "g": G}
+    chunked = tj.sweep(tj.scenes.rigid_pendulum, params, None, 0.0, T1, DT, chunk_size=3)
+    for k in (*FIELDS, "failed_step"):
+        np.testing.assert_array_equal(getattr(chunked, k), getattr(swept, k), err_msg=k)
+    np.testing.assert_array_equal(chunked.succeeded, swept.succeeded)
+
+
 def test_failed_member_reported_alone(swept):
     ok = np.asarray(swept.succeeded)
     assert ok.tolist() == [i != FAILING for i in range(4)]
@@ -151,6 +162,7 @@ def test_sharded_over_two_devices_equals_unsharded(swept, tmp_path):
         (dict(params={"g": np.ones(2)}, fixed={"g": 9.81}), "both swept and fixed"),
         (dict(params={"g": np.ones(2)}, q0=np.zeros((2, 5))), r"shape \(7,\)"),
         (dict(params={"g": np.ones(2)}, devices="gpu"), "devices must be"),
+        (dict(params={"g": np.ones(2)}, chunk_size=0), "chunk_size must be"),
     ],
 )
 def test_bad_input(kwargs, match):

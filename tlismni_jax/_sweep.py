@@ -17,6 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from jaxtyping import Array, Bool
 
 from ._integrator.tlismni import TLISMNI
@@ -229,11 +230,19 @@ def _member(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, p, q0, qd0):
     )  # fmt: skip
 
 
+CPU_CHUNK_SIZE = 64
+"""Members vmapped together on a CPU (`sweep(chunk_size=None)`): larger batches run as a
+`lax.map` over chunks of this many. Measured on the 2-core CPU (rigid pendulum, 200 steps,
+B = 256): one vmap of all 256 members gives 32 000 member-steps/s, chunks of 64 give 60 000
+and chunks of 32 give 51 000 — a chunk's state stays in cache through its time loop."""
+
+
 @eqx.filter_jit
 def _sweep_program(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, params, q0, qd0,
-                   mesh):  # fmt: skip
-    """vmap of `_member` over the batched inputs; with `mesh`, a `shard_map` over its one axis
-    around it (each device runs the vmapped program on its slice of the batch)."""
+                   mesh, chunk_size):  # fmt: skip
+    """vmap of `_member` over the batched inputs (in chunks of `chunk_size` through
+    `lax.map` when the batch is larger); with `mesh`, a `shard_map` over its one axis around
+    it (each device runs the vmapped program on its slice of the batch)."""
     q_axis = None if q0 is None or q0.ndim == 1 else 0
     qd_axis = None if qd0 is None or qd0.ndim == 1 else 0
     # The unbatched array inputs travel as explicit arguments (replicated under shard_map).
@@ -243,7 +252,17 @@ def _sweep_program(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, param
         scene_, fixed_, solver_ = eqx.combine(shared_dyn, shared_static)
         one = lambda p, a, b: _member(scene_, fixed_, solver_, t0, dt, last_dt, n_steps,  # noqa: E731
                                       saveat, p, a, b)  # fmt: skip
-        return jax.vmap(one, in_axes=(0, q_axis, qd_axis))(params, q0, qd0)
+        xs = (params, q0 if q_axis == 0 else None, qd0 if qd_axis == 0 else None)
+        members = jax.tree.leaves(xs)[0].shape[0]
+        if chunk_size is None or members <= chunk_size:
+            return jax.vmap(one, in_axes=(0, q_axis, qd_axis))(params, q0, qd0)
+        # Chunks of `chunk_size` members, one after the other (the remainder vmapped apart).
+
+        def chunk_member(x):
+            p, a, b = x
+            return one(p, q0 if q_axis is None else a, qd0 if qd_axis is None else b)
+
+        return lax.map(chunk_member, xs, batch_size=chunk_size)
 
     if mesh is None:
         return batch(shared_dyn, params, q0, qd0)
@@ -276,6 +295,7 @@ def sweep(
     qd0=None,
     fixed: Mapping | None = None,
     devices=None,
+    chunk_size: int | None = None,
     throw: bool = False,
 ) -> SweepSolution:
     """Simulate a batch of B scenes that differ in parameters and/or initial state, as one
@@ -300,13 +320,24 @@ def sweep(
       batch axis is sharded over a 1-D `jax.sharding.Mesh` of them (`shard_map` with
       `PartitionSpec("batch")`, outputs `NamedSharding`-ed the same way); B is padded to a
       multiple of the device count with copies of the last member, and the padding is
-      stripped. Results equal the unsharded run's. Several hosts: start every process with
+      stripped. Results equal the unsharded run's. **CPU devices split from one CPU**
+      (`XLA_FLAGS=--xla_force_host_platform_device_count=N`) are for tests only: with
+      jaxlib 0.10.2 the sharded program hangs in XLA:CPU's runtime above small batches (2
+      devices: the rigid pendulum from B = 320, the 8-element cable from B = 16; every
+      thread idle, so no error is raised), although it gives 1.9× the one-device
+      throughput where it completes (rigid pendulum, B = 256). Several hosts: start every
+      process with
       `jax.distributed.initialize(coordinator_address, num_processes, process_id)` (or
       without arguments on a managed cluster), then call `sweep(..., devices="all")` with
       the same inputs on every process: `jax.devices()` then lists every host's devices and
       each host runs its slice of the batch. The outputs are global arrays; gather them onto
       every host with `jax.experimental.multihost_utils.process_allgather(sol)` before
       `np.asarray` or `sol.member(i)`.
+    - `chunk_size`: how many members run vmapped together; a larger batch (per device) runs
+      as a `lax.map` over chunks of this size (the results are the same). `None`
+      (default): `CPU_CHUNK_SIZE` = 64 on CPU devices, where a cache-sized chunk runs
+      faster (1.85× the throughput of one vmap of 256 rigid pendulums), and the whole
+      batch on accelerators.
     - `throw`: `False` (default): return every member, failed ones marked (`sol.succeeded`,
       `sol.summary()`, `sol.raise_if_failed()`). `True`: raise [`SweepError`][] listing the
       failed members (the whole solution is attached to it).
@@ -346,8 +377,13 @@ def sweep(
     padded = lambda v: v if v is None or v.ndim == 1 else _pad(v, pad)  # noqa: E731
     run_params = {k: _pad(v, pad) for k, v in params.items()}
     run_q0, run_qd0 = padded(q0), padded(qd0)
+    if chunk_size is None:
+        platforms = {d.platform for d in (jax.devices() if mesh is None else mesh.devices.flat)}
+        chunk_size = CPU_CHUNK_SIZE if platforms == {"cpu"} else None
+    elif not (isinstance(chunk_size, int) and chunk_size >= 1):
+        raise ValueError(f"chunk_size must be a positive integer or None; got {chunk_size!r}.")
     models, sol = _sweep_program(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat,
-                                 run_params, run_q0, run_qd0, mesh)  # fmt: skip
+                                 run_params, run_q0, run_qd0, mesh, chunk_size)  # fmt: skip
     if pad:
         models, sol = jax.tree.map(lambda x: x[:B], (models, sol))
     out = SweepSolution(solution=sol, models=models, params=params)
