@@ -58,11 +58,12 @@ def test_members_equal_single_runs(swept):
 
 
 def test_chunked_batch_equals_one_vmap(swept):
-    """`chunk_size=3` runs the 4 members as a `lax.map` over a chunk of 3 (the failing
-    member inside it) and a remainder of 1: each member's arithmetic is unchanged, so the
-    results equal the one-vmap sweep's bit for bit (measured), failure included."""
+    """`chunk_size=2` runs the 4 members as a `lax.map` over two vmapped chunks of 2 (the
+    failing member in the second): each member's arithmetic is unchanged, so the results
+    equal the one-vmap sweep's bit for bit (measured), failure included. (A remainder, e.g.
+    chunks of 3 and 1, is vmapped apart by `lax.map`: one more compiled member program.)"""
     params = {"initial_angle": ANGLES, "g": G}
-    chunked = tj.sweep(tj.scenes.rigid_pendulum, params, None, 0.0, T1, DT, chunk_size=3)
+    chunked = tj.sweep(tj.scenes.rigid_pendulum, params, None, 0.0, T1, DT, chunk_size=2)
     for k in (*FIELDS, "failed_step"):
         np.testing.assert_array_equal(getattr(chunked, k), getattr(swept, k), err_msg=k)
     np.testing.assert_array_equal(chunked.succeeded, swept.succeeded)
