@@ -547,19 +547,7 @@ class TLISMNI(eqx.Module):
             return self._project_newton(model, q0, t0, rank_ok)
         tol = self._constraint_tol(q0)
         step_tol = 8 * jnp.finfo(q0.dtype).eps * (1 + _inf_norm(q0))
-
-        def gauss_newton(carry):
-            q, C, it = carry
-            _, Cq = kin.constraints_and_jacobian(model, q, t0)
-            q = q - Cq.T @ dense.solve_dependent(Cq @ Cq.T, C)
-            return q, model.constraints(q, t0), it + 1
-
-        def off(carry):
-            q, C, it = carry
-            return (_inf_norm(C) > tol) & (it < 50) & jnp.all(jnp.isfinite(q)) & rank_ok
-
-        C0 = model.constraints(q0, t0)
-        q, C, _ = lax.while_loop(off, gauss_newton, (q0, C0, jnp.array(0)))
+        q = self._onto_manifold(model, q0, t0, rank_ok)
 
         def nearest(carry):
             q, _, _, it = carry
@@ -578,6 +566,25 @@ class TLISMNI(eqx.Module):
         C = model.constraints(q, t0)
         return q, w, (_inf_norm(C) <= tol) & jnp.all(jnp.isfinite(q))
 
+    def _onto_manifold(self, model, q0, t0, rank_ok):
+        """Minimum-norm Gauss–Newton steps q ← q − C_qᵀ(C_q C_qᵀ)⁻¹C from q0 until
+        ‖C‖∞ ≤ the constraint tolerance (at most 50; stopped by a non-finite q or
+        `rank_ok` false): a point on C(q, t0) = 0, not yet the nearest one."""
+        tol = self._constraint_tol(q0)
+
+        def gauss_newton(carry):
+            q, C, it = carry
+            _, Cq = kin.constraints_and_jacobian(model, q, t0)
+            q = q - Cq.T @ dense.solve_dependent(Cq @ Cq.T, C)
+            return q, model.constraints(q, t0), it + 1
+
+        def off(carry):
+            q, C, it = carry
+            return (_inf_norm(C) > tol) & (it < 50) & jnp.all(jnp.isfinite(q)) & rank_ok
+
+        C0 = model.constraints(q0, t0)
+        return lax.while_loop(off, gauss_newton, (q0, C0, jnp.array(0)))[0]
+
     def _project_newton(self, model, q0, t0, rank_ok):
         """`_project` on the dense path: Gauss–Newton onto the manifold, then Newton on the
         KKT conditions of min ½|q − q0|² subject to C(q, t0) = 0."""
@@ -588,18 +595,7 @@ class TLISMNI(eqx.Module):
         def finite(q):
             return jnp.all(jnp.isfinite(q)) & rank_ok
 
-        def gauss_newton(carry):
-            q, C, it = carry
-            _, Cq = kin.constraints_and_jacobian(model, q, t0)
-            q = q - Cq.T @ dense.solve_dependent(Cq @ Cq.T, C)
-            return q, model.constraints(q, t0), it + 1
-
-        def off(carry):
-            q, C, it = carry
-            return (_inf_norm(C) > tol) & (it < 50) & finite(q)
-
-        C0 = model.constraints(q0, t0)
-        q, _, _ = lax.while_loop(off, gauss_newton, (q0, C0, jnp.array(0)))
+        q = self._onto_manifold(model, q0, t0, rank_ok)
         Cq = kin.constraint_jacobian(model, q, t0)
         w = dense.solve_dependent(Cq @ Cq.T, Cq @ (q0 - q))  # least-squares multipliers
 
