@@ -257,7 +257,6 @@ def _sweep_program(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, param
         if chunk_size is None or members <= chunk_size:
             return jax.vmap(one, in_axes=(0, q_axis, qd_axis))(params, q0, qd0)
         # Chunks of `chunk_size` members, one after the other (the remainder vmapped apart).
-
         def chunk_member(x):
             p, a, b = x
             return one(p, q0 if q_axis is None else a, qd0 if qd_axis is None else b)
@@ -324,9 +323,9 @@ def sweep(
       (`XLA_FLAGS=--xla_force_host_platform_device_count=N`) are for tests only: with
       jaxlib 0.10.2 the sharded program hangs in XLA:CPU's runtime above small batches (2
       devices: the rigid pendulum from B = 320, the 8-element cable from B = 16; every
-      thread idle, so no error is raised), although it gives 1.9× the one-device
-      throughput where it completes (rigid pendulum, B = 256). Several hosts: start every
-      process with
+      thread idle, so no error is raised), although it doubles the throughput of one
+      unchunked vmap where it completes (rigid pendulum, B = 256). Several hosts: start
+      every process with
       `jax.distributed.initialize(coordinator_address, num_processes, process_id)` (or
       without arguments on a managed cluster), then call `sweep(..., devices="all")` with
       the same inputs on every process: `jax.devices()` then lists every host's devices and
