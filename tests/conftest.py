@@ -73,17 +73,3 @@ def _release_compiled_programs():
         jax.clear_caches()
         gc.collect()
 
-
-HEAVY_FIRST = (
-    "test_notebooks.py", "test_cli.py", "test_joints_forces.py", "test_banded.py",
-    "test_ancf.py", "test_gradients.py", "test_diffrax_baseline.py", "test_adams.py",
-)  # fmt: skip
-"""The modules that take longest (1.5–3 min each on 2 cores, `--durations`): run first.
-`--dist loadfile` hands whole modules to the workers in collection order, so a long module
-collected last would leave one worker running it alone at the end (the longest-first rule
-for scheduling jobs on a few machines)."""
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within modules
