@@ -56,36 +56,43 @@ def reference(adaptive_runs):
     return np.asarray(sol.q[-1]), np.asarray(sol.qd[-1])
 
 
+def fixed_runs(k):
+    """Order k at the two steps of N (each run is one compiled program: the number of steps
+    is static)."""
+    return {(k, n): tj.simulate_adams(pendulum(), t1=T, dt=T / n, order=k, ts=TS) for n in N}
+
+
 @pytest.fixture(scope="module")
-def fixed_runs():
-    return {(k, n): tj.simulate_adams(pendulum(), t1=T, dt=T / n, order=k, ts=TS)
-            for k in ORDERS for n in N}  # fmt: skip
+def fixed4():
+    return fixed_runs(4)
 
 
-@pytest.mark.parametrize("k", ORDERS)
-def test_fixed_step_mode_converges_at_its_order(fixed_runs, reference, k):
+# Order 2 is the slow variant: two more compiled programs (~16 s) for the same mode.
+@pytest.mark.parametrize("k", [pytest.param(2, marks=pytest.mark.slow), 4])  # ORDERS
+def test_fixed_step_mode_converges_at_its_order(reference, fixed4, k):
     """Halving h (0.3/40 → 0.3/80) divides the error at t1 by 2^k (reference: the adaptive
     mode at 1e-13). Measured: observed orders 2.10 (k = 2: errors 1.4e-3, 3.3e-4) and 4.12
     (k = 4: 5.6e-6, 3.2e-7). The bound ±0.25 on log2(e_h / e_{h/2}) − k: the next term of
     the error expansion is O(h ω) smaller, h ω ≈ 0.05 (ω ≈ 7 rad/s at the bottom of the
     swing), which shifts the observed order by about 0.1 at these steps. The force
     evaluations are 1 (at t0) + k(k−1) (start-up block) + 2 per later step."""
-    e = [error(fixed_runs[k, n], reference) for n in N]
+    runs = fixed4 if k == 4 else fixed_runs(k)
+    e = [error(runs[k, n], reference) for n in N]
     p = np.log2(e[0] / e[1])
     assert abs(p - k) < 0.25, (k, e, p)
     for n in N:
-        sol = fixed_runs[k, n]
+        sol = runs[k, n]
         assert sol.result == tj.RESULTS.successful
         assert int(sol.num_steps) == n and int(sol.num_rejected_steps) == 0
         assert int(sol.num_force_evaluations) == 1 + k * (k - 1) + 2 * (n - (k - 1))
 
 
 @pytest.mark.parametrize("mode", ["fixed", "adaptive"])
-def test_constraints_hold_at_the_saved_times(fixed_runs, adaptive_runs, mode):
+def test_constraints_hold_at_the_saved_times(fixed4, adaptive_runs, mode):
     """Position, velocity and acceleration constraints at every saved time: within the inner
     loop's tolerance (1e-12) and round-off. Reference: C = 0, C_q q̇ + C_t = 0,
     C_q q̈ = Q_d exactly (`tj.constraint_residuals`); energies are finite and defined."""
-    sol = fixed_runs[4, N[1]] if mode == "fixed" else adaptive_runs[1e-8]
+    sol = fixed4[4, N[1]] if mode == "fixed" else adaptive_runs[1e-8]
     np.testing.assert_allclose(sol.ts, TS, rtol=0, atol=1e-15)
     for level, r in tj.constraint_residuals(pendulum(), sol).items():
         assert float(np.max(r)) <= 1e-11, (level, np.max(r))

@@ -416,7 +416,8 @@ def test_cable_frequencies_euler_bernoulli():
     assert np.all(np.abs(err) < 1e-3), err
 
 
-@pytest.mark.parametrize("kind", ["planar_beam", "beam"])
+# The planar element is the slow variant (the 3-D beam, the paper's element, runs in CI).
+@pytest.mark.parametrize("kind", [pytest.param("planar_beam", marks=pytest.mark.slow), "beam"])
 def test_fully_parameterized_frequencies_timoshenko(kind):
     """Fully parameterized elements (shear deformation and rotary inertia): the first three
     bending frequencies against the Timoshenko cantilever with κ = 1 — the elements' linear

@@ -70,8 +70,10 @@ def test_range_space_solve_matches_dense_augmented():
     assert mu0.shape == (0,)
 
 
+# In CI the 3-D cable in Cholesky coordinates; the planar cable's sparse path also runs in
+# test_factor_once_gives_the_numbers_of_refactoring and test_gradient_through_the_sparse_path_...
 @pytest.mark.parametrize("element, cholesky", [
-    ("planar_cable", False), ("cable", True),
+    pytest.param("planar_cable", False, marks=pytest.mark.slow), ("cable", True),
     pytest.param("beam", False, marks=pytest.mark.slow),
 ])  # fmt: skip
 def test_sparse_path_matches_dense_path(element, cholesky):

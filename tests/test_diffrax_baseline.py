@@ -98,21 +98,31 @@ def test_diffrax_solution_satisfies_the_constraints(ode_solution):
     assert float(np.min(sol.rcond)) > 0.5  # the pivot node's block stays the identity
 
 
-def test_gradients_agree():
-    """The two diffrax adjoints agree (measured 2e-9 apart; bound 1e-7) and TLISMNI's
-    gradient at dt = 1.25e-4 is within its O(dt²) error of theirs (measured 1.0e-3)."""
-    g_rca = diffrax_gradient(diffrax.RecursiveCheckpointAdjoint())
-    g_bs = diffrax_gradient(diffrax.BacksolveAdjoint())
+@pytest.fixture(scope="module")
+def rca_gradient():
+    return diffrax_gradient(diffrax.RecursiveCheckpointAdjoint())
+
+
+def test_gradients_agree(rca_gradient):
+    """TLISMNI's gradient at dt = 1.25e-4 is within its O(dt²) error of diffrax's
+    (discretize-then-optimize, `RecursiveCheckpointAdjoint`; measured 1.0e-3)."""
     g_tl = tlismni_gradient(DT)
-    assert g_rca > 0 and abs(g_bs / g_rca - 1) < 1e-7, (g_rca, g_bs)
-    assert 0 < g_tl / g_rca - 1 < 2e-3, (g_tl, g_rca)
+    assert rca_gradient > 0 and 0 < g_tl / rca_gradient - 1 < 2e-3, (g_tl, rca_gradient)
+
+
+@pytest.mark.slow  # one more gradient program (~20 s); the RCA adjoint above covers the path
+def test_backsolve_adjoint_agrees(rca_gradient):
+    """diffrax's continuous adjoint (`BacksolveAdjoint`) through the constrained vector field
+    agrees with its discrete one (measured 2e-9 apart; bound 1e-7)."""
+    g_bs = diffrax_gradient(diffrax.BacksolveAdjoint())
+    assert abs(g_bs / rca_gradient - 1) < 1e-7, (rca_gradient, g_bs)
 
 
 @pytest.mark.slow
-def test_tlismni_gradient_converges_at_second_order():
+def test_tlismni_gradient_converges_at_second_order(rca_gradient):
     """TLISMNI's gradient error against the ODE's falls 4× per halving of dt (measured 4.13,
     4.04 from dt = 2.5e-4); Richardson extrapolation of the last two removes most of it."""
-    g_ode = diffrax_gradient(diffrax.RecursiveCheckpointAdjoint())
+    g_ode = rca_gradient
     g = np.array([tlismni_gradient(dt) for dt in (2 * DT, DT, DT / 2)])
     e = np.abs(g / g_ode - 1)
     assert np.all((3.7 <= e[:-1] / e[1:]) & (e[:-1] / e[1:] <= 4.4)), e

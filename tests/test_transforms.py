@@ -11,10 +11,6 @@ import tlismni_jax as tj
 T1, DT = 0.3, 5e-3
 
 
-def _final_z(model):
-    return tj.simulate(model, tj.TLISMNI(), 0.0, T1, DT).q[-1, 2]
-
-
 @pytest.fixture(scope="module")
 def model():
     return tj.scenes.rigid_pendulum()
@@ -26,21 +22,30 @@ def test_jit_matches_eager_call(model):
     np.testing.assert_allclose(jitted, direct.q, rtol=0, atol=1e-13)
 
 
-def test_vmap_over_initial_angle_matches_single_runs():
-    angles = jnp.array([0.0, 0.3, 0.6])
-    batched = jax.vmap(lambda a: tj.simulate(tj.scenes.rigid_pendulum(initial_angle=a),
-                                             tj.TLISMNI(), 0.0, T1, DT).q)(angles)  # fmt: skip
-    for k, a in enumerate(angles):
-        single = tj.simulate(tj.scenes.rigid_pendulum(initial_angle=float(a)), tj.TLISMNI(),
+ANGLES = (0.0, 0.3, 0.6, 0.6)  # rad; members 2 and 3 differ only in density
+DENSITIES = (7800.0, 7800.0, 7800.0, 2000.0)  # kg/m³
+
+
+@pytest.fixture(scope="module")
+def batched():
+    """One `jax.vmap` of `simulate` over the scene's initial angle and density together (one
+    compiled batched program serves both tests below)."""
+    run = lambda a, r: tj.simulate(tj.scenes.rigid_pendulum(initial_angle=a, density=r),  # noqa: E731
+                                   tj.TLISMNI(), 0.0, T1, DT).q  # fmt: skip
+    return np.asarray(jax.vmap(run)(jnp.array(ANGLES), jnp.array(DENSITIES)))
+
+
+def test_vmap_over_initial_angle_matches_single_runs(batched):
+    for k, a in enumerate(ANGLES[:3]):
+        single = tj.simulate(tj.scenes.rigid_pendulum(initial_angle=a), tj.TLISMNI(),
                              0.0, T1, DT).q  # fmt: skip
         np.testing.assert_allclose(batched[k], single, rtol=0, atol=1e-12)
 
 
-def test_vmap_over_mass_leaves_the_motion_unchanged():
-    """A pendulum's motion does not depend on its density (mass and inertia scale together)."""
-    densities = jnp.array([2000.0, 7800.0])
-    zs = jax.vmap(lambda r: _final_z(tj.scenes.rigid_pendulum(density=r)))(densities)
-    np.testing.assert_allclose(zs[0], zs[1], rtol=1e-10)
+def test_vmap_over_mass_leaves_the_motion_unchanged(batched):
+    """A pendulum's motion does not depend on its density (mass and inertia scale together):
+    the batch's members at 7800 and 2000 kg/m³ from the same angle."""
+    np.testing.assert_allclose(batched[3, -1, 2], batched[2, -1, 2], rtol=1e-10)
 
 
 @pytest.mark.slow  # fast coverage: test_gradients.py checks jax.jacfwd against FD too
