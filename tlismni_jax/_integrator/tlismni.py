@@ -593,8 +593,8 @@ class TLISMNI(eqx.Module):
         curvature ∇²(wᵀC) = ∂(C_q(q)ᵀw)/∂q once, by one forward-mode Jacobian (`jax.jacfwd`
         of q ↦ (C(q), C_q(q)ᵀw)): each call site of the constraints is traced and compiled
         anew, and a model with many joints (the 3-D zoo of `tests/test_joints_forces.py`,
-        n = 98) spent 19 s compiling a projection with five of them, and now spends about
-        half of that (measured with `jax.monitoring`'s compile events). The Gauss–Newton
+        n = 98) spent 18.5 s compiling a projection with five of them, and now spends 10 s
+        (wall time of a first jitted call). The Gauss–Newton
         iterations compute the curvature they do not use; at O(n) forward directions that
         costs a few microseconds, run once per simulation."""
         tol = self._constraint_tol(q0)
