@@ -256,9 +256,18 @@ def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
                     final_state=carry.state, failure_residual=carry.residual)  # fmt: skip
 
 
-@eqx.filter_jit
 def initial_state(model, solver, t0, q0, qd0):
-    """`solver.init`, compiled: a consistent initial state and its result code."""
+    """`solver.init`, compiled: a consistent initial state and its result code.
+
+    Compiled for `solver.for_init()`, the solver with the fields `init` does not read reset
+    to their defaults: solvers that differ only in their outer loop or tolerances (the
+    scene builder's default, a tight one for a reference, HHT in state-space form) share
+    one compilation per model structure (2–5 s each, 18 s for a model with many joints)."""
+    return _initial_state(model, solver.for_init(), t0, q0, qd0)
+
+
+@eqx.filter_jit
+def _initial_state(model, solver, t0, q0, qd0):
     return solver.init(model, t0, q0, qd0)
 
 

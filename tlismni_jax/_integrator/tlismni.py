@@ -642,6 +642,18 @@ class TLISMNI(eqx.Module):
         C = model.constraints(q, t0)
         return q, w, (_inf_norm(C) <= tol) & jnp.all(jnp.isfinite(q))
 
+    def for_init(self) -> TLISMNI:
+        """This solver with only what `init` reads: `inner_tol`, `rank_tol`,
+        `linear_solver`, `reuse_factorization`, and the integrator where it changes the
+        initial HHT history (HHT in the literal eq.-11 form). `init` gives the same state for
+        both; `tlismni_jax.simulate` compiles its initialization for this one, so solvers
+        that differ elsewhere share the compilation."""
+        eq11 = self.integrator.alpha != 0 and self.integrator.form == "eq11"
+        return TLISMNI(integrator=self.integrator if eq11 else Newmark(),
+                       inner_tol=self.inner_tol, rank_tol=self.rank_tol,
+                       linear_solver=self.linear_solver,
+                       reuse_factorization=self.reuse_factorization)  # fmt: skip
+
     def init(self, model, t0, q0=None, qd0=None) -> tuple[State, RESULTS]:
         """A consistent initial state from approximate q0, q̇0 (default: the model's).
 
