@@ -137,3 +137,19 @@ def test_outer_fixed_point_limit_is_reported(h_omega, converges):
     else:
         assert sol.result == tj.RESULTS.outer_max_iterations
         assert int(sol.failed_step) == 0
+
+
+def test_for_init_gives_the_same_initial_state():
+    """`simulate` compiles `init` for `solver.for_init()` (shared between solvers that differ
+    only in what `init` does not read): the state from an off-manifold q0 is the same, bit
+    for bit, as the full solver's own `init`."""
+    model = tj.scenes.rigid_pendulum()
+    q0 = model.q0 + 1e-3 * jnp.arange(model.n_coordinates)
+    solver = tj.TLISMNI(tj.HHT(alpha=-0.1), rtol=1e-11, atol=1e-11, outer="newton")
+    view = solver.for_init()
+    assert view == tj.TLISMNI().for_init() and view.outer == "fixed_point"
+    full, r_full = solver.init(model, 0.0, q0)
+    shared, r_shared = view.init(model, 0.0, q0)
+    assert r_full == r_shared == tj.RESULTS.successful
+    for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(shared)):
+        np.testing.assert_array_equal(a, b)
