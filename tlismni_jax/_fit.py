@@ -2,10 +2,10 @@
 
 The loss is a relative least-squares misfit between measurements and the simulation's
 prediction of them; its gradient comes from reverse-mode differentiation of `simulate`
-(implicit differentiation of every converged step), and optax minimizes it (L-BFGS with a
-zoom line search by default). Parameters are optimized in log space by default,
-θ = θ₀ exp(u): they stay positive, and every parameter has the same scale whatever its units
-(E ~ 10⁷ N/m² beside a damping time ~ 10⁻³ s).
+(implicit differentiation of every converged step), and L-BFGS minimizes it (optax's
+direction, a backtracking line search; or any optax optimizer). Parameters are optimized in
+log space by default, θ = θ₀ exp(u): they stay positive, and every parameter has the same
+scale whatever its units (E ~ 10⁷ N/m² beside a damping time ~ 10⁻³ s).
 """
 
 from __future__ import annotations
@@ -102,9 +102,12 @@ def fit(
     - `dt`: the time step.
     - `fixed`: other keyword arguments of `scene`, held fixed.
     - `solver`: default `TLISMNI()`.
-    - `optimizer`: an optax `GradientTransformation`; default `optax.lbfgs()`. Optimizers
-      that take extra arguments (L-BFGS's line search) receive `value`, `grad` and
-      `value_fn`.
+    - `optimizer`: None (default): L-BFGS, optax's `scale_by_lbfgs` direction with a
+      backtracking line search driven from Python (`_lbfgs`: one compiled program for the
+      loss and its gradient). Or any optax `GradientTransformation`, updated once per
+      iteration at the gradient; optimizers that take extra arguments (`optax.lbfgs()`'s
+      line search) receive `value`, `grad` and `value_fn`, and compile the gradient again
+      inside their own loop.
     - `transform`: `"log"` (θ = θ₀ eˣ, positive parameters; default) or `"linear"`
       (θ = θ₀ + |θ₀| x, or θ₀ + x when θ₀ = 0) — one for all, or `{name: transform}`.
     - `max_iterations`, `xtol`: stop after `max_iterations`, or when no parameter moved by
@@ -116,8 +119,6 @@ def fit(
     search step to a stiffness the step size cannot carry) counts as infinite loss, so the
     line search backs off from it; a failure at the starting guess is a `ValueError`.
     """
-    import optax
-
     if not params0:
         raise ValueError("params0 must name at least one parameter to fit.")
     fixed = dict(fixed or {})
@@ -141,7 +142,6 @@ def fit(
         raise ValueError(f"data: {np.shape(ts)[0]} times but y has {y.shape[0]} rows.")
     t0, t1, every = _sampling(ts, float(dt))
     solver = TLISMNI() if solver is None else solver
-    optimizer = optax.lbfgs() if optimizer is None else optimizer
     theta0 = {n: float(params0[n]) for n in names}
     scale = jnp.sum(y**2)
     if not float(scale) > 0:
@@ -166,72 +166,165 @@ def fit(
                              f"{y.shape}.")  # fmt: skip
         return pred, sol.result == RESULTS.successful
 
-    def loss_fn(u):
+    def loss_and_prediction(u):
         pred, ok = predict(u)
         misfit = jnp.sum((pred - y) ** 2) / scale
-        return jnp.where(ok, misfit, jnp.inf)
+        return jnp.where(ok, misfit, jnp.inf), pred
 
-    value_and_grad = optax.value_and_grad_from_state(loss_fn)
+    # The one compiled program of the fit: loss, prediction and gradient together. The
+    # optimizer's logic runs outside it (see `_lbfgs`), so the reverse-mode simulation is
+    # traced and compiled once, not once per call site of an in-graph line search.
+    value_and_grad = jax.jit(jax.value_and_grad(loss_and_prediction, has_aux=True))
 
-    @jax.jit
-    def update(u, state):
-        value, grad = value_and_grad(u, state=state)
+    def evaluate(u):
+        (value, pred), grad = value_and_grad(u)
         grad = jax.tree.map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grad)
-        updates, state = optimizer.update(grad, state, u, value=value, grad=grad,
-                                          value_fn=loss_fn)  # fmt: skip
-        return optax.apply_updates(u, updates), state, value
+        return float(value), pred, grad
 
     u = {n: jnp.zeros((), jnp.result_type(float)) for n in names}
-    # optax's initial state has weak-typed leaves (e.g. L-BFGS's line-search info) that the
-    # updated state lacks: made strong, `update` compiles once instead of again at iteration 2.
-    state = jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), optimizer.init(u))
-    predict_jit = jax.jit(predict)
-
     start = time.perf_counter()
-    initial_prediction, ok = predict_jit(u)
-    if not bool(ok):
+    value, initial_prediction, grad = evaluate(u)
+    first = time.perf_counter()
+    if not math.isfinite(value):
         raise ValueError(f"the simulation fails at the starting guess {theta0}: choose another "
                          "start, or a smaller dt.")  # fmt: skip
     initial_prediction = np.asarray(initial_prediction)
-    first = time.perf_counter()
-    jax.block_until_ready(update.lower(u, state).compile())
-    compile_time = time.perf_counter() - first + _compile_part(predict_jit, u, start, first)
+    compile_time = _compile_part(value_and_grad, u, start, first)
 
-    losses, history = [], {n: [theta0[n]] for n in names}
-    converged, it = False, 0
-    run_start = time.perf_counter()
-    for it in range(1, max_iterations + 1):
-        u_new, state, value = update(u, state)
-        losses.append(float(value))
-        step = max(float(jnp.abs(u_new[n] - u[n])) for n in names)
-        u = u_new
+    losses, history = [value], {n: [theta0[n]] for n in names}
+
+    def record(it, u, value):
         params = {n: float(v) for n, v in to_params(u).items()}
         for n in names:
             history[n].append(params[n])
+        losses.append(value)
         if callback is not None:
-            callback(it, float(value), params)
-        if not all(math.isfinite(p) for p in params.values()):
-            break
-        if step <= xtol:
-            converged = True
-            break
-    prediction = np.asarray(predict_jit(u)[0])
-    final_loss = float(np.sum((prediction - np.asarray(y)) ** 2) / float(scale))
-    losses.append(final_loss)
+            callback(it, value, params)
+        return params
+
+    run_start = time.perf_counter()
+    if optimizer is None:
+        u, value, pred, it, converged, message = _lbfgs(
+            evaluate, u, value, initial_prediction, grad, max_iterations, xtol, record)
+    else:
+        u, value, pred, it, converged, message = _optax(
+            optimizer, loss_and_prediction, evaluate, u, value, initial_prediction, grad,
+            max_iterations, xtol, record)  # fmt: skip
     run_time = time.perf_counter() - run_start
-    params = {n: float(v) for n, v in to_params(u).items()}
-    message = (f"converged: parameters changed by <= {xtol:g} (relative) at iteration {it}"
-               if converged else f"stopped after {it} iterations without converging")  # fmt: skip
     return FitResult(
-        params=params, initial=theta0, loss=final_loss, losses=np.asarray(losses),
-        history={n: np.asarray(v) for n, v in history.items()}, iterations=it,
-        converged=converged, message=message, compile_time=compile_time, run_time=run_time,
-        prediction=prediction, initial_prediction=initial_prediction,
+        params={n: float(v) for n, v in to_params(u).items()}, initial=theta0, loss=value,
+        losses=np.asarray(losses), history={n: np.asarray(v) for n, v in history.items()},
+        iterations=it, converged=converged, message=message, compile_time=compile_time,
+        run_time=run_time, prediction=np.asarray(pred), initial_prediction=initial_prediction,
     )  # fmt: skip
 
 
+ARMIJO = 1e-4
+"""Sufficient decrease of the backtracking line search: L(u + s d) ≤ L(u) + ARMIJO s ∇L·d."""
+MAX_BACKTRACKS = 40
+
+
+def _vdot(a, b):
+    return float(sum(jnp.vdot(a[k], b[k]) for k in a))
+
+
+def _max_abs(a):
+    return max(float(jnp.max(jnp.abs(v))) for v in a.values())
+
+
+def _lbfgs(evaluate, u, value, pred, grad, max_iterations, xtol, record):
+    """L-BFGS: the direction from optax's `scale_by_lbfgs` (the two-loop recursion over the
+    last 10 steps), the step from a backtracking line search (sufficient decrease, quadratic
+    interpolation safeguarded to [0.1, 0.5] of the last trial, halving at a failed
+    simulation). Without curvature pairs yet (the first iteration, or after a restart) the
+    direction is the steepest descent scaled to a unit step in the largest component: in
+    log-parameters a factor e, which the line search shortens as needed.
+
+    Our own loop rather than `optax.lbfgs`: its zoom line search evaluates the loss and
+    gradient at two call sites inside a compiled `while_loop` (and `value_and_grad_from_state`
+    at a third), and each call site compiles the whole reverse-mode simulation anew — three
+    copies, ~3× the compile time of the single program `evaluate` runs here. Each trial
+    point is one call of that program; the curvature pairs come only from accepted steps."""
+    import optax
+
+    lbfgs = optax.scale_by_lbfgs()
+    precondition = jax.jit(lbfgs.update)
+    state, fresh = lbfgs.init(u), True
+
+    def direction(state, fresh):
+        p, new_state = precondition(grad, state, u)  # noqa: B023
+        if fresh:
+            p = jax.tree.map(lambda x: x / max(_max_abs(p), 1e-300), p)
+        d = jax.tree.map(jnp.negative, p)
+        return d, _vdot(grad, d), new_state  # noqa: B023
+
+    for it in range(1, max_iterations + 1):
+        d, slope, new_state = direction(state, fresh)
+        if not slope < 0:  # not a descent direction (a curvature pair with sᵀy ≤ 0): restart
+            d, slope, new_state = direction(lbfgs.init(u), True)
+        if not slope < 0:  # zero gradient: a stationary point
+            return u, value, pred, it - 1, True, f"converged: zero gradient at iteration {it - 1}"
+        state, fresh = new_state, False
+        s, size = 1.0, _max_abs(d)
+        for _ in range(MAX_BACKTRACKS):
+            if s * size <= xtol:  # no step longer than xtol decreases the loss
+                return (u, value, pred, it - 1, True,
+                        f"converged: parameters changed by <= {xtol:g} (relative) at "
+                        f"iteration {it - 1}")  # fmt: skip
+            trial = jax.tree.map(lambda a, b: a + s * b, u, d)  # noqa: B023
+            v_new, p_new, g_new = evaluate(trial)
+            if math.isfinite(v_new) and v_new <= value + ARMIJO * s * slope:
+                break
+            if math.isfinite(v_new):  # minimizer of the quadratic through L(u), slope, L(trial)
+                s_q = -slope * s**2 / (2 * (v_new - value - slope * s))
+                s = min(max(s_q, 0.1 * s), 0.5 * s)
+            else:
+                s = 0.5 * s
+        else:
+            return u, value, pred, it - 1, False, "the line search found no decrease"
+        u, value, pred, grad = trial, v_new, p_new, g_new
+        record(it, u, value)
+        if s * size <= xtol:
+            return (u, value, pred, it, True,
+                    f"converged: parameters changed by <= {xtol:g} (relative) at iteration {it}")
+    return u, value, pred, it, False, f"stopped after {it} iterations without converging"
+
+
+def _optax(optimizer, loss_and_prediction, evaluate, u, value, pred, grad, max_iterations,
+           xtol, record):  # fmt: skip
+    """A user's optax optimizer, one `update` per iteration at the gradient of `evaluate`.
+    Optimizers that take extra arguments (a line search) receive `value`, `grad` and
+    `value_fn`; a line search inside `update` compiles the simulation's gradient again."""
+    import optax
+
+    def loss_fn(u):
+        return loss_and_prediction(u)[0]
+
+    @jax.jit
+    def update(u, state, value, grad):
+        updates, state = optimizer.update(grad, state, u, value=value, grad=grad,
+                                          value_fn=loss_fn)  # fmt: skip
+        return optax.apply_updates(u, updates), state
+
+    # optax's initial state has weak-typed leaves (e.g. L-BFGS's line-search info) that the
+    # updated state lacks: made strong, `update` compiles once instead of again at iteration 2.
+    state = jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), optimizer.init(u))
+    for it in range(1, max_iterations + 1):
+        u_new, state = update(u, state, jnp.asarray(value), grad)
+        step = _max_abs(jax.tree.map(jnp.subtract, u_new, u))
+        u = u_new
+        value, pred, grad = evaluate(u)
+        params = record(it, u, value)
+        if not all(math.isfinite(p) for p in jax.tree.leaves(params)):
+            break
+        if step <= xtol:
+            return (u, value, pred, it, True,
+                    f"converged: parameters changed by <= {xtol:g} (relative) at iteration {it}")
+    return u, value, pred, it, False, f"stopped after {it} iterations without converging"
+
+
 def _compile_part(fn, u, start, first):
-    """Compile time of the first `predict` call: its total time minus one more run."""
+    """Compile time of the first call of `fn`: its total time minus one more run."""
     t = time.perf_counter()
     jax.block_until_ready(fn(u))
     return max((first - start) - (time.perf_counter() - t), 0.0)
