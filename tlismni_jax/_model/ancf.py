@@ -179,6 +179,25 @@ def lame(young, nu, plane_stress):
     return lam, mu
 
 
+def _det(A):
+    """det A of a 2 × 2 or 3 × 3 matrix, written out (no LAPACK call per quadrature point)."""
+    if A.shape == (2, 2):
+        return A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+    return jnp.dot(A[0], jnp.cross(A[1], A[2]))
+
+
+def _inv(A):
+    """A⁻¹ of a 2 × 2 or 3 × 3 matrix by its adjugate: the reference Jacobians J₀ of the
+    quadrature points are well conditioned (straight elements: diagonal, |r₀ₓ| ≈ 1), and the
+    closed form vectorizes over the points where a batched LAPACK inverse does not."""
+    if A.shape == (2, 2):
+        adj = jnp.array([[A[1, 1], -A[0, 1]], [-A[1, 0], A[0, 0]]])
+        return adj / _det(A)
+    # rows of A⁻¹ · det A are the cross products of A's columns
+    c0, c1, c2 = A[:, 0], A[:, 1], A[:, 2]
+    return jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)]) / _det(A)
+
+
 def _svk(Ee, lam, mu):
     tr = jnp.trace(Ee)
     return 0.5 * lam * tr**2 + mu * jnp.sum(Ee * Ee)
@@ -320,7 +339,7 @@ class ANCFMesh(eqx.Module):
         """dV₀ / dV_local: det J₀ (continuum elements) or |r₀ₓ| (cable)."""
         J0 = self._J(e0_el, X, l)
         if self.element.fully_parameterized:
-            return jnp.linalg.det(J0)
+            return _det(J0)
         return jnp.linalg.norm(J0[:, 0])
 
     def mass_scalar(self) -> Float[Array, "k k"]:
@@ -390,7 +409,7 @@ class ANCFMesh(eqx.Module):
         with the Green axial strain ε = (|r_x|² − |r₀ₓ|²)/(2|r₀ₓ|²) (cable)."""
         if self.element.fully_parameterized:
             J, J0 = self._J(e, X, l), self._J(e0_el, X, l)
-            F = J @ jnp.linalg.inv(J0)
+            F = J @ _inv(J0)
             return 0.5 * (F.T @ F - jnp.eye(F.shape[0], dtype=F.dtype))
         (n2, k), (n2_0, k0) = self._cable_kinematics(e, X, l), self._cable_kinematics(e0_el, X, l)
         return jnp.concatenate([((n2 - n2_0) / (2 * n2_0))[None], k - k0])
@@ -541,7 +560,7 @@ class ANCFMesh(eqx.Module):
                              "gradients, so F is not defined; use a fully parameterized "
                              "element ('beam' or 'planar_beam').")  # fmt: skip
         e, e0_el, X, l = self._point_args(q_mesh, xi, y, z)
-        return self._J(e, X, l) @ jnp.linalg.inv(self._J(e0_el, X, l))
+        return self._J(e, X, l) @ _inv(self._J(e0_el, X, l))
 
     def area_ratio(self, q_mesh, xi, y=0.0, z=0.0):
         """da/dA of the cross-section through a material point by Nanson's formula,
