@@ -1,6 +1,7 @@
 """The TLISMNI step itself: eq. 8 at convergence, purity, partitioning, the predictor, HHT's
 two forms, consistent initialization."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -142,13 +143,14 @@ def test_outer_fixed_point_limit_is_reported(h_omega, converges):
 def test_for_init_gives_the_same_initial_state():
     """`simulate` compiles `init` for `solver.for_init()` (shared between solvers that differ
     only in what `init` does not read): the state from an off-manifold q0 is the same, bit
-    for bit, as the full solver's own `init`."""
+    for bit, as the full solver's own `init` (compiled here for the full solver itself: an
+    eager `init` call would run the shared program too)."""
     model = tj.scenes.rigid_pendulum()
     q0 = model.q0 + 1e-3 * jnp.arange(model.n_coordinates)
     solver = tj.TLISMNI(tj.HHT(alpha=-0.1), rtol=1e-11, atol=1e-11, outer="newton")
     view = solver.for_init()
     assert view == tj.TLISMNI().for_init() and view.outer == "fixed_point"
-    full, r_full = solver.init(model, 0.0, q0)
+    full, r_full = eqx.filter_jit(solver.init)(model, 0.0, q0)
     shared, r_shared = view.init(model, 0.0, q0)
     assert r_full == r_shared == tj.RESULTS.successful
     for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(shared)):

@@ -35,7 +35,7 @@ from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 from .._linalg import dense, range_space
-from .._misc import tol_floor
+from .._misc import is_concrete, tol_floor
 from .._results import RESULTS
 from .._system import kinematics as kin
 from . import implicit, newton
@@ -668,7 +668,16 @@ class TLISMNI(eqx.Module):
         decide on concrete values which equations to drop (`Model.constraint_rows`); for such
         a model the dropped equations are checked at the projected configuration too, since
         they follow from the kept ones only near the configuration they were decided at.
+
+        Called outside a transformation (concrete model and states), it runs compiled
+        (`tlismni_jax._simulate.initial_state`, shared with `simulate`): executed op by op,
+        the projection's loops cost seconds — 19 s against 2.6 s compiled for a 3-element
+        cable on the sparse path.
         """
+        if is_concrete(model, q0, qd0, t0):
+            from .._simulate import initial_state
+
+            return initial_state(model, self, t0, q0, qd0)
         q = model.q0 if q0 is None else jnp.asarray(q0, model.dtype)
         qd = model.qd0 if qd0 is None else jnp.asarray(qd0, model.dtype)
         t0 = jnp.asarray(t0, q.dtype)
