@@ -178,7 +178,7 @@ def _post(model, sol, summary: bool):
             fc=-Cq.T @ lam,
         )
 
-    out = jax.vmap(one)(sol.ts, sol.q, sol.qd, sol.qdd, sol.lam)
+    out = jax.jit(jax.vmap(one))(sol.ts, sol.q, sol.qd, sol.qdd, sol.lam)  # one program
     out["energies"] = tj.energies(model, sol)
     if summary:
         out["summary"] = tj.constraint_residuals(model, sol)
