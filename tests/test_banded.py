@@ -70,11 +70,12 @@ def test_range_space_solve_matches_dense_augmented():
     assert mu0.shape == (0,)
 
 
-# In CI the 3-D cable in Cholesky coordinates; the planar cable's sparse path also runs in
-# test_factor_once_gives_the_numbers_of_refactoring and test_gradient_through_the_sparse_path_...
+# Slow (the suite's 15-minute budget): in CI the sparse path's trajectory is compared with
+# the dense one's in test_gradient_through_the_sparse_path_equals_the_dense_one (loss and
+# gradient of the planar cable), and runs in test_factor_once_gives_the_numbers_of_refactoring.
+@pytest.mark.slow
 @pytest.mark.parametrize("element, cholesky", [
-    pytest.param("planar_cable", False, marks=pytest.mark.slow), ("cable", True),
-    pytest.param("beam", False, marks=pytest.mark.slow),
+    ("planar_cable", False), ("cable", True), ("beam", False),
 ])  # fmt: skip
 def test_sparse_path_matches_dense_path(element, cholesky):
     """TLISMNI(linear_solver="sparse") — eq. 5 by the range-space method with the banded mesh
@@ -210,6 +211,10 @@ def test_gradient_through_the_sparse_path_equals_the_dense_one():
         return jnp.sum(sol.q[-1] ** 2) + 1e-6 * jnp.sum(sol.lam[-1] ** 2)
 
     p = jnp.array([2e7, 7800.0])
-    g = {s: jax.jit(jax.grad(loss), static_argnums=1)(p, s) for s in ("dense", "sparse")}
+    out = {s: jax.jit(jax.value_and_grad(loss), static_argnums=1)(p, s)
+           for s in ("dense", "sparse")}  # fmt: skip
+    # The forward runs: the same trajectory to round-off (the final state and multipliers).
+    np.testing.assert_allclose(out["sparse"][0], out["dense"][0], rtol=1e-12)
+    g = {s: v[1] for s, v in out.items()}
     np.testing.assert_allclose(g["sparse"], g["dense"], rtol=1e-7)
     assert np.all(np.abs(np.asarray(g["dense"])) > 0)
