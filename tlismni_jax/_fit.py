@@ -251,17 +251,18 @@ def _lbfgs(evaluate, u, value, pred, grad, max_iterations, xtol, record):
     precondition = jax.jit(lbfgs.update)
     state, fresh = lbfgs.init(u), True
 
-    def direction(state, fresh):
-        p, new_state = precondition(grad, state, u)  # noqa: B023
+    def direction(u, grad, state, fresh):
+        """−H∇L (H from the curvature pairs in `state`), its slope ∇L·d, the new state."""
+        p, new_state = precondition(grad, state, u)
         if fresh:
             p = jax.tree.map(lambda x: x / max(_max_abs(p), 1e-300), p)
         d = jax.tree.map(jnp.negative, p)
-        return d, _vdot(grad, d), new_state  # noqa: B023
+        return d, _vdot(grad, d), new_state
 
     for it in range(1, max_iterations + 1):
-        d, slope, new_state = direction(state, fresh)
+        d, slope, new_state = direction(u, grad, state, fresh)
         if not slope < 0:  # not a descent direction (a curvature pair with sᵀy ≤ 0): restart
-            d, slope, new_state = direction(lbfgs.init(u), True)
+            d, slope, new_state = direction(u, grad, lbfgs.init(u), True)
         if not slope < 0:  # zero gradient: a stationary point
             return u, value, pred, it - 1, True, f"converged: zero gradient at iteration {it - 1}"
         state, fresh = new_state, False
