@@ -9,9 +9,13 @@ Scenes:
 - `rigid`: the seed's rigid pendulum (3-D bar on a spherical joint, Euler parameters: n = 7,
   m = 4), h = 1 ms.
 - `flexible`: the flexible pendulum with 8 planar gradient-deficient ANCF cable elements
-  (`flexible_pendulum(8, "planar_cable")`: n = 36, m = 2; the dense path), h = 20 µs (about
+  (`flexible_pendulum(8, "planar_cable")`: n = 36, m = 2), h = 20 µs (about
   half the largest step its fixed-point outer loop takes). The paper's 3-D beam (n = 108) is
   left out: at batch 4096 it would not finish in minutes on 2 cores.
+
+Both use the default solver, `TLISMNI()`. With `linear_solver="auto"` a single run of the
+cable takes the dense path (n < `SPARSE_FROM`, where it is the faster one alone) and the
+sweep the sparse one (`TLISMNI.for_batch`: it vectorizes across the batch).
 
 Each member differs in its initial angle (B values evenly spaced in [0, 0.5] rad below the
 horizontal); only the final state is saved. For each batch size B = 1, 4, 16, ..., the

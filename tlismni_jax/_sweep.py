@@ -216,6 +216,7 @@ def _member(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, p, q0, qd0):
     Returns (model, solution)."""
     model = scene(**fixed, **p) if callable(scene) and not isinstance(scene, Model) else scene
     model = check_values(model, q0, qd0)
+    solver = solver.for_batch(model)
     state0, init_result = solver.init(model, t0, q0, qd0)
     sol = _integrate(model, solver, state0, dt, last_dt, n_steps, saveat)
     init_ok = init_result == RESULTS.successful
@@ -309,7 +310,10 @@ def sweep(
     - `params`: `{name: array (B, ...)}`: the swept float keywords of `scene`, one row per
       member (for a grid, flatten it: `E, a = np.meshgrid(...); {"young": E.ravel(),
       "initial_angle": a.ravel()}`).
-    - `solver`: default `TLISMNI()`, shared by all members.
+    - `solver`: default `TLISMNI()`, shared by all members. With
+      `linear_solver="auto"` a model with a mesh takes the sparse path whatever its size
+      (`TLISMNI.for_batch`): it vectorizes across the batch. A member then equals
+      `simulate(model, solver.for_batch(model), ...)` to round-off.
     - `t0`, `t1`, `dt`, `saveat`: as in `simulate` (the same time grid for every member).
     - `q0`, `qd0`: initial coordinates/velocities overriding the models': shape `(n,)`
       (shared) or `(B, n)` (one per member); made consistent per member.

@@ -28,6 +28,8 @@ implicit function theorem applied to each loop (`_inner_loop_jvp`, `_outer_loop_
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -256,16 +258,29 @@ class TLISMNI(eqx.Module):
                              f"got {self.linear_solver!r}.")
 
     # ---- the linear solver for eq. 5 ----------------------------------------------------------
-    def linear_solver_for(self, model) -> str:
+    def linear_solver_for(self, model, batched: bool = False) -> str:
         """`"dense"` or `"sparse"`: the path eq. 5 takes for `model` (a static choice).
         `"auto"` takes the sparse path for a model with a flexible mesh and at least
         `SPARSE_FROM` coordinates (the measured crossover), the dense path otherwise: rigid
         bodies alone gain nothing from it (their blocks are dense and the m × m Schur
-        complement is as large as the system)."""
+        complement is as large as the system).
+
+        `batched=True` (how [`sweep`][] runs a batch): sparse for every model with a mesh.
+        Under `jax.vmap` the dense path's LU is one LAPACK call per member, while the sparse
+        path's back substitutions (the factor is computed once at `init`) are array
+        operations across the batch: the 8-element planar cable (n = 36) swept at B = 256
+        runs 20 100 member-steps/s on the sparse path against 9 000 on the dense one."""
         if self.linear_solver != "auto":
             return self.linear_solver
-        big = model.n_coordinates >= SPARSE_FROM
+        big = batched or model.n_coordinates >= SPARSE_FROM
         return "sparse" if model.meshes and big else "dense"
+
+    def for_batch(self, model) -> TLISMNI:
+        """This solver with `"auto"` resolved as for a batch (`linear_solver_for(model,
+        batched=True)`): what [`sweep`][] runs each member with."""
+        if self.linear_solver != "auto":
+            return self
+        return dataclasses.replace(self, linear_solver=self.linear_solver_for(model, True))
 
     @property
     def _stall_limit(self) -> float:
