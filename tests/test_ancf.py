@@ -841,7 +841,8 @@ def test_unconstrained_mesh_builds():
 def test_closed_form_small_inverse_and_determinant():
     """The reference Jacobians' 2 × 2 / 3 × 3 inverse and determinant (adjugate formulas)
     against LAPACK on random matrices: agreement to round-off, ~10 ulp × the condition."""
-    from tlismni_jax._model.ancf import _det, _inv
+    from tlismni_jax._linalg.small import det as _det
+    from tlismni_jax._linalg.small import inv as _inv
 
     rng = np.random.default_rng(0)
     for n in (2, 3):

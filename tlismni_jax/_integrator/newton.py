@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
-from .._linalg import banded, range_space
+from .._linalg import banded, range_space, small
 
 
 class NewtonMatrix(eqx.Module):
@@ -150,7 +150,7 @@ def correction(model, nm: NewtonMatrix, Cq, dep, ind, r, Kv):
     `Kv(ρ)` = K̃ρ."""
     rho = jnp.zeros(Cq.shape[1], r.dtype).at[ind].set(r, unique_indices=True)
     if dep.shape[0]:
-        rho_d = jnp.linalg.solve(Cq[:, dep], -Cq[:, ind] @ r)
+        rho_d = small.solve(Cq[:, dep], -Cq[:, ind] @ r)
         rho = rho.at[dep].set(rho_d, unique_indices=True)
     rhs = Kv(rho)
     z, _ = range_space.solve_augmented(lambda B: _solve_matrix(model, nm, B), Cq, rhs,

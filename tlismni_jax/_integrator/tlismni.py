@@ -272,8 +272,9 @@ class TLISMNI(eqx.Module):
         runs 20 100 member-steps/s on the sparse path against 9 000 on the dense one."""
         if self.linear_solver != "auto":
             return self.linear_solver
-        big = batched or model.n_coordinates >= SPARSE_FROM
-        return "sparse" if model.meshes and big else "dense"
+        if batched:
+            return "sparse"
+        return "sparse" if model.meshes and model.n_coordinates >= SPARSE_FROM else "dense"
 
     def for_batch(self, model) -> TLISMNI:
         """This solver with `"auto"` resolved as for a batch (`linear_solver_for(model,

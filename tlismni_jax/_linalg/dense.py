@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from . import small
+
 
 def full_pivot_partition(Cq):
     """Partition the columns of C_q (m × n, m ≤ n) by Gaussian elimination with full pivoting.
@@ -70,15 +72,14 @@ def solve_augmented(M, Cq, rhs_q, rhs_c):
     """Solve  [[M, C_qᵀ], [C_q, 0]] [q̈; μ] = [rhs_q; rhs_c]  (eq. 5) densely."""
     n, m = M.shape[0], Cq.shape[0]
     A = jnp.block([[M, Cq.T], [Cq, jnp.zeros((m, m), M.dtype)]])
-    x = jnp.linalg.solve(A, jnp.concatenate([rhs_q, rhs_c]))
+    x = small.solve(A, jnp.concatenate([rhs_q, rhs_c]))
     return x[:n], x[n:]
 
 
 def solve_dependent(B, rhs):
-    """Solve C_qd x = rhs for the dependent components (eqs. 9 and 10 with I_in eliminated)."""
-    if B.shape[0] == 0:
-        return rhs
-    return jnp.linalg.solve(B, rhs)
+    """Solve C_qd x = rhs for the dependent components (eqs. 9 and 10 with I_in eliminated);
+    written out for a block of up to `small.UNROLL_MAX` rows (`small.solve`)."""
+    return small.solve(B, rhs)
 
 
 def independent_rows(Cq, rank_tol, first=0):

@@ -5,13 +5,16 @@
 with M symmetric positive definite: q̈ = M⁻¹(r_q − C_qᵀμ), and μ from the m × m Schur
 complement S μ = C_q M⁻¹ r_q − r_c, S = C_q M⁻¹ C_qᵀ. It needs only solves with M — for an
 ANCF mesh a banded Cholesky factor computed once per simulation (`banded.py`), back
-substitution only thereafter — and a dense factorization of S, which is small when the
-constraints are few (the flexible pendulum: m = 3 against n = 108 at 8 elements).
+substitution only thereafter — and a dense factorization of S (written out up to 4 × 4,
+`small.solve`), which is small when the constraints are few (the flexible pendulum: m = 3
+against n = 108 at 8 elements).
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
+
+from . import small
 
 
 def solve_augmented(solve_M, Cq, rhs_q, rhs_c):
@@ -22,5 +25,5 @@ def solve_augmented(solve_M, Cq, rhs_q, rhs_c):
     if m == 0:
         return x, jnp.zeros(0, rhs_q.dtype)
     S = Cq @ Y
-    mu = jnp.linalg.solve(S, Cq @ x - rhs_c)
+    mu = small.solve(S, Cq @ x - rhs_c)
     return x - Y @ mu, mu

@@ -45,6 +45,7 @@ Everything per element is written for one element and `jax.vmap`ped over the mes
 
 from __future__ import annotations
 
+import functools
 from typing import ClassVar
 
 import equinox as eqx
@@ -53,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._linalg import banded
+from .._linalg import banded, small
 from .._misc import Index
 
 # ---- shape functions ---------------------------------------------------------------------------
@@ -80,6 +81,29 @@ def gauss_rule(counts, lows, highs):
     points = np.stack([g.reshape(-1) for g in grids], axis=1)
     weights = np.prod(np.stack([g.reshape(-1) for g in wgrid], axis=1), axis=1)
     return points, weights
+
+
+@functools.cache
+def _rule_bases(element, quadrature, which):
+    """Weights and shape-function derivatives of an energy rule for one element kind, in
+    the unit coordinates p = (ξ, η, ζ) (see `ANCFMesh._rule`): (w (G,), D (n_local, G, K),
+    D_ξξ (G, K)), NumPy. Evaluated once per element kind and rule, eagerly (also when first
+    needed inside a trace)."""
+    sec = element.section_dims
+    lows, highs = [0.0] + [-0.5] * sec, [1.0] + [0.5] * sec
+    if which == "volume":
+        points, weights = gauss_rule(quadrature, lows, highs)
+    else:  # "centre": along the axis, η = ζ = 0
+        points, weights = gauss_rule(quadrature[:1], [0.0], [1.0])
+        points = np.concatenate([points, np.zeros((len(weights), sec))], axis=1)
+    # float64 whatever the default dtype (the shape functions are cubic polynomials)
+    with jax.ensure_compile_time_eval(), jax.enable_x64(True):
+        N = lambda p: element.shape(p, 1.0)  # noqa: E731
+        p = jnp.asarray(points, jnp.float64)
+        D = jax.vmap(jax.jacfwd(N))(p)  # (G, K, n_local)
+        Dxx = jax.vmap(jax.jacfwd(lambda p: jax.jacfwd(N)(p)[:, 0]))(p)  # (G, K, n_local)
+        D, Dxx = np.asarray(D).transpose(2, 0, 1), np.asarray(Dxx)[:, :, 0]
+    return weights, D, Dxx
 
 
 class AbstractElement(eqx.Module):
@@ -177,25 +201,6 @@ def lame(young, nu, plane_stress):
     mu = young / (2 * (1 + nu))
     lam = young * nu / (1 - nu**2) if plane_stress else young * nu / ((1 + nu) * (1 - 2 * nu))
     return lam, mu
-
-
-def _det(A):
-    """det A of a 2 × 2 or 3 × 3 matrix, written out (no LAPACK call per quadrature point)."""
-    if A.shape == (2, 2):
-        return A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
-    return jnp.dot(A[0], jnp.cross(A[1], A[2]))
-
-
-def _inv(A):
-    """A⁻¹ of a 2 × 2 or 3 × 3 matrix by its adjugate: the reference Jacobians J₀ of the
-    quadrature points are well conditioned (straight elements: diagonal, |r₀ₓ| ≈ 1), and the
-    closed form vectorizes over the points where a batched LAPACK inverse does not."""
-    if A.shape == (2, 2):
-        adj = jnp.array([[A[1, 1], -A[0, 1]], [-A[1, 0], A[0, 0]]])
-        return adj / _det(A)
-    # rows of A⁻¹ · det A are the cross products of A's columns
-    c0, c1, c2 = A[:, 0], A[:, 1], A[:, 2]
-    return jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)]) / _det(A)
 
 
 def _svk(Ee, lam, mu):
@@ -303,7 +308,7 @@ class ANCFMesh(eqx.Module):
     def _J(self, e, X, l):
         """∂r/∂X_local (d × n_local) at the local point X."""
         dS = jax.jacfwd(self.element.shape)(X, l)  # (2·slots, n_local)
-        return e.T @ dS
+        return small.matmul(e.T, dS)
 
     # ---- mass ------------------------------------------------------------------------------------
     def _mass_rule(self):
@@ -339,7 +344,7 @@ class ANCFMesh(eqx.Module):
         """dV₀ / dV_local: det J₀ (continuum elements) or |r₀ₓ| (cable)."""
         J0 = self._J(e0_el, X, l)
         if self.element.fully_parameterized:
-            return _det(J0)
+            return small.det(J0)
         return jnp.linalg.norm(J0[:, 0])
 
     def mass_scalar(self) -> Float[Array, "k k"]:
@@ -393,68 +398,100 @@ class ANCFMesh(eqx.Module):
         return -jnp.sum(jnp.einsum("ea,ead->ed", self.element_first_moments(), el) @ gravity)
 
     # ---- elasticity ----------------------------------------------------------------------------
-    def _energy_rule(self):
-        el = self.element
-        counts = self.quadrature
-        lows, highs = [0.0] + [-0.5] * el.section_dims, [1.0] + [0.5] * el.section_dims
-        volume = gauss_rule(counts, lows, highs)
-        centre = gauss_rule(counts[:1], [0.0], [1.0])
-        centre = (np.concatenate([centre[0], np.zeros((len(centre[1]), el.section_dims))], 1),
-                  centre[1])  # fmt: skip
-        cast = lambda r: tuple(jnp.asarray(x, self.e0.dtype) for x in r)  # noqa: E731
-        return cast(volume), cast(centre)
+    # The strains are evaluated at all quadrature points of an element at once, from the
+    # shape functions' values and derivatives at those points — constants of the element
+    # kind and the rule, computed once with NumPy (`_rule_bases`). In unit coordinates
+    # p = (ξ, η, ζ) ∈ [0, 1] × [−½, ½]², S(X(p), l) = N(p) ⊙ σ with N = S at l = w = h = 1
+    # and σ the slot scales (1 for r, l for r_x, w for r_y, h for r_z: `_scaled`), so
+    # ∂r/∂X_i = (D_i ē) / L_i with D_i = ∂N/∂p_i, ē = σ ⊙ e and L = (l, w, h). Each product
+    # is one contraction of a constant matrix with the element coordinates, which under
+    # vmap (elements, members of a sweep) is one matrix product — not a tiny product per
+    # point, element and member.
+    def _rule(self, which):
+        """(weights (G,), D (n_local, G, K), D_ξξ (G, K)) of the energy rule: `"volume"` (the
+        tensor Gauss rule `quadrature`) or `"centre"` (its points along the axis at η = ζ
+        = 0, for the Poisson remedy), NumPy, cached per element kind and rule."""
+        w, D, Dxx = _rule_bases(self.element, tuple(self.quadrature), which)
+        dtype = self.e0.dtype  # float64 bases, cast to the model's dtype
+        return w.astype(dtype), D.astype(dtype), Dxx.astype(dtype)
 
-    def _strain(self, e, e0_el, X, l):
-        """Strain measures at a point: Green–Lagrange E (continuum elements), or (ε, k − k₀)
-        with the Green axial strain ε = (|r_x|² − |r₀ₓ|²)/(2|r₀ₓ|²) (cable)."""
-        if self.element.fully_parameterized:
-            J, J0 = self._J(e, X, l), self._J(e0_el, X, l)
-            F = J @ _inv(J0)
-            return 0.5 * (F.T @ F - jnp.eye(F.shape[0], dtype=F.dtype))
-        (n2, k), (n2_0, k0) = self._cable_kinematics(e, X, l), self._cable_kinematics(e0_el, X, l)
-        return jnp.concatenate([((n2 - n2_0) / (2 * n2_0))[None], k - k0])
+    def _scaled(self, e, l):
+        """ē = σ ⊙ e: element coordinates (2·slots, d) scaled by their slots' lengths."""
+        factors = {"r": 1.0, "r_x": l, "r_y": self.width, "r_z": self.height}
+        sigma = jnp.stack([jnp.asarray(factors[n], e.dtype) for n in self.element.slot_names])
+        return e * jnp.tile(sigma, 2)[:, None]
 
-    def _cable_kinematics(self, e, X, l):
-        """(|r_x|², k) with the curvature vector k = r_x × r_xx / |r_x|³ (a scalar in the
-        plane)."""
-        d1 = lambda x: self._J(e, x, l)[:, 0]  # noqa: E731
-        rx, rxx = jax.jvp(d1, (X,), (jnp.ones_like(X),))
+    def _jacobians(self, e, l, D):
+        """∂r/∂X_local at the rule's points: (G, d, n_local)."""
+        L = jnp.stack([jnp.asarray(l, e.dtype), *self._section()]).astype(e.dtype)
+        return jnp.einsum("igk,kd->gdi", D, self._scaled(e, l)) / L
+
+    def _cable_kinematics(self, e, l, which):
+        """(|r_x|², k) at the rule's points, with the curvature vector k = r_x × r_xx / |r_x|³
+        (a scalar in the plane)."""
+        _, D, Dxx = self._rule(which)
+        ebar = self._scaled(e, l)
+        rx = jnp.einsum("gk,kd->gd", D[0], ebar) / l
+        rxx = jnp.einsum("gk,kd->gd", Dxx, ebar) / l**2
         if self.element.dim == 2:
-            k = (rx[0] * rxx[1] - rx[1] * rxx[0])[None]
+            k = (rx[:, 0] * rxx[:, 1] - rx[:, 1] * rxx[:, 0])[:, None]
         else:
-            k = jnp.cross(rx, rxx)
-        n2 = rx @ rx
-        return n2, k / n2**1.5
+            k = jax.vmap(jnp.cross)(rx, rxx)
+        n2 = jnp.sum(rx * rx, axis=1)
+        return n2, k / n2[:, None] ** 1.5
+
+    def _strains(self, e, e0_el, l, which):
+        """Strain measures at the rule's points (G, ...): Green–Lagrange E (continuum
+        elements), or (ε, k − k₀) with the Green axial strain ε = (|r_x|² − |r₀ₓ|²)/(2|r₀ₓ|²)
+        (cable)."""
+        if self.element.fully_parameterized:
+            _, D, _ = self._rule(which)
+            J, J0 = self._jacobians(e, l, D), self._jacobians(e0_el, l, D)
+
+            def green(J, J0):
+                F = small.matmul(J, small.inv(J0))
+                return 0.5 * (small.matmul(F.T, F) - jnp.eye(F.shape[0], dtype=F.dtype))
+
+            return jax.vmap(green)(J, J0)
+        (n2, k), (n2_0, k0) = self._cable_kinematics(e, l, which), self._cable_kinematics(
+            e0_el, l, which)
+        return jnp.concatenate([((n2 - n2_0) / (2 * n2_0))[:, None], k - k0], axis=1)
+
+    def _dV_factors(self, e0_el, l, which):
+        """dV₀ / dV_local at the rule's points: det J₀ (continuum elements) or |r₀ₓ| (cable)."""
+        _, D, _ = self._rule(which)
+        J0 = self._jacobians(e0_el, l, D)
+        if self.element.fully_parameterized:
+            return jax.vmap(small.det)(J0)
+        return jnp.sqrt(jnp.sum(J0[:, :, 0] ** 2, axis=1))
 
     def _cable_section(self):
         """Area and bending moment of the section: bending is about the local z axis (in the
         plane) or isotropic (in space, where the builder requires a square section)."""
         return self.width * self.height, self.height * self.width**3 / 12
 
-    def _element_energy(self, strain_at, e0_el, l):
-        """∫ W(s(X)) dV₀ over one element, with `strain_at(X)` the strain measure — or its
-        rate, for the dissipation function (W is a quadratic form in either)."""
+    def _element_energy(self, strains_of, e0_el, l):
+        """∫ W(s(X)) dV₀ over one element, with `strains_of(rule)` the strain measures at a
+        rule's points — or their rates, for the dissipation function (W is a quadratic form
+        in either)."""
         el = self.element
 
-        def integrate(points, weights, density):
-            def at(p, w):
-                X = self._local_point(p, l)
-                return w * density(strain_at(X)) * self._dV_factor(e0_el, X, l)
+        def integrate(which, density):
+            weights = self._rule(which)[0]
+            W = jax.vmap(density)(strains_of(which))
+            return self._measure(l) * jnp.sum(weights * W * self._dV_factors(e0_el, l, which))
 
-            return self._measure(l) * jnp.sum(jax.vmap(at)(points, weights))
-
-        (pv, wv), (pc, wc) = self._energy_rule()
         if not el.fully_parameterized:
             A, inertia = self._cable_section()
             # ½ (EA ε² + EI |k − k₀|²) per unit length, per unit volume (the measure has A)
-            return integrate(pv, wv, lambda s: 0.5 * self.young * (
+            return integrate("volume", lambda s: 0.5 * self.young * (
                 s[0] ** 2 + inertia / A * jnp.sum(s[1:] ** 2)))  # fmt: skip
         lam, mu = lame(self.young, self.poisson, plane_stress=el.dim == 2)
         if self.poisson_remedy == "full":
-            return integrate(pv, wv, lambda E: _svk(E, lam, mu))
+            return integrate("volume", lambda E: _svk(E, lam, mu))
         mu0 = 0.5 * self.young
-        bulk = integrate(pv, wv, lambda E: _svk(E, 0.0, mu0))
-        correction = integrate(pc, wc, lambda E: _svk(E, lam, mu) - _svk(E, 0.0, mu0))
+        bulk = integrate("volume", lambda E: _svk(E, 0.0, mu0))
+        correction = integrate("centre", lambda E: _svk(E, lam, mu) - _svk(E, 0.0, mu0))
         return bulk + correction
 
     def strain_energy(self, q_mesh):
@@ -463,7 +500,7 @@ class ANCFMesh(eqx.Module):
         e0 = self._elements(self.e0)
 
         def one(e, e0_el, l):
-            return self._element_energy(lambda X: self._strain(e, e0_el, X, l), e0_el, l)
+            return self._element_energy(lambda r: self._strains(e, e0_el, l, r), e0_el, l)
 
         return jnp.sum(jax.vmap(one)(el, e0, self._element_lengths()))
 
@@ -474,8 +511,8 @@ class ANCFMesh(eqx.Module):
         e0 = self._elements(self.e0)
 
         def one(e, ed, e0_el, l):
-            def rate(X):
-                return jax.jvp(lambda x: self._strain(x, e0_el, X, l), (e,), (ed,))[1]
+            def rate(r):
+                return jax.jvp(lambda x: self._strains(x, e0_el, l, r), (e,), (ed,))[1]
 
             return self._element_energy(rate, e0_el, l)
 
@@ -498,13 +535,13 @@ class ANCFMesh(eqx.Module):
 
         def energy(x, e0_el, l):
             e = x.reshape(2 * k, d)
-            return self._element_energy(lambda X: self._strain(e, e0_el, X, l), e0_el, l)
+            return self._element_energy(lambda r: self._strains(e, e0_el, l, r), e0_el, l)
 
         def rate_energy(xd, e, e0_el, l):
             ed = xd.reshape(2 * k, d)
 
-            def rate(X):
-                return jax.jvp(lambda x: self._strain(x, e0_el, X, l), (e,), (ed,))[1]
+            def rate(r):
+                return jax.jvp(lambda x: self._strains(x, e0_el, l, r), (e,), (ed,))[1]
 
             return self.damping * self._element_energy(rate, e0_el, l)
 
@@ -551,7 +588,7 @@ class ANCFMesh(eqx.Module):
         """Global position of the material point at fraction `xi` of the length and section
         offsets (y, z) in metres."""
         e, _, X, l = self._point_args(q_mesh, xi, y, z)
-        return e.T @ self.element.shape(X, l)
+        return small.matmul(e.T, self.element.shape(X, l))
 
     def deformation_gradient(self, q_mesh, xi, y=0.0, z=0.0):
         """F = ∂r/∂r₀ at a material point (fully parameterized elements)."""
@@ -560,7 +597,7 @@ class ANCFMesh(eqx.Module):
                              "gradients, so F is not defined; use a fully parameterized "
                              "element ('beam' or 'planar_beam').")  # fmt: skip
         e, e0_el, X, l = self._point_args(q_mesh, xi, y, z)
-        return self._J(e, X, l) @ _inv(self._J(e0_el, X, l))
+        return small.matmul(self._J(e, X, l), small.inv(self._J(e0_el, X, l)))
 
     def area_ratio(self, q_mesh, xi, y=0.0, z=0.0):
         """da/dA of the cross-section through a material point by Nanson's formula,

@@ -23,7 +23,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._misc import Index
-from .frames import AbstractFrame
+from .._linalg import small
+from .frames import AbstractFrame, euler_G_bar
 
 
 class RigidBodies(eqx.Module):
@@ -61,8 +62,10 @@ class RigidBodies(eqx.Module):
     def _kinetic(self, mass, inertia, qb, qdb):
         v = self.frame.position(qdb)  # Ṙ (the position map is linear)
         w = self.frame.body_angular_velocity(qb, qdb)
-        rot = 0.5 * (w @ inertia @ w) if self.frame.dim == 3 else 0.5 * inertia * w * w
-        return 0.5 * mass * (v @ v) + rot
+        # elementwise sums, not dots: tiny dot calls are slow under vmap
+        rot = (0.5 * jnp.sum(inertia * w[:, None] * w[None, :]) if self.frame.dim == 3
+               else 0.5 * inertia * w * w)  # fmt: skip
+        return 0.5 * mass * jnp.sum(v * v) + rot
 
     def _gather(self, x):
         return x[self.index.array]
@@ -80,6 +83,31 @@ class RigidBodies(eqx.Module):
             return jax.hessian(self._kinetic, argnums=3)(mass, inertia, qb, jnp.zeros_like(qb))
 
         return jax.vmap(block)(self.mass, self.inertia, qb)
+
+    def solve_mass_blocks(self, q, B, shift=None) -> Float[Array, "nb nc r"]:
+        """X_b = M_b⁻¹ B_b per body (B of shape (nb, n_c, r)), in closed form: no LAPACK call
+        per body (under `jax.vmap`, per member). The reference point is the centre of mass,
+        so M_b = diag(m I, M_θ) with M_θ = J (planar) or 4ḠᵀJ̄Ḡ (Euler parameters).
+
+        The Euler block is singular along p and needs `shift = (w, ∇c)` from
+        `Model.normalization_shift` (∇c_b = 2p on the rotational coordinates): it solves
+        with 4ḠᵀJ̄Ḡ + w ∇c∇cᵀ, whose inverse is ḠᵀJ̄⁻¹Ḡ / (4|p|⁴) + ∇c∇cᵀ / (w|∇c|⁴)
+        — because ḠḠᵀ = |p|² I, Ḡp = 0 and ḠᵀḠ + ppᵀ = |p|² I for any p."""
+        mass = self.mass[:, None, None]
+        if self.frame.dim == 2:
+            return B / jnp.stack([self.mass, self.mass, self.inertia], axis=1)[:, :, None]
+        w, grad_c = shift
+        p, g = self._gather(q)[:, 3:], grad_c[:, 3:]
+        G = jax.vmap(euler_G_bar)(p)  # (nb, 3, 4)
+        J_inv = jax.vmap(small.inv)(self.inertia)
+        Bp = B[:, 3:]
+        p2 = jnp.sum(p * p, axis=1)[:, None, None]
+        g2 = jnp.sum(g * g, axis=1)[:, None, None]
+        rot = jnp.einsum("bji,bjk,bkl,blr->bir", G, J_inv, G, Bp) / (4 * p2**2)
+        rot = rot + g[:, :, None] * jnp.einsum("bi,bir->br", g, Bp)[:, None, :] / (
+            w[:, None, None] * g2**2
+        )
+        return jnp.concatenate([B[:, :3] / mass, rot], axis=1)
 
     def quadratic_velocity_forces(self, q, qd) -> Float[Array, "nb nc"]:
         """Q_v = ∂T/∂q − (∂/∂q ∂T/∂q̇) q̇, per body."""

@@ -44,8 +44,24 @@ def euler_G_bar(p):
 
 
 def euler_rotation(p):
-    """Rotation matrix A(p) = E Ḡᵀ (exactly orthogonal on the unit sphere |p| = 1)."""
-    return euler_E(p) @ euler_G_bar(p).T
+    """Rotation matrix A(p) = E Ḡᵀ = (e0² − eᵀe) I + 2eeᵀ + 2e0ẽ for any p (exactly
+    orthogonal on the unit sphere |p| = 1), written entry by entry: products of 3 × 4
+    matrices are tiny dot calls, slow under `jax.vmap` of forward-mode tangents."""
+    e0, e = p[0], p[1:]
+    d = e0 * e0 - jnp.sum(e * e)
+    eye = jnp.eye(3, dtype=p.dtype)
+    return d * eye + 2 * e[:, None] * e[None, :] + 2 * e0 * _skew(e)
+
+
+def euler_rotate(p, s):
+    """A(p) s = (e0² − eᵀe) s + 2(eᵀs) e + 2e0 e × s, elementwise (no matrix formed)."""
+    e0, e = p[0], p[1:]
+    return (e0 * e0 - jnp.sum(e * e)) * s + 2 * jnp.sum(e * s) * e + 2 * e0 * _cross(e, s)
+
+
+def _cross(a, b):
+    return jnp.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                      a[0] * b[1] - a[1] * b[0]])  # fmt: skip
 
 
 def euler_from_rotation(A):
@@ -115,11 +131,18 @@ class Frame3D(AbstractFrame):
     def rotation(self, qb):
         return euler_rotation(qb[3:])
 
+    def point(self, qb, s):
+        return qb[:3] + euler_rotate(qb[3:], s)
+
     def angular_velocity(self, qb, qdb):
-        return 2 * euler_E(qb[3:]) @ qdb[3:]
+        # 2 E ṗ = 2(−ṗ0 e + e0 ė + e × ė), elementwise
+        e0, e, pd0, ed = qb[3], qb[4:], qdb[3], qdb[4:]
+        return 2 * (e0 * ed - pd0 * e + _cross(e, ed))
 
     def body_angular_velocity(self, qb, qdb):
-        return 2 * euler_G_bar(qb[3:]) @ qdb[3:]
+        # 2 Ḡ ṗ = 2(−ṗ0 e + e0 ė − e × ė), elementwise
+        e0, e, pd0, ed = qb[3], qb[4:], qdb[3], qdb[4:]
+        return 2 * (e0 * ed - pd0 * e - _cross(e, ed))
 
 
 class FramePlanar(AbstractFrame):

@@ -210,10 +210,11 @@ class Model(eqx.Module):
         return tuple(None if m.cholesky else m.cholesky_factor() for m in self.meshes)
 
     def mass_solve(self, q, B, factors=None, shift=None):
-        """Solve M X = B (B of shape (n,) or (n, r)) block by block, never forming M: dense
-        per-body blocks, the banded Cholesky factor of each mesh's scalar mass matrix
-        (M = m ⊗ I_d; back substitution only when `factors` from `mass_factors` is given,
-        factored here otherwise), the identity for meshes in Cholesky coordinates.
+        """Solve M X = B (B of shape (n,) or (n, r)) block by block, never forming M: each
+        body's block in closed form (`RigidBodies.solve_mass_blocks`), the banded Cholesky
+        factor of each mesh's scalar mass matrix (M = m ⊗ I_d; back substitution only when
+        `factors` from `mass_factors` is given, factored here otherwise), the identity for
+        meshes in Cholesky coordinates.
         With 3-D bodies M is singular and `shift = normalization_shift(q, C_q)` is needed:
         the bodies' blocks are then M_b + w_b ∇c_b ∇c_bᵀ."""
         euler = self.bodies is not None and self.bodies.n_constraints > 0
@@ -227,11 +228,7 @@ class Model(eqx.Module):
         X = jnp.zeros_like(B)
         if self.bodies is not None:
             idx = self.bodies.index.array
-            blocks = self.bodies.mass_blocks(q)
-            if euler:
-                w, grad_c = shift
-                blocks = blocks + w[:, None, None] * grad_c[:, :, None] * grad_c[:, None, :]
-            X = X.at[idx].set(jnp.linalg.solve(blocks, B[idx]))
+            X = X.at[idx].set(self.bodies.solve_mass_blocks(q, B[idx], shift))
         for m, L in zip(self.meshes, factors, strict=True):
             idx = m.index.array.reshape(-1)
             if m.cholesky:

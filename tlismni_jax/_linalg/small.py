@@ -1,0 +1,117 @@
+"""Linear algebra of tiny matrices, written out entry by entry.
+
+The two loops solve many tiny systems: the dependent block C_qd of eqs. 9–10 is m × m (4 for
+the seed's 3-D pendulum, 2 or 3 for the flexible pendulums), so is the Schur complement of
+the sparse path of eq. 5, and the reference Jacobians of ANCF elements are 2 × 2 or 3 × 3.
+A LAPACK call for each costs about a microsecond of overhead — and under `jax.vmap` (a
+sweep) it stays one call per member, while these written-out forms are elementwise
+operations on scalars that XLA fuses into one loop across the batch.
+
+Measured (2-core CPU, float64, a compiled loop of 200 solves with a changing matrix;
+`jnp.linalg.solve` against `solve`):
+
+| n | single: LAPACK / here | batch of 256, per member: LAPACK / here |
+|---|---|---|
+| 2 | 0.75 / 0.06 µs | 0.19 / 0.006 µs |
+| 4 | 0.87 / 0.32 µs | 0.29 / 0.06 µs |
+| 7 | 1.20 / 2.5 µs | 0.62 / 0.52 µs (and 1.6 s of compile against 0.3 s) |
+
+so `solve` writes out the elimination up to `UNROLL_MAX` unknowns and calls LAPACK above.
+`matmul` is the product of tiny matrices as elementwise operations, for the same reason.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+UNROLL_MAX = 4
+"""`solve` eliminates up to this many unknowns entry by entry, and calls LAPACK above."""
+
+
+def matmul(a, b):
+    """a @ b for tiny matrices or vectors (1-D or 2-D operands), as a sum of elementwise
+    products over the (short) contraction axis, unrolled. XLA:CPU runs each `dot_general`
+    or `reduce` as its own call to a library kernel (or a naive loop for batched operands);
+    under `jax.vmap` and forward-mode tangents — the shape-function products of ANCF
+    elements, at every quadrature point of every element of every member of a sweep —
+    those calls dominated the run (an 8-element cable swept at B = 256: 4 such dots were
+    46% of it). Elementwise products and adds fuse with their neighbours into one loop."""
+    a2 = a[None, :] if a.ndim == 1 else a
+    b2 = b[:, None] if b.ndim == 1 else b
+    out = a2[:, 0, None] * b2[None, 0, :]
+    for k in range(1, a2.shape[1]):
+        out = out + a2[:, k, None] * b2[None, k, :]
+    if a.ndim == 1:
+        out = out[0]
+    if b.ndim == 1:
+        out = out[..., 0]
+    return out
+
+
+def dot(a, b):
+    """a · b of two short vectors, unrolled (see `matmul`)."""
+    out = a[0] * b[0]
+    for k in range(1, a.shape[0]):
+        out = out + a[k] * b[k]
+    return out
+
+
+def det(A):
+    """det A of a 2 × 2 or 3 × 3 matrix, written out."""
+    if A.shape == (2, 2):
+        return A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+    return jnp.dot(A[0], jnp.cross(A[1], A[2]))
+
+
+def inv(A):
+    """A⁻¹ of a 2 × 2 or 3 × 3 matrix by its adjugate (for well-conditioned matrices: the
+    reference Jacobians of ANCF elements, rigid bodies' inertia tensors)."""
+    if A.shape == (2, 2):
+        adj = jnp.array([[A[1, 1], -A[0, 1]], [-A[1, 0], A[0, 0]]])
+        return adj / det(A)
+    # rows of A⁻¹ · det A are the cross products of A's columns
+    c0, c1, c2 = A[:, 0], A[:, 1], A[:, 2]
+    return jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)]) / det(A)
+
+
+def solve(A, b):
+    """Solve A x = b (A n × n, b (n,) or (n, r)): Gaussian elimination with partial pivoting
+    written out on scalars for n ≤ `UNROLL_MAX`, `jnp.linalg.solve` (LAPACK getrf/getrs)
+    above. Differentiable (the written-out form by autodiff of its arithmetic). A singular
+    A gives non-finite entries, as LAPACK's does, for the loops' finiteness checks."""
+    n = A.shape[0]
+    if n == 0:
+        return b
+    if n > UNROLL_MAX:
+        return jnp.linalg.solve(A, b)
+    vector = b.ndim == 1
+    B = b[:, None] if vector else b
+    r = B.shape[1]
+    dtype = jnp.result_type(A, B)
+    A, B = A.astype(dtype), B.astype(dtype)
+    # rows[i] = [a_i0, ..., a_i(n-1), b_i0, ..., b_i(r-1)] as scalars; columns left of the
+    # diagonal are dropped as they are eliminated.
+    rows = [[A[i, j] for j in range(n)] + [B[i, j] for j in range(r)] for i in range(n)]
+    for k in range(n - 1):
+        # Partial pivoting: each lower row trades places with row k when its entry in
+        # column k is larger, so row k ends with the largest |a_ik|, i ≥ k.
+        for i in range(k + 1, n):
+            swap = jnp.abs(rows[i][k]) > jnp.abs(rows[k][k])
+            top = [jnp.where(swap, x, y) for x, y in zip(rows[i][k:], rows[k][k:], strict=True)]
+            low = [jnp.where(swap, y, x) for x, y in zip(rows[i][k:], rows[k][k:], strict=True)]
+            rows[k], rows[i] = rows[k][:k] + top, rows[i][:k] + low
+        for i in range(k + 1, n):
+            f = rows[i][k] / rows[k][k]
+            rows[i] = rows[i][: k + 1] + [
+                x - f * y for x, y in zip(rows[i][k + 1 :], rows[k][k + 1 :], strict=True)
+            ]
+    # Back substitution.
+    X = [[None] * r for _ in range(n)]
+    for i in range(n - 1, -1, -1):
+        for c in range(r):
+            s = rows[i][n + c]
+            for j in range(i + 1, n):
+                s = s - rows[i][j] * X[j][c]
+            X[i][c] = s / rows[i][i]
+    X = jnp.stack([jnp.stack(x) for x in X])
+    return X[:, 0] if vector else X
