@@ -83,7 +83,7 @@ def solve_lower(L, rhs):
         y = (r - jnp.tensordot(l_row[1:], prev[::-1], axes=1)) / l_row[0]
         return jnp.concatenate([prev[1:], y[None]]), y
 
-    _, y = lax.scan(forward, jnp.zeros((b,) + rhs.shape[1:], rhs.dtype), (L, rhs))
+    _, y = lax.scan(forward, jnp.zeros((b,) + rhs.shape[1:], rhs.dtype), (L, rhs), unroll=8)
     return y
 
 
@@ -108,7 +108,7 @@ def solve_upper(L, rhs):
         return jnp.concatenate([x[None], nxt[:-1]]), x
 
     init = jnp.zeros((b,) + rhs.shape[1:], rhs.dtype)
-    _, x = lax.scan(backward, init, (_below(L), rhs, L[:, 0]), reverse=True)
+    _, x = lax.scan(backward, init, (_below(L), rhs, L[:, 0]), reverse=True, unroll=8)
     return x
 
 

@@ -438,7 +438,7 @@ class ANCFMesh(eqx.Module):
         else:
             k = jax.vmap(jnp.cross)(rx, rxx)
         n2 = jnp.sum(rx * rx, axis=1)
-        return n2, k / n2[:, None] ** 1.5
+        return n2, k / (n2 * jnp.sqrt(n2))[:, None]  # |r_x|³ (sqrt, not pow: cheaper)
 
     def _strains(self, e, e0_el, l, which):
         """Strain measures at the rule's points (G, ...): Green–Lagrange E (continuum
