@@ -25,20 +25,28 @@ FD_RTOL = 1e-6  # the issue's bound for gradient vs finite difference
 MODE_RTOL = 1e-10  # forward vs reverse mode
 
 
-def central_difference(f, p, i, rel=1e-4):
+def central_difference(f, p, i, rel=1e-4, order=2):
+    """Central difference of order 2 (truncation O(ε²)) or 4 (O(ε⁴): a step ~10× larger
+    for the same truncation, hence ~10× less round-off δ/ε)."""
     e = np.zeros_like(p)
     e[i] = rel * (abs(p[i]) if p[i] != 0 else 1.0)
-    return (float(f(p + e)) - float(f(p - e))) / (2 * e[i])
+    d1 = float(f(p + e)) - float(f(p - e))
+    if order == 2:
+        return d1 / (2 * e[i])
+    d2 = float(f(p + 2 * e)) - float(f(p - 2 * e))
+    return (8 * d1 - d2) / (12 * e[i])
 
 
-def check(f, grad, jac, p, names, rel=None):
-    """`rel`: the relative difference step per parameter (default 1e-4 each)."""
+def check(f, grad, jac, p, names, rel=None, order=None):
+    """`rel`: the relative difference step per parameter (default 1e-4 each); `order`: the
+    difference's order per parameter (default 2 each)."""
     p = np.asarray(p, dtype=float)
     g, J = np.asarray(grad(p)), np.asarray(jac(p))
     np.testing.assert_allclose(J, g, rtol=MODE_RTOL, atol=0)
     rel = [1e-4] * len(names) if rel is None else rel
+    order = [2] * len(names) if order is None else order
     for i, name in enumerate(names):
-        fd = central_difference(f, p, i, rel[i])
+        fd = central_difference(f, p, i, rel[i], order[i])
         assert abs(g[i] - fd) <= FD_RTOL * abs(fd), (name, g[i], fd, abs(g[i] / fd - 1))
 
 
@@ -68,9 +76,12 @@ def rigid():
 
 
 def test_rigid_pendulum_gradients_match_finite_differences(rigid):
-    # The q0 offset s = 1e-3 moves the loss by ~1e-6 per unit: an absolute step of 1e-7 would
-    # drown in solver noise (measured: 2.6e-4 relative), 1e-6 gives 1.7e-8.
-    check(*rigid, RIGID_P, RIGID_NAMES, rel=[1e-4, 1e-4, 1e-4, 1e-3])
+    # The q0 offset s = 1e-3 moves the loss (≈ 0.8) by only 3.6e-6 per unit, so a central
+    # difference's numerator is ~1e-11 and one ulp of the loss is 1e-5 of it at a step of
+    # 1e-6 (measured: 3.1e-5 relative after a change of round-off; 1.7e-8 before). The
+    # fourth-order difference at a step of 1e-4 has both errors below 1e-7 (measured
+    # against steps 1e-5 … 3e-4: 3.5e-8 relative at 1e-4).
+    check(*rigid, RIGID_P, RIGID_NAMES, rel=[1e-4, 1e-4, 1e-4, 1e-1], order=[2, 2, 2, 4])
 
 
 @pytest.mark.slow  # the suite's time budget (15 min on 2 cores); run with -m slow

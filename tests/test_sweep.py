@@ -29,6 +29,15 @@ FAILING = 2
 FIELDS = ("ts", "q", "qd", "qdd", "lam", "outer_iterations", "inner_iterations")
 
 
+def assert_ulps(actual, desired, msg):
+    """Equal to 1e-13 of the array's largest finite magnitude (~500 ulp: round-off of the
+    batched arithmetic, propagated over the run), NaN where NaN."""
+    desired = np.asarray(desired)
+    finite = desired[np.isfinite(desired)]
+    scale = np.abs(finite).max() if finite.size else 0.0
+    np.testing.assert_allclose(actual, desired, rtol=1e-13, atol=1e-13 * scale, err_msg=msg)
+
+
 @pytest.fixture(scope="module")
 def swept():
     params = {"initial_angle": ANGLES, "g": G}
@@ -45,14 +54,16 @@ def test_members_equal_single_runs(swept):
         q0 = [0.2 * np.cos(a), 0.0, -0.2 * np.sin(a), np.cos(a / 2), 0.0, np.sin(a / 2), 0.0]
         np.testing.assert_allclose(model.q0, q0, rtol=0, atol=1e-15)
         assert float(model.gravity[-1]) == -G[i]
-        single = tj.simulate(model, None, 0.0, T1, DT, throw=False)
+        # The solver a sweep runs each member with (`auto` resolved for a batch: the
+        # sparse path of eq. 5, `TLISMNI.for_batch`).
+        single = tj.simulate(model, tj.TLISMNI().for_batch(model), 0.0, T1, DT, throw=False)
         member = swept.member(i)
         # vmap keeps each member's iterations its own (converged members are frozen by
-        # select), so only the batched linear algebra could change round-off: 1e-12 on
-        # O(1) values (measured: bitwise equal), also for the failed member's frozen state.
+        # select), so only the batched arithmetic could change round-off — a few ulp of
+        # each field's largest entry (XLA vectorizes the elementwise kernels for the batch
+        # shape) — also for the failed member's frozen state.
         for k in FIELDS:
-            np.testing.assert_allclose(getattr(member, k), getattr(single, k), rtol=0,
-                                       atol=1e-12, err_msg=f"member {i}, {k}")  # fmt: skip
+            assert_ulps(getattr(member, k), getattr(single, k), f"member {i}, {k}")
         assert int(member.result._value) == int(single.result._value)
         assert int(member.failed_step) == int(single.failed_step)
 
@@ -60,12 +71,14 @@ def test_members_equal_single_runs(swept):
 def test_chunked_batch_equals_one_vmap(swept):
     """`chunk_size=2` runs the 4 members as a `lax.map` over two vmapped chunks of 2 (the
     failing member in the second): each member's arithmetic is unchanged, so the results
-    equal the one-vmap sweep's bit for bit (measured), failure included. (A remainder, e.g.
+    equal the one-vmap sweep's to a few ulp (XLA vectorizes the elementwise kernels for the
+    batch shape; measured: 3.5e-14 relative at most), failure included. (A remainder, e.g.
     chunks of 3 and 1, is vmapped apart by `lax.map`: one more compiled member program.)"""
     params = {"initial_angle": ANGLES, "g": G}
     chunked = tj.sweep(tj.scenes.rigid_pendulum, params, None, 0.0, T1, DT, chunk_size=2)
-    for k in (*FIELDS, "failed_step"):
-        np.testing.assert_array_equal(getattr(chunked, k), getattr(swept, k), err_msg=k)
+    for k in FIELDS:
+        assert_ulps(getattr(chunked, k), getattr(swept, k), k)
+    np.testing.assert_array_equal(chunked.failed_step, swept.failed_step)
     np.testing.assert_array_equal(chunked.succeeded, swept.succeeded)
 
 

@@ -169,13 +169,13 @@ class TLISMNI(eqx.Module):
     - `linear_solver`: how eq. 5 is solved.
         - `"dense"`: LU of the (n + m) augmented matrix. Best for small systems.
         - `"sparse"`: the range-space method — M solved block by block (banded Cholesky for
-          ANCF meshes, dense per planar body; `Model.mass_solve`), then the m × m Schur
+          ANCF meshes, closed form per rigid body; `Model.mass_solve`), then the m × m Schur
           complement; M is never formed and the cost per solve is linear in n. 3-D bodies'
           Euler-parameter blocks (singular) are shifted by their normalization rows,
           M_b + w ∇c∇cᵀ (`Model.normalization_shift`), which leaves the solution unchanged.
-        - `"auto"` (default): sparse for a model with a flexible mesh and at least
-          `SPARSE_FROM` coordinates, when M allows it; dense otherwise
-          (`TLISMNI.linear_solver_for`).
+        - `"auto"` (default): for a single run, sparse for a model with a flexible mesh and
+          at least `SPARSE_FROM` coordinates, dense otherwise; for a batch ([`sweep`][]),
+          sparse (`TLISMNI.linear_solver_for`).
     - `outer`: the outer loop on the accelerations (eq. 8 in the independent ones, a).
         - `"fixed_point"` (default, the paper's): a ← G(a), one outer iteration (steps
           3–6). Converges only while h is small against the highest natural period
@@ -261,15 +261,15 @@ class TLISMNI(eqx.Module):
     def linear_solver_for(self, model, batched: bool = False) -> str:
         """`"dense"` or `"sparse"`: the path eq. 5 takes for `model` (a static choice).
         `"auto"` takes the sparse path for a model with a flexible mesh and at least
-        `SPARSE_FROM` coordinates (the measured crossover), the dense path otherwise: rigid
-        bodies alone gain nothing from it (their blocks are dense and the m × m Schur
-        complement is as large as the system).
+        `SPARSE_FROM` coordinates (the measured crossover), the dense path otherwise: alone,
+        a small system's one LU of the augmented matrix is the cheaper (the rigid pendulum:
+        14 400 steps/s dense against 12 900 sparse).
 
-        `batched=True` (how [`sweep`][] runs a batch): sparse for every model with a mesh.
-        Under `jax.vmap` the dense path's LU is one LAPACK call per member, while the sparse
-        path's back substitutions (the factor is computed once at `init`) are array
-        operations across the batch: the 8-element planar cable (n = 36) swept at B = 256
-        runs 20 100 member-steps/s on the sparse path against 9 000 on the dense one."""
+        `batched=True` (how [`sweep`][] runs a batch): sparse for every model. Under
+        `jax.vmap` the dense path's LU is one LAPACK call per member, while the sparse path
+        is array operations across the batch: rigid bodies' blocks in closed form, mesh
+        blocks by back substitution with the banded factor computed once at `init`, the
+        m × m Schur complement written out up to 4 × 4 (`_linalg/small.py`)."""
         if self.linear_solver != "auto":
             return self.linear_solver
         if batched:

@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._misc import Index
 from .._linalg import small
+from .._misc import Index
 from .frames import AbstractFrame, euler_G_bar
 
 
