@@ -13,9 +13,10 @@ Scenes:
   half the largest step its fixed-point outer loop takes). The paper's 3-D beam (n = 108) is
   left out: at batch 4096 it would not finish in minutes on 2 cores.
 
-Both use the default solver, `TLISMNI()`. With `linear_solver="auto"` a single run of the
-cable takes the dense path (n < `SPARSE_FROM`, where it is the faster one alone) and the
-sweep the sparse one (`TLISMNI.for_batch`: it vectorizes across the batch).
+Both use the default solver, `TLISMNI()`. With `linear_solver="auto"` a single run of either
+scene takes the dense path of eq. 5 (the faster one alone) and the sweep the sparse one
+(`TLISMNI.for_batch`: closed-form body blocks, banded back substitution and written-out
+small solves, which vectorize across the batch).
 
 Each member differs in its initial angle (B values evenly spaced in [0, 0.5] rad below the
 horizontal); only the final state is saved. For each batch size B = 1, 4, 16, ..., the
