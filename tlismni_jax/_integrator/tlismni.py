@@ -79,10 +79,13 @@ class StepStats(eqx.Module):
     constraint_residual: Float[Array, ""]
 
 
-SPARSE_FROM = 64
-"""`linear_solver="auto"` takes the sparse path from this many coordinates (with a mesh).
-The measured crossover (`python benchmarks/scaling.py`, time per step, planar cable
-pendulum): see the README's scaling table."""
+SPARSE_FROM = 0
+"""`linear_solver="auto"` takes the sparse path from this many coordinates (with a mesh):
+every mesh. Single runs of the flexible pendulum, 100 steps, sparse against dense
+(member-steps/s, measured with the written-out small solves and the constant ANCF bases):
+1 planar cable element (n = 8) 23 100 / 23 500, 2 (n = 12) 20 600 / 13 900, 8 (n = 36)
+11 600 / 6 500; 2 3-D cable elements (n = 18) 8 300 / 7 600; 2 3-D beam elements (n = 36)
+4 300 / 4 100. (It was 64 while each small solve was a LAPACK call.)"""
 
 
 def _inf_norm(x):
@@ -173,9 +176,9 @@ class TLISMNI(eqx.Module):
           complement; M is never formed and the cost per solve is linear in n. 3-D bodies'
           Euler-parameter blocks (singular) are shifted by their normalization rows,
           M_b + w ∇c∇cᵀ (`Model.normalization_shift`), which leaves the solution unchanged.
-        - `"auto"` (default): for a single run, sparse for a model with a flexible mesh and
-          at least `SPARSE_FROM` coordinates, dense otherwise; for a batch ([`sweep`][]),
-          sparse (`TLISMNI.linear_solver_for`).
+        - `"auto"` (default): for a single run, sparse for a model with a flexible mesh,
+          dense for rigid bodies alone; for a batch ([`sweep`][]), sparse
+          (`TLISMNI.linear_solver_for`).
     - `outer`: the outer loop on the accelerations (eq. 8 in the independent ones, a).
         - `"fixed_point"` (default, the paper's): a ← G(a), one outer iteration (steps
           3–6). Converges only while h is small against the highest natural period
@@ -260,10 +263,10 @@ class TLISMNI(eqx.Module):
     # ---- the linear solver for eq. 5 ----------------------------------------------------------
     def linear_solver_for(self, model, batched: bool = False) -> str:
         """`"dense"` or `"sparse"`: the path eq. 5 takes for `model` (a static choice).
-        `"auto"` takes the sparse path for a model with a flexible mesh and at least
-        `SPARSE_FROM` coordinates (the measured crossover), the dense path otherwise: alone,
-        a small system's one LU of the augmented matrix is the cheaper (the rigid pendulum:
-        14 400 steps/s dense against 12 900 sparse).
+        `"auto"` takes the sparse path for a model with a flexible mesh (from `SPARSE_FROM`
+        coordinates: every mesh), the dense path for rigid bodies alone: a small system's
+        one LU of the augmented matrix is then the cheaper alone (the rigid pendulum, 200
+        steps: 17 000 steps/s dense against 12 500 sparse).
 
         `batched=True` (how [`sweep`][] runs a batch): sparse for every model. Under
         `jax.vmap` the dense path's LU is one LAPACK call per member, while the sparse path
