@@ -111,23 +111,33 @@ def test_closed_form_rigid_mass_blocks():
     q = model.q0.at[3:].multiply(1.1)
     J = model.bodies.inertia.at[0, 0, 1].add(1e-4).at[0, 1, 0].add(1e-4)  # full tensor
     model = eqx.tree_at(lambda m: m.bodies.inertia, model, J)
-    Cq = kin.constraint_jacobian(model, q, 0.0)
-    shift = model.normalization_shift(q, Cq)
-    M = model.mass_matrix(q) + shift[0][0] * jnp.outer(Cq[0], Cq[0])
     B = jnp.asarray(np.random.default_rng(2).standard_normal((7, 3)))
-    X = model.mass_solve(q, B, shift=shift)
+
+    @eqx.filter_jit
+    def shifted_and_solved(model, q, B):
+        Cq = kin.constraint_jacobian(model, q, 0.0)
+        shift = model.normalization_shift(q, Cq)
+        M = model.mass_matrix(q) + shift[0][0] * jnp.outer(Cq[0], Cq[0])
+        return M, model.mass_solve(q, B, shift=shift)
+
+    M, X = shifted_and_solved(model, q, B)
     np.testing.assert_allclose(M @ X, B, rtol=0, atol=1e-14 * np.linalg.cond(M))
 
     b = tj.ModelBuilder(dim=2)
     link = b.add_box("link", size=(0.3, 0.02), density=2700.0, position=(0.15, 0.0))
     b.add_revolute(b.ground, link, point=(0.0, 0.0))
     planar = b.build()
-    q = planar.q0
     B = jnp.asarray(np.random.default_rng(3).standard_normal((3, 2)))
-    np.testing.assert_allclose(planar.mass_matrix(q) @ planar.mass_solve(q, B), B, atol=1e-14)
+    M, X = eqx.filter_jit(lambda m, B: (m.mass_matrix(m.q0), m.mass_solve(m.q0, B)))(planar, B)
+    np.testing.assert_allclose(M @ X, B, atol=1e-14)
 
 
-@pytest.mark.parametrize("element", ["planar_cable", "cable", "planar_beam", "beam"])
+@pytest.mark.parametrize("element", [
+    "planar_cable", "beam",
+    # the suite's time budget: the 3-D cable and planar beam share these code paths
+    pytest.param("cable", marks=pytest.mark.slow),
+    pytest.param("planar_beam", marks=pytest.mark.slow),
+])  # fmt: skip
 def test_strains_from_constant_bases_equal_per_point_jacobians(element):
     """The strains at all quadrature points from the constant shape-function bases
     (`ANCFMesh._strains`) equal those from the per-point Jacobian ∂r/∂X = eᵀ ∂S/∂X
@@ -140,17 +150,21 @@ def test_strains_from_constant_bases_equal_per_point_jacobians(element):
     e = e0 + 0.05 * jnp.asarray(rng.standard_normal(e0.shape))
     l = mesh._element_lengths()[0]
     which = "volume"
-    strains = mesh._strains(e, e0, l, which)
-    points = _rule_points(mesh, which)
-    for g, p in enumerate(points):
-        X = mesh._local_point(jnp.asarray(p), l)
-        J, J0 = mesh._J(e, X, l), mesh._J(e0, X, l)
-        if mesh.element.fully_parameterized:
-            F = J @ jnp.linalg.inv(J0)
-            ref = 0.5 * (F.T @ F - jnp.eye(F.shape[0]))
-        else:
-            ref = _cable_strain(mesh, e, e0, X, l)
-        np.testing.assert_allclose(strains[g], ref, rtol=1e-11, atol=1e-12)
+    strains = eqx.filter_jit(mesh._strains)(e, e0, l, which)
+
+    @eqx.filter_jit
+    def per_point(mesh, e, e0, l, points):
+        def at(p):
+            X = mesh._local_point(p, l)
+            if not mesh.element.fully_parameterized:
+                return _cable_strain(mesh, e, e0, X, l)
+            F = mesh._J(e, X, l) @ jnp.linalg.inv(mesh._J(e0, X, l))
+            return 0.5 * (F.T @ F - jnp.eye(F.shape[0]))
+
+        return jax.vmap(at)(points)
+
+    ref = per_point(mesh, e, e0, l, jnp.asarray(_rule_points(mesh, which)))
+    np.testing.assert_allclose(strains, ref, rtol=1e-11, atol=1e-12)
 
 
 def _rule_points(mesh, which):
