@@ -311,8 +311,9 @@ def sweep(
       member (for a grid, flatten it: `E, a = np.meshgrid(...); {"young": E.ravel(),
       "initial_angle": a.ravel()}`).
     - `solver`: default `TLISMNI()`, shared by all members. With
-      `linear_solver="auto"` a model with a mesh takes the sparse path whatever its size
-      (`TLISMNI.for_batch`): it vectorizes across the batch. A member then equals
+      `linear_solver="auto"` every model takes the sparse path of eq. 5
+      (`TLISMNI.for_batch`): it vectorizes across the batch, where the dense path's LU is
+      one LAPACK call per member. A member then equals
       `simulate(model, solver.for_batch(model), ...)` to round-off.
     - `t0`, `t1`, `dt`, `saveat`: as in `simulate` (the same time grid for every member).
     - `q0`, `qd0`: initial coordinates/velocities overriding the models': shape `(n,)`
