@@ -9,7 +9,9 @@ half-bandwidth b = 2·slots − 1 in node order, so it factors in O(N b²) and s
 Storage is LAPACK's lower band form: `band[i, k] = A[i, i − k]` for k = 0 … b (the entries
 outside the matrix, k > i, must be zero). The loops are `lax.scan`s over rows carrying a
 window of the last b rows, so everything here is jit-able, vmap-able and differentiable
-(forward and reverse mode, through the scans).
+(forward and reverse mode, through the scans). The substitutions' scans are unrolled by 8
+rows: each iteration is a few XLA:CPU thunks, and unrolling took the 8-element cable swept
+at B = 256 from 42 100 to 50 900 member-steps/s.
 """
 
 from __future__ import annotations
