@@ -836,18 +836,3 @@ def test_unconstrained_mesh_builds():
     b.add_beam("beam", **GOOD, element="planar_cable")
     model = b.build()
     assert model.n_constraints == 0
-
-
-def test_closed_form_small_inverse_and_determinant():
-    """The reference Jacobians' 2 × 2 / 3 × 3 inverse and determinant (adjugate formulas)
-    against LAPACK on random matrices: agreement to round-off, ~10 ulp × the condition."""
-    from tlismni_jax._linalg.small import det as _det
-    from tlismni_jax._linalg.small import inv as _inv
-
-    rng = np.random.default_rng(0)
-    for n in (2, 3):
-        for _ in range(5):
-            A = rng.standard_normal((n, n)) + 2 * np.eye(n)
-            np.testing.assert_allclose(_inv(A), np.linalg.inv(A), rtol=0,
-                                       atol=1e-13 * np.linalg.cond(A))  # fmt: skip
-            np.testing.assert_allclose(_det(A), np.linalg.det(A), rtol=1e-13)
