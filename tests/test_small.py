@@ -55,12 +55,10 @@ def test_solve_gradient_matches_lapack():
 
 @pytest.mark.parametrize("shapes", [((3, 4), (4, 5)), ((4,), (4, 5)), ((3, 4), (4,)),
                                     ((4,), (4,))])  # fmt: skip
-def test_matmul_and_dot(shapes):
+def test_matmul(shapes):
     rng = np.random.default_rng(0)
     a, b = (rng.standard_normal(s) for s in shapes)
     np.testing.assert_allclose(small.matmul(a, b), a @ b, rtol=1e-14, atol=1e-14)
-    if len(shapes[0]) == len(shapes[1]) == 1:
-        np.testing.assert_allclose(small.dot(a, b), a @ b, rtol=1e-14)
 
 
 def test_closed_form_small_inverse_and_determinant():

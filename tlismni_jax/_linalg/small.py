@@ -48,14 +48,6 @@ def matmul(a, b):
     return out
 
 
-def dot(a, b):
-    """a · b of two short vectors, unrolled (see `matmul`)."""
-    out = a[0] * b[0]
-    for k in range(1, a.shape[0]):
-        out = out + a[k] * b[k]
-    return out
-
-
 def det(A):
     """det A of a 2 × 2 or 3 × 3 matrix, written out."""
     if A.shape == (2, 2):
