@@ -64,6 +64,29 @@ def test_nonpositive_mass_set_after_build(pendulum):
         tj.simulate(model, tj.TLISMNI(), 0.0, 0.01, 1e-3)
 
 
+def test_bad_inertia_or_material_set_after_build(pendulum):
+    """The value checks of every public call (`check_values`, NumPy on concrete values)."""
+    J = pendulum.bodies.inertia.at[0, 2, 2].set(-1.0)
+    with pytest.raises(ValueError, match="inertias must be symmetric positive definite"):
+        tj.simulate(eqx.tree_at(lambda m: m.bodies.inertia, pendulum, J), tj.TLISMNI(),
+                    0.0, 0.01, 1e-3)  # fmt: skip
+    cable = tj.scenes.flexible_pendulum(n_elements=1, element="planar_cable")
+    soft = eqx.tree_at(lambda m: m.meshes[0].poisson, cable, jnp.asarray(0.7))
+    with pytest.raises(ValueError, match="Poisson's ratio must be in"):
+        tj.simulate(soft, tj.TLISMNI(), 0.0, 0.01, 1e-3)
+
+
+def test_defaults_and_init_views_are_built_once():
+    """Building an equinox Module costs ~0.3 ms: the default solver and `for_init`'s views are
+    cached, and equal solvers share one view."""
+    from tlismni_jax._integrator.tlismni import default_solver
+
+    assert default_solver() is default_solver() and default_solver() == tj.TLISMNI()
+    view = tj.TLISMNI(rtol=1e-6, outer="newton").for_init()
+    assert view is tj.TLISMNI().for_init()
+    assert tj.TLISMNI(tj.HHT(alpha=-0.1, form="eq11")).for_init().integrator.alpha == -0.1
+
+
 @pytest.mark.parametrize(
     "inertia, match",
     [

@@ -138,19 +138,16 @@ def test_reverse_mode_constraint_jacobian_equals_forward_mode():
     np.testing.assert_allclose(C, C_ref, rtol=0, atol=0)
 
 
-def test_auto_picks_the_path_by_structure_and_size():
-    """Alone: sparse for any mesh (`SPARSE_FROM` = 0), dense for rigid bodies alone; in a
-    batch (`for_batch`): sparse for every model."""
+def test_auto_is_sparse_and_explicit_choices_are_kept():
+    """`"auto"` takes the sparse path for every model, alone or in a batch; an explicit
+    choice is kept by `linear_solver_for` and `for_batch`."""
     auto = tj.TLISMNI()
     small = tj.scenes.flexible_pendulum(n_elements=1, element="planar_cable")  # n = 8
     big = tj.scenes.flexible_pendulum(n_elements=16, element="planar_cable")  # n = 68
     rigid = tj.scenes.rigid_pendulum()
-    assert tj.SPARSE_FROM <= small.n_coordinates
-    assert auto.linear_solver_for(small) == "sparse"
-    assert auto.linear_solver_for(big) == "sparse"
-    assert auto.linear_solver_for(rigid) == "dense"  # Euler parameters
-    assert auto.linear_solver_for(rigid, batched=True) == "sparse"
-    assert auto.for_batch(rigid).linear_solver == "sparse"
+    for model in (small, big, rigid):
+        assert auto.linear_solver_for(model) == "sparse"
+        assert auto.for_batch(model).linear_solver == "sparse"
     assert tj.TLISMNI(linear_solver="dense").for_batch(rigid).linear_solver == "dense"
     assert tj.TLISMNI(linear_solver="dense").linear_solver_for(big) == "dense"
     assert tj.TLISMNI(linear_solver="sparse").linear_solver_for(small) == "sparse"

@@ -37,7 +37,6 @@ from ._fit import fit as fit
 from ._integrator.newmark import HHT as HHT
 from ._integrator.newmark import AbstractNewmarkFamily as AbstractNewmarkFamily
 from ._integrator.newmark import Newmark as Newmark
-from ._integrator.tlismni import SPARSE_FROM as SPARSE_FROM
 from ._integrator.tlismni import TLISMNI as TLISMNI
 from ._integrator.tlismni import State as State
 from ._integrator.tlismni import StepStats as StepStats

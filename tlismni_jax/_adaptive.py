@@ -27,7 +27,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Float, Int
 
-from ._integrator.tlismni import TLISMNI, State
+from ._integrator.tlismni import TLISMNI, State, default_solver
 from ._misc import is_concrete
 from ._results import RESULTS
 from ._simulate import check_init_result, check_values, initial_state, raise_if_failed
@@ -168,7 +168,7 @@ def simulate_adaptive(
 
     **Returns:** an [`AdaptiveSolution`][].
     """
-    solver = TLISMNI() if solver is None else solver
+    solver = default_solver() if solver is None else solver
     for name, v in (("t0", t0), ("t1", t1), ("rtol", rtol), ("atol", atol)):
         if not is_concrete(v) or np.ndim(v) != 0 or not np.isfinite(float(v)):
             raise ValueError(f"{name} must be a finite Python or NumPy scalar; got {v!r}.")

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._integrator.tlismni import TLISMNI, State
+from ._integrator.tlismni import TLISMNI, State, default_solver
 from ._misc import is_concrete
 from ._results import RESULTS
 from ._saveat import SaveAt
@@ -350,7 +350,7 @@ def simulate_to_disk(
     counts its times from its own start.) Read a directory later with
     [`load_results`][].
     """
-    solver = TLISMNI() if solver is None else solver
+    solver = default_solver() if solver is None else solver
     if not isinstance(saveat, SaveAt):
         raise ValueError(f"saveat must be a tlismni_jax.SaveAt; got {type(saveat).__name__}.")
     if not (isinstance(chunk_steps, int) and chunk_steps >= 1):

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._integrator.tlismni import TLISMNI
+from ._integrator.tlismni import TLISMNI, default_solver
 from ._results import RESULTS
 from ._saveat import SaveAt
 from ._simulate import simulate
@@ -141,7 +141,7 @@ def fit(
     if y.shape[0] != np.shape(ts)[0]:
         raise ValueError(f"data: {np.shape(ts)[0]} times but y has {y.shape[0]} rows.")
     t0, t1, every = _sampling(ts, float(dt))
-    solver = TLISMNI() if solver is None else solver
+    solver = default_solver() if solver is None else solver
     theta0 = {n: float(params0[n]) for n in names}
     scale = jnp.sum(y**2)
     if not float(scale) > 0:

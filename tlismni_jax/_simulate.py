@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._integrator.tlismni import TLISMNI, State, StepStats
+from ._integrator.tlismni import TLISMNI, State, StepStats, default_solver
 from ._misc import is_concrete
 from ._results import RESULTS
 from ._saveat import SaveAt
@@ -98,28 +98,32 @@ def check_values(model, q0=None, qd0=None):
             raise ValueError(f"{name} must have shape ({n},); got {jnp.shape(v)}.")
     tree = {"model": model, "q0": q0, "qd0": qd0}
     bodies = model.bodies
-    checks = []  # (predicate thunk, message)
+    # (predicate of an array namespace, message): NumPy on concrete values (no dispatch of
+    # eager JAX operations: this runs before every public call), jnp under a trace.
+    checks = []
     if bodies is not None:
-        def inertia_ok_fn():
-            J = bodies.inertia
+        def inertia_ok(xp, J):
             if J.ndim == 1:
-                return jnp.all(J > 0)
-            sym = jnp.allclose(J, jnp.swapaxes(J, -1, -2))
-            return sym & jnp.all(jnp.linalg.eigvalsh(0.5 * (J + jnp.swapaxes(J, -1, -2))) > 0)
+                return xp.all(J > 0)
+            sym = xp.allclose(J, xp.swapaxes(J, -1, -2))
+            return sym & xp.all(xp.linalg.eigvalsh(0.5 * (J + xp.swapaxes(J, -1, -2))) > 0)
 
         checks += [
-            (lambda: jnp.all(bodies.mass > 0), "Body masses must be positive."),
-            (inertia_ok_fn, "Body inertias must be symmetric positive definite."),
-        ]
+            (lambda xp, a: xp.all(a(bodies.mass) > 0), "Body masses must be positive."),
+            (lambda xp, a: inertia_ok(xp, a(bodies.inertia)),
+             "Body inertias must be symmetric positive definite."),
+        ]  # fmt: skip
     for m in model.meshes:
         checks += [
-            (lambda m=m: (m.young > 0) & (m.density > 0) & (m.width > 0) & (m.height > 0),
+            (lambda xp, a, m=m: (a(m.young) > 0) & (a(m.density) > 0) & (a(m.width) > 0)
+             & (a(m.height) > 0),
              f"Mesh {m.name!r}: E, density and the section sizes must be positive."),
-            (lambda m=m: (m.poisson > -1) & (m.poisson < 0.5),
+            (lambda xp, a, m=m: (a(m.poisson) > -1) & (a(m.poisson) < 0.5),
              f"Mesh {m.name!r}: Poisson's ratio must be in (-1, 0.5)."),
         ]  # fmt: skip
         if m.damping is not None:
-            checks.append((lambda m=m: m.damping >= 0, f"Mesh {m.name!r}: damping must be >= 0."))
+            checks.append((lambda xp, a, m=m: a(m.damping) >= 0,
+                           f"Mesh {m.name!r}: damping must be >= 0."))  # fmt: skip
 
     if is_concrete(tree):
         for name, x in _leaf_names(tree):
@@ -127,20 +131,20 @@ def check_values(model, q0=None, qd0=None):
                 raise ValueError(f"{name} contains NaN or Inf; all parameters and the initial "
                                  "state must be finite.")  # fmt: skip
         for ok, message in checks:
-            if not bool(ok()):
+            if not bool(ok(np, np.asarray)):
                 raise ValueError(message)
         return model
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for _, x in _leaf_names(tree)]))
     model = eqx.error_if(model, ~finite, "NaN or Inf in the model parameters or initial state.")
     for ok, message in checks:
-        model = eqx.error_if(model, ~ok(), message)
+        model = eqx.error_if(model, ~ok(jnp, jnp.asarray), message)
     return model
 
 
 def check_init_result(result, state):
     """Turn an initialization failure into `ValueError` (concrete) or a runtime check."""
     if is_concrete(result._value):
-        if result != RESULTS.successful:
+        if int(np.asarray(result._value)) != int(np.asarray(RESULTS.successful._value)):
             raise ValueError(RESULTS[result])
         return state
     return result.error_if(state, result != RESULTS.successful)
@@ -318,7 +322,7 @@ def simulate(
     of each converged step (`tlismni_jax._integrator.implicit`): the solver's iterations are
     not differentiated, so they cost one linear solve per step, not one per iteration.
     """
-    solver = TLISMNI() if solver is None else solver
+    solver = default_solver() if solver is None else solver
     if not isinstance(saveat, SaveAt):
         raise ValueError(f"saveat must be a tlismni_jax.SaveAt; got {type(saveat).__name__}.")
     if checkpoint is not None and not (isinstance(checkpoint, int) and checkpoint >= 1):

@@ -20,7 +20,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool
 
-from ._integrator.tlismni import TLISMNI
+from ._integrator.tlismni import TLISMNI, default_solver
 from ._misc import is_concrete
 from ._model.model import Model
 from ._results import RESULTS
@@ -354,7 +354,7 @@ def sweep(
     member that needs many iterations sets the pace of all; once a member has failed, its
     later steps are of zero length (and discarded) and cost next to nothing.
     """
-    solver = TLISMNI() if solver is None else solver
+    solver = default_solver() if solver is None else solver
     if not isinstance(saveat, SaveAt):
         raise ValueError(f"saveat must be a tlismni_jax.SaveAt; got {type(saveat).__name__}.")
     params = {} if params is None else dict(params)

@@ -102,7 +102,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Float, Int
 
-from .._integrator.tlismni import TLISMNI
+from .._integrator.tlismni import TLISMNI, default_solver
 from .._misc import is_concrete
 from .._results import RESULTS
 from .._simulate import check_init_result, check_values, initial_state, raise_if_failed
@@ -629,7 +629,7 @@ def simulate_adams(
 
     **Returns:** an [`AdamsSolution`][].
     """
-    tl = TLISMNI() if tlismni is None else tlismni
+    tl = default_solver() if tlismni is None else tlismni
     if not isinstance(tl, TLISMNI):
         raise ValueError(f"tlismni must be a tlismni_jax.TLISMNI; got {type(tl).__name__}.")
     adaptive = rtol is not None or atol is not None

@@ -40,7 +40,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Float, Int
 
-from .._integrator.tlismni import TLISMNI, _solve_eq5
+from .._integrator.tlismni import TLISMNI, _solve_eq5, default_solver
 from .._linalg import dense
 from .._misc import is_concrete
 from .._simulate import check_init_result, check_values, initial_state
@@ -139,7 +139,9 @@ def _check_times(t0, t1, ts):
                 raise ValueError(f"{name} must be a finite scalar; got {v!r}.")
         if float(t1) <= float(t0):
             raise ValueError(f"t1 must be > t0; got t0={float(t0)}, t1={float(t1)}.")
-    ts = jnp.reshape(jnp.asarray(t1), (1,)) if ts is None else jnp.asarray(ts)
+    # NumPy while concrete (the jitted solve traces NumPy arrays too): no eager dispatch
+    xp = np if is_concrete(t1, ts) else jnp
+    ts = xp.reshape(xp.asarray(t1), (1,)) if ts is None else xp.asarray(ts)
     if ts.ndim != 1 or ts.shape[0] == 0:
         raise ValueError(f"ts must be a non-empty 1-D array of times; got shape {ts.shape}.")
     if is_concrete(t0, t1, ts):
@@ -201,7 +203,7 @@ def simulate_diffrax(
     `diffrax.diffeqsolve`, Python floats in `stepsize_controller` are compile-time constants:
     pass `rtol`/`atol` as JAX arrays to reuse one compilation across tolerances.
     """
-    tl = TLISMNI() if tlismni is None else tlismni
+    tl = default_solver() if tlismni is None else tlismni
     if not isinstance(tl, TLISMNI):
         raise ValueError(f"tlismni must be a tlismni_jax.TLISMNI; got {type(tl).__name__}.")
     solver = diffrax.Tsit5() if solver is None else solver
@@ -219,8 +221,9 @@ def simulate_diffrax(
     dtype = model.dtype
     # a concrete t0 as the Python float `simulate` passes: its compiled initialization is reused
     state0, result = initial_state(model, tl, float(t0) if is_concrete(t0) else t0, q0, qd0)
-    t0, t1 = jnp.asarray(t0, dtype), jnp.asarray(t1, dtype)
+    xp = np if is_concrete(t0, t1, dt0) else jnp  # (see `_check_times`)
+    t0, t1 = xp.asarray(t0, dtype), xp.asarray(t1, dtype)
     state0 = check_init_result(result, state0)
-    dt0 = None if dt0 is None else jnp.asarray(dt0, dtype)
+    dt0 = None if dt0 is None else xp.asarray(dt0, dtype)
     return _solve(model, tl, state0, solver, t0, t1, dt0, ts.astype(dtype), stepsize_controller,
                   adjoint, max_steps, throw)  # fmt: skip

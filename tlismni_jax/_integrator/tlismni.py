@@ -29,6 +29,7 @@ implicit function theorem applied to each loop (`_inner_loop_jvp`, `_outer_loop_
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import equinox as eqx
 import jax
@@ -79,13 +80,6 @@ class StepStats(eqx.Module):
     constraint_residual: Float[Array, ""]
 
 
-SPARSE_FROM = 0
-"""`linear_solver="auto"` takes the sparse path from this many coordinates (with a mesh):
-every mesh. Single runs of the flexible pendulum, 100 steps, sparse against dense
-(member-steps/s, measured with the written-out small solves and the constant ANCF bases):
-1 planar cable element (n = 8) 23 100 / 23 500, 2 (n = 12) 20 600 / 13 900, 8 (n = 36)
-11 600 / 6 500; 2 3-D cable elements (n = 18) 8 300 / 7 600; 2 3-D beam elements (n = 36)
-4 300 / 4 100. (It was 64 while each small solve was a LAPACK call.)"""
 
 
 def _inf_norm(x):
@@ -176,9 +170,8 @@ class TLISMNI(eqx.Module):
           complement; M is never formed and the cost per solve is linear in n. 3-D bodies'
           Euler-parameter blocks (singular) are shifted by their normalization rows,
           M_b + w ∇c∇cᵀ (`Model.normalization_shift`), which leaves the solution unchanged.
-        - `"auto"` (default): for a single run, sparse for a model with a flexible mesh,
-          dense for rigid bodies alone; for a batch ([`sweep`][]), sparse
-          (`TLISMNI.linear_solver_for`).
+        - `"auto"` (default): sparse, for every model, alone or in a batch ([`sweep`][]);
+          measured in `TLISMNI.linear_solver_for`.
     - `outer`: the outer loop on the accelerations (eq. 8 in the independent ones, a).
         - `"fixed_point"` (default, the paper's): a ← G(a), one outer iteration (steps
           3–6). Converges only while h is small against the highest natural period
@@ -261,30 +254,30 @@ class TLISMNI(eqx.Module):
                              f"got {self.linear_solver!r}.")
 
     # ---- the linear solver for eq. 5 ----------------------------------------------------------
-    def linear_solver_for(self, model, batched: bool = False) -> str:
+    def linear_solver_for(self, model) -> str:
         """`"dense"` or `"sparse"`: the path eq. 5 takes for `model` (a static choice).
-        `"auto"` takes the sparse path for a model with a flexible mesh (from `SPARSE_FROM`
-        coordinates: every mesh), the dense path for rigid bodies alone: a small system's
-        one LU of the augmented matrix is then the cheaper alone (the rigid pendulum, 200
-        steps: 17 000 steps/s dense against 12 500 sparse).
-
-        `batched=True` (how [`sweep`][] runs a batch): sparse for every model. Under
-        `jax.vmap` the dense path's LU is one LAPACK call per member, while the sparse path
-        is array operations across the batch: rigid bodies' blocks in closed form, mesh
-        blocks by back substitution with the banded factor computed once at `init`, the
-        m × m Schur complement written out up to 4 × 4 (`_linalg/small.py`)."""
-        if self.linear_solver != "auto":
-            return self.linear_solver
-        if batched:
-            return "sparse"
-        return "sparse" if model.meshes and model.n_coordinates >= SPARSE_FROM else "dense"
+        `"auto"` is sparse for every model: rigid bodies' blocks in closed form, mesh blocks
+        by back substitution with the banded factor computed once at `init`, and the m × m
+        Schur complement written out up to 4 × 4 (`_linalg/small.py`), against one LU of the
+        (n + m) augmented matrix. Measured (2-core CPU, interleaved, best of 7; one eq.-5
+        evaluation of the independent-coordinate ODE, `simulate_diffrax`'s vector field, in a
+        compiled loop): planar pendulum (n = 3) 3.9 against 6–10 µs, 3-D pendulum (n = 7) 11–17
+        against 30–37 µs, planar four-bar (n = 9) and 3-D four-bar (n = 21) level within the
+        noise. TLISMNI steps (`simulate`, 1000 steps): planar pendulum 21 900 against
+        10 100 steps/s; 3-D pendulum and four-bar level within the noise (3 000–3 700
+        steps/s); every mesh faster sparse (1 planar cable element, n = 8: level; 8 elements,
+        n = 36: 11 600 against 6 500 steps/s). Under `jax.vmap` the dense path's LU is one
+        LAPACK call per member, while the sparse path is array operations across the batch.
+        Initialization of a model without a mesh keeps the dense KKT projection
+        (`_project`), which converges from far off the constraint manifold."""
+        return "sparse" if self.linear_solver == "auto" else self.linear_solver
 
     def for_batch(self, model) -> TLISMNI:
-        """This solver with `"auto"` resolved as for a batch (`linear_solver_for(model,
-        batched=True)`): what [`sweep`][] runs each member with."""
+        """This solver with `"auto"` resolved (`linear_solver_for(model)`): what [`sweep`][]
+        runs each member with."""
         if self.linear_solver != "auto":
             return self
-        return dataclasses.replace(self, linear_solver=self.linear_solver_for(model, True))
+        return dataclasses.replace(self, linear_solver=self.linear_solver_for(model))
 
     @property
     def _stall_limit(self) -> float:
@@ -562,7 +555,9 @@ class TLISMNI(eqx.Module):
         A consistent q0 passes through unchanged. The nearest point is what makes the result
         a smooth function of q0 and the model, with the derivative of
         `_project_positions_jvp`. Returns (q, w, converged)."""
-        if self.linear_solver_for(model) == "dense" and model.n_constraints:
+        dense_kkt = self.linear_solver == "dense" or (self.linear_solver == "auto"
+                                                      and not model.meshes)
+        if dense_kkt and model.n_constraints:
             return self._project_newton(model, q0, t0, rank_ok)
         tol = self._constraint_tol(q0)
         step_tol = 8 * jnp.finfo(q0.dtype).eps * (1 + _inf_norm(q0))
@@ -668,10 +663,12 @@ class TLISMNI(eqx.Module):
         both; `tlismni_jax.simulate` compiles its initialization for this one, so solvers
         that differ elsewhere share the compilation."""
         eq11 = self.integrator.alpha != 0 and self.integrator.form == "eq11"
-        return TLISMNI(integrator=self.integrator if eq11 else Newmark(),
-                       inner_tol=self.inner_tol, rank_tol=self.rank_tol,
-                       linear_solver=self.linear_solver,
-                       reuse_factorization=self.reuse_factorization)  # fmt: skip
+        key = (self.integrator if eq11 else None, self.inner_tol, self.rank_tol,
+               self.linear_solver, self.reuse_factorization)  # fmt: skip
+        try:
+            return _solver_for_init(*key)
+        except TypeError:  # an unhashable field (an array in the integrator): not cached
+            return _solver_for_init.__wrapped__(*key)
 
     def init(self, model, t0, q0=None, qd0=None) -> tuple[State, RESULTS]:
         """A consistent initial state from approximate q0, q̇0 (default: the model's).
@@ -755,6 +752,22 @@ def _converged(c, limit=100.0):
     turned = (c["err"] >= c["err_prev"]) & (c["err_prev"] < c["err_prev2"])
     stalled = (c["k"] >= 3) & turned & (c["err"] <= limit)
     return (c["err"] <= 1) | stalled
+
+
+@functools.lru_cache(maxsize=64)
+def _solver_for_init(integrator, inner_tol, rank_tol, linear_solver, reuse_factorization):
+    """`TLISMNI.for_init`, cached: building an equinox Module costs ~0.3 ms, paid on every
+    public call otherwise."""
+    return TLISMNI(integrator=Newmark() if integrator is None else integrator,
+                   inner_tol=inner_tol, rank_tol=rank_tol, linear_solver=linear_solver,
+                   reuse_factorization=reuse_factorization)  # fmt: skip
+
+
+@functools.cache
+def default_solver() -> TLISMNI:
+    """`TLISMNI()`, built once: the default of every public entry point (an equinox Module
+    is immutable, so one instance serves all; building it costs ~0.3 ms)."""
+    return TLISMNI()
 
 
 @eqx.filter_custom_jvp

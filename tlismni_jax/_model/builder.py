@@ -693,12 +693,12 @@ def make_consistent(model, t0=0.0, solver=None, redundant="remove"):
     redundant equations are removed with a `RedundantConstraintsWarning`
     (`redundant="remove"`) or raise `ValueError` (`"error"`). Traced values (a scene built
     under `jax.vmap`) allow no such static decision: a failure is then a runtime error."""
-    from .._integrator.tlismni import TLISMNI
+    from .._integrator.tlismni import default_solver
     from .._results import RESULTS
     from .._simulate import check_init_result, initial_state
     from .redundancy import redundant_constraints, remove_redundant_constraints
 
-    solver = TLISMNI() if solver is None else solver
+    solver = default_solver() if solver is None else solver
     concrete = is_concrete(model)
     if concrete and model.n_constraints > model.n_coordinates:
         result = RESULTS.rank_deficient  # more equations than coordinates: redundant
