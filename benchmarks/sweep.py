@@ -13,10 +13,11 @@ Scenes:
   half the largest step its fixed-point outer loop takes). The paper's 3-D beam (n = 108) is
   left out: at batch 4096 it would not finish in minutes on 2 cores.
 
-Both use the default solver, `TLISMNI()`. With `linear_solver="auto"` a single run of either
-scene takes the dense path of eq. 5 (the faster one alone) and the sweep the sparse one
-(`TLISMNI.for_batch`: closed-form body blocks, banded back substitution and written-out
-small solves, which vectorize across the batch).
+The sweep uses the default solver, `TLISMNI()`, whose `linear_solver="auto"` takes the
+sparse path of eq. 5 (closed-form body blocks, banded back substitution and written-out small
+solves, which vectorize across the batch). The loop is timed with both paths, sparse and
+dense, and the faster is the baseline: whichever a user running one scene at a time would
+pick.
 
 Each member differs in its initial angle (B values evenly spaced in [0, 0.5] rad below the
 horizontal); only the final state is saved. For each batch size B = 1, 4, 16, ..., the
@@ -110,14 +111,15 @@ def timed(fn, *args, **kwargs):
     return out, _compile_seconds[0], max(total - _compile_seconds[0], 0.0), cpu
 
 
-def single_run(cfg, steps):
+def single_run(cfg, steps, linear_solver):
     """The compiled single run: one member's work (build, initialize, integrate)."""
     scene, fixed, dt = cfg["scene"], cfg["fixed"], cfg["dt"]
     saveat = tj.SaveAt(t1_only=True)
+    solver = tj.TLISMNI(linear_solver=linear_solver)
 
     @eqx.filter_jit
     def single(p):
-        return tj.simulate(scene(**fixed, **p), None, 0.0, steps * dt, dt, saveat=saveat,
+        return tj.simulate(scene(**fixed, **p), solver, 0.0, steps * dt, dt, saveat=saveat,
                            throw=False)  # fmt: skip
 
     return single
@@ -180,24 +182,31 @@ def main():
     for key in args.scenes:
         cfg = SCENES[key]
         steps = 20 if args.quick else getattr(args, f"steps_{key}")
-        single = single_run(cfg, steps)
+        singles = {ls: single_run(cfg, steps, ls) for ls in ("sparse", "dense")}
         angles = np.linspace(*ANGLES, args.loop_calls)
-        _, loop_compile, _, _ = timed(single, {"initial_angle": jnp.asarray(angles[0])})
+        loop_compile = {ls: timed(f, {"initial_angle": jnp.asarray(angles[0])})[1]
+                        for ls, f in singles.items()}  # fmt: skip
         rows, per_call = [], []
         for B in batches:
-            # the loop measured just before each sweep: both under the same machine load
-            best, median, best_cpu = measure_loop(single, angles)
+            # the loop measured just before each sweep: both under the same machine load;
+            # the faster linear solver of the two is the baseline
+            loops = {ls: measure_loop(f, angles) for ls, f in singles.items()}
+            loop_solver = min(loops, key=lambda ls: loops[ls][0])
+            best, median, best_cpu = loops[loop_solver]
             per_call.append(best)
             r = measure_sweep(cfg, steps, B)
             loop_s = B * best
             r.update(loop_call_s=best, loop_call_median_s=median, loop_call_cpu_s=best_cpu,
+                     loop_solver=loop_solver,
+                     loop_call_s_by_solver={ls: v[0] for ls, v in loops.items()},
                      loop_s=loop_s, loop_system_steps_per_s=B * steps / loop_s,
                      loop_extrapolated=B > args.loop_calls, speedup=loop_s / r["run_s"],
                      speedup_cpu=B * best_cpu / r["run_cpu_s"])
             rows.append(r)
             print(f"{key:9s} B={B:5d}: compile {r['compile_s']:6.1f} s, run {r['run_s']:8.3f} s, "
                   f"{r['system_steps_per_s']:10.0f} steps/s batched, "
-                  f"{r['loop_system_steps_per_s']:9.0f} looped, speed-up {r['speedup']:6.2f}x "
+                  f"{r['loop_system_steps_per_s']:9.0f} looped ({loop_solver}), "
+                  f"speed-up {r['speedup']:6.2f}x "
                   f"(CPU time: {r['speedup_cpu']:6.2f}x)", flush=True)  # fmt: skip
         results[key] = {"label": cfg["label"], "dt": cfg["dt"], "steps": steps,
                         "loop_call_s": float(np.min(per_call)), "loop_compile_s": loop_compile,
@@ -214,8 +223,11 @@ def main():
                   f"{r['system_steps_per_s']:10.0f} {r['loop_system_steps_per_s']:9.0f}{star} "
                   f"{r['speedup']:7.2f}x {r['speedup_cpu']:6.2f}x {r['outer_mean']:6.2f} "
                   f"{r['outer_batch_max_mean']:6.2f}")
-        print(f"{key:9s} single run: {res['loop_call_s'] * 1e3:.2f} ms per call of "
-              f"{res['steps']} steps at best (compile {res['loop_compile_s']:.1f} s)")
+        by = {ls: min(r["loop_call_s_by_solver"][ls] for r in res["rows"])
+              for ls in res["loop_compile_s"]}  # fmt: skip
+        print(f"{key:9s} single run, ms per call of {res['steps']} steps at best: "
+              + ", ".join(f"{ls} {t * 1e3:.2f} (compile {res['loop_compile_s'][ls]:.1f} s)"
+                          for ls, t in by.items()))  # fmt: skip
         at256 = [r for r in res["rows"] if r["batch"] == 256]
         if at256:
             s, c = at256[0]["speedup"], at256[0]["speedup_cpu"]

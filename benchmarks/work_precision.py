@@ -14,7 +14,8 @@ Reference: the explicit Adams method at rtol = atol = 1e-12 (rigid; checked agai
 Dopri8 in tests/test_adams.py) or diffrax Dopri8 at rtol = atol = 1e-11 (cable).
 
 Methods: TLISMNI with Newmark (trapezoidal) and HHT (α = −0.1) over a range of fixed dt, with
-the fixed-point and the Newton outer loop, and adaptive (`simulate_adaptive`) over a range of
+the fixed-point and the Newton outer loop (on the cable, Newmark also with modified Newton and
+with the dense eq. 5 / Newton matrix), and adaptive (`simulate_adaptive`) over a range of
 tolerances; the explicit Adams method adaptive (`simulate_adams`, variable step and order)
 and fixed (order 4); diffrax's Tsit5, Dopri8 (explicit) and Kvaerno5 (implicit) on the same
 independent-coordinate ODE (`simulate_diffrax`). Each run is timed after compilation (second
@@ -138,6 +139,18 @@ def methods(scene, quick):
         for dt in newton_dts:
             out.append((f"TLISMNI {name} Newton", "tlismni", dt,
                         tl_fixed(tj.TLISMNI(integ, outer="newton"), dt)))  # fmt: skip
+        if name != "Newmark":
+            continue
+        # the other Newton variants a user would try for speed: the matrix kept while the
+        # iteration contracts (modified Newton), and the dense eq. 5 / Newton matrix
+        # (jacfwd + LU; at n = 36 below the banded kernels' loop overhead)
+        for label, kw in (("mod. Newton", dict(outer="modified_newton")),
+                          ("Newton, dense", dict(outer="newton", linear_solver="dense")),
+                          ("mod. Newton, dense", dict(outer="modified_newton",
+                                                      linear_solver="dense"))):  # fmt: skip
+            for dt in newton_dts:
+                out.append((f"TLISMNI {name} {label}", "tlismni", dt,
+                            tl_fixed(tj.TLISMNI(integ, **kw), dt)))  # fmt: skip
     outer = "newton" if scene == "cable" else "fixed_point"
     for tol in tols:
         def adaptive(tol=tol):
