@@ -10,6 +10,14 @@ memory allows:
   removed at the end. CI runs on a clean clone, so nothing is carried over between runs; to
   keep a cache between local runs, set `JAX_COMPILATION_CACHE_DIR` yourself (it is then
   used and kept).
+
+Compiling is the bulk of the suite's time, so the suite compiles with most of XLA's
+optimizations off (`jax_disable_most_optimizations`: LLVM's cheap pipeline), which cuts the
+whole suite from 1995 s to 1263 s on a 2-core machine (stop 18). The programs compute the
+same arithmetic, so the tests' numbers differ from an optimized build's by rounding only;
+users, the CLI and the benchmarks run fully optimized. `TLISMNI_TEST_OPTIMIZE=1` runs the
+suite optimized too. Set in the environment, so the workers, notebook kernels and CLI
+subprocesses compile the same way (and share the cache's entries).
 """
 
 import gc
@@ -29,6 +37,10 @@ if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="tlismni-jax-xla-cache-")
     os.environ[_OWN_CACHE] = os.environ["JAX_COMPILATION_CACHE_DIR"]
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+if os.environ.get("TLISMNI_TEST_OPTIMIZE") != "1":
+    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
+jax.config.update("jax_disable_most_optimizations",
+                  os.environ.get("JAX_DISABLE_MOST_OPTIMIZATIONS") == "1")  # fmt: skip
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update(
     "jax_persistent_cache_min_compile_time_secs",

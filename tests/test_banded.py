@@ -203,9 +203,10 @@ def test_no_n_by_n_array_in_a_sparse_step_of_a_256_element_beam():
 
 def test_gradient_through_the_sparse_path_equals_the_dense_one():
     """Reverse mode through sparse-path steps (implicit differentiation of the loops, then the
-    banded scans and the factor computed at init) gives the dense path's gradient — itself
-    checked against finite differences in test_gradients.py — with respect to E and ρ of a
-    2-element planar cable, to round-off amplified by the loops' 1e-8 tolerances."""
+    banded scans and the factor computed at init) gives the dense path's gradient with
+    respect to E and ρ of a 2-element planar cable, to round-off amplified by the loops' 1e-8
+    tolerances. The sparse path is the default, so test_gradients.py checks it against
+    finite differences; this holds the dense path to it."""
 
     def loss(p, linear_solver):
         model = tj.scenes.flexible_pendulum(n_elements=2, element="planar_cable", young=p[0],

@@ -103,7 +103,10 @@ def independent_rows(Cq, rank_tol, first=0):
     while k < min(m, n):
         hi = first if k < first else m  # the priority rows first
         block = np.abs(A[k:hi, k:])
-        i, j = np.unravel_index(np.argmax(block), block.shape)
+        # Among entries tied with the largest to 1e-10 (a symmetric mechanism's C_q has many
+        # equal ones), the first in row-major order: a choice that the last bits of C_q —
+        # another compiler's rounding — cannot flip.
+        i, j = np.unravel_index(np.argmax(block >= (1 - 1e-10) * block.max()), block.shape)
         i, j = i + k, j + k
         p = abs(A[i, j])
         if p == 0 or (pivots and p <= rank_tol * pivots[0]):
