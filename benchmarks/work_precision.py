@@ -120,7 +120,8 @@ def methods(scene, quick):
         newton_dts = []
     else:
         dts = [1e-4, 5e-5, 2.5e-5, 1.25e-5] if not quick else [2.5e-5]  # fixed point: hω < 2
-        newton_dts = [1e-3, 5e-4, 2.5e-4, 1.25e-4] if not quick else [5e-4]
+        # from 2e-3: Exudyn's loosest step, so both sweeps reach the 1e-3 m level
+        newton_dts = [2e-3, 1e-3, 5e-4, 2.5e-4, 1.25e-4] if not quick else [5e-4]
     tols = [1e-4, 1e-6, 1e-8, 1e-10] if not quick else [1e-5, 1e-7]
 
     def tl_fixed(solver, dt):
