@@ -17,6 +17,7 @@ import pytest
 import scipy.optimize
 
 import tlismni_jax as tj
+from tlismni_jax._linalg.dense import independent_rows
 from tlismni_jax._model.redundancy import _evaluate
 from tlismni_jax._simulate import _integrate, check_init_result, initial_state
 
@@ -102,6 +103,20 @@ def pendulum_default(pendulum):
 
 
 # ---- 1-2. redundant constraints: the planar four-bar built in 3-D -----------------------------
+
+
+def test_independent_rows_ignore_rounding_in_ties():
+    """Full pivoting takes, among entries tied with the largest to 1e-10, the one of the
+    row listed first, so rounding in the last bits of C_q (another compiler's, as in the
+    four-bar below under `jax_disable_most_optimizations`) keeps the same rows: rows 0 and 1
+    equal, perturbed by ±4 ulp at random, keep rows 0 and 2 in every draw (plain argmax,
+    the rule before stop 18, kept rows 1 and 2 in 17 of these 20 draws)."""
+    A = np.array([[1.0, 2.0, 0.0], [1.0, 2.0, 0.0], [0.0, 0.0, 3.0]])
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        noisy = A * (1 + 4 * np.finfo(float).eps * rng.choice([-1.0, 1.0], A.shape))
+        rows, pivots = independent_rows(noisy, 1e-9)
+        assert rows.tolist() == [0, 2] and len(pivots) == 2
 
 
 def test_four_bar_3d_redundancy_is_found_and_named(spatial):

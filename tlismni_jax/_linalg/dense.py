@@ -90,7 +90,9 @@ def independent_rows(Cq, rank_tol, first=0):
 
     The first `first` rows are eliminated first (each pivot is chosen among them while any
     is left), so that they are kept whenever they are independent of each other: the
-    Euler-parameter normalizations, which `Model.normalization_shift` expects first.
+    Euler-parameter normalizations, which `Model.normalization_shift` expects first. Ties
+    (pivots equal to 1e-10) go to the row listed first, so of equally good equations the
+    later ones are the ones left out.
 
     **Returns:** `(rows, pivots)`: the kept row indices (ascending; their number is the
     numerical rank) and the absolute pivots in elimination order.
@@ -104,9 +106,10 @@ def independent_rows(Cq, rank_tol, first=0):
         hi = first if k < first else m  # the priority rows first
         block = np.abs(A[k:hi, k:])
         # Among entries tied with the largest to 1e-10 (a symmetric mechanism's C_q has many
-        # equal ones), the first in row-major order: a choice that the last bits of C_q —
-        # another compiler's rounding — cannot flip.
-        i, j = np.unravel_index(np.argmax(block >= (1 - 1e-10) * block.max()), block.shape)
+        # equal ones), the one of the earliest original row, then column: a choice that the
+        # last bits of C_q (another compiler's rounding) cannot flip.
+        tied = np.argwhere(block >= (1 - 1e-10) * block.max())
+        i, j = tied[np.lexsort((tied[:, 1], perm[k + tied[:, 0]]))[0]]
         i, j = i + k, j + k
         p = abs(A[i, j])
         if p == 0 or (pivots and p <= rank_tol * pivots[0]):
