@@ -2,7 +2,7 @@
 
     python benchmarks/sweep.py [--quick] [--max-batch 4096] [--scenes rigid flexible]
                                [--steps-rigid 200] [--steps-flexible 100] [--loop-calls 16]
-                               [--host-devices N] [--name sweep]
+                               [--host-devices N] [--workers 1 2] [--name sweep]
 
 Scenes:
 
@@ -39,6 +39,11 @@ runs stays on one device — it has one member at a time to give each core. One 
 runs a program's small operations on one core, so this is how a sweep would use the other
 cores; but with jaxlib 0.10.2 the sharded program hangs in XLA:CPU above small batches (2
 devices: rigid from B = 320, flexible from B = 16), so pass `--max-batch 256 --scenes rigid`.
+
+`--workers 1 2` times each batch once per worker count: `tj.sweep(..., workers=N)` splits
+the batch into N slices swept in N worker processes (one core each; N = 1: one process, the
+default). The workers are started by the first call, which also compiles their programs, so
+for N > 1 the compile column is the first call's time less a run.
 
 vmap of `lax.while_loop` runs every member's loops until the slowest member of the batch
 has converged (converged members are frozen by select), and `lax.cond` becomes `select`:
@@ -137,13 +142,13 @@ def measure_loop(single, angles):
     return float(np.min(times)), float(np.median(times)), float(np.min(cpus))
 
 
-def measure_sweep(cfg, steps, B):
+def measure_sweep(cfg, steps, B, workers=1):
     dt = cfg["dt"]
     params = {"initial_angle": jnp.linspace(*ANGLES, B)}
     devices = "all" if HOST_DEVICES > 1 else None
     call = lambda: tj.sweep(cfg["scene"], params, None, 0.0, steps * dt, dt,  # noqa: E731
                             fixed=cfg["fixed"], saveat=tj.SaveAt(t1_only=True),
-                            devices=devices)  # fmt: skip
+                            devices=devices, workers=workers if workers > 1 else None)  # fmt: skip
     sol, compile_s, first, _ = timed(call)
     runs, cpus = [], []
     while not runs or (sum(runs) < REPEAT_BELOW_S and len(runs) < 3):  # the best of 1-3
@@ -151,9 +156,11 @@ def measure_sweep(cfg, steps, B):
         runs.append(run)
         cpus.append(cpu)
     run_s = min(runs)
+    if workers > 1:  # compiled in the workers, out of sight of this process's events
+        compile_s, first = max(first - run_s, 0.0), run_s
     outer = np.asarray(sol.outer_iterations)
     return {
-        "batch": B, "compile_s": compile_s, "run_s": run_s, "runs": len(runs),
+        "batch": B, "workers": workers, "compile_s": compile_s, "run_s": run_s, "runs": len(runs),
         "run_cpu_s": min(cpus), "first_run_s": first,
         "system_steps_per_s": B * steps / run_s,
         "all_succeeded": bool(np.all(np.asarray(sol.succeeded))),
@@ -172,6 +179,8 @@ def main():
     ap.add_argument("--loop-calls", type=int, default=16)
     ap.add_argument("--host-devices", type=int, default=1,
                     help="shard the sweep over N CPU devices (one core each)")
+    ap.add_argument("--workers", type=int, nargs="+", default=[1],
+                    help="time each batch with these worker-process counts (sweep(workers=N))")
     ap.add_argument("--name", default="sweep")
     args = ap.parse_args()
     max_batch = min(args.max_batch, 16) if args.quick else args.max_batch
@@ -194,32 +203,35 @@ def main():
             loop_solver = min(loops, key=lambda ls: loops[ls][0])
             best, median, best_cpu = loops[loop_solver]
             per_call.append(best)
-            r = measure_sweep(cfg, steps, B)
-            loop_s = B * best
-            r.update(loop_call_s=best, loop_call_median_s=median, loop_call_cpu_s=best_cpu,
-                     loop_solver=loop_solver,
-                     loop_call_s_by_solver={ls: v[0] for ls, v in loops.items()},
-                     loop_s=loop_s, loop_system_steps_per_s=B * steps / loop_s,
-                     loop_extrapolated=B > args.loop_calls, speedup=loop_s / r["run_s"],
-                     speedup_cpu=B * best_cpu / r["run_cpu_s"])
-            rows.append(r)
-            print(f"{key:9s} B={B:5d}: compile {r['compile_s']:6.1f} s, run {r['run_s']:8.3f} s, "
-                  f"{r['system_steps_per_s']:10.0f} steps/s batched, "
-                  f"{r['loop_system_steps_per_s']:9.0f} looped ({loop_solver}), "
-                  f"speed-up {r['speedup']:6.2f}x "
-                  f"(CPU time: {r['speedup_cpu']:6.2f}x)", flush=True)  # fmt: skip
+            for workers in args.workers:
+                r = measure_sweep(cfg, steps, B, workers)
+                loop_s = B * best
+                # CPU time of this process only: the workers' is not counted, so no CPU ratio
+                cpu = B * best_cpu / r["run_cpu_s"] if workers == 1 else float("nan")
+                r.update(loop_call_s=best, loop_call_median_s=median, loop_call_cpu_s=best_cpu,
+                         loop_solver=loop_solver,
+                         loop_call_s_by_solver={ls: v[0] for ls, v in loops.items()},
+                         loop_s=loop_s, loop_system_steps_per_s=B * steps / loop_s,
+                         loop_extrapolated=B > args.loop_calls, speedup=loop_s / r["run_s"],
+                         speedup_cpu=cpu)  # fmt: skip
+                rows.append(r)
+                print(f"{key:9s} B={B:5d} workers={workers}: compile {r['compile_s']:6.1f} s, "
+                      f"run {r['run_s']:8.3f} s, {r['system_steps_per_s']:10.0f} steps/s "
+                      f"batched, {r['loop_system_steps_per_s']:9.0f} looped ({loop_solver}), "
+                      f"speed-up {r['speedup']:6.2f}x (CPU time: {cpu:6.2f}x)", flush=True)
         results[key] = {"label": cfg["label"], "dt": cfg["dt"], "steps": steps,
                         "loop_call_s": float(np.min(per_call)), "loop_compile_s": loop_compile,
                         "rows": rows}  # fmt: skip
 
     load_end = os.getloadavg()
     print()
-    print(f"{'scene':9s} {'B':>5s} {'compile s':>9s} {'run s':>8s} {'steps/s':>10s} "
+    print(f"{'scene':9s} {'B':>5s} {'wk':>3s} {'compile s':>9s} {'run s':>8s} {'steps/s':>10s} "
           f"{'loop st/s':>10s} {'speed-up':>8s} {'(CPU)':>7s} {'outer':>6s} {'max':>6s}")
     for key, res in results.items():
         for r in res["rows"]:
             star = "*" if r["loop_extrapolated"] else " "
-            print(f"{key:9s} {r['batch']:5d} {r['compile_s']:9.1f} {r['run_s']:8.3f} "
+            print(f"{key:9s} {r['batch']:5d} {r['workers']:3d} {r['compile_s']:9.1f} "
+                  f"{r['run_s']:8.3f} "
                   f"{r['system_steps_per_s']:10.0f} {r['loop_system_steps_per_s']:9.0f}{star} "
                   f"{r['speedup']:7.2f}x {r['speedup_cpu']:6.2f}x {r['outer_mean']:6.2f} "
                   f"{r['outer_batch_max_mean']:6.2f}")
@@ -228,16 +240,16 @@ def main():
         print(f"{key:9s} single run, ms per call of {res['steps']} steps at best: "
               + ", ".join(f"{ls} {t * 1e3:.2f} (compile {res['loop_compile_s'][ls]:.1f} s)"
                           for ls, t in by.items()))  # fmt: skip
-        at256 = [r for r in res["rows"] if r["batch"] == 256]
-        if at256:
-            s, c = at256[0]["speedup"], at256[0]["speedup_cpu"]
-            print(f"{key:9s} speed-up at B = 256: {s:.1f}x wall, {c:.1f}x CPU time (target "
-                  f">= 10x: {'met' if s >= 10 else 'NOT met'})")
+        for r in (r for r in res["rows"] if r["batch"] == 256):
+            s, c, w = r["speedup"], r["speedup_cpu"], r["workers"]
+            print(f"{key:9s} speed-up at B = 256, {w} worker{'s' * (w > 1)}: {s:.1f}x wall, "
+                  f"{c:.1f}x CPU time (target >= 10x: {'met' if s >= 10 else 'NOT met'})")
     print(f"* loop = B x the best of {args.loop_calls} calls, measured before each sweep "
           "(extrapolated for larger B); sweep run = the best of 1-3 runs after the compiling "
           "one. (CPU): the same ratio in CPU seconds (all threads), which other jobs on a "
           "shared machine disturb least. outer: mean outer iterations per member-step; max: "
-          "mean over steps of the batch's largest (what vmap runs).")
+          "mean over steps of the batch's largest (what vmap runs). wk: worker processes "
+          "(sweep(workers=N)); their CPU time is not this process's, so (CPU) is nan.")
     print(f"load average (1, 5, 15 min) at start {load_start}, at end {load_end} on "
           f"{os.cpu_count()} cores")
 
@@ -247,7 +259,7 @@ def main():
                         "jax": jax.__version__, "load_average_start": load_start,
                         "load_average_end": load_end},
             "command": "python " + " ".join(["benchmarks/sweep.py", *sys.argv[1:]]),
-            "host_devices": HOST_DEVICES,
+            "host_devices": HOST_DEVICES, "workers": args.workers,
             "angles_rad": ANGLES, "loop_calls": args.loop_calls}  # fmt: skip
     path = OUT / f"{args.name}.json"
     path.write_text(json.dumps({**meta, "results": results}, indent=2) + "\n")
@@ -263,12 +275,17 @@ def plot(results, path):
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.5))
     for (key, res), color in zip(results.items(), ("C0", "C1", "C2")):
-        B = [r["batch"] for r in res["rows"]]
-        a1.loglog(B, [r["system_steps_per_s"] for r in res["rows"]], "o-", color=color,
-                  label=f"{res['label']}: sweep")  # fmt: skip
-        a1.loglog(B, [r["loop_system_steps_per_s"] for r in res["rows"]], "s--", color=color,
-                  alpha=0.7, label=f"{key}: loop of single runs")  # fmt: skip
-        a2.semilogx(B, [r["speedup"] for r in res["rows"]], "o-", color=color, label=key)
+        for w, marker in zip(sorted({r["workers"] for r in res["rows"]}), "o^v"):
+            rows = [r for r in res["rows"] if r["workers"] == w]
+            B = [r["batch"] for r in rows]
+            tag = "" if w == 1 else f", {w} workers"
+            a1.loglog(B, [r["system_steps_per_s"] for r in rows], marker + "-", color=color,
+                      label=f"{res['label']}: sweep{tag}")  # fmt: skip
+            a2.semilogx(B, [r["speedup"] for r in rows], marker + "-", color=color,
+                        label=key + tag)  # fmt: skip
+        rows = [r for r in res["rows"] if r["workers"] == res["rows"][0]["workers"]]
+        a1.loglog([r["batch"] for r in rows], [r["loop_system_steps_per_s"] for r in rows],
+                  "s--", color=color, alpha=0.7, label=f"{key}: loop of single runs")  # fmt: skip
     a1.set(xlabel="batch size B", ylabel="system-steps per second", title="throughput")
     a1.legend(fontsize=7)
     a1.grid(alpha=0.3, which="both")
@@ -284,5 +301,5 @@ def plot(results, path):
     plt.close(fig)
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # also the guard the worker processes need
     main()

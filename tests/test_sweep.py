@@ -162,6 +162,29 @@ def test_sharded_over_two_devices_equals_unsharded(swept, tmp_path):
     np.testing.assert_array_equal(data["result"], np.asarray(swept.result._value))
 
 
+def test_workers_equal_one_process(swept):
+    """`workers=2`: members 0–1 and 2–3 swept in two worker processes and joined in order.
+    Each member's arithmetic is that of a vmapped chunk of 2, so the results equal the
+    one-process sweep's to a few ulp (as `test_chunked_batch_equals_one_vmap`; measured
+    bitwise), and the failing member is reported at its own index, with its parameters."""
+    params = {"initial_angle": ANGLES, "g": G}
+    try:
+        split = tj.sweep(tj.scenes.rigid_pendulum, params, None, 0.0, T1, DT, workers=2)
+        for k in FIELDS:
+            assert_ulps(getattr(split, k), getattr(swept, k), k)
+        np.testing.assert_array_equal(split.failed_step, swept.failed_step)
+        np.testing.assert_array_equal(split.succeeded, swept.succeeded)
+        assert split.failures()[0][0] == FAILING
+        assert f"member {FAILING} (initial_angle=0.4, g=1e+07)" in split.summary()
+        np.testing.assert_array_equal(split.models.gravity, swept.models.gravity)
+        assert isinstance(split.q, jax.Array) and split.params.keys() == params.keys()
+        with pytest.raises(tj.SweepError, match=f"member {FAILING}"):
+            tj.sweep(tj.scenes.rigid_pendulum, params, None, 0.0, T1, DT, workers=2,
+                     throw=True)  # the same workers and programs: no new compile
+    finally:
+        tj.close_workers()
+
+
 # ---- input errors (traced only, nothing compiled) ----------------------------------------------
 
 
@@ -177,11 +200,20 @@ def test_sharded_over_two_devices_equals_unsharded(swept, tmp_path):
         (dict(params={"g": np.ones(2)}, q0=np.zeros((2, 5))), r"shape \(7,\)"),
         (dict(params={"g": np.ones(2)}, devices="gpu"), "devices must be"),
         (dict(params={"g": np.ones(2)}, chunk_size=0), "chunk_size must be"),
+        (dict(params={"g": np.ones(2)}, workers=0), "workers must be"),
+        (dict(params={"g": np.ones(2)}, workers=2, devices="all"), "cannot be combined"),
     ],
 )
 def test_bad_input(kwargs, match):
     with pytest.raises(ValueError, match=match):
         tj.sweep(tj.scenes.rigid_pendulum, t1=0.01, dt=1e-3, **kwargs)
+
+
+def test_workers_need_an_importable_scene():
+    # pickle cannot send a lambda or a closure to a worker process: named at the call
+    with pytest.raises(ValueError, match="top level of a module"):
+        tj.sweep(lambda **kw: tj.scenes.rigid_pendulum(**kw), {"g": np.ones(2)}, t1=0.01,
+                 dt=1e-3, workers=2)  # fmt: skip
 
 
 def test_model_scene_takes_no_params(swept):

@@ -56,3 +56,25 @@ def tol_floor(dtype, tol, factor=10.0):
     convergence below round-off."""
     eps = float(jnp.finfo(dtype).eps)
     return max(float(tol), factor * eps)
+
+
+def take_rows(x, index):
+    """`x[index]` for a static NumPy integer array `index` (1-D, or 2-D of k columns giving
+    `(len, k, ...)`), as slices where `index` (each column) counts up by one.
+
+    A gather of constant indices stays a gather in XLA, and its gradient a scatter-add, which
+    XLA:CPU runs row by row; under `vmap` (a sweep's members) the gather is repeated per
+    member. Contiguous rows — a mesh's block of q, a chain of elements' nodes — are slices,
+    whose gradient is a pad: both vectorize. Other patterns gather."""
+    index = np.asarray(index)
+
+    def run(col):
+        return col.size > 0 and bool(np.all(np.diff(col) == 1))
+
+    if index.ndim == 1 and run(index):
+        start = int(index[0])
+        return x if (start, index.size) == (0, x.shape[0]) else x[start:start + index.size]
+    if index.ndim == 2 and all(run(c) for c in index.T):
+        n = index.shape[0]
+        return jnp.stack([x[int(c[0]):int(c[0]) + n] for c in index.T], axis=1)
+    return x[index]

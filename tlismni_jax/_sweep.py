@@ -20,6 +20,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool
 
+from . import _sweep_workers
 from ._integrator.tlismni import TLISMNI, default_solver
 from ._misc import is_concrete
 from ._model.model import Model
@@ -296,6 +297,7 @@ def sweep(
     fixed: Mapping | None = None,
     devices=None,
     chunk_size: int | None = None,
+    workers: int | None = None,
     throw: bool = False,
 ) -> SweepSolution:
     """Simulate a batch of B scenes that differ in parameters and/or initial state, as one
@@ -342,6 +344,18 @@ def sweep(
       (default): `CPU_CHUNK_SIZE` = 64 on CPU devices, where a cache-sized chunk runs
       faster (1.85× the throughput of one vmap of 256 rigid pendulums), and the whole
       batch on accelerators.
+    - `workers`: `None` (default): one process. An integer N ≥ 2: the batch is split into N
+      contiguous slices, each swept in its own worker process, and joined back in order
+      (the same results as one process, to round-off). On a CPU this is how a sweep uses
+      N cores: one XLA:CPU program runs a multibody step's small operations on one core,
+      and the in-process alternatives (`devices=` over split CPU devices, threads) hang
+      with jaxlib 0.10.2. The workers are started on the first call ("spawn": each imports
+      JAX and this package, a few seconds) and kept for later calls, each with its own
+      compiled programs; `tlismni_jax.close_workers()` stops them. The scene and solver
+      travel by pickle, so `scene` must be importable: a function of a module (e.g.
+      `tj.scenes.flexible_pendulum`), not a lambda or a function defined in a notebook; a
+      script that uses workers needs the `if __name__ == "__main__":` guard, as every
+      program using `multiprocessing` does. Not combined with `devices=`.
     - `throw`: `False` (default): return every member, failed ones marked (`sol.succeeded`,
       `sol.summary()`, `sol.raise_if_failed()`). `True`: raise [`SweepError`][] listing the
       failed members (the whole solution is attached to it).
@@ -374,7 +388,22 @@ def sweep(
     q0 = None if q0 is None else jnp.asarray(q0)
     qd0 = None if qd0 is None else jnp.asarray(qd0)
     _check_finite([*((f"params[{k!r}]", v) for k, v in params.items()), ("q0", q0), ("qd0", qd0)])
+    grid = (t0, t1, dt)
     t0, dt, n_steps, last_dt = _time_grid(t0, t1, dt)
+
+    if workers is not None:
+        if not (isinstance(workers, int) and not isinstance(workers, bool) and workers >= 1):
+            raise ValueError(f"workers must be a positive integer or None; got {workers!r}.")
+        if devices is not None:
+            raise ValueError("workers= and devices= cannot be combined: pass one of them.")
+    if chunk_size is not None and not (isinstance(chunk_size, int) and chunk_size >= 1):
+        raise ValueError(f"chunk_size must be a positive integer or None; got {chunk_size!r}.")
+    if workers is not None and workers > 1 and B > 1:
+        _sweep_workers.check_picklable(scene, solver)
+        out = _sweep_workers.run(workers, B, scene, params, solver, *grid, q0, qd0,
+                                 dict(saveat=saveat, fixed=fixed, chunk_size=chunk_size))
+        out = SweepSolution(solution=out.solution, models=out.models, params=params)
+        return out.raise_if_failed() if throw else out
 
     mesh = _resolve_devices(devices)
     pad = 0 if mesh is None else -B % mesh.devices.size
@@ -384,8 +413,6 @@ def sweep(
     if chunk_size is None:
         platforms = {d.platform for d in (jax.devices() if mesh is None else mesh.devices.flat)}
         chunk_size = CPU_CHUNK_SIZE if platforms == {"cpu"} else None
-    elif not (isinstance(chunk_size, int) and chunk_size >= 1):
-        raise ValueError(f"chunk_size must be a positive integer or None; got {chunk_size!r}.")
     models, sol = _sweep_program(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat,
                                  run_params, run_q0, run_qd0, mesh, chunk_size)  # fmt: skip
     if pad:

@@ -55,7 +55,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._linalg import banded, small
-from .._misc import Index
+from .._misc import Index, take_rows
 
 # ---- shape functions ---------------------------------------------------------------------------
 
@@ -273,8 +273,7 @@ class ANCFMesh(eqx.Module):
 
     def _elements(self, nodal):
         """(n_nodes, slots, d) → (n_el, 2·slots, d)."""
-        conn = self.connectivity.array
-        el = nodal[conn]  # (n_el, 2, slots, d)
+        el = take_rows(nodal, self.connectivity.array)  # (n_el, 2, slots, d)
         return el.reshape(el.shape[0], 2 * self.element.slots, el.shape[-1])
 
     def nodal(self, q_mesh) -> Float[Array, "nodes slots d"]:

@@ -21,7 +21,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._linalg import banded
-from .._misc import Index
+from .._misc import Index, take_rows
 from .ancf import ANCFMesh
 from .bodies import RigidBodies
 from .forces import AbstractForce
@@ -156,7 +156,7 @@ class Model(eqx.Module):
     def _mesh_blocks(self, q):
         """Each mesh's block of q as stored (Cholesky coordinates where used: the mesh's own
         methods map them to nodal coordinates)."""
-        return [q[m.index.array.reshape(-1)] for m in self.meshes]
+        return [take_rows(q, m.index.array.reshape(-1)) for m in self.meshes]
 
     # ---- the DAE's functions ----------------------------------------------------------------
     def all_constraints(self, q: Float[Array, " n"], t) -> Float[Array, " m_all"]:
