@@ -82,6 +82,15 @@ class StepStats(eqx.Module):
 
 
 
+def _rarely(pred, fn, otherwise):
+    """`fn()` where `pred` holds, else `otherwise`: `lax.cond` for a branch that is rarely
+    taken, written as a `while` loop of at most one trip. Alone they are the same; under
+    `vmap` (the members of a sweep) `cond` becomes `select` and runs `fn` for every member at
+    every call, while the loop runs it only when some member's `pred` holds."""
+    return lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros_like(c[0]), fn()),
+                          (pred, otherwise))[1]  # fmt: skip
+
+
 def _inf_norm(x):
     return jnp.max(jnp.abs(x), initial=0.0)
 
@@ -313,11 +322,8 @@ class TLISMNI(eqx.Module):
         Cq = lax.stop_gradient(kin.constraint_jacobian(model, state.q, state.t))
         rcond = dense.dependent_block_rcond(Cq[:, state.dep])
         need = rcond < self.repartition_ratio * state.rcond_ref
-        dep, ind, ref = lax.cond(
-            need,
-            lambda: self._partition(Cq),
-            lambda: (state.dep, state.ind, state.rcond_ref),
-        )
+        dep, ind, ref = _rarely(need, lambda: self._partition(Cq),
+                                (state.dep, state.ind, state.rcond_ref))  # fmt: skip
         return dep, ind, ref, need
 
     # ---- Step 4: inner Newton loop (eq. 9) -----------------------------------------------------
