@@ -22,7 +22,7 @@ pick.
 Each member differs in its initial angle (B values evenly spaced in [0, 0.5] rad below the
 horizontal); only the final state is saved. For each batch size B = 1, 4, 16, ..., the
 sweep is called once to compile it (compile time: what JAX's monitoring events report for
-tracing, lowering and XLA compilation during that call), then 1 to 3 more times (while the
+tracing, lowering and XLA compilation during that call), then 1 to 5 more times (while the
 runs add up to under 10 s): the best is the run time. The loop is a compiled single-run
 function (`eqx.filter_jit` of `tj.simulate(scene(**p), ...)`: the same work as one member),
 called `--loop-calls` times on members spread over the same range just before each sweep
@@ -87,7 +87,7 @@ SCENES = {
                      label="flexible pendulum, 8 planar cable elements (n = 36)"),
 }  # fmt: skip
 ANGLES = (0.0, 0.5)
-REPEAT_BELOW_S = 10.0  # up to 3 timed runs of a sweep while they add up to less than this
+REPEAT_BELOW_S = 10.0  # up to 5 timed runs of a sweep while they add up to less than this
 
 _COMPILE_EVENTS = (
     "/jax/core/compile/jaxpr_trace_duration",
@@ -151,7 +151,7 @@ def measure_sweep(cfg, steps, B, workers=1):
                             devices=devices, workers=workers if workers > 1 else None)  # fmt: skip
     sol, compile_s, first, _ = timed(call)
     runs, cpus = [], []
-    while not runs or (sum(runs) < REPEAT_BELOW_S and len(runs) < 3):  # the best of 1-3
+    while not runs or (sum(runs) < REPEAT_BELOW_S and len(runs) < 5):  # the best of 1-5
         _, _, run, cpu = timed(call)
         runs.append(run)
         cpus.append(cpu)
@@ -245,7 +245,7 @@ def main():
             print(f"{key:9s} speed-up at B = 256, {w} worker{'s' * (w > 1)}: {s:.1f}x wall, "
                   f"{c:.1f}x CPU time (target >= 10x: {'met' if s >= 10 else 'NOT met'})")
     print(f"* loop = B x the best of {args.loop_calls} calls, measured before each sweep "
-          "(extrapolated for larger B); sweep run = the best of 1-3 runs after the compiling "
+          "(extrapolated for larger B); sweep run = the best of 1-5 runs after the compiling "
           "one. (CPU): the same ratio in CPU seconds (all threads), which other jobs on a "
           "shared machine disturb least. outer: mean outer iterations per member-step; max: "
           "mean over steps of the batch's largest (what vmap runs). wk: worker processes "

@@ -13,8 +13,8 @@ The pools (`concurrent.futures.ProcessPoolExecutor`, "spawn" start method: forki
 that runs JAX's threads is unsafe) are kept between calls, one per worker count, so a worker
 compiles a sweep program once and later calls with the same shapes reuse it, as in one
 process. Each worker starts with the caller's JAX settings (`_SETTINGS`); the environment
-(`XLA_FLAGS`, `JAX_COMPILATION_CACHE_DIR`, ...) is inherited. `close_workers()` (also run
-at exit) stops them.
+(`XLA_FLAGS`, `JAX_COMPILATION_CACHE_DIR`, ...) is inherited, and each worker is pinned to
+a core of its own where there are enough. `close_workers()` (also run at exit) stops them.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import atexit
 import concurrent.futures
 import inspect
 import multiprocessing
+import os
 import pickle
 import sys
 
@@ -47,9 +48,19 @@ def _settings() -> tuple[tuple[str, object], ...]:
     return tuple((k, jax.config.values[k]) for k in _SETTINGS if k in jax.config.values)
 
 
-def _initialize(settings):
+def _initialize(settings, counter, workers):
+    """A worker's start: the caller's JAX settings, and — where there are at least as many
+    cores as workers — its own core (worker k on the k-th core this process may use), so
+    that its threads stay on one core's caches (measured: 8-element cable, B = 256, two
+    workers, 94 000–124 000 member-steps/s pinned against 79 000–103 000 unpinned)."""
     for k, v in settings:
         jax.config.update(k, v)
+    with counter.get_lock():
+        k = counter.value
+        counter.value += 1
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if workers <= len(cores):
+        os.sched_setaffinity(0, {cores[k % len(cores)]})
 
 
 def _run_slice(args, kwargs):
@@ -63,9 +74,10 @@ def _pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
     settings = _settings()
     key = (workers, settings)
     if key not in _POOLS:
+        ctx = multiprocessing.get_context("spawn")
         _POOLS[key] = concurrent.futures.ProcessPoolExecutor(
-            max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-            initializer=_initialize, initargs=(settings,))  # fmt: skip
+            max_workers=workers, mp_context=ctx, initializer=_initialize,
+            initargs=(settings, ctx.Value("i", 0), workers))  # fmt: skip
     return _POOLS[key]
 
 

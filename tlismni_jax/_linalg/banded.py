@@ -72,6 +72,18 @@ def _diag(L, rhs):
     return L[:, 0].reshape((-1,) + (1,) * (rhs.ndim - 1))
 
 
+def _weighted_rows(w, rows):
+    """Σ_k w[k] rows[k] for w (b,) and rows (b, ...): a multiply and a sum, not a dot. Under
+    `vmap` (a sweep's members) a dot this small is a batched library call per member; the
+    elementwise form is one loop over the batch that XLA:CPU vectorizes."""
+    return jnp.sum(w.reshape(w.shape + (1,) * (rows.ndim - 1)) * rows, axis=0)
+
+
+def _shifted(x, k):
+    """x[i + k] for every row i, zero past the end (a slice and a pad, not a gather)."""
+    return jnp.concatenate([x[k:], jnp.zeros((k,) + x.shape[1:], x.dtype)])
+
+
 def solve_lower(L, rhs):
     """Solve L y = rhs (forward substitution); rhs (n,) or (n, r), all columns in one
     sweep (the carry holds b rows of them)."""
@@ -82,7 +94,7 @@ def solve_lower(L, rhs):
     # y_i = (r_i − Σ_k L[i, i−k] y_{i−k}) / L[i, i]; carry the last b rows of y.
     def forward(prev, args):
         l_row, r = args
-        y = (r - jnp.tensordot(l_row[1:], prev[::-1], axes=1)) / l_row[0]
+        y = (r - _weighted_rows(l_row[1:], prev[::-1])) / l_row[0]
         return jnp.concatenate([prev[1:], y[None]]), y
 
     _, y = lax.scan(forward, jnp.zeros((b,) + rhs.shape[1:], rhs.dtype), (L, rhs), unroll=8)
@@ -91,10 +103,7 @@ def solve_lower(L, rhs):
 
 def _below(L):
     """(n, b) with entry [i, k−1] = L[i+k, i]: column i of L below the diagonal."""
-    n, w = L.shape
-    i = np.arange(n)[:, None]
-    k = np.arange(1, w)[None, :]
-    return jnp.where(i + k < n, L[np.clip(i + k, 0, n - 1), k], 0.0)
+    return jnp.stack([_shifted(L[:, k], k) for k in range(1, L.shape[1])], axis=1)
 
 
 def solve_upper(L, rhs):
@@ -106,7 +115,7 @@ def solve_upper(L, rhs):
     # x_i = (r_i − Σ_k L[i+k, i] x_{i+k}) / L[i, i]; carry the next b rows of x.
     def backward(nxt, args):
         col, r, d = args
-        x = (r - jnp.tensordot(col, nxt, axes=1)) / d
+        x = (r - _weighted_rows(col, nxt)) / d
         return jnp.concatenate([x[None], nxt[:-1]]), x
 
     init = jnp.zeros((b,) + rhs.shape[1:], rhs.dtype)
@@ -115,14 +124,11 @@ def solve_upper(L, rhs):
 
 
 def matmul_upper(L, x):
-    """Lᵀ x: (Lᵀx)_i = Σ_k L[i+k, i] x_{i+k} (no loop: a gather and a sum); x (n,) or
+    """Lᵀ x: (Lᵀx)_i = Σ_k L[i+k, i] x_{i+k} (no loop: shifted copies and a sum); x (n,) or
     (n, r)."""
     n = L.shape[0]
     b = L.shape[1] - 1
-    i = np.arange(n)[:, None]
-    k = np.arange(1, b + 1)[None, :]
-    valid = (i + k < n).reshape((n, b) + (1,) * (x.ndim - 1))
-    ahead = jnp.where(valid, x[np.clip(i + k, 0, n - 1)], 0.0)  # (n, b, ...)
+    ahead = jnp.stack([_shifted(x, k) for k in range(1, b + 1)], axis=1)  # (n, b, ...)
     below = _below(L).reshape((n, b) + (1,) * (x.ndim - 1))
     return _diag(L, x) * x + jnp.sum(below * ahead, axis=1)
 
