@@ -58,23 +58,60 @@ def tol_floor(dtype, tol, factor=10.0):
     return max(float(tol), factor * eps)
 
 
-def take_rows(x, index):
-    """`x[index]` for a static NumPy integer array `index` (1-D, or 2-D of k columns giving
-    `(len, k, ...)`), as slices where `index` (each column) counts up by one.
-
-    A gather of constant indices stays a gather in XLA, and its gradient a scatter-add, which
-    XLA:CPU runs row by row; under `vmap` (a sweep's members) the gather is repeated per
-    member. Contiguous rows — a mesh's block of q, a chain of elements' nodes — are slices,
-    whose gradient is a pad: both vectorize. Other patterns gather."""
+def _slices(index):
+    """`index` (a static 1-D or 2-D integer array) as slices: a list of
+    `(axis-1 position or None, start, stop, step)` whose results, stacked along axis 1 (2-D)
+    or taken alone (1-D), give `x[index]`; None where `index` is no such pattern."""
     index = np.asarray(index)
+    if index.size == 0 or index.ndim not in (1, 2):
+        return None
+    if index.ndim == 1:
+        d = np.diff(index)
+        if index.size == 1 or (d[0] > 0 and np.all(d == d[0])):
+            step = int(d[0]) if index.size > 1 else 1
+            return [(None, int(index[0]), int(index[-1]) + 1, step)]
+        return None
+    r, c = index.shape
+    if r == 1 and (c == 1 or np.all(np.diff(index[0]) == 1)):  # one row, contiguous
+        return [("row", int(index[0, 0]), int(index[0, -1]) + 1, 1)]
+    d = np.diff(index, axis=0)
+    if d[0, 0] > 0 and np.all(d == d[0, 0]):  # every column steps alike: c strided slices
+        step = int(d[0, 0])
+        return [(j, int(index[0, j]), int(index[-1, j]) + 1, step) for j in range(c)]
+    return None
 
-    def run(col):
-        return col.size > 0 and bool(np.all(np.diff(col) == 1))
 
-    if index.ndim == 1 and run(index):
-        start = int(index[0])
-        return x if (start, index.size) == (0, x.shape[0]) else x[start:start + index.size]
-    if index.ndim == 2 and all(run(c) for c in index.T):
-        n = index.shape[0]
-        return jnp.stack([x[int(c[0]):int(c[0]) + n] for c in index.T], axis=1)
-    return x[index]
+def take_rows(x, index):
+    """`x[index]` for a static NumPy integer array `index` (1-D, or 2-D giving
+    `(r, c, ...)`), as slices of `x` where `index` is an evenly spaced run (1-D), one
+    contiguous row, or columns that step alike (2-D: a chain of elements' nodes, joints
+    between evenly spaced bodies).
+
+    A gather of constant indices stays a gather in XLA, and its gradient and Jacobian a
+    scatter-add, which XLA:CPU runs element by element; under `vmap` (a sweep's members)
+    it is repeated per member. Slices and their transposes (pads) vectorize: on the
+    8-element cable swept at B = 256 the joints' gathers as slices took the batch from
+    64 000 to 89 000 member-steps/s (single runs unchanged). Other patterns gather."""
+    plan = _slices(index)
+    if plan is None:
+        return x[np.asarray(index)]
+    if plan[0][0] is None:
+        _, a, b, step = plan[0]
+        return x if (a, b, step) == (0, x.shape[0], 1) else x[a:b:step]
+    if plan[0][0] == "row":
+        _, a, b, _ = plan[0]
+        return x[a:b][None]
+    return jnp.stack([x[a:b:step] for _, a, b, step in plan], axis=1)
+
+
+def add_rows(x, index, values, *, set_=False):
+    """`x.at[index].add(values)` (or `.set` with `set_=True`) for a static 1-D `index`, as a
+    slice update where `index` is one contiguous run (see `take_rows`)."""
+    index = np.asarray(index)
+    plan = _slices(index) if index.ndim == 1 else None
+    if plan is None or plan[0][3] != 1:
+        return x.at[index].set(values) if set_ else x.at[index].add(values)
+    _, a, b, _ = plan[0]
+    if (a, b) == (0, x.shape[0]):
+        return jnp.broadcast_to(values, x.shape).astype(x.dtype) if set_ else x + values
+    return x.at[a:b].set(values) if set_ else x.at[a:b].add(values)

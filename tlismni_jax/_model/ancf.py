@@ -269,7 +269,7 @@ class ANCFMesh(eqx.Module):
     def _element_lengths(self):
         r0 = self.e0[:, 0]
         conn = self.connectivity.array
-        return jnp.linalg.norm(r0[conn[:, 1]] - r0[conn[:, 0]], axis=-1)
+        return jnp.linalg.norm(take_rows(r0, conn[:, 1]) - take_rows(r0, conn[:, 0]), axis=-1)
 
     def _elements(self, nodal):
         """(n_nodes, slots, d) → (n_el, 2·slots, d)."""

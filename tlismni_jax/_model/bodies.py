@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._linalg import small
-from .._misc import Index
+from .._misc import Index, take_rows
 from .frames import AbstractFrame, euler_G_bar
 
 
@@ -68,7 +68,7 @@ class RigidBodies(eqx.Module):
         return 0.5 * mass * jnp.sum(v * v) + rot
 
     def _gather(self, x):
-        return x[self.index.array]
+        return take_rows(x, self.index.array)
 
     # ---- group quantities ----------------------------------------------------------------
     def kinetic_energy(self, q, qd):

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._misc import Index
+from .._misc import Index, add_rows, take_rows
 from .frames import AbstractFrame
 from .joints import relative_angle
 
@@ -77,7 +77,7 @@ class SpringDamper(_ScalarSpringDamper):
             d = self.frame.point(qi, s_i) - self.frame.point(qj, s_j)
             return jnp.sqrt(d @ d)
 
-        qi, qj = q_ext[self.index_i.array], q_ext[self.index_j.array]
+        qi, qj = take_rows(q_ext, self.index_i.array), take_rows(q_ext, self.index_j.array)
         return jax.vmap(length)(qi, qj, self.s_i, self.s_j)
 
 
@@ -98,7 +98,7 @@ class RotationalSpringDamper(_ScalarSpringDamper):
     rest: Float[Array, " k"]
 
     def _measure(self, q_ext):
-        qi, qj = q_ext[self.index_i.array], q_ext[self.index_j.array]
+        qi, qj = take_rows(q_ext, self.index_i.array), take_rows(q_ext, self.index_j.array)
         angle = lambda a, b, Fi, Fj: relative_angle(self.frame, a, b, Fi, Fj)  # noqa: E731
         return jax.vmap(angle)(qi, qj, self.F_i, self.F_j)
 
@@ -152,4 +152,4 @@ class NodeForce(AbstractForce):
 
     def generalized_force(self, t, q_ext, qd_ext):
         F = self.fn(t, q_ext[: self.n], qd_ext[: self.n], self.params)
-        return jnp.zeros_like(q_ext).at[self.index.array].add(jnp.asarray(F, q_ext.dtype))
+        return add_rows(jnp.zeros_like(q_ext), self.index.array, jnp.asarray(F, q_ext.dtype))

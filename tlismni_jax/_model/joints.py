@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._misc import Index
+from .._misc import Index, take_rows
 from .frames import AbstractFrame, euler_from_rotation
 
 
@@ -56,8 +56,8 @@ class AbstractJoint(eqx.Module):
         return [f"{n}[{e}]" for n in self.names for e in range(self.n_equations)]
 
     def constraints(self, q_ext, t):
-        qi = q_ext[self.index_i.array]
-        qj = q_ext[self.index_j.array]
+        qi = take_rows(q_ext, self.index_i.array)
+        qj = take_rows(q_ext, self.index_j.array)
         params = self._params()
         axes = (0, 0, None) + (0,) * len(params)
         res = jax.vmap(self._equations, in_axes=axes)(qi, qj, t, *params)

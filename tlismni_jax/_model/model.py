@@ -21,7 +21,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._linalg import banded
-from .._misc import Index, take_rows
+from .._misc import Index, add_rows, take_rows
 from .ancf import ANCFMesh
 from .bodies import RigidBodies
 from .forces import AbstractForce
@@ -228,14 +228,15 @@ class Model(eqx.Module):
         X = jnp.zeros_like(B)
         if self.bodies is not None:
             idx = self.bodies.index.array
-            X = X.at[idx].set(self.bodies.solve_mass_blocks(q, B[idx], shift))
+            X = add_rows(X, idx, self.bodies.solve_mass_blocks(q, take_rows(B, idx), shift),
+                         set_=True)  # fmt: skip
         for m, L in zip(self.meshes, factors, strict=True):
             idx = m.index.array.reshape(-1)
             if m.cholesky:
-                X = X.at[idx].set(B[idx])
+                X = add_rows(X, idx, take_rows(B, idx), set_=True)
                 continue
-            Bm = B[idx].reshape(m.n_scalar, -1)  # rows: scalar unknowns; columns: d × r
-            X = X.at[idx].set(banded.solve(L, Bm).reshape(idx.size, -1))
+            Bm = take_rows(B, idx).reshape(m.n_scalar, -1)  # rows: scalar unknowns; d × r
+            X = add_rows(X, idx, banded.solve(L, Bm).reshape(idx.size, -1), set_=True)
         return X[:, 0] if vector else X
 
     def _mesh_potential(self, q):
@@ -260,7 +261,8 @@ class Model(eqx.Module):
         n = self.n_coordinates
         Q = jnp.zeros_like(q)
         if self.bodies is not None:
-            Q = Q.at[self.bodies.index.array].add(self.bodies.quadratic_velocity_forces(q, qd))
+            Q = add_rows(Q, self.bodies.index.array,
+                         self.bodies.quadratic_velocity_forces(q, qd))  # fmt: skip
             Q = Q - jax.grad(self.bodies.gravity_potential)(q, self.gravity)
         if self.meshes:
             Q = Q - jax.grad(self._mesh_potential)(q)
