@@ -11,6 +11,7 @@ the fully parameterized beam; both are kept in the pattern.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -72,3 +73,38 @@ def test_mesh_mass_pattern_is_banded_and_linear_in_elements():
 def test_pattern_rejects_out_of_range_entries():
     with pytest.raises(ValueError, match="outside"):
         patterns.Pattern.from_pairs((2, 2), [0, 2], [0, 0])
+
+
+# ---- static index patterns as slices (`_misc.take_rows`, `_misc.add_rows`) ---------------------
+
+INDEX_CASES = [
+    np.arange(3, 9),  # a mesh's block of q
+    np.arange(20),  # the whole vector
+    np.arange(2, 18, 3),  # evenly spaced
+    np.array([5]),
+    np.array([[4, 5, 6, 7]]),  # one joint's body coordinates
+    np.array([[0, 1], [1, 2], [2, 3]]),  # a chain of elements' nodes
+    np.array([[0, 1, 2, 3], [7, 8, 9, 10], [14, 15, 16, 17]]),  # evenly spaced bodies
+    np.array([[0, 1], [3, 2]]),  # no pattern: gathered
+    np.array([1, 3, 4]),  # no pattern: gathered
+    np.array([[2, 3], [2, 3]]),  # a repeated row: gathered
+]
+
+
+@pytest.mark.parametrize("index", INDEX_CASES, ids=lambda i: str(i.tolist()))
+def test_take_and_add_rows_equal_gather_and_scatter(index):
+    """The slice forms are exact rewrites of `x[index]` and `x.at[index].add/set` (bitwise
+    equal), and so are their derivatives (`jax.vjp`: the transpose of a slice is a pad, of
+    a gather a scatter-add)."""
+    from tlismni_jax._misc import add_rows, take_rows
+
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(20, 2)))
+    out, pull = jax.vjp(lambda x: take_rows(x, index), x)
+    ref, pull_ref = jax.vjp(lambda x: x[index], x)
+    np.testing.assert_array_equal(out, ref)
+    ct = jnp.asarray(np.random.default_rng(1).normal(size=ref.shape))
+    np.testing.assert_array_equal(pull(ct)[0], pull_ref(ct)[0])
+    if index.ndim == 1:
+        v = jnp.ones((index.size, 2))
+        np.testing.assert_array_equal(add_rows(x, index, v), x.at[index].add(v))
+        np.testing.assert_array_equal(add_rows(x, index, v, set_=True), x.at[index].set(v))
