@@ -18,9 +18,12 @@ the fixed-point and the Newton outer loop (on the cable, Newmark also with modif
 with the dense eq. 5 / Newton matrix), and adaptive (`simulate_adaptive`) over a range of
 tolerances; the explicit Adams method adaptive (`simulate_adams`, variable step and order)
 and fixed (order 4); diffrax's Tsit5, Dopri8 (explicit) and Kvaerno5 (implicit) on the same
-independent-coordinate ODE (`simulate_diffrax`). Each run is timed after compilation (second
-call; compile = first call − second call). Force evaluations: one per eq.-5 solve (TLISMNI:
-outer iterations; Adams: its count; diffrax: steps × stages, rejected steps included).
+independent-coordinate ODE (`simulate_diffrax`); on the rigid pendulum also Tsit5 and Dopri8
+as a jitted call (`eqx.filter_jit` around `simulate_diffrax`: the initialization and checks
+inside the one program, as in a user's jitted loss or sweep). Each run is timed after
+compilation (second call; compile = first call − second call). Force evaluations: one per
+eq.-5 solve (TLISMNI: outer iterations; Adams: its count; diffrax: steps × stages, rejected
+steps included).
 
 Prints a table and writes benchmarks/results/work_precision.{json,png}.
 """
@@ -35,6 +38,7 @@ import time
 from pathlib import Path
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -188,6 +192,28 @@ def methods(scene, quick):
                 return s, diffrax_evals(s, stages)
 
             out.append((label, "diffrax", tol, dfx))
+    if scene == "rigid":
+        # The same calls compiled whole, as a user's jitted function (a loss, a sweep)
+        # compiles them: one program, no host-side work per call (the consistent
+        # initialization's own dispatch, the value checks). On the rigid pendulum a call
+        # takes ~1-3 ms, and that work is about half of it; on the cable it is noise.
+        for solver, stages, label in ((diffrax.Tsit5(), 6, "diffrax Tsit5, jitted call"),
+                                      (diffrax.Dopri8(), 12, "diffrax Dopri8, jitted call")):
+            @eqx.filter_jit
+            def whole(model, tol, solver=solver):
+                ctrl = diffrax.PIDController(rtol=tol, atol=tol)
+                return tj.simulate_diffrax(model, solver, 0.0, t1, None, ts=ts,
+                                           stepsize_controller=ctrl, max_steps=2_000_000,
+                                           throw=False)  # fmt: skip
+
+            for tol in tols:
+                def dfx_jit(whole=whole, tol=tol, stages=stages):
+                    s = whole(model, jnp.asarray(tol))
+                    if not bool(s.result == diffrax.RESULTS.successful):
+                        raise RuntimeError(f"diffrax failed: {s.result}")
+                    return s, diffrax_evals(s, stages)
+
+                out.append((label, "diffrax", tol, dfx_jit))
     return model, ts, out
 
 

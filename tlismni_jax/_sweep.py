@@ -331,7 +331,8 @@ def sweep(
       jaxlib 0.10.2 the sharded program hangs in XLA:CPU's runtime above small batches (2
       devices: the rigid pendulum from B = 320, the 8-element cable from B = 16; every
       thread idle, so no error is raised), although it doubles the throughput of one
-      unchunked vmap where it completes (rigid pendulum, B = 256). Several hosts: start
+      unchunked vmap where it completes (rigid pendulum, B = 256); to use a CPU's cores,
+      pass `workers=` instead. Several hosts: start
       every process with
       `jax.distributed.initialize(coordinator_address, num_processes, process_id)` (or
       without arguments on a managed cluster), then call `sweep(..., devices="all")` with

@@ -15,8 +15,10 @@ against this one reference; the most accurate MuJoCo run agrees with it to ~6e-1
 - ours: every method of benchmarks/work_precision.py on its planar pendulum (3 coordinates,
   2 constraints): TLISMNI Newmark/HHT at fixed dt, fixed-point outer loop; adaptive TLISMNI;
   explicit Adams adaptive (variable step and order) and fixed (order 4); diffrax Tsit5,
-  Dopri8, Kvaerno5 on the independent-coordinate ODE (on the cable, also TLISMNI's Newton
-  outer loop; Kvaerno5 there only with --all: minutes per run, never the fastest).
+  Dopri8, Kvaerno5 on the independent-coordinate ODE; on the rigid pendulum also Tsit5 and
+  Dopri8 as one jitted call (`eqx.filter_jit` of `simulate_diffrax`); on the cable, also
+  TLISMNI's Newton outer loop (Kvaerno5 there only with --all: minutes per run, never the
+  fastest).
 - MuJoCo (mujoco_pendulum.py): a box body on a ball joint (the seed's 3-D model, 3 DOF,
   quaternion) and on a hinge (1 DOF); integrators RK4 (4th order), implicit, implicitfast,
   Euler (semi-implicit; all three 1st order for this undamped system) over a sweep of dt
