@@ -364,7 +364,9 @@ def xla_overheads():
 
 def call_overhead(quick):
     """Our cheapest rigid runs through the public API against the same call inside one
-    `eqx.filter_jit` (no host checks, one dispatch): the Python-side cost per call (s)."""
+    `eqx.filter_jit` (no host checks, one dispatch): the Python-side cost per call (s). Both
+    return the whole solution: returning only `q` would let XLA drop the saved states'
+    post-processing from the jitted call (it read 1.56 against 3.1 ms at stop 19)."""
     import diffrax
     import equinox as eqx
     import jax.numpy as jnp
@@ -378,10 +380,10 @@ def call_overhead(quick):
     def tsit5(m, throw=True):
         ctrl = diffrax.PIDController(rtol=tol, atol=tol)
         return tj.simulate_diffrax(m, diffrax.Tsit5(), 0.0, 2.0, None, ts=ts,
-                                   stepsize_controller=ctrl, throw=throw).q  # fmt: skip
+                                   stepsize_controller=ctrl, throw=throw)  # fmt: skip
 
     def adams(m, throw=True):
-        return tj.simulate_adams(m, 0.0, 2.0, ts=ts, rtol=tol, atol=tol, throw=throw).q
+        return tj.simulate_adams(m, 0.0, 2.0, ts=ts, rtol=tol, atol=tol, throw=throw)
 
     out = {}
     for name, f in (("diffrax Tsit5 tol 1e-5", tsit5), ("Adams adaptive tol 1e-5", adams)):
