@@ -104,7 +104,7 @@ def test_take_and_add_rows_equal_gather_and_scatter(index):
     np.testing.assert_array_equal(out, ref)
     ct = jnp.asarray(np.random.default_rng(1).normal(size=ref.shape))
     np.testing.assert_array_equal(pull(ct)[0], pull_ref(ct)[0])
-    if index.ndim == 1:
-        v = jnp.ones((index.size, 2))
+    if len(np.unique(index)) == index.size:  # (repeated indices: `.set` is ill-defined)
+        v = jnp.asarray(np.random.default_rng(2).normal(size=index.shape + (2,)))
         np.testing.assert_array_equal(add_rows(x, index, v), x.at[index].add(v))
         np.testing.assert_array_equal(add_rows(x, index, v, set_=True), x.at[index].set(v))

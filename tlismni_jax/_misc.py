@@ -105,12 +105,15 @@ def take_rows(x, index):
 
 
 def add_rows(x, index, values, *, set_=False):
-    """`x.at[index].add(values)` (or `.set` with `set_=True`) for a static 1-D `index`, as a
-    slice update where `index` is one contiguous run (see `take_rows`)."""
+    """`x.at[index].add(values)` (or `.set` with `set_=True`) for a static `index`, as a
+    slice update where `index`, flattened, is one contiguous run (a mesh's block of q, the
+    rows of consecutive bodies); `values` has `index`'s shape in front (see `take_rows`)."""
     index = np.asarray(index)
-    plan = _slices(index) if index.ndim == 1 else None
+    flat = index.reshape(-1)
+    plan = _slices(flat)
     if plan is None or plan[0][3] != 1:
         return x.at[index].set(values) if set_ else x.at[index].add(values)
+    values = jnp.reshape(values, (flat.size,) + jnp.shape(values)[index.ndim:])
     _, a, b, _ = plan[0]
     if (a, b) == (0, x.shape[0]):
         return jnp.broadcast_to(values, x.shape).astype(x.dtype) if set_ else x + values
