@@ -185,3 +185,64 @@ def _cable_strain(mesh, e, e0, X, l):
 
     (n2, k), (n20, k0) = kinematics(e), kinematics(e0)
     return jnp.concatenate([((n2 - n20) / (2 * n20))[None], k - k0])
+
+
+def _partition_by_swaps(Cq):
+    """The textbook full-pivoting elimination, rows and columns swapped into place (the
+    implementation before the masked one; reference for `test_partition_*`)."""
+    m, n = Cq.shape
+    A, colperm, pivots = np.array(Cq, float), np.arange(n), np.zeros(m)
+    for k in range(m):
+        sub = np.where(np.arange(m)[:, None] >= k, np.abs(A), -1.0)
+        sub = np.where(np.arange(n)[None, :] >= k, sub, -1.0)
+        i, j = divmod(int(np.argmax(sub)), n)  # first maximum, row-major
+        A[[k, i]] = A[[i, k]]
+        A[:, [k, j]] = A[:, [j, k]]
+        colperm[[k, j]] = colperm[[j, k]]
+        pivot = A[k, k]
+        f = np.where(np.arange(m) > k, A[:, k] / (pivot if pivot != 0 else 1.0), 0.0)
+        A = A - f[:, None] * A[k][None, :]
+        pivots[k] = abs(pivot)
+    return colperm[:m], np.sort(colperm[m:]), pivots
+
+
+def _tie_heavy(rng, m, n):
+    """Entries from {-1, 0, 1, 2}: many equal maxima, where the tie-break decides."""
+    return rng.choice([-1.0, 0.0, 1.0, 2.0], size=(m, n))
+
+
+@pytest.mark.parametrize("m, n", [(1, 3), (2, 3), (4, 7), (3, 9), (9, 12)])
+def test_partition_equals_the_textbook_elimination(m, n):
+    """The masked elimination (no swaps: `dense.full_pivot_partition`) picks the same
+    columns in the same order, with the same pivots (to an ulp), as swapping rows and columns
+    into place — on random matrices and on matrices full of ties (the first maximum of the
+    permuted matrix in row-major order wins, as in the textbook algorithm); vmapped (the
+    sweep's use) and, for m = 9, through the `fori_loop` form."""
+    from tlismni_jax._linalg import dense
+
+    rng = np.random.default_rng(10 * m + n)
+    mats = [rng.standard_normal((m, n)) for _ in range(4)] + [_tie_heavy(rng, m, n)
+                                                             for _ in range(12)]  # fmt: skip
+    mats.append(np.hstack([np.eye(m), np.eye(m, n - m)]))  # a joint's unit blocks
+    batch = jnp.asarray(np.stack(mats))
+    dep, ind, piv = jax.jit(jax.vmap(dense.full_pivot_partition))(batch)
+    for k, A in enumerate(mats):
+        d0, i0, p0 = _partition_by_swaps(A)
+        if np.min(p0) == 0:  # rank deficient: the zero pivots' columns are arbitrary
+            r = int(np.sum(p0 > 0))
+            np.testing.assert_array_equal(dep[k][:r], d0[:r])
+            np.testing.assert_allclose(piv[k], p0, rtol=1e-13, atol=1e-15)
+            continue
+        np.testing.assert_array_equal(dep[k], d0)
+        np.testing.assert_array_equal(ind[k], i0)
+        # the same arithmetic; XLA may contract a multiply-add (an ulp)
+        np.testing.assert_allclose(piv[k], p0, rtol=1e-13, atol=0)
+
+
+def test_ascending_and_column_mask():
+    from tlismni_jax._linalg import dense
+
+    mask = np.array([0, 1, 1, 0, 1, 0, 0, 1], bool)
+    np.testing.assert_array_equal(dense.ascending(jnp.asarray(mask), 4), np.nonzero(mask)[0])
+    np.testing.assert_array_equal(dense.column_mask(jnp.array([6, 2]), 8),
+                                  np.isin(np.arange(8), [2, 6]))  # fmt: skip

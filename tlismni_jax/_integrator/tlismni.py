@@ -316,7 +316,8 @@ class TLISMNI(eqx.Module):
             q_mid = state.q + 0.5 * h * state.qd + 0.125 * h**2 * state.qdd
             Cq_mid = lax.stop_gradient(kin.constraint_jacobian(model, q_mid, state.t + h / 2))
             dep, ind, _ = dense.full_pivot_partition(Cq_mid)
-            changed = jnp.any(jnp.sort(dep) != jnp.sort(state.dep))
+            n = state.q.shape[0]
+            changed = jnp.any(dense.column_mask(dep, n) != dense.column_mask(state.dep, n))
             return dep, ind, state.rcond_ref, changed
         # "on_ill_conditioning": keep the partition until its dependent block degrades.
         Cq = lax.stop_gradient(kin.constraint_jacobian(model, state.q, state.t))

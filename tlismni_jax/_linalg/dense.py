@@ -34,29 +34,59 @@ def full_pivot_partition(Cq):
     if m > n:  # rank ≤ n < m; the partition is meaningless, report the deficiency
         dep, ind, piv = full_pivot_partition(Cq[:n])
         return dep, ind, jnp.concatenate([piv, jnp.zeros(m - n, Cq.dtype)])
-    rows = jnp.arange(m)
-    cols = jnp.arange(n)
+    # The elimination never moves entries: the rows and columns already pivoted on are
+    # masked out, and `pos_r`, `pos_c` track where each row and column would sit had they
+    # been swapped into place, as in the textbook algorithm — whose tie-break, the first
+    # maximum in row-major order of the permuted matrix, is kept: ties are common (joints'
+    # unit entries) and decide the partition. Under `jax.vmap` (every step of every member
+    # of a sweep: `repartition="every_step"`) swaps are scatters and gathers at traced
+    # indices, which XLA:CPU runs member by member; masks and selects run across the batch
+    # (the seed's 3-D pendulum swept at B = 128: 4.45 µs per member-step with swaps, 3.39
+    # without any partitioning).
+    rows, cols = np.arange(m), np.arange(n)
+    dtype = Cq.dtype
 
     def eliminate(k, carry):
-        A, colperm, pivots = carry
-        active = (rows >= k)[:, None] & (cols >= k)[None, :]
-        flat = jnp.argmax(jnp.where(active, jnp.abs(A), -1.0))
-        i, j = flat // n, flat % n
-        # swap row k <-> i and column k <-> j
-        A = A.at[jnp.stack([k, i])].set(A[jnp.stack([i, k])])
-        A = A.at[:, jnp.stack([k, j])].set(A[:, jnp.stack([j, k])])
-        colperm = colperm.at[jnp.stack([k, j])].set(colperm[jnp.stack([j, k])])
-        pivot = A[k, k]
+        A, row_on, col_on, pos_r, pos_c, dep, pivots = carry
+        score = jnp.where(row_on[:, None] & col_on[None, :], jnp.abs(A), -1.0)
+        best = jnp.max(score)
+        key = jnp.min(jnp.where(score == best, pos_r[:, None] * n + pos_c[None, :], m * n))
+        i_at, j_at = pos_r == key // n, pos_c == key % n  # one-hot: the pivot's row, column
+        row = jnp.sum(jnp.where(i_at[:, None], A, 0.0), axis=0)
+        col = jnp.sum(jnp.where(j_at[None, :], A, 0.0), axis=1)
+        pivot = jnp.sum(jnp.where(j_at, row, 0.0))
         safe = jnp.where(pivot == 0, 1.0, pivot)
-        factors = jnp.where(rows > k, A[:, k] / safe, 0.0)
-        A = A - factors[:, None] * A[k][None, :]
-        return A, colperm, pivots.at[k].set(jnp.abs(pivot))
+        A = A - jnp.where(row_on & ~i_at, col / safe, 0.0)[:, None] * row[None, :]
+        # the swaps k <-> i (rows) and k <-> j (columns), as positions
+        i, j = key // n, key % n
+        pos_r = jnp.where(pos_r == k, i, jnp.where(pos_r == i, k, pos_r))
+        pos_c = jnp.where(pos_c == k, j, jnp.where(pos_c == j, k, pos_c))
+        j_orig = jnp.sum(jnp.where(j_at, cols, 0))
+        return (A, row_on & ~i_at, col_on & ~j_at, pos_r, pos_c, dep.at[k].set(j_orig),
+                pivots.at[k].set(jnp.abs(pivot)))  # fmt: skip
 
-    init = (Cq, cols, jnp.zeros(m, Cq.dtype))
-    _, colperm, pivots = lax.fori_loop(0, m, eliminate, init)
-    dep = colperm[:m]
-    ind = jnp.sort(colperm[m:])
-    return dep, ind, pivots
+    carry = (Cq, jnp.ones(m, bool), jnp.ones(n, bool), jnp.arange(m), jnp.arange(n),
+             jnp.zeros(m, int), jnp.zeros(m, dtype))  # fmt: skip
+    if m <= 8:  # written out: a loop's trips are thunks of their own
+        for k in range(m):
+            carry = eliminate(k, carry)
+    else:
+        carry = lax.fori_loop(0, m, eliminate, carry)
+    _, _, col_on, _, _, dep, pivots = carry
+    return dep, ascending(col_on, n - m), pivots
+
+
+def ascending(mask, count):
+    """The indices where `mask` (a 1-D boolean array with `count` true entries) holds, in
+    ascending order: `jnp.nonzero(mask, size=count)` without a sort or a scatter."""
+    rank = jnp.cumsum(mask) - 1
+    hit = mask[None, :] & (rank[None, :] == np.arange(count)[:, None])  # (count, n)
+    return jnp.sum(jnp.where(hit, np.arange(mask.shape[0]), 0), axis=1)
+
+
+def column_mask(index, n):
+    """Boolean (n,): which of n columns `index` lists (any order)."""
+    return jnp.any(index[:, None] == np.arange(n)[None, :], axis=0)
 
 
 def dependent_block_rcond(B):

@@ -48,6 +48,17 @@ def matmul(a, b):
     return out
 
 
+def inner(a, b):
+    """Σ_k a[..., k] b[..., k] over a short last axis (2–4: a point's coordinates, an Euler
+    parameter vector), written out. A `reduce` over so short an axis is its own XLA:CPU
+    kernel call (under `jax.vmap`: the cable's |r_x|² at every quadrature point was a tenth
+    of an 8-element cable's swept step); the written-out sum fuses with its neighbours."""
+    out = a[..., 0] * b[..., 0]
+    for k in range(1, a.shape[-1]):
+        out = out + a[..., k] * b[..., k]
+    return out
+
+
 def det(A):
     """det A of a 2 × 2 or 3 × 3 matrix, written out."""
     if A.shape == (2, 2):

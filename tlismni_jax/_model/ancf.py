@@ -436,7 +436,7 @@ class ANCFMesh(eqx.Module):
             k = (rx[:, 0] * rxx[:, 1] - rx[:, 1] * rxx[:, 0])[:, None]
         else:
             k = jax.vmap(jnp.cross)(rx, rxx)
-        n2 = jnp.sum(rx * rx, axis=1)
+        n2 = small.inner(rx, rx)
         return n2, k / (n2 * jnp.sqrt(n2))[:, None]  # |r_x|³ (sqrt, not pow: cheaper)
 
     def _strains(self, e, e0_el, l, which):
@@ -462,7 +462,7 @@ class ANCFMesh(eqx.Module):
         J0 = self._jacobians(e0_el, l, D)
         if self.element.fully_parameterized:
             return jax.vmap(small.det)(J0)
-        return jnp.sqrt(jnp.sum(J0[:, :, 0] ** 2, axis=1))
+        return jnp.sqrt(small.inner(J0[:, :, 0], J0[:, :, 0]))
 
     def _cable_section(self):
         """Area and bending moment of the section: bending is about the local z axis (in the

@@ -101,12 +101,14 @@ class RigidBodies(eqx.Module):
         G = jax.vmap(euler_G_bar)(p)  # (nb, 3, 4)
         J_inv = jax.vmap(small.inv)(self.inertia)
         Bp = B[:, 3:]
-        p2 = jnp.sum(p * p, axis=1)[:, None, None]
-        g2 = jnp.sum(g * g, axis=1)[:, None, None]
-        rot = jnp.einsum("bji,bjk,bkl,blr->bir", G, J_inv, G, Bp) / (4 * p2**2)
-        rot = rot + g[:, :, None] * jnp.einsum("bi,bir->br", g, Bp)[:, None, :] / (
-            w[:, None, None] * g2**2
-        )
+        p2 = small.inner(p, p)[:, None, None]
+        g2 = small.inner(g, g)[:, None, None]
+        # ḠᵀJ̄⁻¹Ḡ B and g gᵀB, products of 3 × 4 matrices written out (`small.matmul`: tiny
+        # dot calls run member by member under vmap)
+        GtJG = lambda G, Ji, Bp: small.matmul(G.T, small.matmul(Ji, small.matmul(G, Bp)))  # noqa: E731
+        rot = jax.vmap(GtJG)(G, J_inv, Bp) / (4 * p2**2)
+        gtB = jax.vmap(small.matmul)(g, Bp)  # (nb, r)
+        rot = rot + g[:, :, None] * gtB[:, None, :] / (w[:, None, None] * g2**2)
         return jnp.concatenate([B[:, :3] / mass, rot], axis=1)
 
     def quadratic_velocity_forces(self, q, qd) -> Float[Array, "nb nc"]:
@@ -128,4 +130,4 @@ class RigidBodies(eqx.Module):
         if self.frame.dim != 3:
             return jnp.zeros((0,), dtype=q.dtype)
         p = self._gather(q)[:, 3:]
-        return jnp.sum(p * p, axis=1) - 1
+        return small.inner(p, p) - 1
