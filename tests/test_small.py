@@ -114,12 +114,18 @@ def test_closed_form_rigid_mass_blocks():
     @eqx.filter_jit
     def shifted_and_solved(model, q, B):
         Cq = kin.constraint_jacobian(model, q, 0.0)
-        shift = model.normalization_shift(q, Cq)
+        shift = model.normalization_shift(q)
         M = model.mass_matrix(q) + shift[0][0] * jnp.outer(Cq[0], Cq[0])
         return M, model.mass_solve(q, B, shift=shift)
 
     M, X = shifted_and_solved(model, q, B)
     np.testing.assert_allclose(M @ X, B, rtol=0, atol=1e-14 * np.linalg.cond(M))
+    # the shift's closed forms: tr M_b from the autodiff mass block, ∇c_b the row of C_q
+    blocks = model.bodies.mass_blocks(q)
+    np.testing.assert_allclose(model.bodies.mass_traces(q), np.trace(blocks[0])[None],
+                               rtol=1e-14)  # fmt: skip
+    Cq = kin.constraint_jacobian(model, q, 0.0)
+    np.testing.assert_array_equal(model.bodies.normalization_gradients(q)[0], Cq[0])
 
     b = tj.ModelBuilder(dim=2)
     link = b.add_box("link", size=(0.3, 0.02), density=2700.0, position=(0.15, 0.0))
@@ -128,6 +134,8 @@ def test_closed_form_rigid_mass_blocks():
     B = jnp.asarray(np.random.default_rng(3).standard_normal((3, 2)))
     M, X = eqx.filter_jit(lambda m, B: (m.mass_matrix(m.q0), m.mass_solve(m.q0, B)))(planar, B)
     np.testing.assert_allclose(M @ X, B, atol=1e-14)
+    np.testing.assert_allclose(planar.bodies.mass_traces(planar.q0), np.trace(M)[None],
+                               rtol=1e-14)  # fmt: skip
 
 
 @pytest.mark.parametrize("element", [

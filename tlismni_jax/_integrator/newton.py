@@ -82,7 +82,7 @@ def apply_stiffness(model, t, q, qd, lam, c_k, c_d, v):
 
 
 def _euler_shift_dense(model, q, Cq, A):
-    shift = model.normalization_shift(q, Cq)
+    shift = model.normalization_shift(q)
     if shift is None:
         return A
     w, grad_c = shift
@@ -103,7 +103,7 @@ def assemble(model, linear_solver, t, q, qd, lam, Cq, c_k, c_d) -> NewtonMatrix:
     bodies = None
     if model.bodies is not None:
         bodies = model.bodies.mass_blocks(q)
-        shift = model.normalization_shift(q, Cq)
+        shift = model.normalization_shift(q)
         if shift is not None:
             w, grad_c = shift
             bodies = bodies + w[:, None, None] * grad_c[:, :, None] * grad_c[:, None, :]

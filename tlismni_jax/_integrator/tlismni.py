@@ -108,7 +108,7 @@ def _solve_eq5(model, alpha, t, q, qd, Cq, history, linear_solver="dense", facto
     if linear_solver == "sparse":
         # 3-D bodies: M + C_nᵀWC_n for the normalization rows C_n (positive definite) and
         # r + C_nᵀW(Q_d)_n; the same solution, since C_n q̈ = (Q_d)_n.
-        shift = model.normalization_shift(q, Cq)
+        shift = model.normalization_shift(q)
         if shift is not None:
             w, grad_c = shift
             k = w.shape[0]

@@ -84,6 +84,22 @@ class RigidBodies(eqx.Module):
 
         return jax.vmap(block)(self.mass, self.inertia, qb)
 
+    def mass_traces(self, q) -> Float[Array, " nb"]:
+        """tr M_b per body, in closed form: d·m + tr J (planar) or 3m + 4|p|² tr J̄ (Euler
+        parameters: M_θ = 4ḠᵀJ̄Ḡ and ḠḠᵀ = |p|² I), equal to the trace of `mass_blocks`."""
+        trJ = (self.inertia if self.frame.dim == 2
+               else jnp.trace(self.inertia, axis1=1, axis2=2))  # fmt: skip
+        if self.frame.dim == 2:
+            return 2 * self.mass + trJ
+        p = self._gather(q)[:, 3:]
+        return 3 * self.mass + 4 * small.inner(p, p) * trJ
+
+    def normalization_gradients(self, q) -> Float[Array, "nb nc"]:
+        """∂c_b/∂q_b = (0, 0, 0, 2p) of the Euler-parameter normalizations c_b = p·p − 1
+        (`constraints`): their rows of C_q, per body, in closed form."""
+        p = self._gather(q)[:, 3:]
+        return jnp.concatenate([jnp.zeros_like(p[:, :3]), 2 * p], axis=1)
+
     def solve_mass_blocks(self, q, B, shift=None) -> Float[Array, "nb nc r"]:
         """X_b = M_b⁻¹ B_b per body (B of shape (nb, n_c, r)), in closed form: no LAPACK call
         per body (under `jax.vmap`, per member). The reference point is the centre of mass,

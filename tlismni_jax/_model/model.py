@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._linalg import banded
+from .._linalg import banded, small
 from .._misc import Index, add_rows, take_rows
 from .ancf import ANCFMesh
 from .bodies import RigidBodies
@@ -186,21 +186,19 @@ class Model(eqx.Module):
             M = M.at[idx[:, None], idx[None, :]].add(m.mass_matrix().astype(q.dtype))
         return M
 
-    def normalization_shift(self, q, Cq):
+    def normalization_shift(self, q):
         """What makes the Euler-parameter blocks of M positive definite for `mass_solve`,
         or None (no 3-D bodies). A body's 4 × 4 block in p is singular along p (only the
         normalization constraint c_b(q) = p·p − 1 fixes that direction), so `mass_solve`
         factors M_b + w_b ∇c_b ∇c_bᵀ instead, w_b = tr M_b / (n_c |∇c_b|²) for a block of
-        M_b's size. Returns (w, ∇c) with ∇c the bodies' normalization rows of C_q
-        (`constraints` puts them first), gathered per body: shapes (nb,), (nb, n_c)."""
+        M_b's size. Returns (w, ∇c) with ∇c_b = ∂c_b/∂q_b = (0, 0, 0, 2p) — the bodies'
+        normalization rows of C_q, per body — both in closed form (`RigidBodies.mass_traces`,
+        `RigidBodies.normalization_gradients`): shapes (nb,), (nb, n_c)."""
         if self.bodies is None or not self.bodies.n_constraints:
             return None
-        idx = self.bodies.index.array
-        k = self.bodies.n_constraints
-        grad_c = Cq[:k][np.arange(k)[:, None], idx]
-        blocks = self.bodies.mass_blocks(q)
-        trace = jnp.trace(blocks, axis1=1, axis2=2)
-        return trace / (idx.shape[1] * jnp.sum(grad_c**2, axis=1)), grad_c
+        grad_c = self.bodies.normalization_gradients(q)
+        n_c = grad_c.shape[1]
+        return self.bodies.mass_traces(q) / (n_c * small.inner(grad_c, grad_c)), grad_c
 
     def mass_factors(self) -> tuple:
         """What `mass_solve` factors, computed once: for each mesh the banded Cholesky
@@ -215,12 +213,12 @@ class Model(eqx.Module):
         factor of each mesh's scalar mass matrix (M = m ⊗ I_d; back substitution only when
         `factors` from `mass_factors` is given, factored here otherwise), the identity for
         meshes in Cholesky coordinates.
-        With 3-D bodies M is singular and `shift = normalization_shift(q, C_q)` is needed:
+        With 3-D bodies M is singular and `shift = normalization_shift(q)` is needed:
         the bodies' blocks are then M_b + w_b ∇c_b ∇c_bᵀ."""
         euler = self.bodies is not None and self.bodies.n_constraints > 0
         if euler and shift is None:
             raise ValueError("mass_solve: 3-D rigid bodies in Euler parameters have a singular "
-                             "mass matrix; pass shift=model.normalization_shift(q, Cq).")
+                             "mass matrix; pass shift=model.normalization_shift(q).")
         if factors is None:
             factors = self.mass_factors()
         vector = B.ndim == 1
