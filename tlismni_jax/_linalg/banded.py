@@ -9,9 +9,8 @@ half-bandwidth b = 2·slots − 1 in node order, so it factors in O(N b²) and s
 Storage is LAPACK's lower band form: `band[i, k] = A[i, i − k]` for k = 0 … b (the entries
 outside the matrix, k > i, must be zero). The loops are `lax.scan`s over rows carrying a
 window of the last b rows, so everything here is jit-able, vmap-able and differentiable
-(forward and reverse mode, through the scans). The substitutions' scans are unrolled by 8
-rows: each iteration is a few XLA:CPU thunks, and unrolling took the 8-element cable swept
-at B = 256 from 42 100 to 50 900 member-steps/s.
+(forward and reverse mode, through the scans). The substitutions' scans are unrolled
+(`UNROLL`): each trip of a loop is a few XLA:CPU thunks.
 """
 
 from __future__ import annotations
@@ -19,6 +18,18 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+
+UNROLL, UNROLL_ALL_MAX = 8, 24
+"""The substitutions' scans run `UNROLL` rows per trip, and all rows in one trip (no loop)
+for meshes of up to `UNROLL_ALL_MAX` scalar unknowns per coordinate direction. The 8-element
+planar cable (18 rows) swept at B = 128: 10.4 µs per member-step at 8 rows per trip, 9.6 with
+no loop, its single run 68 → 64 µs per step, compile 8.3 → 8.7 s (A/B in one process). The
+8-element beam (36 rows) unrolled whole compiled in 21 s against 14, hence the limit.
+Unrolling by 8 took the cable's sweep from 42 100 to 50 900 member-steps/s at B = 256."""
+
+
+def _unroll(n):
+    return n if n <= UNROLL_ALL_MAX else UNROLL
 
 
 def to_band(A, b: int):
@@ -97,7 +108,8 @@ def solve_lower(L, rhs):
         y = (r - _weighted_rows(l_row[1:], prev[::-1])) / l_row[0]
         return jnp.concatenate([prev[1:], y[None]]), y
 
-    _, y = lax.scan(forward, jnp.zeros((b,) + rhs.shape[1:], rhs.dtype), (L, rhs), unroll=8)
+    init = jnp.zeros((b,) + rhs.shape[1:], rhs.dtype)
+    _, y = lax.scan(forward, init, (L, rhs), unroll=_unroll(L.shape[0]))
     return y
 
 
@@ -119,7 +131,8 @@ def solve_upper(L, rhs):
         return jnp.concatenate([x[None], nxt[:-1]]), x
 
     init = jnp.zeros((b,) + rhs.shape[1:], rhs.dtype)
-    _, x = lax.scan(backward, init, (_below(L), rhs, L[:, 0]), reverse=True, unroll=8)
+    xs = (_below(L), rhs, L[:, 0])
+    _, x = lax.scan(backward, init, xs, reverse=True, unroll=_unroll(L.shape[0]))
     return x
 
 
