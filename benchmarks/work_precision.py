@@ -206,7 +206,10 @@ def methods(scene, quick):
                                            stepsize_controller=ctrl, max_steps=2_000_000,
                                            throw=False)  # fmt: skip
 
-            for tol in tols:
+            # every decade: one compilation serves them all (tol is traced), and the
+            # table's levels then lie on measured points rather than between them
+            for tol in ([1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10] if not quick
+                        else tols):  # fmt: skip
                 def dfx_jit(whole=whole, tol=tol, stages=stages):
                     s = whole(model, jnp.asarray(tol))
                     if not bool(s.result == diffrax.RESULTS.successful):

@@ -57,8 +57,9 @@ references' accuracy) and each method, the run time at that error, interpolated 
 between neighbouring runs of its sweep, or the fastest run with error ≤ level; then each
 code's fastest method, and the ratio ours / fastest peer (> 1: ours is slower). Our run
 times are after compilation (compile time apart: first call − fastest later call); each
-configuration is timed best-of-5 (fewer once the timed runs add up to 5 s: a run over 5 s is
-timed once), since the 2-core machine may be shared. The last tables are the cost per step
+configuration is timed best-of-20 on the rigid pendulum and best-of-5 on the cable, the same
+for every code (fewer once the timed runs add up to 5 s: a run over 5 s is timed once),
+since the 2-core machine may be shared. The last tables are the cost per step
 of each code and what a step and a call of ours pay before any physics.
 """
 
@@ -84,7 +85,11 @@ import work_precision as wp  # noqa: E402
 
 OUT = HERE.parent / "results"
 LEVELS = {"rigid": [10.0**-k for k in range(3, 10)], "cable": [10.0**-k for k in range(3, 10)]}
-REPEAT, BUDGET_S = 5, 5.0
+#: Timed runs per configuration, the best counts (fewer once they add up to BUDGET_S). The
+#: rigid pendulum's runs take 1-20 ms, where the 2-core machine's noise is largest: best of
+#: 5 moved our fastest call 2x between two runs of the benchmark (0.94 and 2.0 ms) while
+#: MuJoCo's stayed at 1.04 ms, so every code there gets 20.
+REPEAT, BUDGET_S = {"rigid": 20, "cable": 5}, 5.0
 
 
 def err(y, ref):
@@ -122,7 +127,7 @@ def ours(scene, quick, everything=False):
     rows = []
     for label, family, param, fn in runs:
         try:
-            (sol, evals), compile_s, run_s = wp.timed(fn, repeat=REPEAT, budget_s=BUDGET_S)
+            (sol, evals), compile_s, run_s = wp.timed(fn, repeat=REPEAT[scene], budget_s=BUDGET_S)
             e = err(observe(model, sol), ref)
         except Exception as ex:  # a failed run is a data point too
             print(f"  ours {label:30s} {param:9.2e} failed: {type(ex).__name__}: {ex}"[:160])
@@ -159,7 +164,8 @@ def mujoco_rows(ref, quick):
     rows = []
     for joint, integ, dts in sweeps:
         for dt in dts:
-            r = mujoco_pendulum.solve(dt, integ, joint, repeat=REPEAT, budget_s=BUDGET_S)
+            r = mujoco_pendulum.solve(dt, integ, joint, repeat=REPEAT["rigid"],
+                                      budget_s=BUDGET_S)
             rows.append(dict(scene="rigid", code="MuJoCo", method=f"MuJoCo {joint} {integ}",
                              param=dt, error=err(r["y"], ref), run_s=r["run_s"],
                              sampled_s=r["sampled_s"], assemble_s=r["assemble_s"],
@@ -170,7 +176,7 @@ def mujoco_rows(ref, quick):
 
 def exudyn_row(scene, model, label, h, ref, **kw):
     try:
-        r = exudyn_models.solve(model, h, repeat=REPEAT, budget_s=BUDGET_S, **kw)
+        r = exudyn_models.solve(model, h, repeat=REPEAT[scene], budget_s=BUDGET_S, **kw)
     except RuntimeError as ex:
         print(f"  Exudyn  {label:34s} {h:9.2e}  failed: {ex}")
         return None
