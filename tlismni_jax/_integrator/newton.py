@@ -81,7 +81,7 @@ def apply_stiffness(model, t, q, qd, lam, c_k, c_d, v):
     return -jax.jvp(F, (q, qd), (c_k * v, c_d * v))[1]
 
 
-def _euler_shift_dense(model, q, Cq, A):
+def _euler_shift_dense(model, q, A):
     shift = model.normalization_shift(q)
     if shift is None:
         return A
@@ -97,7 +97,7 @@ def assemble(model, linear_solver, t, q, qd, lam, Cq, c_k, c_d) -> NewtonMatrix:
         F = _reaction_force(model, t, lam)
         n = q.shape[0]
         J = jax.jacfwd(lambda s: -F(q + c_k * s, qd + c_d * s))(jnp.zeros(n, q.dtype))
-        A = _euler_shift_dense(model, q, Cq, model.mass_matrix(q) + J)
+        A = _euler_shift_dense(model, q, model.mass_matrix(q) + J)
         lu, piv = jsl.lu_factor(A)
         return NewtonMatrix(lu=lu, piv=piv)
     bodies = None

@@ -87,12 +87,10 @@ class RigidBodies(eqx.Module):
     def mass_traces(self, q) -> Float[Array, " nb"]:
         """tr M_b per body, in closed form: d·m + tr J (planar) or 3m + 4|p|² tr J̄ (Euler
         parameters: M_θ = 4ḠᵀJ̄Ḡ and ḠḠᵀ = |p|² I), equal to the trace of `mass_blocks`."""
-        trJ = (self.inertia if self.frame.dim == 2
-               else jnp.trace(self.inertia, axis1=1, axis2=2))  # fmt: skip
         if self.frame.dim == 2:
-            return 2 * self.mass + trJ
+            return 2 * self.mass + self.inertia
         p = self._gather(q)[:, 3:]
-        return 3 * self.mass + 4 * small.inner(p, p) * trJ
+        return 3 * self.mass + 4 * small.inner(p, p) * jnp.trace(self.inertia, axis1=1, axis2=2)
 
     def normalization_gradients(self, q) -> Float[Array, "nb nc"]:
         """∂c_b/∂q_b = (0, 0, 0, 2p) of the Euler-parameter normalizations c_b = p·p − 1
