@@ -182,7 +182,7 @@ def _shapes(jaxpr):
 
 def test_no_n_by_n_array_in_a_sparse_step_of_a_256_element_beam():
     """Issue 5's structural test: in the jaxpr of one sparse-path step (and of `init`) of a
-    256-element fully parameterized 3-D beam (n = 3084) no intermediate has n² or more
+    256-element fully parameterized 3-D beam (n = 3084) no intermediate has n²/2 or more
     entries. The dense path's jaxpr, traced the same way, has its n × n mass matrix — the
     check can fail. (Tracing only: nothing is compiled or run.)"""
     model = tj.scenes.flexible_pendulum(n_elements=256, element="beam")
@@ -195,7 +195,8 @@ def test_no_n_by_n_array_in_a_sparse_step_of_a_256_element_beam():
         state = jax.eval_shape(lambda m: solver.init(m, 0.0)[0], model)
         step = jax.make_jaxpr(lambda m, s: solver.step(m, s, 1e-5))(model, state)
         shapes = set(_shapes(init.jaxpr)) | set(_shapes(step.jaxpr))
-        return {s for s in shapes if np.prod(s, dtype=float) >= n * n}
+        # (n − m) × n counts too: half of n² is far above any O(n) intermediate
+        return {s for s in shapes if np.prod(s, dtype=float) >= n * n / 2}
 
     assert big_shapes("sparse") == set()
     assert (n, n) in big_shapes("dense")

@@ -252,5 +252,8 @@ def test_ascending_and_column_mask():
 
     mask = np.array([0, 1, 1, 0, 1, 0, 0, 1], bool)
     np.testing.assert_array_equal(dense.ascending(jnp.asarray(mask), 4), np.nonzero(mask)[0])
+    long = np.random.default_rng(0).random(dense.ASCENDING_BY_MASK_MAX + 7) < 0.9  # the sort
+    np.testing.assert_array_equal(dense.ascending(jnp.asarray(long), int(long.sum())),
+                                  np.nonzero(long)[0])  # fmt: skip
     np.testing.assert_array_equal(dense.column_mask(jnp.array([6, 2]), 8),
                                   np.isin(np.arange(8), [2, 6]))  # fmt: skip

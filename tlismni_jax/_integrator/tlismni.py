@@ -38,7 +38,7 @@ from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 from .._linalg import dense, range_space
-from .._misc import is_concrete, tol_floor
+from .._misc import add_rows, is_concrete, tol_floor
 from .._results import RESULTS
 from .._system import kinematics as kin
 from . import implicit, newton
@@ -113,7 +113,7 @@ def _solve_eq5(model, alpha, t, q, qd, Cq, history, linear_solver="dense", facto
             w, grad_c = shift
             k = w.shape[0]
             idx = model.bodies.index.array
-            rhs = rhs.at[idx].add((w * Qd[:k])[:, None] * grad_c)
+            rhs = add_rows(rhs, idx, (w * Qd[:k])[:, None] * grad_c)
         solve_M = lambda B: model.mass_solve(q, B, factors or None, shift)  # noqa: E731
         qdd, mu = range_space.solve_augmented(solve_M, Cq, rhs, Qd)
     else:

@@ -76,12 +76,23 @@ def full_pivot_partition(Cq):
     return dep, ascending(col_on, n - m), pivots
 
 
+ASCENDING_BY_MASK_MAX = 64
+"""`ascending` compares ranks elementwise (a (count, n) mask) up to this many entries and
+sorts above, where that mask would be an n × n array on the sparse path."""
+
+
 def ascending(mask, count):
     """The indices where `mask` (a 1-D boolean array with `count` true entries) holds, in
-    ascending order: `jnp.nonzero(mask, size=count)` without a sort or a scatter."""
+    ascending order: `jnp.nonzero(mask, size=count)` without a scatter — for short masks
+    by ranks and selects (no sort: under vmap a sort runs member by member), else by a sort
+    of n entries."""
+    n = mask.shape[0]
+    cols = np.arange(n)
+    if n > ASCENDING_BY_MASK_MAX:
+        return jnp.sort(jnp.where(mask, cols, n))[:count]
     rank = jnp.cumsum(mask) - 1
     hit = mask[None, :] & (rank[None, :] == np.arange(count)[:, None])  # (count, n)
-    return jnp.sum(jnp.where(hit, np.arange(mask.shape[0]), 0), axis=1)
+    return jnp.sum(jnp.where(hit, cols, 0), axis=1)
 
 
 def column_mask(index, n):
