@@ -23,10 +23,12 @@ assembled where the solve needs it:
 - dense path: by `jax.jacfwd` (n directions), factored by LU — exact;
 - sparse path: block diagonal in the blocks of `Model.mass_solve` — each mesh's element
   tangent stiffness and damping matrices by `jax.hessian` of the element energies, scattered
-  into the mesh's band (`ANCFMesh.newton_band`) and factored by the banded Cholesky kernel;
-  the rigid bodies' blocks keep M_b. Couplings between blocks (joints' curvature, springs
-  between bodies) enter only through K̃ρ: a quasi-Newton iteration whose contraction is set by
-  those couplings, not by the element stiffness that limits the fixed point.
+  into the mesh's band (`ANCFMesh.newton_band`) and factored by the banded Cholesky kernel
+  (a mesh of at most `DENSE_BLOCK_MAX` coordinates by LAPACK's dense Cholesky instead; see
+  there); the rigid bodies' blocks keep M_b. Couplings between blocks (joints' curvature,
+  springs between bodies) enter only through K̃ρ: a quasi-Newton iteration whose
+  contraction is set by those couplings, not by the element stiffness that limits the
+  fixed point.
 
 The 3-D bodies' Euler-parameter blocks are shifted by their normalization rows as in
 `Model.normalization_shift`; with a zero constraint right-hand side the solution is unchanged.
@@ -41,13 +43,26 @@ import jax.scipy.linalg as jsl
 
 from .._linalg import banded, range_space, small
 
+DENSE_BLOCK_MAX = 64
+"""Meshes of at most this many coordinates factor and solve their Newton block densely (one
+LAPACK Cholesky, two triangular solves) instead of with the band kernels. The band kernels'
+row loops cost a few XLA:CPU thunks per row (the 36-row band of the 8-element planar cable:
+~700 thunks per factorization, ~100 per solve), while a dense block this small is a handful of
+thunks and ~10⁴ flops. The cost stays linear in the number of meshes, and larger meshes keep
+the band (the block is a 64 × 64 matrix at most, never n × n)."""
+
+
+def _dense_block(mesh) -> bool:
+    return mesh.n_coordinates <= DENSE_BLOCK_MAX
+
 
 class NewtonMatrix(eqx.Module):
     """A factored Newton matrix M + K̃ (shifted on the Euler-parameter blocks).
 
     Dense path: `lu`, `piv` of the n × n matrix. Sparse path: `bodies` (the shifted body
-    blocks, or None) and `bands` (per mesh, the band Cholesky factor of M + K̃ in its
-    physical nodal coordinates).
+    blocks, or None) and `bands` (per mesh, the Cholesky factor of M + K̃ in its physical
+    nodal coordinates: in band storage, or dense and lower for a mesh of at most
+    `DENSE_BLOCK_MAX` coordinates).
     """
 
     lu: jax.Array | None = None
@@ -110,7 +125,11 @@ def assemble(model, linear_solver, t, q, qd, lam, Cq, c_k, c_d) -> NewtonMatrix:
     bands = []
     for m in model.meshes:
         idx = m.index.array.reshape(-1)
-        bands.append(banded.cholesky(m.newton_band(q[idx], qd[idx], c_k, c_d)))
+        band = m.newton_band(q[idx], qd[idx], c_k, c_d)
+        if _dense_block(m):
+            bands.append(jsl.cho_factor(banded.to_dense(band), lower=True)[0])
+        else:
+            bands.append(banded.cholesky(band))
     return NewtonMatrix(bodies=bodies, bands=tuple(bands))
 
 
@@ -129,7 +148,7 @@ def _solve_matrix(model, nm: NewtonMatrix, B):
         if m.cholesky:  # stored p = (Lᵀ⊗I)e: (M+K̃)_p⁻¹ = (Lᵀ⊗I)(M+K̃)_e⁻¹(L⊗I)
             Lm = m.cholesky_factor()
             Bm = _matmul_lower(Lm, Bm.reshape(m.n_scalar, d * r)).reshape(-1, r)
-        Xm = banded.solve(L, Bm)
+        Xm = jsl.cho_solve((L, True), Bm) if _dense_block(m) else banded.solve(L, Bm)
         if m.cholesky:
             Xm = banded.matmul_upper(Lm, Xm.reshape(m.n_scalar, d * r)).reshape(-1, r)
         X = X.at[idx].set(Xm)

@@ -69,8 +69,9 @@ class State(eqx.Module):
 
 
 class StepStats(eqx.Module):
-    """What one step cost and how it ended: `outer_error` is the last outer increment in
-    units of the tolerance (≤ 1 when converged), `constraint_residual` ‖C(q_{n+1})‖∞."""
+    """What one step cost and how it ended: `outer_error` is the last outer increment (the
+    Newton strategies: residual) in units of the tolerance (≤ 1 when converged),
+    `constraint_residual` ‖C(q_{n+1})‖∞."""
 
     outer_iterations: Int[Array, ""]
     inner_iterations: Int[Array, ""]
@@ -149,10 +150,12 @@ class TLISMNI(eqx.Module):
 
     - `integrator`: [`Newmark`][] (default: trapezoidal) or [`HHT`][].
     - `rtol`, `atol`: outer-loop tolerances; a step has converged when
-      ‖Δq̈‖∞ ≤ atol + rtol‖q̈‖∞ and ‖Δλ‖∞ ≤ atol + rtol‖λ‖∞. When the decreasing
-      increments stop decreasing while within 100× of the tolerance, the iteration has
-      reached the round-off floor (NOTES.md) and is accepted; a monotonically growing
-      increment (divergence) never is.
+      ‖Δq̈‖∞ ≤ atol + rtol‖q̈‖∞ and ‖Δλ‖∞ ≤ atol + rtol‖λ‖∞ for the increments of one outer
+      iteration (fixed point, Anderson), or when the residual of the equation the Newton
+      strategies solve is ‖G(a) − a‖∞ ≤ atol + rtol‖q̈‖∞ (a = q̈_i; λ is a function of a).
+      When the decreasing increments stop decreasing while within 100× of the tolerance,
+      the iteration has reached the round-off floor (NOTES.md) and is accepted; a
+      monotonically growing increment (divergence) never is.
     - `max_outer_iterations`: cap on the outer loop.
     - `inner_tol`: the inner Newton loop stops when ‖C(q, t)‖∞ ≤ inner_tol.
     - `max_inner_iterations`: cap on each inner loop.
@@ -417,6 +420,18 @@ class TLISMNI(eqx.Module):
             e_l = _inf_norm(lam_new - lam_old) / (atol + rtol * _inf_norm(lam_new))
             return jnp.maximum(e_a, e_l)
 
+        # The Newton strategies solve F(a) = a − G(a) = 0, and their test is its residual
+        # at the point just evaluated: ‖G(a) − a‖∞ ≤ atol + rtol‖q̈‖∞. (For the fixed point
+        # the residual is the increment, a_{k+1} − a_k.) The increment of the outputs,
+        # G(a_k) − G(a_{k−1}), measures the error of the previous iterate, so testing it
+        # costs one evaluation more: on the 8-element cable at dt = 2e-3 the residual is
+        # within the tolerance at the third evaluation, while the increments (of q̈ and of
+        # λ) are not until the fourth.
+        newton_like = self.outer in ("newton", "modified_newton")
+
+        def residual(qdd_new, a):
+            return _inf_norm(qdd_new[ind] - a) / (atol + rtol * _inf_norm(qdd_new))
+
         def cond(c):
             ok = c["inner_ok"] & c["finite"]
             return (~_converged(c, self._stall_limit)) & (c["k"] < self.max_outer_iterations) & ok
@@ -456,27 +471,9 @@ class TLISMNI(eqx.Module):
             a_next = jnp.where(jnp.all(jnp.isfinite(a_next)), a_next, g)
             return a_next, dict(dF=dF, dG=dG, f=f, g=g)
 
-        def next_point(a, c):
-            """The next independent accelerations to evaluate at, and the outputs at a."""
-            if self.outer == "fixed_point":
-                g, out = G(a, c)
-                return g, out, c["aux"]
-            if self.outer == "anderson":
-                g, out = G(a, c)
-                a_next, aux = anderson(a, g, c["aux"], c["k"])
-                return a_next, out, aux
-            if self.newton_jacobian == "structured":
-                _, out = G(a, c)
-                if self.outer == "newton":
-                    nm = structured_matrix(out)
-                else:  # modified Newton: the matrix at the step's start (aux0), kept
-                    # while the iteration contracts at least 4× per iteration, refreshed
-                    # at the current iterate when it does not (a stiff system amplifies
-                    # the matrix's error by βh²ω²_max).
-                    slow = (c["k"] >= 2) & ~(c["err"] <= 0.25 * c["err_prev"])
-                    nm = lax.cond(slow, lambda: structured_matrix(out), lambda: c["aux"])
-                kept = nm if self.outer != "newton" else c["aux"]
-                return structured_step(a, out, nm), out, kept
+        def iteration_newton(a, c):
+            """Newton with G_a by forward mode through one iteration: the next point, the
+            outputs at a and what is kept (modified Newton: I − G_a of the first iteration)."""
             if self.outer == "newton":
                 J, out = jax.jacfwd(G, has_aux=True)(a, c)
                 jac = jnp.eye(a.shape[0], dtype=a.dtype) - J
@@ -493,16 +490,46 @@ class TLISMNI(eqx.Module):
             kept = jac if self.outer == "modified_newton" else c["aux"]
             return a + jnp.linalg.solve(jac, out[2][ind] - a), out, kept
 
+        def structured_advance(a, out, c, err):
+            """The structured Newton correction from a (whose outputs are `out`) and the
+            matrix used, for modified Newton the kept one unless the iteration has stopped
+            contracting 4× per iteration (a stiff system amplifies the matrix's error by
+            βh²ω²_max): then refreshed at the current iterate."""
+            if self.outer == "newton":
+                return structured_step(a, out, structured_matrix(out)), c["aux"]
+            slow = (c["k"] >= 1) & ~(err <= 0.25 * c["err"])
+            nm = lax.cond(slow, lambda: structured_matrix(out), lambda: c["aux"])
+            return structured_step(a, out, nm), nm
+
         def body(c):
-            a_next, out, aux = next_point(c["a"], c)
+            a = c["a"]
+            if self.outer == "fixed_point":
+                a_next, out = G(a, c)
+                aux = c["aux"]
+            elif self.outer == "anderson":
+                g, out = G(a, c)
+                a_next, aux = anderson(a, g, c["aux"], c["k"])
+            elif self.newton_jacobian == "structured":
+                _, out = G(a, c)  # the correction follows, once the test below has failed
+            else:
+                a_next, out, aux = iteration_newton(a, c)
             q, qd, qdd, lam, history, n_inner, inner_ok, _ = out
             finite = jnp.all(jnp.isfinite(qdd)) & jnp.all(jnp.isfinite(lam))
-            return dict(
+            if newton_like:
+                err = residual(qdd, a)
+            else:
+                err = error(qdd, lam, c["qdd"], c["lam"])
+            new = dict(
                 qdd=qdd, lam=lam, q=q, qd=qd, history=history, k=c["k"] + 1,
-                n_inner=c["n_inner"] + n_inner, err=error(qdd, lam, c["qdd"], c["lam"]),
-                err_prev=c["err"], err_prev2=c["err_prev"], inner_ok=inner_ok, finite=finite,
-                a=a_next, aux=aux,
+                n_inner=c["n_inner"] + n_inner, err=err, err_prev=c["err"],
+                err_prev2=c["err_prev"], inner_ok=inner_ok, finite=finite,
             )  # fmt: skip
+            if newton_like and self.newton_jacobian == "structured":
+                # No correction (nor matrix) after the last evaluation: a converged loop
+                # keeps a, whose outputs are the step's.
+                a_next, aux = lax.cond(~cond(new), lambda: (a, c["aux"]),
+                                       lambda: structured_advance(a, out, c, err))  # fmt: skip
+            return dict(new, a=a_next, aux=aux)
 
         inf = jnp.array(jnp.inf, dtype)
         n_ind = ind.shape[0]

@@ -41,6 +41,17 @@ def to_band(A, b: int):
     return jnp.where(j >= 0, A[i, np.clip(j, 0, n - 1)], 0.0)
 
 
+def to_dense(band):
+    """The dense symmetric matrix of a band-stored one: one gather at static indices (for
+    small blocks, `_integrator/newton.py`)."""
+    n, w = band.shape
+    i = np.arange(n)[:, None]
+    j = np.arange(n)[None, :]
+    lo, off = np.maximum(i, j), np.abs(i - j)
+    inside = off < w
+    return jnp.where(inside, band[lo, np.where(inside, off, 0)], 0.0)
+
+
 def from_band(band):
     """The dense lower-triangular matrix of a band-stored one (for tests and small models)."""
     n, w = band.shape
