@@ -110,3 +110,29 @@ def test_newton_hht_converges_for_a_steel_cable_at_dt_1e_3():
     assert float(np.max(tj.constraint_residuals(steel, sol)["position"])) < 1e-11
     assert float(jnp.max(sol.outer_iterations)) <= 10
     assert run(steel, "fixed_point", 1e-3, **kw).result != tj.RESULTS.successful
+
+
+@pytest.mark.parametrize("dense_block_max", [0, 64])
+def test_sparse_newton_matrix_solves_as_the_dense_one(monkeypatch, dense_block_max):
+    """The sparse path's Newton matrix M + c_K K + c_D D — mesh blocks in band storage
+    (`DENSE_BLOCK_MAX = 0`) or, for meshes this small, as dense LAPACK blocks (64) — solves
+    as the dense path's, assembled by `jax.jacfwd` of the whole force: the pin's constraint
+    is linear, so no coupling is left out and the two are the same matrix (agreement to
+    round-off, ~1e-12 relative for this steel cable's condition number ~1e4)."""
+    from tlismni_jax._integrator import newton
+
+    monkeypatch.setattr(newton, "DENSE_BLOCK_MAX", dense_block_max)
+    steel = tj.scenes.flexible_pendulum(n_elements=3, element="planar_cable", young=2e11)
+    state, _ = tj.TLISMNI().init(steel, 0.0)
+    rng = np.random.default_rng(0)
+    # a strained configuration (small: in compression the geometric stiffness can make
+    # M + c_K K indefinite, where neither Cholesky applies)
+    q = state.q + 1e-5 * rng.standard_normal(state.q.shape)
+    qd = rng.standard_normal(state.q.shape)
+    c_k, c_d = newton.coefficients(tj.HHT(alpha=-0.1), 1e-3)
+    args = (0.0, q, qd, state.lam, None, c_k, c_d)
+    B = jnp.asarray(rng.standard_normal((q.shape[0], 3)))
+    X = {s: newton._solve_matrix(steel, newton.assemble(steel, s, *args), B)
+         for s in ("dense", "sparse")}  # fmt: skip
+    scale = float(np.abs(X["dense"]).max())
+    np.testing.assert_allclose(X["sparse"], X["dense"], rtol=1e-9, atol=1e-12 * scale)
