@@ -162,8 +162,34 @@ def test_factor_once_gives_the_numbers_of_refactoring():
                         0.0, 5e-3, 2.5e-4) for r in (True, False)]  # fmt: skip
     np.testing.assert_allclose(runs[0].q, runs[1].q, rtol=0, atol=1e-15)
     state, _ = tj.TLISMNI(linear_solver="sparse").init(model, 0.0)
-    assert len(state.factors) == 1 and state.factors[0].shape == (model.meshes[0].n_scalar, 4)
+    k = model.meshes[0].n_scalar  # 8 rows: the factor is the dense inverse (banded.DENSE_MAX)
+    assert len(state.factors) == 1 and state.factors[0].shape == (k, k)
     assert tj.TLISMNI(linear_solver="dense").init(model, 0.0)[0].factors == ()
+
+
+@pytest.mark.parametrize("n, b", [(8, 3), (64, 3), (65, 3)])
+def test_factor_is_the_inverse_up_to_dense_max_and_the_band_factor_above(n, b):
+    """`banded.factor` + `solve_factored`: the dense inverse for ≤ DENSE_MAX rows, the band
+    factor above; both solve as LAPACK's dense solve, to round-off (the test matrices'
+    condition number is ~3)."""
+    A = random_spd_band(n, b, seed=n)
+    F = banded.factor(banded.to_band(A, b))
+    assert F.shape == ((n, n) if n <= banded.DENSE_MAX else (n, b + 1))
+    r = jnp.asarray(np.random.default_rng(2).standard_normal((n, 3)))
+    np.testing.assert_allclose(banded.solve_factored(F, r), jnp.linalg.solve(A, r), rtol=1e-12,
+                               atol=1e-13)  # fmt: skip
+
+
+def test_dense_inverse_of_an_ancf_mass_matrix_solves_as_back_substitution():
+    """The 8-element planar cable's scalar mass matrix (18 rows, condition number 3.2e5:
+    the slope coordinates' masses scale as l²): its explicit inverse and the band
+    substitutions give the same solution to 6e-16 relative (measured), bounded here at
+    1e-14 — the inverse loses nothing measurable."""
+    m = tj.scenes.flexible_pendulum(n_elements=8, element="planar_cable").meshes[0]
+    r = jnp.asarray(np.random.default_rng(3).standard_normal((m.n_scalar, 3)))
+    x_inv = banded.solve_factored(banded.factor(m.mass_band()), r)
+    x_band = banded.solve(banded.cholesky(m.mass_band()), r)
+    np.testing.assert_allclose(x_inv, x_band, rtol=0, atol=1e-14 * float(jnp.max(jnp.abs(x_band))))
 
 
 def _shapes(jaxpr):

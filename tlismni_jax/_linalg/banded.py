@@ -16,6 +16,7 @@ window of the last b rows, so everything here is jit-able, vmap-able and differe
 from __future__ import annotations
 
 import jax.numpy as jnp
+import jax.scipy.linalg as jsl
 import numpy as np
 from jax import lax
 
@@ -26,6 +27,33 @@ planar cable (18 rows) swept at B = 128: 10.4 µs per member-step at 8 rows per 
 no loop, its single run 68 → 64 µs per step, compile 8.3 → 8.7 s (A/B in one process). The
 8-element beam (36 rows) unrolled whole compiled in 21 s against 14, hence the limit.
 Unrolling by 8 took the cable's sweep from 42 100 to 50 900 member-steps/s at B = 256."""
+
+
+DENSE_MAX = 64
+"""`factor` and `solve_factored` treat matrices of at most this many rows densely: the
+factor is the explicit inverse and a solve is one matrix product. A band substitution is a
+chain of dependent rows, a few XLA:CPU thunks each even unrolled (the 8-element planar
+cable's 18-row mass matrix: ~95 thunks per solve), while a product this small is one, and
+~10⁴ flops. The mass matrix is constant, so the inverse is computed once, and it loses
+nothing measurable against back substitution (the 8-element cable's, condition number
+3.2e5: the same solutions to 6e-16 relative; tests/test_banded.py). Above the limit the
+band kernels keep the cost linear in the number of rows."""
+
+
+def factor(band):
+    """What `solve_factored` needs to solve with the SPD band matrix `band`: its band
+    Cholesky factor, or for at most `DENSE_MAX` rows its dense inverse."""
+    if band.shape[0] > DENSE_MAX:
+        return cholesky(band)
+    A = to_dense(band)
+    return jsl.cho_solve(jsl.cho_factor(A, lower=True), jnp.eye(A.shape[0], dtype=A.dtype))
+
+
+def solve_factored(F, rhs):
+    """Solve A x = rhs with F = `factor(A's band)`; rhs (n,) or (n, r)."""
+    if F.shape[0] > DENSE_MAX:
+        return solve(F, rhs)
+    return F @ rhs
 
 
 def _unroll(n):

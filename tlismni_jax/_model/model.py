@@ -201,16 +201,16 @@ class Model(eqx.Module):
         return self.bodies.mass_traces(q) / (n_c * small.inner(grad_c, grad_c)), grad_c
 
     def mass_factors(self) -> tuple:
-        """What `mass_solve` factors, computed once: for each mesh the banded Cholesky
-        factor of its (constant) scalar mass matrix, None for a mesh in Cholesky
-        coordinates (M = I). A pure function of the model, so its derivative reaches the
-        mesh's density and geometry."""
-        return tuple(None if m.cholesky else m.cholesky_factor() for m in self.meshes)
+        """What `mass_solve` factors, computed once: for each mesh `banded.factor` of its
+        (constant) scalar mass matrix (the band Cholesky factor, or the dense inverse for
+        a small mesh), None for a mesh in Cholesky coordinates (M = I). A pure function of
+        the model, so its derivative reaches the mesh's density and geometry."""
+        return tuple(None if m.cholesky else banded.factor(m.mass_band()) for m in self.meshes)
 
     def mass_solve(self, q, B, factors=None, shift=None):
         """Solve M X = B (B of shape (n,) or (n, r)) block by block, never forming M: each
-        body's block in closed form (`RigidBodies.solve_mass_blocks`), the banded Cholesky
-        factor of each mesh's scalar mass matrix (M = m ⊗ I_d; back substitution only when
+        body's block in closed form (`RigidBodies.solve_mass_blocks`), the factor of each
+        mesh's scalar mass matrix (`banded.factor`; M = m ⊗ I_d; substitution only when
         `factors` from `mass_factors` is given, factored here otherwise), the identity for
         meshes in Cholesky coordinates.
         With 3-D bodies M is singular and `shift = normalization_shift(q)` is needed:
@@ -236,7 +236,7 @@ class Model(eqx.Module):
                 X = add_rows(X, idx, take_rows(B, idx), set_=True)
                 continue
             Bm = take_rows(B, idx).reshape(m.n_scalar, -1)  # rows: scalar unknowns; d × r
-            X = add_rows(X, idx, banded.solve(L, Bm).reshape(idx.size, -1), set_=True)
+            X = add_rows(X, idx, banded.solve_factored(L, Bm).reshape(idx.size, -1), set_=True)
         return X[:, 0] if vector else X
 
     def _mesh_potential(self, q):
