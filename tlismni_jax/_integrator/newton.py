@@ -47,8 +47,8 @@ DENSE_BLOCK_MAX = 64
 """Meshes of at most this many coordinates factor and solve their Newton block densely (one
 LAPACK Cholesky, two triangular solves) instead of with the band kernels. The band kernels'
 row loops cost a few XLA:CPU thunks per row (the 36-row band of the 8-element planar cable:
-~700 thunks per factorization, ~100 per solve), while a dense block this small is a handful of
-thunks and ~10⁴ flops. The cost stays linear in the number of meshes, and larger meshes keep
+~680 thunks per factorization, ~240 per solve), while a dense block this small is a handful
+of thunks and ~10⁴ flops. The cost stays linear in the number of meshes, and larger meshes keep
 the band (the block is a 64 × 64 matrix at most, never n × n)."""
 
 
