@@ -84,20 +84,9 @@ def _integrate_adaptive(model, solver, state0, ts, rtol, atol, dt0, dt_min, max_
                                                x[None], o),
                         out0, (state0.q, state0.qd, state0.qdd, state0.lam))  # fmt: skip
     zero, inf = jnp.array(0), jnp.array(jnp.inf, dtype)
-    init = dict(
-        state=state0,
-        h=jnp.asarray(dt0, dtype),
-        i=i0,
-        out=out0,
-        acc=zero,
-        rej=zero,
-        fail=zero,
-        outer=zero,
-        hmin=inf,
-        hmax=-inf,
-        result=RESULTS.successful,
-        cap=inf,
-    )
+    init = dict(state=state0, h=jnp.asarray(dt0, dtype), i=i0, out=out0, acc=zero, rej=zero,
+                fail=zero, outer=zero, hmin=inf, hmax=-inf, result=RESULTS.successful,
+                cap=inf)
 
     def cond(c):
         running = (c["i"] < S) & (c["result"] == RESULTS.successful)
@@ -189,10 +178,8 @@ def simulate_adaptive(
     if rtol < 0 or atol < 0 or rtol + atol == 0:
         raise ValueError("simulate_adaptive needs rtol >= 0, atol >= 0, not both zero.")
     if abs(solver.integrator.beta - 1.0 / 6.0) < 1e-12:
-        raise ValueError(
-            "The error estimate (β − 1/6)h²Δq̈ vanishes for β = 1/6 (the linear "
-            "acceleration method); use β = 1/4 (trapezoidal) or HHT."
-        )
+        raise ValueError("The error estimate (β − 1/6)h²Δq̈ vanishes for β = 1/6 (the linear "
+                         "acceleration method); use β = 1/4 (trapezoidal) or HHT.")
     dt0 = (t1 - t0) / 100 if dt0 is None else float(dt0)
     dt_min = 1e-12 * (t1 - t0) if dt_min is None else float(dt_min)
     if not (dt0 > 0 and dt_min > 0):

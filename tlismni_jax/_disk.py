@@ -185,10 +185,8 @@ def _read_manifest(directory: Path) -> dict:
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise ValueError(f"{path} is not a {FORMAT} manifest.")
     if manifest.get("version") != VERSION:
-        raise ValueError(
-            f"{path} has format version {manifest.get('version')!r}; this "
-            f"tlismni_jax reads version {VERSION}. Rerun with resume=False."
-        )
+        raise ValueError(f"{path} has format version {manifest.get('version')!r}; this "
+                         f"tlismni_jax reads version {VERSION}. Rerun with resume=False.")
     return manifest
 
 
@@ -435,12 +433,8 @@ def simulate_to_disk(
                     arrays[k] = np.concatenate([np.asarray(x)[None], arrays[k]])
             failed = bool(piece.result != RESULTS.successful)
             step = int(piece.failed_step) + first if failed else -1
-            arrays.update(
-                result=np.asarray(piece.result._value),
-                failed_step=np.asarray(step),
-                t_fail=np.asarray(piece.t_fail),
-                first_step=np.asarray(first),
-            )
+            arrays.update(result=np.asarray(piece.result._value), failed_step=np.asarray(step),
+                          t_fail=np.asarray(piece.t_fail), first_step=np.asarray(first))
             end = {k: np.asarray(getattr(piece.final_state, k)) for k in _state_fields()}
             arrays.update({f"state.{k}": v for k, v in end.items()})
             data = _npz_bytes(arrays)
@@ -478,3 +472,4 @@ def simulate_to_disk(
     if throw and manifest["result"] != 0:
         raise_if_failed(sol, manifest["failed_step"], manifest["t_fail"], *extra.values())
     return sol
+

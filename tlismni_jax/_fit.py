@@ -205,8 +205,7 @@ def fit(
     run_start = time.perf_counter()
     if optimizer is None:
         u, value, pred, it, converged, message = _lbfgs(
-            evaluate, u, value, initial_prediction, grad, max_iterations, xtol, record
-        )
+            evaluate, u, value, initial_prediction, grad, max_iterations, xtol, record)
     else:
         u, value, pred, it, converged, message = _optax(
             optimizer, loss_and_prediction, evaluate, u, value, initial_prediction, grad,
@@ -287,14 +286,8 @@ def _lbfgs(evaluate, u, value, pred, grad, max_iterations, xtol, record):
         u, value, pred, grad = trial, v_new, p_new, g_new
         record(it, u, value)
         if s * size <= xtol:
-            return (
-                u,
-                value,
-                pred,
-                it,
-                True,
-                f"converged: parameters changed by <= {xtol:g} (relative) at iteration {it}",
-            )
+            return (u, value, pred, it, True,
+                    f"converged: parameters changed by <= {xtol:g} (relative) at iteration {it}")
     return u, value, pred, it, False, f"stopped after {it} iterations without converging"
 
 
@@ -326,14 +319,8 @@ def _optax(optimizer, loss_and_prediction, evaluate, u, value, pred, grad, max_i
         if not all(math.isfinite(p) for p in jax.tree.leaves(params)):
             break
         if step <= xtol:
-            return (
-                u,
-                value,
-                pred,
-                it,
-                True,
-                f"converged: parameters changed by <= {xtol:g} (relative) at iteration {it}",
-            )
+            return (u, value, pred, it, True,
+                    f"converged: parameters changed by <= {xtol:g} (relative) at iteration {it}")
     return u, value, pred, it, False, f"stopped after {it} iterations without converging"
 
 

@@ -113,7 +113,7 @@ def add_rows(x, index, values, *, set_=False):
     plan = _slices(flat)
     if plan is None or plan[0][3] != 1:
         return x.at[index].set(values) if set_ else x.at[index].add(values)
-    values = jnp.reshape(values, (flat.size,) + jnp.shape(values)[index.ndim :])
+    values = jnp.reshape(values, (flat.size,) + jnp.shape(values)[index.ndim:])
     _, a, b, _ = plan[0]
     if (a, b) == (0, x.shape[0]):
         return jnp.broadcast_to(values, x.shape).astype(x.dtype) if set_ else x + values

@@ -102,7 +102,6 @@ def check_values(model, q0=None, qd0=None):
     # eager JAX operations: this runs before every public call), jnp under a trace.
     checks = []
     if bodies is not None:
-
         def inertia_ok(xp, J):
             if J.ndim == 1:
                 return xp.all(J > 0)

@@ -191,10 +191,8 @@ def _check_finite(named):
             continue
         rows = np.nonzero(~np.isfinite(a.reshape(a.shape[0], -1)).all(axis=1))[0]
         if rows.size:
-            raise ValueError(
-                f"{name} is not finite for members {rows[:10].tolist()}"
-                f"{' ...' * (rows.size > 10)}; every swept value must be finite."
-            )
+            raise ValueError(f"{name} is not finite for members {rows[:10].tolist()}"
+                             f"{' ...' * (rows.size > 10)}; every swept value must be finite.")
 
 
 def _resolve_devices(devices):
@@ -260,7 +258,6 @@ def _sweep_program(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, param
         members = jax.tree.leaves(xs)[0].shape[0]
         if chunk_size is None or members <= chunk_size:
             return jax.vmap(one, in_axes=(0, q_axis, qd_axis))(params, q0, qd0)
-
         # Chunks of `chunk_size` members, one after the other (the remainder vmapped apart).
         def chunk_member(x):
             p, a, b = x
@@ -379,10 +376,8 @@ def sweep(
     fixed = {} if fixed is None else dict(fixed)
     if isinstance(scene, Model):
         if params or fixed:
-            raise ValueError(
-                "scene is a Model: there are no keywords to sweep; pass the scene "
-                "function (e.g. tj.scenes.rigid_pendulum) to sweep parameters."
-            )
+            raise ValueError("scene is a Model: there are no keywords to sweep; pass the scene "
+                             "function (e.g. tj.scenes.rigid_pendulum) to sweep parameters.")
     elif callable(scene):
         if clash := set(params) & set(fixed):
             raise ValueError(f"keywords {sorted(clash)} are both swept and fixed.")
@@ -406,17 +401,8 @@ def sweep(
         raise ValueError(f"chunk_size must be a positive integer or None; got {chunk_size!r}.")
     if workers is not None and workers > 1 and B > 1:
         _sweep_workers.check_picklable(scene, solver)
-        out = _sweep_workers.run(
-            workers,
-            B,
-            scene,
-            params,
-            solver,
-            *grid,
-            q0,
-            qd0,
-            dict(saveat=saveat, fixed=fixed, chunk_size=chunk_size),
-        )
+        out = _sweep_workers.run(workers, B, scene, params, solver, *grid, q0, qd0,
+                                 dict(saveat=saveat, fixed=fixed, chunk_size=chunk_size))
         out = SweepSolution(solution=out.solution, models=out.models, params=params)
         return out.raise_if_failed() if throw else out
 

@@ -110,8 +110,7 @@ def check_picklable(scene, solver) -> None:
             raise ValueError(
                 f"sweep(workers=...) sends the {what} to worker processes by pickle, which "
                 f"failed ({type(err).__name__}: {err}). Use a function defined at the top "
-                "level of a module (not a lambda or a closure), or workers=None."
-            ) from err
+                "level of a module (not a lambda or a closure), or workers=None.") from err
 
 
 def run(workers, B, scene, params, solver, t0, t1, dt, q0, qd0, kwargs):
@@ -134,6 +133,5 @@ def run(workers, B, scene, params, solver, t0, t1, dt, q0, qd0, kwargs):
         close_workers()
         raise RuntimeError(
             "A sweep worker process died (out of memory, or killed). The pool was closed; "
-            "the next call starts new workers."
-        ) from err
+            "the next call starts new workers.") from err
     return jax.tree.map(lambda *xs: jnp.asarray(np.concatenate(xs)), *parts)

@@ -626,13 +626,8 @@ def example_flexible_pendulum(cfg: PaperConfig) -> dict:
         "at the TLISMNI runs' times). There is no exact reference: beam8_adams records its "
         "differences from beam8_newmark.",
         "adams_tol": cfg.adams_tol,
-        "parameters": {
-            **params,
-            "element": "beam",
-            "n_elements": sorted(models),
-            "mass_kg": mass,
-            "m_g_L_over_2_J": mgl2,
-        },  # fmt: skip
+        "parameters": {**params, "element": "beam", "n_elements": sorted(models),
+                       "mass_kg": mass, "m_g_L_over_2_J": mgl2},  # fmt: skip
         "t0": cfg.t0,
         "t1": cfg.flex_t1,
         "dt": cfg.flex_dt,
@@ -667,9 +662,8 @@ def _flexible_adams(cfg, model, mesh_info, every, mgl2, runs, curves):
     ts = ref["ts"] if ref is not None else cfg.t0 + cfg.flex_dt * np.arange(0, n_steps + 1,
                                                                              every)  # fmt: skip
     try:
-        sol, t_compile, t_run = _timed_adams(
-            model, cfg.t0, cfg.flex_t1, np.minimum(ts, cfg.flex_t1), cfg.adams_tol
-        )
+        sol, t_compile, t_run = _timed_adams(model, cfg.t0, cfg.flex_t1,
+                                             np.minimum(ts, cfg.flex_t1), cfg.adams_tol)
     except tj.SimulationError as e:
         m["error"] = str(e)
         return
@@ -903,21 +897,12 @@ def _print_summary(results, file=None):
         ("z err m", 8, lambda m: _fmt(m.get("cg_z_max_deviation_from_reference_m"), ".1e")),
         ("max|dE| J", 10, lambda m: _fmt(m.get("energy_error_max_J"), ".2e")),
         ("/mgL/2", 9, lambda m: _fmt(m.get("energy_error_rel_mgL2"), ".1e")),
-        (
-            "res pos",
-            9,
-            lambda m: _fmt(m.get("constraint_residual_max", {}).get("position"), ".1e"),
-        ),  # fmt: skip
-        (
-            "res vel",
-            9,
-            lambda m: _fmt(m.get("constraint_residual_max", {}).get("velocity"), ".1e"),
-        ),  # fmt: skip
-        (
-            "res acc",
-            9,
-            lambda m: _fmt(m.get("constraint_residual_max", {}).get("acceleration"), ".1e"),
-        ),  # fmt: skip
+        ("res pos", 9, lambda m: _fmt(m.get("constraint_residual_max", {}).get("position"),
+                                      ".1e")),  # fmt: skip
+        ("res vel", 9, lambda m: _fmt(m.get("constraint_residual_max", {}).get("velocity"),
+                                      ".1e")),  # fmt: skip
+        ("res acc", 9, lambda m: _fmt(m.get("constraint_residual_max", {}).get("acceleration"),
+                                      ".1e")),  # fmt: skip
         ("outer", 6, lambda m: _fmt(m.get("outer_iterations_mean"), ".2f")),
         ("inner", 6, lambda m: _fmt(m.get("inner_iterations_mean"), ".2f")),
         ("inner*", 6, lambda m: _fmt(m.get("inner_iterations_mean_without_predictor"), ".2f")),
@@ -1023,13 +1008,8 @@ def cmd_paper(args, parser=None) -> int:
     start = time.perf_counter()
     results = {
         "machine": _machine(),
-        "settings": {
-            "t0": cfg.t0,
-            "t1": cfg.t1,
-            "dt": cfg.dt,
-            "flex_t1": cfg.flex_t1,
-            "flex_dt": cfg.flex_dt,
-        },  # fmt: skip
+        "settings": {"t0": cfg.t0, "t1": cfg.t1, "dt": cfg.dt, "flex_t1": cfg.flex_t1,
+                     "flex_dt": cfg.flex_dt},  # fmt: skip
         "examples": {},
     }
     for name, fn in EXAMPLES:
@@ -1220,10 +1200,8 @@ def _fit_inputs(args, parser, scene):
     for name, v in guess.items():
         default = keywords[name].default
         if name == "dtype" or isinstance(default, (bool, int, str)):
-            parser.error(
-                f"--fit {name}: only float keywords can be fitted ({args.scene}'s "
-                f"{name} defaults to {default!r}); hold it with --fixed {name}=VALUE"
-            )
+            parser.error(f"--fit {name}: only float keywords can be fitted ({args.scene}'s "
+                         f"{name} defaults to {default!r}); hold it with --fixed {name}=VALUE")
         if name in fixed:
             parser.error(f"--fit {name} is also held fixed (--fixed {name}=...): drop one")
         if v <= 0:
@@ -1238,10 +1216,8 @@ def _fit_inputs(args, parser, scene):
         if name not in truth:
             default = keywords[name].default
             if not isinstance(default, (int, float)) or isinstance(default, bool):
-                parser.error(
-                    f"synthetic data needs --truth {name}=VALUE ({args.scene}'s "
-                    f"default is {default!r}), or give measured data with --data"
-                )
+                parser.error(f"synthetic data needs --truth {name}=VALUE ({args.scene}'s "
+                             f"default is {default!r}), or give measured data with --data")
             truth[name] = float(default)
     return fixed, guess, truth
 
@@ -1338,10 +1314,8 @@ def cmd_fit(args, parser) -> int:
           f"{len(ts)} samples of the {what}); compile {res.compile_time:.1f} s, "
           f"run {res.run_time:.1f} s")  # fmt: skip
     if stuck := [n for n in guess if np.all(res.history[n] == res.initial[n])]:
-        print(
-            f"note: {', '.join(stuck)} never moved from the start: the data may not depend "
-            "on it (e.g. a rigid pendulum's motion does not depend on its density)"
-        )
+        print(f"note: {', '.join(stuck)} never moved from the start: the data may not depend "
+              "on it (e.g. a rigid pendulum's motion does not depend on its density)")
     print(f"wrote {out / 'fit.json'}, fit_trajectory.png, fit_convergence.png")
     if not res.converged:
         print(f"tlismni fit: not converged: {res.message} (raise --max-iterations)",
@@ -1481,20 +1455,11 @@ def build_parser() -> argparse.ArgumentParser:
         "a table, writes DIR/fit.json, DIR/fit_trajectory.png and DIR/fit_convergence.png; "
         "exits 1 when the fit does not converge.",
     )
-    p.add_argument(
-        "--scene",
-        choices=names,
-        default="flexible_pendulum",
-        help="scene, default flexible_pendulum; one of: " + ", ".join(names),
-    )
-    p.add_argument(
-        "--fixed",
-        action="append",
-        type=_assignment(_scalar),
-        metavar="NAME=VALUE",
-        help="scene keyword held fixed (int, float or string; repeatable); the "
-        "flexible pendulum defaults to element=planar_cable n_elements=3",
-    )
+    p.add_argument("--scene", choices=names, default="flexible_pendulum",
+                   help="scene, default flexible_pendulum; one of: " + ", ".join(names))
+    p.add_argument("--fixed", action="append", type=_assignment(_scalar), metavar="NAME=VALUE",
+                   help="scene keyword held fixed (int, float or string; repeatable); the "
+                   "flexible pendulum defaults to element=planar_cable n_elements=3")
     p.add_argument("--fit", action="append", type=_assignment(_number), metavar="NAME=GUESS",
                    help="parameter to identify and its starting guess (> 0; repeatable, at "
                    "least one), e.g. young=3e7")  # fmt: skip
@@ -1502,15 +1467,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="time step (s), default 1.25e-4 (the planar cable's fixed-point outer "
                    "loop needs dt <= 2.5e-4 with 3 elements, 5e-4 with 2, and 1.25e-4 with "
                    "Kelvin-Voigt damping 3e-4 at E up to 3e7)")  # fmt: skip
-    p.add_argument(
-        "--t1", type=_positive_float, default=None, help="synthetic data: end time (s), default 0.5"
-    )
-    p.add_argument(
-        "--every",
-        type=_positive_int,
-        default=None,
-        help="synthetic data: a sample every N steps, default 20 (2.5 ms)",
-    )
+    p.add_argument("--t1", type=_positive_float, default=None,
+                   help="synthetic data: end time (s), default 0.5")
+    p.add_argument("--every", type=_positive_int, default=None,
+                   help="synthetic data: a sample every N steps, default 20 (2.5 ms)")
     p.add_argument("--observe", choices=FIT_OBSERVE, default="tip",
                    help="what is measured: tip (the beam's free end, xi = 1; a rigid scene's "
                    "first body's CG) or q (all coordinates); default tip")  # fmt: skip
@@ -1520,19 +1480,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--truth", action="append", type=_assignment(_number), metavar="NAME=VALUE",
                    help="synthetic data: the true value of a fitted parameter (repeatable; "
                    "default: the scene's default)")  # fmt: skip
-    p.add_argument(
-        "--noise",
-        type=_non_negative_float,
-        default=None,
-        help="synthetic data: Gaussian noise σ (m), default 1e-5",
-    )
-    p.add_argument("--seed", type=int, default=None, help="synthetic data: noise seed, default 0")
-    p.add_argument(
-        "--max-iterations",
-        type=_positive_int,
-        default=50,
-        help="optimizer iterations at most, default 50",
-    )
+    p.add_argument("--noise", type=_non_negative_float, default=None,
+                   help="synthetic data: Gaussian noise σ (m), default 1e-5")
+    p.add_argument("--seed", type=int, default=None,
+                   help="synthetic data: noise seed, default 0")
+    p.add_argument("--max-iterations", type=_positive_int, default=50,
+                   help="optimizer iterations at most, default 50")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     return parser
 

@@ -82,9 +82,8 @@ def _complete(model, tl, t, q, qd, dep, ind):
     guess of that solve (its derivative with respect to it is zero: `TLISMNI._inner_loop`)."""
     q, Cq, _, ok = tl._inner_loop(model, q, t, dep)
     qd = TLISMNI._dependent_velocities(model, q, qd, t, Cq, dep, ind)
-    qdd, lam, _ = _solve_eq5(
-        model, 0.0, t, q, qd, Cq, jnp.zeros_like(q), tl.linear_solver_for(model)
-    )
+    qdd, lam, _ = _solve_eq5(model, 0.0, t, q, qd, Cq, jnp.zeros_like(q),
+                            tl.linear_solver_for(model))
     return q, qd, qdd, lam, Cq, ok
 
 
@@ -123,9 +122,8 @@ def _solve(model, tl, state0, solver, t0, t1, dt0, ts, stepsize_controller, adjo
     )  # fmt: skip
     # The projected configuration at the saved times (the state there is only approximate
     # in its dependent part).
-    q, qd, qdd, lam, Cq, _ = jax.vmap(lambda t, q, qd: _complete(model, tl, t, q, qd, dep, ind))(
-        sol.ts, *sol.ys
-    )
+    q, qd, qdd, lam, Cq, _ = jax.vmap(
+        lambda t, q, qd: _complete(model, tl, t, q, qd, dep, ind))(sol.ts, *sol.ys)
     rcond = jax.vmap(lambda c: dense.dependent_block_rcond(lax.stop_gradient(c)[:, dep]))(Cq)
     return DiffraxSolution(
         ts=sol.ts, q=q, qd=qd, qdd=qdd, lam=lam, rcond=rcond,
@@ -210,10 +208,8 @@ def simulate_diffrax(
         raise ValueError(f"tlismni must be a tlismni_jax.TLISMNI; got {type(tl).__name__}.")
     solver = diffrax.Tsit5() if solver is None else solver
     if not isinstance(solver, diffrax.AbstractSolver):
-        raise ValueError(
-            f"solver must be a diffrax solver (e.g. diffrax.Tsit5()); got "
-            f"{type(solver).__name__}. For TLISMNI use tlismni_jax.simulate."
-        )
+        raise ValueError(f"solver must be a diffrax solver (e.g. diffrax.Tsit5()); got "
+                         f"{type(solver).__name__}. For TLISMNI use tlismni_jax.simulate.")
     if stepsize_controller is None:
         stepsize_controller = diffrax.PIDController(rtol=1e-8, atol=1e-8)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint

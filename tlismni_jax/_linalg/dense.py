@@ -161,7 +161,7 @@ def independent_rows(Cq, rank_tol, first=0):
         A[[k, i]] = A[[i, k]]
         perm[[k, i]] = perm[[i, k]]
         A[:, [k, j]] = A[:, [j, k]]
-        A[k + 1 :, k:] -= np.outer(A[k + 1 :, k] / A[k, k], A[k, k:])
+        A[k + 1:, k:] -= np.outer(A[k + 1:, k] / A[k, k], A[k, k:])
         pivots.append(p)
         k += 1
     return np.sort(perm[:k]), np.array(pivots)

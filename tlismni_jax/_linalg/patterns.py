@@ -125,9 +125,8 @@ def constraint_pattern(model) -> Pattern:
             touched = np.concatenate([np.ravel(qi), np.ravel(qj)])
             touched = touched[touched < n]
             if reach:
-                touched = np.unique(
-                    np.concatenate([touched] + [reach[int(i)] for i in touched if int(i) in reach])
-                )
+                touched = np.unique(np.concatenate(
+                    [touched] + [reach[int(i)] for i in touched if int(i) in reach]))
             rows.append(np.repeat(np.arange(row, row + k), touched.size))
             cols.append(np.tile(touched, k))
             row += k

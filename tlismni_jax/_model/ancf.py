@@ -452,10 +452,8 @@ class ANCFMesh(eqx.Module):
                 return 0.5 * (small.matmul(F.T, F) - jnp.eye(F.shape[0], dtype=F.dtype))
 
             return jax.vmap(green)(J, J0)
-        (n2, k), (n2_0, k0) = (
-            self._cable_kinematics(e, l, which),
-            self._cable_kinematics(e0_el, l, which),
-        )
+        (n2, k), (n2_0, k0) = self._cable_kinematics(e, l, which), self._cable_kinematics(
+            e0_el, l, which)
         return jnp.concatenate([((n2 - n2_0) / (2 * n2_0))[:, None], k - k0], axis=1)
 
     def _dV_factors(self, e0_el, l, which):

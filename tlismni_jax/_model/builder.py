@@ -595,11 +595,8 @@ class ModelBuilder:
             q0=jnp.concatenate(q0).astype(dt), qd0=jnp.concatenate(qd0).astype(dt),
             frame=self.frame, meshes=meshes,
         )  # fmt: skip
-        model = eqx.tree_at(
-            lambda m: (m.q0, m.qd0),
-            model,
-            (model.from_physical(model.q0), model.from_physical(model.qd0)),
-        )
+        model = eqx.tree_at(lambda m: (m.q0, m.qd0), model,
+                            (model.from_physical(model.q0), model.from_physical(model.qd0)))
         return make_consistent(model, redundant=redundant) if project else model
 
     def _group(self, cls, items, joint):
@@ -611,12 +608,12 @@ class ModelBuilder:
             kw["index_j"] = Index([self._coord_index(p["j"]) for _, p in items])
         static = {"coordinate", "fn", "node_size"}
         if cls is F.NodeForce:
-            ((_, p),) = items
+            (_, p), = items
             idx = self._coord_index(p["node"])[: self.dim]
             return cls(names=names, index=Index(idx), fn=p["fn"], n=self._n_total(),
                        params=p["params"])  # fmt: skip
         if cls in (F.AppliedForce, F.AppliedTorque):
-            ((_, p),) = items
+            (_, p), = items
             n = self._n_total()
             kw.update(index=Index(self._coord_index(p["i"])), fn=p["fn"], n=n, params=p["params"])
             if cls is F.AppliedForce:
@@ -642,7 +639,9 @@ def _groups(items):
             continue
         for c, group in out:
             first = group[0][1]
-            if c is cls and "fn" not in first and first.get("node_size") == params.get("node_size"):
+            if c is cls and "fn" not in first and first.get("node_size") == params.get(
+                "node_size"
+            ):
                 group.append((name, params))
                 break
         else:

@@ -26,7 +26,9 @@ import jax.numpy as jnp
 def _skew(v):
     x, y, z = v[0], v[1], v[2]
     zero = jnp.zeros_like(x)
-    return jnp.stack([jnp.stack([zero, -z, y]), jnp.stack([z, zero, -x]), jnp.stack([-y, x, zero])])
+    return jnp.stack(
+        [jnp.stack([zero, -z, y]), jnp.stack([z, zero, -x]), jnp.stack([-y, x, zero])]
+    )
 
 
 def euler_E(p):

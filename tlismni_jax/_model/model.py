@@ -217,10 +217,8 @@ class Model(eqx.Module):
         the bodies' blocks are then M_b + w_b ∇c_b ∇c_bᵀ."""
         euler = self.bodies is not None and self.bodies.n_constraints > 0
         if euler and shift is None:
-            raise ValueError(
-                "mass_solve: 3-D rigid bodies in Euler parameters have a singular "
-                "mass matrix; pass shift=model.normalization_shift(q)."
-            )
+            raise ValueError("mass_solve: 3-D rigid bodies in Euler parameters have a singular "
+                             "mass matrix; pass shift=model.normalization_shift(q).")
         if factors is None:
             factors = self.mass_factors()
         vector = B.ndim == 1
@@ -269,12 +267,10 @@ class Model(eqx.Module):
             if any(m.damping is not None for m in self.meshes):
                 Q = Q - jax.grad(self._mesh_dissipation, argnums=1)(q, qd)
         if self.forces:
-
             def applied(q):
                 q_ext = self._extend(q)
-                qd_ext = jnp.concatenate(
-                    [self.physical(qd), jnp.zeros(self.frame.n_coordinates, qd.dtype)]
-                )
+                qd_ext = jnp.concatenate([self.physical(qd),
+                                          jnp.zeros(self.frame.n_coordinates, qd.dtype)])
                 out = jnp.zeros_like(q)
                 for f in self.forces:
                     out = out + f.generalized_force(t, q_ext, qd_ext)[:n]

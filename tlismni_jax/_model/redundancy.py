@@ -204,7 +204,7 @@ def _structural(model, q, t, kept, dropped, rank_tol, n_probe=3, seed=0):
     O(1) curvature, against round-off 1e-15: the threshold 1e-4·δ² separates them."""
     _, Cq = _evaluate(model, q, t)
     _, s, vt = np.linalg.svd(Cq[kept])
-    null = vt[kept.size :]
+    null = vt[kept.size:]
     if null.shape[0] == 0:
         return True
     rng = np.random.default_rng(seed)

@@ -8,9 +8,5 @@ from .rigid_pendulum import rigid_pendulum as rigid_pendulum
 from .rigid_pendulum import rigid_pendulum_period as rigid_pendulum_period
 
 #: Scenes by name, for the command line.
-SCENES = {
-    "rigid_pendulum": rigid_pendulum,
-    "flexible_pendulum": flexible_pendulum,
-    "four_bar": four_bar,
-    "four_bar_3d": four_bar_3d,
-}
+SCENES = {"rigid_pendulum": rigid_pendulum, "flexible_pendulum": flexible_pendulum,
+          "four_bar": four_bar, "four_bar_3d": four_bar_3d}

@@ -38,11 +38,9 @@ def four_bar_configuration(a, b, c, d, theta, crank_speed=0.0, branch=1.0):
     e = O2 - A
     D = jnp.sqrt(e @ e)
     if is_concrete(D, b, c) and not abs(float(b) - float(c)) <= float(D) <= float(b + c):
-        raise ValueError(
-            f"The four-bar cannot be assembled at crank angle {float(theta):.4g}: "
-            f"the crank pin is {float(D):.4g} from the rocker pivot, outside "
-            f"[|b − c|, b + c] = [{abs(float(b - c)):.4g}, {float(b + c):.4g}]."
-        )
+        raise ValueError(f"The four-bar cannot be assembled at crank angle {float(theta):.4g}: "
+                         f"the crank pin is {float(D):.4g} from the rocker pivot, outside "
+                         f"[|b − c|, b + c] = [{abs(float(b - c)):.4g}, {float(b + c):.4g}].")
     along = (b**2 - c**2 + D**2) / (2 * D)
     height = jnp.sqrt(jnp.maximum(b**2 - along**2, 0.0))
     u = e / D
