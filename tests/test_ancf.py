@@ -277,6 +277,54 @@ def test_rigid_motion_is_strain_free(free_beam):
     assert np.max(np.abs(Q)) < 1e-11 * np.max(np.abs(Q_def)), kind
 
 
+def _element_hessians_and_autodiff(mesh, e, e0_el, l):
+    """`ANCFMesh._element_hessians` and `jax.hessian` of the element energy and of the
+    element dissipation function in the rates (the formulation it replaced)."""
+    size = e.size
+
+    def energy(x):
+        return mesh._element_energy(lambda r: mesh._strains(x.reshape(e.shape), e0_el, l, r),
+                                    e0_el, l)  # fmt: skip
+
+    def dissipation(xd):
+        def rate(r):
+            return jax.jvp(lambda x: mesh._strains(x, e0_el, l, r), (e,),
+                           (xd.reshape(e.shape),))[1]  # fmt: skip
+
+        return mesh.damping * mesh._element_energy(rate, e0_el, l)
+
+    K, D = mesh._element_hessians(e, e0_el, l)
+    x = e.reshape(size)
+    return K, D, jax.hessian(energy)(x), jax.hessian(dissipation)(jnp.zeros(size, e.dtype))
+
+
+@pytest.mark.parametrize("kind,remedy", [(k, None) for k in KINDS] + [("planar_beam", "full")])
+def test_element_hessians_equal_the_autodiff_hessian_of_the_energy(kind, remedy):
+    """The Newton matrix's element stiffness Σ_g c_g B_gᵀ(∂²W/∂u²)B_g (point coordinates
+    u = B_g e, `_element_hessians`) and damping matrix equal `jax.hessian` of the element
+    energy and dissipation function, at a random deformed configuration (reference + 1e-2
+    random). The two differ only in the order of the same sums: agreement to round-off,
+    measured 1e-16–4e-16 of the largest entry; bound 1e-13."""
+    d = _dim(kind)
+    b = tj.ModelBuilder(dim=d, gravity=(0.0,) * d)
+    w, h = _free_section(kind)
+    b.add_beam("bar", element=kind, start=FREE_START[:d], direction=FREE_DIRECTION[:d],
+               damping=1e-3, poisson_remedy=remedy,
+               **{**FREE, "width": w, "height": h})  # fmt: skip
+    model = b.build(project=False)
+    mesh = model.meshes[0]
+    rng = np.random.default_rng(4)
+    q = jnp.asarray(np.asarray(model.q0) + 1e-2 * rng.standard_normal(model.n_coordinates))
+    el = mesh._elements(mesh.nodal(q[mesh.index.array.reshape(-1)]))
+    e0 = mesh._elements(mesh.e0)
+    both = eqx.filter_jit(jax.vmap(functools.partial(_element_hessians_and_autodiff, mesh)))
+    K, D, K_ref, D_ref = both(el, e0, mesh._element_lengths())
+    for ours, ref in ((K, K_ref), (D, D_ref)):
+        scale = np.max(np.abs(ref))
+        assert scale > 0
+        np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-13 * scale)
+
+
 # ---- 3. cantilever statics -----------------------------------------------------------------------
 
 BEAM_L, BEAM_W, BEAM_H = 0.4, 0.02, 0.02

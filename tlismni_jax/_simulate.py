@@ -167,23 +167,29 @@ def _step(model, solver, t0, dt, last_dt, n_steps, carry: _Carry):
     h = jnp.where(last, last_dt, dt)
     ok = carry.result == RESULTS.successful
 
-    def attempt(state):
-        # Under vmap (tlismni_jax.sweep) cond becomes select and a failed member runs this
-        # branch too, its result discarded: with h = 0 its loops converge at once instead of
-        # repeating the failed step to their caps in every later step, for the whole batch.
-        return solver.step(model, state, jnp.where(ok, h, jnp.zeros_like(h)))
-
-    def skip(state):
-        zero = jnp.array(0)
-        z = jnp.zeros((), state.q.dtype)
-        return state, StepStats(zero, zero, jnp.array(False), RESULTS.successful, z, z)
-
-    new_state, stats = lax.cond(ok, attempt, skip, carry.state)
+    # After a failure the steps still run, with h = 0 (their loops then converge at once),
+    # and their results are discarded: the frozen state is kept and their statistics are
+    # zero. A `lax.cond` skipping them would be cheaper for a failed run, but a conditional
+    # around the step keeps XLA from hoisting the step's loop-invariant work (what it
+    # computes from the model's parameters) out of the time loop: on the 8-element cable,
+    # HHT Newton at h = 2e-3, 149 against 136 µs per step (one pinned CPU). Under vmap
+    # (tlismni_jax.sweep) a cond would become a select that runs the step anyway.
+    new_state, stats = solver.step(model, carry.state, jnp.where(ok, h, jnp.zeros_like(h)))
+    zero = jnp.zeros_like  # the statistics of a discarded step
+    stats = StepStats(
+        jnp.where(ok, stats.outer_iterations, zero(stats.outer_iterations)),
+        jnp.where(ok, stats.inner_iterations, zero(stats.inner_iterations)),
+        ok & stats.repartitioned,
+        RESULTS.where(ok, stats.result, RESULTS.successful),
+        jnp.where(ok, stats.outer_error, zero(stats.outer_error)),
+        jnp.where(ok, stats.constraint_residual, zero(stats.constraint_residual)),
+    )
     # Times from the grid t0 + (i+1) dt, not by accumulating dt (no drift in ts).
     t_grid = jnp.where(last, t0 + (n_steps - 1) * dt + last_dt, t0 + (carry.i + 1) * dt)
     new_state = eqx.tree_at(lambda s: s.t, new_state, jnp.where(ok, t_grid, new_state.t))
     failed_now = ok & (stats.result != RESULTS.successful)
-    state = jax.tree.map(lambda a, b: jnp.where(failed_now, a, b), carry.state, new_state)
+    keep = failed_now | ~ok  # the state before the first failure, exactly
+    state = jax.tree.map(lambda a, b: jnp.where(keep, a, b), carry.state, new_state)
     result = RESULTS.where(failed_now, stats.result, carry.result)
     new = _Carry(
         state=state,

@@ -92,6 +92,10 @@ def solve(A, b):
     r = B.shape[1]
     dtype = jnp.result_type(A, B)
     A, B = A.astype(dtype), B.astype(dtype)
+    if n == 2:
+        adj = jnp.stack([jnp.stack([A[1, 1], -A[0, 1]]), jnp.stack([-A[1, 0], A[0, 0]])])
+        X = (adj[:, 0, None] * B[None, 0, :] + adj[:, 1, None] * B[None, 1, :]) / det(A)
+        return X[:, 0] if vector else X
     # rows[i] = [a_i0, ..., a_i(n-1), b_i0, ..., b_i(r-1)] as scalars; columns left of the
     # diagonal are dropped as they are eliminated.
     rows = [[A[i, j] for j in range(n)] + [B[i, j] for j in range(r)] for i in range(n)]

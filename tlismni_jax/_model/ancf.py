@@ -196,6 +196,15 @@ ELEMENTS: dict[str, AbstractElement] = {
 }
 
 
+def _sandwich(B, H):
+    """Σ_g B_gᵀ H_g B_g for B (G, n_u, size), H (G, n_u, n_u): H_g B_g written out over the
+    short axis n_u (it fuses), then one product over the stacked points."""
+    T = H[:, :, 0, None] * B[:, None, 0, :]
+    for a in range(1, B.shape[1]):
+        T = T + H[:, :, a, None] * B[:, None, a, :]
+    return B.reshape(-1, B.shape[2]).T @ T.reshape(-1, B.shape[2])
+
+
 def lame(young, nu, plane_stress):
     """Lamé constants (λ, μ); plane stress λ* = Eν/(1 − ν²) for planar continua."""
     mu = young / (2 * (1 + nu))
@@ -425,36 +434,46 @@ class ANCFMesh(eqx.Module):
         L = jnp.stack([jnp.asarray(l, e.dtype), *self._section()]).astype(e.dtype)
         return jnp.einsum("igk,kd->gdi", D, self._scaled(e, l)) / L
 
-    def _cable_kinematics(self, e, l, which):
-        """(|r_x|², k) at the rule's points, with the curvature vector k = r_x × r_xx / |r_x|³
-        (a scalar in the plane)."""
+    def _point_coordinates(self, e, l, which):
+        """u(e) at the rule's points, (G, n_u): what the strain at a point depends on, linear
+        in the element coordinates e — ∂r/∂X_local flattened (continuum elements, n_u = d²)
+        or (r_x, r_xx) (cables, n_u = 2d)."""
         _, D, Dxx = self._rule(which)
+        if self.element.fully_parameterized:
+            J = self._jacobians(e, l, D)
+            return J.reshape(J.shape[0], -1)
         ebar = self._scaled(e, l)
         rx = jnp.einsum("gk,kd->gd", D[0], ebar) / l
         rxx = jnp.einsum("gk,kd->gd", Dxx, ebar) / l**2
-        if self.element.dim == 2:
-            k = (rx[:, 0] * rxx[:, 1] - rx[:, 1] * rxx[:, 0])[:, None]
-        else:
-            k = jax.vmap(jnp.cross)(rx, rxx)
-        n2 = small.inner(rx, rx)
-        return n2, k / (n2 * jnp.sqrt(n2))[:, None]  # |r_x|³ (sqrt, not pow: cheaper)
+        return jnp.concatenate([rx, rxx], axis=1)
+
+    def _point_strain(self, u, u0):
+        """The strain measures at one point from its `_point_coordinates` u and those of the
+        reference configuration u0: Green–Lagrange E = ½(FᵀF − I), F = J J₀⁻¹ (continuum
+        elements), or (ε, k − k₀) with the Green axial strain ε = (|r_x|² − |r₀ₓ|²)/(2|r₀ₓ|²)
+        and the curvature vector k = r_x × r_xx / |r_x|³ (cable; a scalar in the plane)."""
+        d = self.element.dim
+        if self.element.fully_parameterized:
+            J, J0 = u.reshape(d, -1), u0.reshape(d, -1)
+            F = small.matmul(J, small.inv(J0))
+            return 0.5 * (small.matmul(F.T, F) - jnp.eye(F.shape[0], dtype=F.dtype))
+
+        def kinematics(v):
+            rx, rxx = v[:d], v[d:]
+            if d == 2:
+                k = (rx[0] * rxx[1] - rx[1] * rxx[0])[None]
+            else:
+                k = jnp.cross(rx, rxx)
+            n2 = small.inner(rx, rx)
+            return n2, k / (n2 * jnp.sqrt(n2))  # |r_x|³ (sqrt, not pow: cheaper)
+
+        (n2, k), (n2_0, k0) = kinematics(u), kinematics(u0)
+        return jnp.concatenate([((n2 - n2_0) / (2 * n2_0))[None], k - k0])
 
     def _strains(self, e, e0_el, l, which):
-        """Strain measures at the rule's points (G, ...): Green–Lagrange E (continuum
-        elements), or (ε, k − k₀) with the Green axial strain ε = (|r_x|² − |r₀ₓ|²)/(2|r₀ₓ|²)
-        (cable)."""
-        if self.element.fully_parameterized:
-            _, D, _ = self._rule(which)
-            J, J0 = self._jacobians(e, l, D), self._jacobians(e0_el, l, D)
-
-            def green(J, J0):
-                F = small.matmul(J, small.inv(J0))
-                return 0.5 * (small.matmul(F.T, F) - jnp.eye(F.shape[0], dtype=F.dtype))
-
-            return jax.vmap(green)(J, J0)
-        (n2, k), (n2_0, k0) = self._cable_kinematics(e, l, which), self._cable_kinematics(
-            e0_el, l, which)
-        return jnp.concatenate([((n2 - n2_0) / (2 * n2_0))[:, None], k - k0], axis=1)
+        """Strain measures at the rule's points (G, ...) (`_point_strain`)."""
+        u, u0 = self._point_coordinates(e, l, which), self._point_coordinates(e0_el, l, which)
+        return jax.vmap(self._point_strain)(u, u0)
 
     def _dV_factors(self, e0_el, l, which):
         """dV₀ / dV_local at the rule's points: det J₀ (continuum elements) or |r₀ₓ| (cable)."""
@@ -469,29 +488,62 @@ class ANCFMesh(eqx.Module):
         plane) or isotropic (in space, where the builder requires a square section)."""
         return self.width * self.height, self.height * self.width**3 / 12
 
+    def _energy_terms(self):
+        """The element energy as Σ over terms (rule, W) of ∫ W(s) dV₀ over the rule, W the
+        energy density as a function of the strain measures s at a point."""
+        el = self.element
+        if not el.fully_parameterized:
+            A, inertia = self._cable_section()
+            # ½ (EA ε² + EI |k − k₀|²) per unit length, per unit volume (the measure has A)
+            return (("volume", lambda s: 0.5 * self.young * (
+                s[0] ** 2 + inertia / A * jnp.sum(s[1:] ** 2))),)  # fmt: skip
+        lam, mu = lame(self.young, self.poisson, plane_stress=el.dim == 2)
+        if self.poisson_remedy == "full":
+            return (("volume", lambda E: _svk(E, lam, mu)),)
+        mu0 = 0.5 * self.young
+        return (("volume", lambda E: _svk(E, 0.0, mu0)),
+                ("centre", lambda E: _svk(E, lam, mu) - _svk(E, 0.0, mu0)))  # fmt: skip
+
+    def _point_weights(self, e0_el, l, which):
+        """The rule's weights times dV₀ at its points (G,): ∫ f dV₀ = Σ_g c_g f(X_g)."""
+        return self._measure(l) * self._rule(which)[0] * self._dV_factors(e0_el, l, which)
+
     def _element_energy(self, strains_of, e0_el, l):
         """∫ W(s(X)) dV₀ over one element, with `strains_of(rule)` the strain measures at a
         rule's points — or their rates, for the dissipation function (W is a quadratic form
         in either)."""
-        el = self.element
+        return sum(jnp.sum(self._point_weights(e0_el, l, which) * jax.vmap(W)(strains_of(which)))
+                   for which, W in self._energy_terms())  # fmt: skip
 
-        def integrate(which, density):
-            weights = self._rule(which)[0]
-            W = jax.vmap(density)(strains_of(which))
-            return self._measure(l) * jnp.sum(weights * W * self._dV_factors(e0_el, l, which))
+    def _element_hessians(self, e, e0_el, l):
+        """(K_e, D_e): ∂²U_e/∂e² and, with damping, ∂²R_e/∂ė² (else None) of one element.
 
-        if not el.fully_parameterized:
-            A, inertia = self._cable_section()
-            # ½ (EA ε² + EI |k − k₀|²) per unit length, per unit volume (the measure has A)
-            return integrate("volume", lambda s: 0.5 * self.young * (
-                s[0] ** 2 + inertia / A * jnp.sum(s[1:] ** 2)))  # fmt: skip
-        lam, mu = lame(self.young, self.poisson, plane_stress=el.dim == 2)
-        if self.poisson_remedy == "full":
-            return integrate("volume", lambda E: _svk(E, lam, mu))
-        mu0 = 0.5 * self.young
-        bulk = integrate("volume", lambda E: _svk(E, 0.0, mu0))
-        correction = integrate("centre", lambda E: _svk(E, lam, mu) - _svk(E, 0.0, mu0))
-        return bulk + correction
+        The strain at a point depends on e only through the point coordinates u = B_g e
+        (`_point_coordinates`, linear: B_g is constant), so with c_g the point weights,
+
+            ∂²U_e/∂e² = Σ_g c_g B_gᵀ (∂²W(s(u))/∂u²) B_g,
+
+        and likewise for the dissipation, whose density W(ṡ), ṡ = (∂s/∂u) u̇, is a quadratic
+        form in u̇. The n_u × n_u Hessians (n_u = 4 for the planar cable, against its 8
+        element coordinates) come by forward-over-forward mode at every point; B_g by forward
+        mode through the linear map. Equal to `jax.hessian` of the element energy (tested to
+        round-off), at a fraction of its XLA:CPU kernels: on the 8-element planar cable,
+        13 against 25 µs per mesh (one pinned CPU)."""
+        size = e.size
+        K, D = 0.0, None if self.damping is None else 0.0
+        hess = lambda f: jax.vmap(jax.jacfwd(jax.jacfwd(f)))  # noqa: E731
+        for which, W in self._energy_terms():
+            coords = lambda x, which=which: self._point_coordinates(x.reshape(e.shape), l, which)  # noqa: E731
+            u, u0 = coords(e.reshape(-1)), self._point_coordinates(e0_el, l, which)
+            B = jax.jacfwd(coords)(jnp.zeros(size, e.dtype))  # (G, n_u, size)
+            c = self._point_weights(e0_el, l, which)[:, None, None]
+            K = K + _sandwich(B, c * hess(lambda v, v0, W=W: W(self._point_strain(v, v0)))(u, u0))
+            if D is not None:
+                def rate_density(vd, v, v0, W=W):
+                    return W(jax.jvp(lambda x: self._point_strain(x, v0), (v,), (vd,))[1])
+
+                D = D + _sandwich(B, c * hess(rate_density)(jnp.zeros_like(u), u, u0))
+        return K, (None if D is None else self.damping * D)
 
     def strain_energy(self, q_mesh):
         """U = Σ_elements ∫ W dV₀ (vmapped over the elements)."""
@@ -522,33 +574,20 @@ class ANCFMesh(eqx.Module):
         """M + c_K K + c_D D of this mesh in its physical nodal coordinates, in lower band
         storage (half-bandwidth 2·slots·d − 1): element by element, the mass m_e ⊗ I_d, the
         tangent stiffness K_e = ∂²U_e/∂e² and the damping matrix D_e = ∂²R_e/∂ė² (the
-        dissipation is quadratic in the rates), by `jax.hessian` vmapped over the elements,
-        scattered into the band. The damping force's dependence on the positions is left
-        out (it is O(c ė) against K)."""
+        dissipation is quadratic in the rates), by autodiff at the quadrature points
+        (`_element_hessians`) vmapped over the elements, scattered into the band. The
+        damping force's dependence on the positions is left out (it is O(c ė) against K);
+        D_e does not depend on the rates, so `qd_mesh` is not read."""
         k, d = self.element.slots, self.element.dim
         el = self._elements(self.nodal(q_mesh))
-        eld = self._elements(self.nodal(qd_mesh))
         e0 = self._elements(self.e0)
         lengths = self._element_lengths()
         size = 2 * k * d
 
-        def energy(x, e0_el, l):
-            e = x.reshape(2 * k, d)
-            return self._element_energy(lambda r: self._strains(e, e0_el, l, r), e0_el, l)
-
-        def rate_energy(xd, e, e0_el, l):
-            ed = xd.reshape(2 * k, d)
-
-            def rate(r):
-                return jax.jvp(lambda x: self._strains(x, e0_el, l, r), (e,), (ed,))[1]
-
-            return self.damping * self._element_energy(rate, e0_el, l)
-
-        flat = lambda a: a.reshape(a.shape[0], size)  # noqa: E731
-        A = c_k * jax.vmap(jax.hessian(energy))(flat(el), e0, lengths)
-        if self.damping is not None:
-            D = jax.vmap(jax.hessian(rate_energy))(flat(eld), el, e0, lengths)
-            A = A + c_d * D
+        K, D = jax.vmap(self._element_hessians)(el, e0, lengths)
+        A = c_k * K.reshape(-1, size, size)
+        if D is not None:
+            A = A + c_d * D.reshape(-1, size, size)
         eye = jnp.eye(d, dtype=A.dtype)
         A = A + jax.vmap(lambda me: jnp.kron(me, eye))(self.element_mass_scalar())
         # Element coordinates → mesh coordinates: node-major, slot, direction.
