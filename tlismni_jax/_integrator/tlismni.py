@@ -428,6 +428,7 @@ class TLISMNI(eqx.Module):
         # within the tolerance at the third evaluation, while the increments (of q̈ and of
         # λ) are not until the fourth.
         newton_like = self.outer in ("newton", "modified_newton")
+        structured_newton = newton_like and self.newton_jacobian == "structured"
 
         def residual(qdd_new, a):
             return _inf_norm(qdd_new[ind] - a) / (atol + rtol * _inf_norm(qdd_new))
@@ -490,16 +491,28 @@ class TLISMNI(eqx.Module):
             kept = jac if self.outer == "modified_newton" else c["aux"]
             return a + jnp.linalg.solve(jac, out[2][ind] - a), out, kept
 
-        def structured_advance(a, out, c, err):
-            """The structured Newton correction from a (whose outputs are `out`) and the
-            matrix used, for modified Newton the kept one unless the iteration has stopped
-            contracting 4× per iteration (a stiff system amplifies the matrix's error by
-            βh²ω²_max): then refreshed at the current iterate."""
+        def structured_advance(c):
+            """The structured Newton correction from the carry's point a, whose outputs the
+            carry holds, and the matrix used: for modified Newton the kept one unless the
+            iteration has stopped contracting 4× per iteration (a stiff system amplifies the
+            matrix's error by βh²ω²_max), then refreshed at the current iterate."""
+            out = (c["q"], c["qd"], c["qdd"], c["lam"], None, None, None, c["Cq"])
             if self.outer == "newton":
-                return structured_step(a, out, structured_matrix(out)), c["aux"]
-            slow = (c["k"] >= 1) & ~(err <= 0.25 * c["err"])
+                return structured_step(c["a"], out, structured_matrix(out)), c["aux"]
+            slow = (c["k"] >= 2) & ~(c["err"] <= 0.25 * c["err_prev"])
             nm = lax.cond(slow, lambda: structured_matrix(out), lambda: c["aux"])
-            return structured_step(a, out, nm), nm
+            return structured_step(c["a"], out, nm), nm
+
+        def record(c, a, out, err, aux):
+            """The carry after an evaluation at a with outputs `out` and test value `err`."""
+            q, qd, qdd, lam, history, n_inner, inner_ok, Cq = out
+            finite = jnp.all(jnp.isfinite(qdd)) & jnp.all(jnp.isfinite(lam))
+            new = dict(
+                qdd=qdd, lam=lam, q=q, qd=qd, history=history, k=c["k"] + 1,
+                n_inner=c["n_inner"] + n_inner, err=err, err_prev=c["err"],
+                err_prev2=c["err_prev"], inner_ok=inner_ok, finite=finite, a=a, aux=aux,
+            )  # fmt: skip
+            return dict(new, Cq=Cq) if structured_newton else new
 
         def body(c):
             a = c["a"]
@@ -509,27 +522,26 @@ class TLISMNI(eqx.Module):
             elif self.outer == "anderson":
                 g, out = G(a, c)
                 a_next, aux = anderson(a, g, c["aux"], c["k"])
-            elif self.newton_jacobian == "structured":
-                _, out = G(a, c)  # the correction follows, once the test below has failed
             else:
                 a_next, out, aux = iteration_newton(a, c)
-            q, qd, qdd, lam, history, n_inner, inner_ok, _ = out
-            finite = jnp.all(jnp.isfinite(qdd)) & jnp.all(jnp.isfinite(lam))
-            if newton_like:
-                err = residual(qdd, a)
-            else:
-                err = error(qdd, lam, c["qdd"], c["lam"])
-            new = dict(
-                qdd=qdd, lam=lam, q=q, qd=qd, history=history, k=c["k"] + 1,
-                n_inner=c["n_inner"] + n_inner, err=err, err_prev=c["err"],
-                err_prev2=c["err_prev"], inner_ok=inner_ok, finite=finite,
-            )  # fmt: skip
-            if newton_like and self.newton_jacobian == "structured":
-                # No correction (nor matrix) after the last evaluation: a converged loop
-                # keeps a, whose outputs are the step's.
-                a_next, aux = lax.cond(~cond(new), lambda: (a, c["aux"]),
-                                       lambda: structured_advance(a, out, c, err))  # fmt: skip
-            return dict(new, a=a_next, aux=aux)
+            qdd, lam = out[2], out[3]
+            err = residual(qdd, a) if newton_like else error(qdd, lam, c["qdd"], c["lam"])
+            return record(c, a_next, out, err, aux)
+
+        def evaluate(c, a):
+            """Structured Newton: the evaluation at a and its residual test."""
+            out = G(a, c)[1]
+            return record(c, a, out, residual(out[2], a), c["aux"])
+
+        def newton_body(c):
+            """Structured Newton: the correction from the last evaluation, then the next
+            evaluation. The first evaluation comes before the loop, so the loop ends right
+            after a passing test: no correction (nor matrix) is computed after the last
+            evaluation, and the body has no conditional, whose branches XLA cannot move loop
+            invariants out of (the element Hessians' constant parts, recomputed at every
+            correction inside one: 30 against 20 µs per matrix on the 8-element cable)."""
+            a_next, aux = structured_advance(c)
+            return evaluate(dict(c, aux=aux), a_next)
 
         inf = jnp.array(jnp.inf, dtype)
         n_ind = ind.shape[0]
@@ -539,6 +551,8 @@ class TLISMNI(eqx.Module):
             err_prev=inf, err_prev2=inf, inner_ok=jnp.array(True), finite=jnp.array(True),
             a=state.qdd[ind], aux=self._outer_aux0(model, state, h, dep, ind, n_ind),
         )  # fmt: skip
+        if structured_newton:
+            return lax.while_loop(cond, newton_body, evaluate(init, init["a"]))
         return lax.while_loop(cond, body, init)
 
     # ---- one step -----------------------------------------------------------------------------
