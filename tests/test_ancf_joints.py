@@ -9,6 +9,7 @@
 """
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -89,3 +90,51 @@ def test_node_to_body_energy(beam_and_bar):
     # Trapezoidal rule, smooth motion, h = 1e-4 over 0.05 s: the energy error is O(h²) relative
     # to the energy exchanged (measured ~1e-7 of it); 1e-5 leaves a margin of ~100.
     assert np.max(np.abs(total - total[0])) < 1e-5 * exchanged
+
+
+def _jacobian_at(model, q, t):
+    return np.asarray(jax.jacfwd(lambda x: model.constraints(x, t))(q))
+
+
+def test_constant_constraint_jacobian_is_declared_where_it_holds():
+    """`Model.constant_constraint_jacobian` (which lets the solver keep the partition of
+    `init` instead of redoing full pivoting every step) is static structure: true for a cable
+    pinned and clamped to the ground and for a single-coordinate drive of a planar block, where
+    C_q is then the same at random configurations and times (exactly: the equations are affine
+    in q); false as soon as a node is joined to a rigid body or the model has a revolute
+    joint, whose C_q does vary."""
+    rng = np.random.default_rng(0)
+
+    def varies(model):
+        q0 = np.asarray(model.q0)
+        J0 = _jacobian_at(model, q0, 0.0)
+        return max(np.max(np.abs(_jacobian_at(model, q0 + 0.1 * rng.standard_normal(q0.size),
+                                              t) - J0)) for t in (0.0, 0.7))  # fmt: skip
+
+    b = tj.ModelBuilder(dim=2, gravity=(0.0, -9.81))
+    beam = b.add_beam("beam", n_elements=2, length=L, width=W, height=H, density=RHO,
+                      young=2e7, element="planar_cable")  # fmt: skip
+    b.add_node_spherical(beam, 0, b.ground)
+    b.add_node_clamp(beam, -1)
+    block = b.add_body("block", mass=1.0, inertia=1e-3, position=(0.0, 1.0))
+    b.add_drive(block, "x", lambda t, p: p[0] * jnp.sin(t), params=(0.1,))
+    constant = b.build(project=False)
+    assert constant.constant_constraint_jacobian
+    assert varies(constant) == 0.0
+
+    b = tj.ModelBuilder(dim=2, gravity=(0.0, -9.81))
+    beam = b.add_beam("beam", n_elements=2, length=L, width=W, height=H, density=RHO,
+                      young=2e7, element="planar_cable")  # fmt: skip
+    b.add_node_spherical(beam, 0, b.ground)
+    bar = b.add_body("bar", mass=1.0, inertia=1e-3, position=(L + 0.1, 0.0))
+    b.add_node_spherical(beam, -1, bar)  # a node joined to a rigid body
+    hung = b.build(project=False)
+    assert not hung.constant_constraint_jacobian
+    assert varies(hung) > 0
+
+    b = tj.ModelBuilder(dim=2, gravity=(0.0, -9.81))
+    link = b.add_body("link", mass=1.0, inertia=1e-3, position=(0.5, 0.0))
+    b.add_revolute(b.ground, link, point=(0.0, 0.0))
+    revolute = b.build(project=False)
+    assert not revolute.constant_constraint_jacobian
+    assert varies(revolute) > 0

@@ -19,6 +19,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from .._misc import Index, take_rows
@@ -43,6 +44,16 @@ class AbstractJoint(eqx.Module):
     def _equations(self, qi, qj, t, *params):
         """The constraint equations of one joint, shape (n_equations,)."""
         raise NotImplementedError
+
+    def affine(self, n_coordinates: int) -> bool:
+        """Whether the equations are affine in q, so that their Jacobian is constant (static
+        structure: the joint type and what it connects). False unless a type says so."""
+        return False
+
+    def _to_ground(self, n_coordinates: int) -> bool:
+        """Whether body j of every joint in the group is the ground (its coordinates follow
+        the model's in the extended q)."""
+        return bool(np.all(np.asarray(self.index_j.array) >= n_coordinates))
 
     @property
     def n_joints(self) -> int:
@@ -240,6 +251,9 @@ class DriveCoordinate(AbstractJoint):
     def _params(self):
         return (self.params,)
 
+    def affine(self, n_coordinates):
+        return True  # q_i[c] − q_j[c] − f(t)
+
     def _equations(self, qi, qj, t, params):
         c = self.coordinate
         return (qi[c] - qj[c] - self.fn(t, params))[None]
@@ -325,6 +339,9 @@ class NodeSpherical(AbstractJoint):
     def _params(self):
         return (self.s_j,)
 
+    def affine(self, n_coordinates):
+        return self._to_ground(n_coordinates)  # r_node − (a fixed point)
+
     def _equations(self, qi, qj, t, s_j):
         return qi[: self.frame.dim] - self.frame.point(qj, s_j)
 
@@ -350,6 +367,9 @@ class NodeRigid(AbstractJoint):
 
     def _params(self):
         return (self.s_j, self.G_j)
+
+    def affine(self, n_coordinates):
+        return self._to_ground(n_coordinates)  # a clamp: the node's coordinates fixed
 
     def _equations(self, qi, qj, t, s_j, G_j):
         d = self.frame.dim

@@ -70,6 +70,16 @@ class Model(eqx.Module):
         return self.n_all_constraints
 
     @property
+    def constant_constraint_jacobian(self) -> bool:
+        """Whether C_q is the same at every q and t (static structure): no Euler-parameter
+        normalizations and only affine joints (`AbstractJoint.affine`: drives of single
+        coordinates, ANCF nodes pinned or clamped to the ground). The partition chosen at
+        `init` then stays the one full pivoting would choose at every step."""
+        if self.bodies is not None and self.bodies.n_constraints:
+            return False
+        return all(j.affine(self.n_coordinates) for j in self.joints)
+
+    @property
     def n_dof(self) -> int:
         return self.n_coordinates - self.n_constraints
 
