@@ -80,7 +80,11 @@ def inv(A):
 def solve(A, b):
     """Solve A x = b (A n × n, b (n,) or (n, r)): Gaussian elimination with partial pivoting
     written out on scalars for n ≤ `UNROLL_MAX`, `jnp.linalg.solve` (LAPACK getrf/getrs)
-    above. Differentiable (the written-out form by autodiff of its arithmetic). A singular
+    above. For n = 2, Cramer's rule x = adj(A) b / det A as array expressions, which XLA
+    fuses into a few kernels where the scalar elimination (its pivot selects, divisions
+    and stacks) was a dozen; for 2 × 2 systems Cramer's rule is forward stable (Higham,
+    *Accuracy and Stability of Numerical Algorithms*, §1.10.1), as the tests check against
+    LAPACK. Differentiable (the written-out form by autodiff of its arithmetic). A singular
     A gives non-finite entries, as LAPACK's does, for the loops' finiteness checks."""
     n = A.shape[0]
     if n == 0:
