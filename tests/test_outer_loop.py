@@ -136,3 +136,14 @@ def test_sparse_newton_matrix_solves_as_the_dense_one(monkeypatch, dense_block_m
          for s in ("dense", "sparse")}  # fmt: skip
     scale = float(np.abs(X["dense"]).max())
     np.testing.assert_allclose(X["sparse"], X["dense"], rtol=1e-9, atol=1e-12 * scale)
+    if dense_block_max:
+        # The stiffness product of the correction: from the assembled element blocks (which
+        # this dense, undamped mesh keeps, `newton._block_applied`) plus the forward-mode
+        # product of the other forces, against the forward-mode product of the whole force.
+        nm = newton.assemble(steel, "sparse", *args)
+        assert nm.stiffness[0] is not None
+        v = jnp.asarray(rng.standard_normal(q.shape[0]))
+        Kv = {k: newton.apply_stiffness(steel, 0.0, q, qd, state.lam, c_k, c_d, v, m)
+              for k, m in (("blocks", nm), ("jvp", None))}  # fmt: skip
+        scale = float(np.abs(Kv["jvp"]).max())
+        np.testing.assert_allclose(Kv["blocks"], Kv["jvp"], rtol=0, atol=1e-12 * scale)

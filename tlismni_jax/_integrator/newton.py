@@ -17,8 +17,12 @@ the Newton matrix of implicit structural dynamics, M + βh²K + γhD, bordered b
 constraints; the terms dropped are those of the velocity-level constraint derivatives
 (O(h) relative to what is kept), so the iteration converges superlinearly in practice.
 
-K̃ρ is one forward-mode product (exact, every coupling included). The matrix M + K̃ is
-assembled where the solve needs it:
+K̃ρ is one forward-mode product (exact, every coupling included), except that a mesh whose
+block is dense, undamped and in physical coordinates (`_block_applied`) applies its element
+stiffness as the matrix the assembly formed (K̃ = c_K K there, kept in `NewtonMatrix.stiffness`)
+and the product runs over the other forces only: the same K̃ρ to round-off, for one matrix
+product instead of a forward-mode pass through the element forces (8-element cable: ~8 µs
+per correction). The matrix M + K̃ is assembled where the solve needs it:
 
 - dense path: by `jax.jacfwd` (n directions), factored by LU — exact;
 - sparse path: block diagonal in the blocks of `Model.mass_solve` — each mesh's element
@@ -56,19 +60,28 @@ def _dense_block(mesh) -> bool:
     return mesh.n_coordinates <= DENSE_BLOCK_MAX
 
 
+def _block_applied(mesh) -> bool:
+    """Whether the correction applies this mesh's K̃ as the assembled block: dense, physical
+    coordinates, no damping (the band leaves out the damping force's dependence on q, which
+    the forward-mode product includes)."""
+    return _dense_block(mesh) and not mesh.cholesky and mesh.damping is None
+
+
 class NewtonMatrix(eqx.Module):
     """A factored Newton matrix M + K̃ (shifted on the Euler-parameter blocks).
 
     Dense path: `lu`, `piv` of the n × n matrix. Sparse path: `bodies` (the shifted body
     blocks, or None) and `bands` (per mesh, the Cholesky factor of M + K̃ in its physical
     nodal coordinates: in band storage, or dense and lower for a mesh of at most
-    `DENSE_BLOCK_MAX` coordinates).
+    `DENSE_BLOCK_MAX` coordinates); `stiffness` (per mesh, its dense K̃ block where
+    `_block_applied`, else None).
     """
 
     lu: jax.Array | None = None
     piv: jax.Array | None = None
     bodies: jax.Array | None = None
     bands: tuple = ()
+    stiffness: tuple = ()
 
 
 def coefficients(integrator, h):
@@ -77,11 +90,12 @@ def coefficients(integrator, h):
     return s * integrator.beta * h**2, s * integrator.gamma * h
 
 
-def _reaction_force(model, t, lam):
-    """F(q, q̇) = Q − C_qᵀλ with C_qᵀλ as a vector–Jacobian product (no m × n Jacobian)."""
+def _reaction_force(model, t, lam, internal=None):
+    """F(q, q̇) = Q − C_qᵀλ with C_qᵀλ as a vector–Jacobian product (no m × n Jacobian);
+    `internal` as in `Model.generalized_forces`."""
 
     def F(q, qd):
-        Q = model.generalized_forces(t, q, qd)
+        Q = model.generalized_forces(t, q, qd, internal=internal)
         if not model.n_constraints:
             return Q
         _, vjp = jax.vjp(lambda x: model.constraints(x, t), q)
@@ -90,10 +104,20 @@ def _reaction_force(model, t, lam):
     return F
 
 
-def apply_stiffness(model, t, q, qd, lam, c_k, c_d, v):
-    """K̃ v = −(c_K ∂F/∂q + c_D ∂F/∂q̇) v, one forward-mode product."""
-    F = _reaction_force(model, t, lam)
-    return -jax.jvp(F, (q, qd), (c_k * v, c_d * v))[1]
+def apply_stiffness(model, t, q, qd, lam, c_k, c_d, v, nm: NewtonMatrix | None = None):
+    """K̃ v = −(c_K ∂F/∂q + c_D ∂F/∂q̇) v, one forward-mode product; with `nm`, the meshes
+    whose K̃ blocks it holds apply them and the product covers the other forces."""
+    blocks = () if nm is None else nm.stiffness
+    out = jnp.zeros_like(v)
+    internal = None
+    if any(S is not None for S in blocks):
+        internal = tuple(S is None for S in blocks)
+        for m, S in zip(model.meshes, blocks, strict=True):
+            if S is not None:
+                idx = m.index.array.reshape(-1)
+                out = out.at[idx].add(S @ v[idx])
+    F = _reaction_force(model, t, lam, internal)
+    return out - jax.jvp(F, (q, qd), (c_k * v, c_d * v))[1]
 
 
 def _euler_shift_dense(model, q, A):
@@ -122,15 +146,22 @@ def assemble(model, linear_solver, t, q, qd, lam, Cq, c_k, c_d) -> NewtonMatrix:
         if shift is not None:
             w, grad_c = shift
             bodies = bodies + w[:, None, None] * grad_c[:, :, None] * grad_c[:, None, :]
-    bands = []
+    bands, stiffness = [], []
     for m in model.meshes:
         idx = m.index.array.reshape(-1)
+        if _block_applied(m):
+            K = banded.to_dense(m.newton_band(q[idx], qd[idx], c_k, c_d, mass=False))
+            A = K + jnp.kron(m.mass_scalar(), jnp.eye(m.element.dim, dtype=K.dtype))
+            bands.append(jsl.cho_factor(A, lower=True)[0])
+            stiffness.append(K)
+            continue
         band = m.newton_band(q[idx], qd[idx], c_k, c_d)
         if _dense_block(m):
             bands.append(jsl.cho_factor(banded.to_dense(band), lower=True)[0])
         else:
             bands.append(banded.cholesky(band))
-    return NewtonMatrix(bodies=bodies, bands=tuple(bands))
+        stiffness.append(None)
+    return NewtonMatrix(bodies=bodies, bands=tuple(bands), stiffness=tuple(stiffness))
 
 
 def _solve_matrix(model, nm: NewtonMatrix, B):

@@ -456,7 +456,11 @@ class TLISMNI(eqx.Module):
         def structured_step(a, out, nm):
             """a + Δ_i: the Newton correction with the matrix `nm` (`newton.correction`)."""
             q, qd, _, lam = out[:4]
-            Kv = lambda v: newton.apply_stiffness(model, state.t + h, q, qd, lam, c_k, c_d, v)  # noqa: E731
+            # Newton's matrix is at this iterate, so its element blocks are K̃ here and can
+            # apply it; modified Newton's kept matrix is not, and K̃ρ stays exact.
+            blocks = nm if self.outer == "newton" else None
+            Kv = lambda v: newton.apply_stiffness(model, state.t + h, q, qd, lam, c_k, c_d, v,  # noqa: E731
+                                                  blocks)  # fmt: skip
             return a + newton.correction(model, nm, out[7], dep, ind, out[2][ind] - a, Kv)
 
         def anderson(a, g, aux, k):

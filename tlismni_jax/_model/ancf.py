@@ -570,14 +570,15 @@ class ANCFMesh(eqx.Module):
         return self.damping * jnp.sum(jax.vmap(one)(el, eld, e0, self._element_lengths()))
 
     # ---- the outer loop's Newton matrix (`_integrator/newton.py`) ------------------------------
-    def newton_band(self, q_mesh, qd_mesh, c_k, c_d) -> Float[Array, "n b"]:
+    def newton_band(self, q_mesh, qd_mesh, c_k, c_d, mass=True) -> Float[Array, "n b"]:
         """M + c_K K + c_D D of this mesh in its physical nodal coordinates, in lower band
         storage (half-bandwidth 2·slots·d − 1): element by element, the mass m_e ⊗ I_d, the
         tangent stiffness K_e = ∂²U_e/∂e² and the damping matrix D_e = ∂²R_e/∂ė² (the
         dissipation is quadratic in the rates), by autodiff at the quadrature points
         (`_element_hessians`) vmapped over the elements, scattered into the band. The
         damping force's dependence on the positions is left out (it is O(c ė) against K);
-        D_e does not depend on the rates, so `qd_mesh` is not read."""
+        D_e does not depend on the rates, so `qd_mesh` is not read. With `mass=False`, the
+        band of c_K K + c_D D alone."""
         k, d = self.element.slots, self.element.dim
         el = self._elements(self.nodal(q_mesh))
         e0 = self._elements(self.e0)
@@ -588,8 +589,9 @@ class ANCFMesh(eqx.Module):
         A = c_k * K.reshape(-1, size, size)
         if D is not None:
             A = A + c_d * D.reshape(-1, size, size)
-        eye = jnp.eye(d, dtype=A.dtype)
-        A = A + jax.vmap(lambda me: jnp.kron(me, eye))(self.element_mass_scalar())
+        if mass:
+            eye = jnp.eye(d, dtype=A.dtype)
+            A = A + jax.vmap(lambda me: jnp.kron(me, eye))(self.element_mass_scalar())
         # Element coordinates → mesh coordinates: node-major, slot, direction.
         conn = self.connectivity.array
         gidx = (conn[:, :, None] * (k * d) + np.arange(k * d)[None, None, :]).reshape(-1, size)

@@ -247,25 +247,30 @@ class Model(eqx.Module):
             X = add_rows(X, idx, banded.solve_factored(L, Bm).reshape(idx.size, -1), set_=True)
         return X[:, 0] if vector else X
 
-    def _mesh_potential(self, q):
-        """Strain energy and gravity potential of the meshes, as a function of q."""
+    def _mesh_potential(self, q, internal=None):
+        """Strain energy (of the meshes `internal` marks; default all) and gravity potential
+        of the meshes, as a function of q."""
         V = jnp.zeros((), q.dtype)
-        for m, qm in zip(self.meshes, self._mesh_blocks(q), strict=True):
-            V = V + m.strain_energy(qm) + m.gravity_potential(qm, self.gravity)
+        for i, (m, qm) in enumerate(zip(self.meshes, self._mesh_blocks(q), strict=True)):
+            if internal is None or internal[i]:
+                V = V + m.strain_energy(qm)
+            V = V + m.gravity_potential(qm, self.gravity)
         return V
 
-    def _mesh_dissipation(self, q, qd):
+    def _mesh_dissipation(self, q, qd, internal=None):
         R = jnp.zeros((), q.dtype)
-        for m, qm, qdm in zip(self.meshes, self._mesh_blocks(q), self._mesh_blocks(qd),
-                              strict=True):  # fmt: skip
-            if m.damping is not None:
+        for i, (m, qm, qdm) in enumerate(zip(self.meshes, self._mesh_blocks(q),
+                                             self._mesh_blocks(qd), strict=True)):  # fmt: skip
+            if m.damping is not None and (internal is None or internal[i]):
                 R = R + m.dissipation(qm, qdm)
         return R
 
-    def generalized_forces(self, t, q, qd) -> Float[Array, " n"]:
+    def generalized_forces(self, t, q, qd, *, internal=None) -> Float[Array, " n"]:
         """Q(t, q, q̇): quadratic-velocity forces and gravity of the rigid bodies; elastic,
         damping and gravity forces of the meshes (−∂U/∂q, −∂R/∂q̇, by autodiff); the force
-        elements."""
+        elements. `internal` (a tuple of bools, one per mesh; default all True) leaves out
+        the elastic and damping forces of the meshes it marks False (the Newton correction
+        applies their stiffness from its element matrices instead)."""
         n = self.n_coordinates
         Q = jnp.zeros_like(q)
         if self.bodies is not None:
@@ -273,9 +278,9 @@ class Model(eqx.Module):
                          self.bodies.quadratic_velocity_forces(q, qd))  # fmt: skip
             Q = Q - jax.grad(self.bodies.gravity_potential)(q, self.gravity)
         if self.meshes:
-            Q = Q - jax.grad(self._mesh_potential)(q)
+            Q = Q - jax.grad(self._mesh_potential)(q, internal)
             if any(m.damping is not None for m in self.meshes):
-                Q = Q - jax.grad(self._mesh_dissipation, argnums=1)(q, qd)
+                Q = Q - jax.grad(self._mesh_dissipation, argnums=1)(q, qd, internal)
         if self.forces:
             def applied(q):
                 q_ext = self._extend(q)
