@@ -27,7 +27,8 @@ per correction). The matrix M + K̃ is assembled where the solve needs it:
 - dense path: by `jax.jacfwd` (n directions), factored by LU — exact;
 - sparse path: block diagonal in the blocks of `Model.mass_solve` — each mesh's element
   tangent stiffness and damping matrices by autodiff of the energy densities at the
-  quadrature points (`ANCFMesh._element_hessians`), scattered into the mesh's band (`ANCFMesh.newton_band`) and factored by the banded Cholesky kernel
+  quadrature points (`ANCFMesh._element_hessians`), scattered into the mesh's band
+  (`ANCFMesh.newton_band`) and factored by the banded Cholesky kernel
   (a mesh of at most `DENSE_BLOCK_MAX` coordinates by LAPACK's dense Cholesky instead; see
   there); the rigid bodies' blocks keep M_b. Couplings between blocks (joints' curvature,
   springs between bodies) enter only through K̃ρ: a quasi-Newton iteration whose

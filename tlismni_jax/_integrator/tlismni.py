@@ -313,7 +313,7 @@ class TLISMNI(eqx.Module):
         mode = self.repartition
         if mode == "never" or model.n_constraints == 0 or model.constant_constraint_jacobian:
             # (A constant C_q keeps the partition of `init`: a cable pinned to the ground
-            # skips a full-pivoting elimination per step, ~5% of its Newton step.)
+            # skips a full-pivoting elimination per step, 0–6 % of its Newton step.)
             return state.dep, state.ind, state.rcond_ref, jnp.array(False)
         if mode == "every_step":
             # Chosen at the predicted mid-step configuration, so that a step and its time
