@@ -186,7 +186,7 @@ def _step(model, solver, t0, dt, last_dt, n_steps, carry: _Carry):
     )
     # Times from the grid t0 + (i+1) dt, not by accumulating dt (no drift in ts).
     t_grid = jnp.where(last, t0 + (n_steps - 1) * dt + last_dt, t0 + (carry.i + 1) * dt)
-    new_state = eqx.tree_at(lambda s: s.t, new_state, jnp.where(ok, t_grid, new_state.t))
+    new_state = eqx.tree_at(lambda s: s.t, new_state, t_grid)  # (kept only while ok)
     failed_now = ok & (stats.result != RESULTS.successful)
     keep = failed_now | ~ok  # the state before the first failure, exactly
     state = jax.tree.map(lambda a, b: jnp.where(keep, a, b), carry.state, new_state)
