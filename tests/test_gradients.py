@@ -7,7 +7,9 @@ truncation error O(ε²) and solver noise O(δ/ε) with δ ≈ 1e-13 relative: a
 mode evaluate the same linear map, so they agree to round-off (bound 1e-10).
 
 One compiled loss per scene carries every parameter under test in one vector, so the suite
-compiles each of value / grad / jacfwd once.
+compiles each of value and grad once. Forward mode (jacfwd) is the slow variant: its program
+costs as much to compile as the gradient's (~55 s on the 2-core test machine), and reverse
+mode is the transpose of the same custom JVP rules, which the finite differences check.
 """
 
 from __future__ import annotations
@@ -37,12 +39,11 @@ def central_difference(f, p, i, rel=1e-4, order=2):
     return (8 * d1 - d2) / (12 * e[i])
 
 
-def check(f, grad, jac, p, names, rel=None, order=None):
+def check(f, grad, p, names, rel=None, order=None):
     """`rel`: the relative difference step per parameter (default 1e-4 each); `order`: the
     difference's order per parameter (default 2 each)."""
     p = np.asarray(p, dtype=float)
-    g, J = np.asarray(grad(p)), np.asarray(jac(p))
-    np.testing.assert_allclose(J, g, rtol=MODE_RTOL, atol=0)
+    g = np.asarray(grad(p))
     rel = [1e-4] * len(names) if rel is None else rel
     order = [2] * len(names) if order is None else order
     for i, name in enumerate(names):
@@ -72,7 +73,7 @@ def rigid_loss(p, solver=TIGHT, checkpoint=None):
 
 @pytest.fixture(scope="module")
 def rigid():
-    return jax.jit(rigid_loss), jax.jit(jax.grad(rigid_loss)), jax.jit(jax.jacfwd(rigid_loss))
+    return jax.jit(rigid_loss), jax.jit(jax.grad(rigid_loss))
 
 
 def test_rigid_pendulum_gradients_match_finite_differences(rigid):
@@ -82,6 +83,15 @@ def test_rigid_pendulum_gradients_match_finite_differences(rigid):
     # fourth-order difference at a step of 1e-4 has both errors below 1e-7 (measured
     # against steps 1e-5 … 3e-4: 3.5e-8 relative at 1e-4).
     check(*rigid, RIGID_P, RIGID_NAMES, rel=[1e-4, 1e-4, 1e-4, 1e-1], order=[2, 2, 2, 4])
+
+
+@pytest.mark.slow  # the suite's time budget: a program as costly to compile as the gradient's
+def test_rigid_pendulum_forward_mode_equals_reverse_mode(rigid):
+    """jacfwd and grad evaluate the same linear map (the custom JVP rules, and their
+    transpose): equal to round-off."""
+    p = np.asarray(RIGID_P, dtype=float)
+    J = np.asarray(jax.jit(jax.jacfwd(rigid_loss))(p))
+    np.testing.assert_allclose(J, np.asarray(rigid[1](p)), rtol=MODE_RTOL, atol=0)
 
 
 @pytest.mark.slow  # the suite's time budget (15 min on 2 cores); run with -m slow

@@ -48,7 +48,7 @@ def test_vmap_over_mass_leaves_the_motion_unchanged(batched):
     np.testing.assert_allclose(batched[3, -1, 2], batched[2, -1, 2], rtol=1e-10)
 
 
-@pytest.mark.slow  # fast coverage: test_gradients.py checks jax.jacfwd against FD too
+@pytest.mark.slow  # forward mode: this and test_gradients.py (jacfwd = grad), both slow variants
 def test_forward_mode_derivative_matches_finite_differences():
     """d z(T1)/d L by jax.jacfwd (implicit differentiation of each converged step) vs a
     central difference of the whole simulation. With the loops converged to the round-off

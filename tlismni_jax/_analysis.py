@@ -115,6 +115,15 @@ def static_equilibrium(model, q=None, t=0.0, *, tol=1e-12, max_steps=50):
                        f"(last update {float(step):.3e}).")  # fmt: skip
 
 
+@eqx.filter_jit
+def _linearization(model, q, lam, t):
+    """K = ∂(C_qᵀλ − Q)/∂q, M and C_q at (q, t), one compiled program per model structure
+    (op by op, a mesh's Jacobians cost hundreds of compilations of single operations)."""
+    fn = _kkt_residual(model, t)
+    K = jax.jacfwd(lambda x: fn((x, lam), None)[0])(q)
+    return K, model.mass_matrix(q), kin.constraint_jacobian(model, q, t)
+
+
 def natural_frequencies(model, q=None, lam=None, t=0.0, n_modes=None):
     """Natural frequencies ω (rad/s, ascending) and mode shapes of the model linearized about
     the configuration q (default `model.q0`) with multipliers λ (default: zero, an unloaded
@@ -131,11 +140,8 @@ def natural_frequencies(model, q=None, lam=None, t=0.0, n_modes=None):
     q = model.q0 if q is None else jnp.asarray(q, model.dtype)
     lam = jnp.zeros(model.n_constraints, q.dtype) if lam is None else jnp.asarray(lam, q.dtype)
     t = jnp.asarray(t, q.dtype)
-    fn = _kkt_residual(model, t)
-    K = np.asarray(jax.jit(jax.jacfwd(lambda x: fn((x, lam), None)[0]))(q))
-    M = np.asarray(model.mass_matrix(q))
+    K, M, Cq = (np.asarray(x) for x in _linearization(model, q, lam, t))
     if model.n_constraints:
-        Cq = np.asarray(kin.constraint_jacobian(model, q, t))
         _, s, vt = np.linalg.svd(Cq)
         rank = int(np.sum(s > s[0] * 1e-10)) if s.size else 0
         N = vt[rank:].T
@@ -180,17 +186,20 @@ def beam_position(model, q, xi, y=0.0, z=0.0, mesh=0):
     return _per_configuration(model, q, mesh, lambda m, x: m.position(x, xi, y, z))
 
 
+@eqx.filter_jit
 def deformation_gradient(model, q, xi, y=0.0, z=0.0, mesh=0):
     """Deformation gradient F = ∂r/∂r₀ at a material point (fully parameterized elements)."""
     return _per_configuration(model, q, mesh, lambda m, x: m.deformation_gradient(x, xi, y, z))
 
 
+@eqx.filter_jit
 def area_ratio(model, q, xi=0.0, y=0.0, z=0.0, mesh=0):
     """Deformed-to-reference area of the cross-section through a material point, by Nanson's
     formula da/dA = J |F⁻ᵀN| (Figs. 4–5 at the joint, xi = 0)."""
     return _per_configuration(model, q, mesh, lambda m, x: m.area_ratio(x, xi, y, z))
 
 
+@eqx.filter_jit
 def midpoint_deflection(model, q, mesh=0, normal=None):
     """Mid-point transverse deformation (Figs. 6–7): distance of the beam's material mid-point
     from the chord through its two ends (signed in the plane, or along `normal` × chord in
@@ -198,13 +207,17 @@ def midpoint_deflection(model, q, mesh=0, normal=None):
     return _per_configuration(model, q, mesh, lambda m, x: m.midpoint_deflection(x, normal))
 
 
+@eqx.filter_jit
+def _mass_and_jacobian(model, q, t):
+    return model.mass_matrix(q), kin.constraint_jacobian(model, q, t)
+
+
 def system_nonzeros(model, q=None, t=0.0) -> dict:
     """Nonzero counts of M, C_q and the eq.-5 matrix [[M, C_qᵀ], [C_q, 0]] at q (default
     `model.q0`): the storage the paper's Cholesky coordinates (section 5, item 2) reduce.
     Counts entries with |a| > 0 of the matrices formed densely (host-side diagnostic)."""
     q = model.q0 if q is None else jnp.asarray(q, model.dtype)
-    M = np.asarray(model.mass_matrix(q))
-    Cq = np.asarray(kin.constraint_jacobian(model, q, jnp.asarray(t, q.dtype)))
+    M, Cq = (np.asarray(x) for x in _mass_and_jacobian(model, q, jnp.asarray(t, q.dtype)))
     nnz_M, nnz_C = int(np.count_nonzero(M)), int(np.count_nonzero(Cq))
     return {"mass_matrix": nnz_M, "constraint_jacobian": nnz_C, "eq5": nnz_M + 2 * nnz_C,
             "n": int(M.shape[0]), "m": int(Cq.shape[0])}  # fmt: skip

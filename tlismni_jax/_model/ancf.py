@@ -87,8 +87,9 @@ def gauss_rule(counts, lows, highs):
 def _rule_bases(element, quadrature, which):
     """Weights and shape-function derivatives of an energy rule for one element kind, in
     the unit coordinates p = (ξ, η, ζ) (see `ANCFMesh._rule`): (w (G,), D (n_local, G, K),
-    D_ξξ (G, K)), NumPy. Evaluated once per element kind and rule, eagerly (also when first
-    needed inside a trace)."""
+    D_ξξ (G, K)), NumPy. Evaluated once per element kind and rule, as one compiled program
+    (also when first needed inside a trace): op by op, the derivatives cost ~40 compilations
+    of single operations, ~1.5 s per element kind in a fresh process."""
     sec = element.section_dims
     lows, highs = [0.0] + [-0.5] * sec, [1.0] + [0.5] * sec
     if which == "volume":
@@ -97,11 +98,19 @@ def _rule_bases(element, quadrature, which):
         points, weights = gauss_rule(quadrature[:1], [0.0], [1.0])
         points = np.concatenate([points, np.zeros((len(weights), sec))], axis=1)
     # float64 whatever the default dtype (the shape functions are cubic polynomials)
-    with jax.ensure_compile_time_eval(), jax.enable_x64(True):
-        N = lambda p: element.shape(p, 1.0)  # noqa: E731
-        p = jnp.asarray(points, jnp.float64)
+    N = lambda p: element.shape(p, 1.0)  # noqa: E731
+
+    def bases(p):
         D = jax.vmap(jax.jacfwd(N))(p)  # (G, K, n_local)
         Dxx = jax.vmap(jax.jacfwd(lambda p: jax.jacfwd(N)(p)[:, 0]))(p)  # (G, K, n_local)
+        return D, Dxx
+
+    with jax.enable_x64(True):
+        # A compiled executable runs on its concrete input even inside an enclosing trace
+        # (where a jitted call would be inlined into it, and `ensure_compile_time_eval`
+        # would run it op by op).
+        p = np.asarray(points, np.float64)
+        D, Dxx = jax.jit(bases).lower(p).compile()(p)
         D, Dxx = np.asarray(D).transpose(2, 0, 1), np.asarray(Dxx)[:, :, 0]
     return weights, D, Dxx
 

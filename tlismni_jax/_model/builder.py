@@ -13,10 +13,12 @@ concrete. Topology is checked always.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -99,19 +101,17 @@ class ModelBuilder:
 
     def _pose(self, body):
         body = self._check_body(body)
-        if body == GROUND:
-            R = jnp.zeros(self.dim, self.dtype)
-            A = jnp.eye(self.dim, dtype=self.dtype)
-            return R, A
+        if body == GROUND:  # NumPy constants: nothing to compile
+            return np.zeros(self.dim, self.dtype), np.eye(self.dim, dtype=self.dtype)
         b = self._bodies[body]
         return b["position"], b["rotation"]
 
     def _local_point(self, body, point):
         R, A = self._pose(body)
-        return A.T @ (self._vec(point, "point") - R)
+        return _point_to_body(A, R, self._vec(point, "point"))
 
     def _local_frame(self, body, Fglobal):
-        return self._pose(body)[1].T @ Fglobal
+        return _to_body(self._pose(body)[1], Fglobal)
 
     def _name(self, kind, name):
         return name or f"{kind}{len(self._joints) + len(self._forces)}"
@@ -148,11 +148,9 @@ class ModelBuilder:
             rot = jnp.asarray(rot, self.dtype)
             if rot.shape != (3, 3):
                 raise ValueError("orientation of a 3-D body is a 3×3 rotation matrix.")
-            p = euler_from_rotation(rot)
             omega = self._vec(angular_velocity if angular_velocity is not None else [0, 0, 0],
                               "angular_velocity")  # fmt: skip
-            pd = 0.5 * euler_E(p).T @ omega  # ω = 2 E ṗ and E Eᵀ = I  ⇒  ṗ = ½ Eᵀ ω
-            q = jnp.concatenate([position, p])
+            q, pd = _spatial_body_coordinates(position, rot, omega)
         else:
             phi = jnp.asarray(0.0 if orientation is None else orientation, self.dtype)
             c, s = jnp.cos(phi), jnp.sin(phi)
@@ -177,14 +175,7 @@ class ModelBuilder:
                 raise ValueError(f"box {name!r}: size must be positive and finite; got {size}.")
             if not (np.isfinite(density) and density > 0):
                 raise ValueError(f"box {name!r}: density must be positive; got {density}.")
-        if self.dim == 3:
-            a, b, c = size[0], size[1], size[2]
-            mass = density * a * b * c
-            inertia = mass / 12 * jnp.diag(jnp.stack([b**2 + c**2, a**2 + c**2, a**2 + b**2]))
-        else:
-            a, b = size[0], size[1]
-            mass = density * a * b  # per unit thickness
-            inertia = mass / 12 * (a**2 + b**2)
+        mass, inertia = _box_mass_properties(size, jnp.asarray(density, self.dtype))
         return self.add_body(name, mass=mass, inertia=inertia, position=position,
                              orientation=orientation, **kw)  # fmt: skip
 
@@ -440,10 +431,7 @@ class ModelBuilder:
         frame = self._beam_frame(direction, section_axis)  # columns: local x, y[, z]
         start = self._vec(start if start is not None else [0.0] * self.dim, "start")
         n_nodes = int(n_elements) + 1
-        s = jnp.linspace(0.0, 1.0, n_nodes, dtype=self.dtype)[:, None] * vals["length"]
-        positions = start[None, :] + s * frame[:, 0][None, :]
-        grads = jnp.broadcast_to(frame.T[: kind.slots - 1], (n_nodes, kind.slots - 1, self.dim))
-        e0 = jnp.concatenate([positions[:, None, :], grads], axis=1)
+        e0 = _straight_beam_nodes(start, frame, vals["length"], n_nodes, kind.slots)
         self._meshes.append(dict(
             name=name, kind=kind, e0=e0, n_elements=int(n_elements), damping=damping,
             quadrature=quadrature, poisson_remedy=poisson_remedy, cholesky=bool(cholesky),
@@ -454,18 +442,10 @@ class ModelBuilder:
     def _beam_frame(self, direction, section_axis):
         if self.dim == 2:
             x = self._vec(direction if direction is not None else [1.0, 0.0], "direction")
-            x = x / jnp.linalg.norm(x)
-            return jnp.stack([x, jnp.stack([-x[1], x[0]])], axis=1)
+            return _planar_beam_frame(x)
         x = self._vec(direction if direction is not None else [1.0, 0.0, 0.0], "direction")
-        x = x / jnp.linalg.norm(x)
-        if section_axis is None:
-            helper = jnp.where(jnp.abs(x[2]) < 0.9, jnp.array([0.0, 0, 1]), jnp.array([1.0, 0, 0]))
-            y = jnp.cross(helper, x)
-        else:
-            y = self._vec(section_axis, "section_axis")
-            y = y - (y @ x) * x
-        y = y / jnp.linalg.norm(y)
-        return jnp.stack([x, y, jnp.cross(x, y)], axis=1)
+        y = None if section_axis is None else self._vec(section_axis, "section_axis")
+        return _spatial_beam_frame(x, y)
 
     def _check_node(self, mesh, node) -> tuple[int, int]:
         if not isinstance(mesh, MeshHandle) or not 0 <= mesh.index < len(self._meshes) \
@@ -595,8 +575,8 @@ class ModelBuilder:
             q0=jnp.concatenate(q0).astype(dt), qd0=jnp.concatenate(qd0).astype(dt),
             frame=self.frame, meshes=meshes,
         )  # fmt: skip
-        model = eqx.tree_at(lambda m: (m.q0, m.qd0), model,
-                            (model.from_physical(model.q0), model.from_physical(model.qd0)))
+        if any(m.cholesky for m in meshes):
+            model = eqx.tree_at(lambda m: (m.q0, m.qd0), model, _stored_initial_state(model))
         return make_consistent(model, redundant=redundant) if project else model
 
     def _group(self, cls, items, joint):
@@ -627,6 +607,81 @@ class ModelBuilder:
             else:
                 kw[key] = jnp.stack([jnp.asarray(p[key], self.dtype) for _, p in items])
         return cls(**kw)
+
+
+# ---- the builder's arithmetic, compiled -------------------------------------------------------
+# A model is built from concrete values (or traced ones, under jax.vmap). Executed op by op,
+# every operation on a new shape is compiled on its own (~30 ms each on the 2-core test
+# machine: a 3-D pendulum's build made ~75 such compilations); as one function, it is one.
+
+
+@jax.jit
+def _to_body(A, x):
+    """Aᵀx: global vectors or frames into body axes."""
+    return A.T @ x
+
+
+@jax.jit
+def _point_to_body(A, R, x):
+    """Aᵀ(x − R): a global point in the axes of a body at R with rotation A."""
+    return A.T @ (x - R)
+
+
+@jax.jit
+def _spatial_body_coordinates(position, rotation, omega):
+    """q = (r, p) and ṗ = ½Eᵀω of a 3-D body (ω = 2Eṗ and EEᵀ = I)."""
+    p = euler_from_rotation(rotation)
+    return jnp.concatenate([position, p]), 0.5 * euler_E(p).T @ omega
+
+
+@jax.jit
+def _box_mass_properties(size, density):
+    """m = ρabc, J = m/12 diag(b² + c², a² + c², a² + b²); planar: m = ρab, J = m(a² + b²)/12."""
+    if size.shape[0] == 3:
+        a, b, c = size[0], size[1], size[2]
+        mass = density * a * b * c
+        return mass, mass / 12 * jnp.diag(jnp.stack([b**2 + c**2, a**2 + c**2, a**2 + b**2]))
+    a, b = size[0], size[1]
+    mass = density * a * b  # per unit thickness
+    return mass, mass / 12 * (a**2 + b**2)
+
+
+@jax.jit
+def _planar_beam_frame(x):
+    x = x / jnp.linalg.norm(x)
+    return jnp.stack([x, jnp.stack([-x[1], x[0]])], axis=1)
+
+
+@jax.jit
+def _spatial_beam_frame(x, y=None):
+    """Columns x, y, z: the axis, the section axis y (made normal to x; default a
+    horizontal one), z = x × y."""
+    x = x / jnp.linalg.norm(x)
+    if y is None:
+        helper = jnp.where(jnp.abs(x[2]) < 0.9, jnp.array([0.0, 0, 1]), jnp.array([1.0, 0, 0]))
+        y = jnp.cross(helper, x)
+    else:
+        y = y - (y @ x) * x
+    y = y / jnp.linalg.norm(y)
+    return jnp.stack([x, y, jnp.cross(x, y)], axis=1)
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _straight_beam_nodes(start, frame, length, n_nodes, slots):
+    """Nodal coordinates (n_nodes, slots, d) of a straight, undeformed beam from `start`
+    along frame[:, 0]: positions, then the gradients (the frame's columns)."""
+    s = jnp.linspace(0.0, 1.0, n_nodes, dtype=start.dtype)[:, None] * length
+    positions = start[None, :] + s * frame[:, 0][None, :]
+    grads = jnp.broadcast_to(frame.T[: slots - 1], (n_nodes, slots - 1, start.shape[0]))
+    return jnp.concatenate([positions[:, None, :], grads], axis=1)
+
+
+@eqx.filter_jit
+def _stored_initial_state(model):
+    """q0 and q̇0 mapped to the stored coordinates (Cholesky coordinates where used): one
+    compiled program, where op by op the mass matrix's band Cholesky factor costs dozens of
+    compilations of single operations."""
+    return model.from_physical(model.q0), model.from_physical(model.qd0)
 
 
 def _groups(items):

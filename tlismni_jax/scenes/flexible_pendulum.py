@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 
 from .._model.ancf import ELEMENTS
@@ -39,8 +42,7 @@ def flexible_pendulum(
     dim = ELEMENTS[element].dim
     gravity = (0.0, 0.0, -g) if dim == 3 else (0.0, -g)
     b = ModelBuilder(dim=dim, gravity=gravity, dtype=dtype)
-    c, s = jnp.cos(initial_angle), jnp.sin(initial_angle)
-    direction = jnp.stack([c, 0.0 * c, -s]) if dim == 3 else jnp.stack([c, -s])
+    direction = _direction(initial_angle, dim)
     beam = b.add_beam(
         "beam", n_elements=n_elements, length=length, width=width, height=height,
         density=density, young=young, poisson=poisson, element=element, direction=direction,
@@ -49,3 +51,11 @@ def flexible_pendulum(
     )  # fmt: skip
     b.add_node_spherical(beam, 0, b.ground, point=[0.0] * dim, name="pivot")
     return b.build()
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _direction(angle, dim):
+    """The bar's axis at `angle` below the horizontal +x axis (one compiled function rather
+    than one compilation per operation)."""
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    return jnp.stack([c, 0.0 * c, -s]) if dim == 3 else jnp.stack([c, -s])

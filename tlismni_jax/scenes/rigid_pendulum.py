@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.special
@@ -30,19 +31,27 @@ def rigid_pendulum(
     the vertical gives a conical, genuinely 3-D motion.
     """
     b = ModelBuilder(dim=3, gravity=(0.0, 0.0, -g), dtype=dtype)
-    c, s = jnp.cos(initial_angle), jnp.sin(initial_angle)
-    rot = jnp.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # about y: +x → (c, 0, −s)
-    half = 0.5 * jnp.asarray(length)
-    bar = b.add_box(
-        "bar",
-        size=jnp.stack([jnp.asarray(length), jnp.asarray(width), jnp.asarray(height)]),
-        density=density,
-        position=jnp.stack([half * c, 0.0 * c, 0.0 - half * s]) + 0.0,  # no −0.0
-        orientation=rot,
-        **_spin(angular_velocity, jnp.stack([half * c, 0.0 * c, 0.0 - half * s])),
-    )
+    size, position, rot = _bar_pose(length, width, height, initial_angle)
+    bar = b.add_box("bar", size=size, density=density, position=position, orientation=rot,
+                    **_spin(angular_velocity, position))  # fmt: skip
     b.add_spherical(b.ground, bar, point=(0.0, 0.0, 0.0), name="pivot")
     return b.build()
+
+
+@jax.jit
+def _bar_pose(length, width, height, initial_angle):
+    """The bar's size, centre of mass and rotation (about y: +x → (c, 0, −s)), compiled as
+    one function (op by op, each operation would compile on its own)."""
+    c, s = jnp.cos(initial_angle), jnp.sin(initial_angle)
+    rot = jnp.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    half = 0.5 * jnp.asarray(length)
+    size = jnp.stack([jnp.asarray(length), jnp.asarray(width), jnp.asarray(height)])
+    return size, jnp.stack([half * c, 0.0 * c, 0.0 - half * s]) + 0.0, rot  # no −0.0
+
+
+@jax.jit
+def _cross(a, b):
+    return jnp.cross(a, b)
 
 
 def _spin(omega, r):
@@ -51,7 +60,7 @@ def _spin(omega, r):
     if omega is None:
         return {}
     omega = jnp.asarray(omega, jnp.result_type(float))
-    return dict(velocity=jnp.cross(omega, r), angular_velocity=omega)
+    return dict(velocity=_cross(omega, r), angular_velocity=omega)
 
 
 def rigid_pendulum_period(length=0.4, height=0.02, g=9.81, amplitude=np.pi / 2):
