@@ -11,6 +11,7 @@ such limit.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -132,18 +133,22 @@ def test_sparse_newton_matrix_solves_as_the_dense_one(monkeypatch, dense_block_m
     c_k, c_d = newton.coefficients(tj.HHT(alpha=-0.1), 1e-3)
     args = (0.0, q, qd, state.lam, None, c_k, c_d)
     B = jnp.asarray(rng.standard_normal((q.shape[0], 3)))
-    X = {s: newton._solve_matrix(steel, newton.assemble(steel, s, *args), B)
-         for s in ("dense", "sparse")}  # fmt: skip
+    # Compiled, not op by op (hundreds of single-operation compilations); defined here, so
+    # that each value of the monkeypatched DENSE_BLOCK_MAX is traced anew.
+    assemble = eqx.filter_jit(lambda s: newton.assemble(steel, s, *args))
+    solve = eqx.filter_jit(lambda nm: newton._solve_matrix(steel, nm, B))
+    X = {s: solve(assemble(s)) for s in ("dense", "sparse")}
     scale = float(np.abs(X["dense"]).max())
     np.testing.assert_allclose(X["sparse"], X["dense"], rtol=1e-9, atol=1e-12 * scale)
     if dense_block_max:
         # The stiffness product of the correction: from the assembled element blocks (which
         # this dense, undamped mesh keeps, `newton._block_applied`) plus the forward-mode
         # product of the other forces, against the forward-mode product of the whole force.
-        nm = newton.assemble(steel, "sparse", *args)
+        nm = assemble("sparse")
         assert nm.stiffness[0] is not None
         v = jnp.asarray(rng.standard_normal(q.shape[0]))
-        Kv = {k: newton.apply_stiffness(steel, 0.0, q, qd, state.lam, c_k, c_d, v, m)
-              for k, m in (("blocks", nm), ("jvp", None))}  # fmt: skip
+        apply = eqx.filter_jit(
+            lambda m: newton.apply_stiffness(steel, 0.0, q, qd, state.lam, c_k, c_d, v, m))
+        Kv = {k: apply(m) for k, m in (("blocks", nm), ("jvp", None))}
         scale = float(np.abs(Kv["jvp"]).max())
         np.testing.assert_allclose(Kv["blocks"], Kv["jvp"], rtol=0, atol=1e-12 * scale)
