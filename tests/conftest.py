@@ -56,26 +56,6 @@ def pytest_unconfigure(config):
         shutil.rmtree(own, ignore_errors=True)
 
 
-LONGEST_FIRST = (
-    "test_ancf.py", "test_notebooks.py", "test_banded.py", "test_cli.py", "test_sweep.py",
-    "test_joints_forces.py", "test_solver.py", "test_gradients.py", "test_adams.py",
-    "test_outer_loop.py", "test_diffrax_baseline.py", "test_rigid_pendulum.py",
-    "test_hard_configurations.py", "test_transforms.py", "test_patterns.py",
-)
-"""Modules by their measured time (stop 23, 2-core machine: 198 s for test_ancf.py down to
-48 s; the modules not named take less). xdist's `--dist loadfile` hands modules to the
-workers in collection order, so in alphabetical order a long module that came last (the
-sweeps, 141 s) ran on one worker while the other idled. Longest first, the short modules
-fill the end."""
-
-
-def pytest_collection_modifyitems(session, config, items):
-    """Order the modules longest first (`LONGEST_FIRST`; the others after them, in their
-    order); the tests within a module keep theirs (a stable sort)."""
-    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
-
-
 MAP_BUDGET = 20_000
 """Release compiled programs once the process holds more memory maps than this: a third of
 Linux's default cap (vm.max_map_count = 65530), leaving room for the next module."""
