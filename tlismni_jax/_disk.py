@@ -46,6 +46,7 @@ from ._simulate import (
     check_init_result,
     check_values,
     initial_state,
+    prepared_state,
     raise_if_failed,
 )
 from ._solution import Solution
@@ -64,8 +65,9 @@ def _chunk_name(i: int) -> str:
 
 def _state_fields():
     """The State fields a run continues from. `factors` (the sparse path's factorization of
-    the constant mass matrix) is not stored: it is recomputed, identically, at init."""
-    return [f.name for f in dataclasses.fields(State) if f.name != "factors"]
+    the constant mass matrix) is not stored: it is recomputed, identically, at init; nor is
+    `kept` (modified Newton's matrix, an iteration aid that `TLISMNI.prepare` remakes)."""
+    return [f.name for f in dataclasses.fields(State) if f.name not in ("factors", "kept")]
 
 
 # ---- files ------------------------------------------------------------------------------------
@@ -416,6 +418,9 @@ def simulate_to_disk(
     from tqdm.auto import tqdm
 
     every = n_steps if saveat.t1_only else saveat.every
+    # Ready for the chunks (modified Newton's kept matrix): every chunk's program then takes
+    # a state of one structure, the one each chunk hands to the next.
+    state = prepared_state(model, solver, state)
     with tqdm(total=n_steps, initial=manifest["steps_done"], unit="step", desc="simulate",
               disable=not progress) as bar:  # fmt: skip
         while not manifest["complete"]:

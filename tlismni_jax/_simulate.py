@@ -236,6 +236,7 @@ def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
     with `checkpoint`, the time loop is checkpointed every `checkpoint` steps (`_scan`)."""
     dtype = state0.q.dtype
     nan = jnp.array(jnp.nan, dtype)
+    state0 = solver.prepare(model, state0)
     carry = _Carry(state0, RESULTS.successful, jnp.array(-1), nan, nan, jnp.array(0))
     dt, last_dt = jnp.asarray(dt, dtype), jnp.asarray(last_dt, dtype)
     step = lambda c, _: _step(model, solver, state0.t, dt, last_dt, n_steps, c)  # noqa: E731
@@ -279,6 +280,12 @@ def initial_state(model, solver, t0, q0, qd0):
 @eqx.filter_jit
 def _initial_state(model, solver, t0, q0, qd0):
     return solver.init(model, t0, q0, qd0)
+
+
+@eqx.filter_jit
+def prepared_state(model, solver, state):
+    """`solver.prepare`, compiled (a chunked run prepares its state once, before the chunks)."""
+    return solver.prepare(model, state)
 
 
 # ---- public entry point -----------------------------------------------------------------------

@@ -41,6 +41,8 @@ The 3-D bodies' Euler-parameter blocks are shifted by their normalization rows a
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -75,7 +77,8 @@ class NewtonMatrix(eqx.Module):
     blocks, or None) and `bands` (per mesh, the Cholesky factor of M + K̃ in its physical
     nodal coordinates: in band storage, or dense and lower for a mesh of at most
     `DENSE_BLOCK_MAX` coordinates); `stiffness` (per mesh, its dense K̃ block where
-    `_block_applied`, else None).
+    `_block_applied`, else None). `operator`: modified Newton's whole correction r ↦ Δ_i as
+    an (n − m) × (n − m) matrix where `with_operator` formed it, else None.
     """
 
     lu: jax.Array | None = None
@@ -83,6 +86,7 @@ class NewtonMatrix(eqx.Module):
     bodies: jax.Array | None = None
     bands: tuple = ()
     stiffness: tuple = ()
+    operator: jax.Array | None = None
 
 
 def coefficients(integrator, h):
@@ -196,13 +200,109 @@ def _matmul_lower(L, x):
     return jnp.sum(L[..., None] * behind, axis=1)
 
 
-def correction(model, nm: NewtonMatrix, Cq, dep, ind, r, Kv):
-    """The Newton step Δ_i for the residual r = G(a) − a (see the module docstring), given
-    `Kv(ρ)` = K̃ρ."""
+def _lift(Cq, dep, ind, r):
+    """ρ = B r: the full increment of the independent increment r that keeps C_q ρ = 0."""
     rho = jnp.zeros(Cq.shape[1], r.dtype).at[ind].set(r, unique_indices=True)
     if dep.shape[0]:
         rho_d = small.solve(Cq[:, dep], -Cq[:, ind] @ r)
         rho = rho.at[dep].set(rho_d, unique_indices=True)
+    return rho
+
+
+def _mass_times(model, q, v):
+    """M(q) v block by block, M never formed: each body's block, each mesh's constant
+    m ⊗ I_d (a dense product up to `DENSE_BLOCK_MAX` coordinates, element by element above:
+    ∂T/∂q̇ at q̇ = v, T being quadratic in q̇), the identity in Cholesky coordinates."""
+    out = jnp.zeros_like(v)
+    if model.bodies is not None:
+        idx = model.bodies.index.array
+        out = out.at[idx].set(jnp.einsum("bij,bj->bi", model.bodies.mass_blocks(q), v[idx]))
+    for m in model.meshes:
+        idx = m.index.array.reshape(-1)
+        if m.cholesky:
+            Mv = v[idx]
+        elif _dense_block(m):
+            Mv = m.mass_matrix().astype(v.dtype) @ v[idx]
+        else:
+            Mv = jax.grad(m.kinetic_energy, argnums=1)(q[idx], v[idx])
+        out = out.at[idx].set(Mv)
+    return out
+
+
+def _other_stiffness(model, t, q, qd, lam, c_k, c_d, v):
+    """K̃_o v: the stiffness of every force the sparse path's matrix leaves out (all but the
+    meshes' elastic and damping forces: the rigid bodies' forces, force elements, the
+    joints' curvature C_qqᵀλ), one forward-mode product; exactly zero, and skipped, for a
+    model of meshes alone with an affine C and no force elements (gravity is linear in the
+    nodal coordinates)."""
+    if model.bodies is None and not model.forces and model.constant_constraint_jacobian:
+        return jnp.zeros_like(v)
+    internal = (False,) * len(model.meshes) if model.meshes else None
+    F = _reaction_force(model, t, lam, internal)
+    return -jax.jvp(F, (q, qd), (c_k * v, c_d * v))[1]
+
+
+OPERATOR_MAX = DENSE_BLOCK_MAX
+"""Modified Newton forms its correction as one dense matrix (`with_operator`) for models of
+at most this many coordinates."""
+
+
+def _operator_applies(model) -> bool:
+    """Whether modified Newton's correction is a constant linear map of r while its matrix is
+    kept: C_q constant (so B is), no stiffness outside the matrix (`_other_stiffness` zero),
+    and a system small enough for an (n − m) × (n − m) matrix."""
+    return (model.n_coordinates <= OPERATOR_MAX and model.constant_constraint_jacobian
+            and model.bodies is None and not model.forces)  # fmt: skip
+
+
+def with_operator(model, nm: NewtonMatrix, q, Cq, dep, ind) -> NewtonMatrix:
+    """`nm` with `operator` = the matrix of r ↦ `kept_correction` where `_operator_applies`
+    (else `nm` as it is): the correction is then one matrix–vector product. Made once per
+    kept matrix, with n − m right-hand sides through the same solves; for the 8-element
+    planar cable (n = 36) 6.7 → ~1 µs per correction."""
+    if not _operator_applies(model):
+        return nm
+    n_ind = ind.shape[0]
+    eye = jnp.eye(n_ind, dtype=q.dtype)
+    rho = jax.vmap(lambda r: _lift(Cq, dep, ind, r), out_axes=1)(eye)  # (n, n − m)
+    rhs = jax.vmap(lambda v: _mass_times(model, q, v), in_axes=1, out_axes=1)(rho)
+    m = Cq.shape[0]
+    X = _solve_matrix(model, nm, jnp.concatenate([rhs, Cq.T], axis=1))
+    x, Y = X[:, :n_ind], X[:, n_ind:]
+    if m:
+        x = x - Y @ jnp.linalg.solve(Cq @ Y, Cq @ x)
+    return dataclasses.replace(nm, operator=x[ind])
+
+
+def kept_correction(model, nm: NewtonMatrix, t, q, qd, lam, Cq, dep, ind, r, c_k, c_d):
+    """The Newton step Δ_i for the residual r with a kept matrix Â = M + K̃_Â (modified
+    Newton): with ρ = B r,
+
+        [[Â, C_qᵀ], [C_q, 0]] [Δ; ·] = [M ρ − K̃_o ρ; 0],
+
+    K̃_o the stiffness Â leaves out (`_other_stiffness`; none on the dense path). With Â at
+    the current iterate this is `correction` rearranged (Δ = ρ − Â⁻¹(K̃_Â + K̃_o)ρ =
+    Â⁻¹(Mρ − K̃_oρ)), the same step; with Â kept from an earlier iterate (or step) the
+    iteration's error contracts by Â⁻¹(Â − A) — the matrix's relative staleness — where
+    `correction`'s contracts by Â⁻¹(Â − A)M⁻¹K̃, amplified by βh²ω²_max (10⁴ and more on a
+    stiff mesh). So a matrix can be kept across steps, and the correction needs no
+    forward-mode pass through the element forces: back substitution, M ρ, and K̃_o ρ where
+    the model has such forces."""
+    if nm.operator is not None:
+        return nm.operator @ r
+    rho = _lift(Cq, dep, ind, r)
+    rhs = _mass_times(model, q, rho)
+    if nm.lu is None:
+        rhs = rhs - _other_stiffness(model, t, q, qd, lam, c_k, c_d, rho)
+    x, _ = range_space.solve_augmented(lambda B: _solve_matrix(model, nm, B), Cq, rhs,
+                                       jnp.zeros(Cq.shape[0], r.dtype))  # fmt: skip
+    return x[ind]
+
+
+def correction(model, nm: NewtonMatrix, Cq, dep, ind, r, Kv):
+    """The Newton step Δ_i for the residual r = G(a) − a (see the module docstring), given
+    `Kv(ρ)` = K̃ρ."""
+    rho = _lift(Cq, dep, ind, r)
     rhs = Kv(rho)
     z, _ = range_space.solve_augmented(lambda B: _solve_matrix(model, nm, B), Cq, rhs,
                                        jnp.zeros(Cq.shape[0], r.dtype))  # fmt: skip

@@ -54,6 +54,8 @@ class State(eqx.Module):
     dependent block when the partition was chosen. `factors` is what the sparse path
     factored once at `init` and reuses in every step (`Model.mass_factors`; empty on the
     dense path): the mass matrix is constant, so each eq.-5 solve is back substitution only.
+    `kept` is what modified Newton keeps from one step to the next (`TLISMNI.prepare`):
+    the factored Newton matrix and the c_K it was made for; empty otherwise.
     """
 
     t: Float[Array, ""]
@@ -66,6 +68,7 @@ class State(eqx.Module):
     ind: Int[Array, " n_m"]
     rcond_ref: Float[Array, ""]
     factors: tuple = ()
+    kept: tuple = ()
 
 
 class StepStats(eqx.Module):
@@ -81,6 +84,18 @@ class StepStats(eqx.Module):
     constraint_residual: Float[Array, ""]
 
 
+
+
+KEPT_CONTRACTION = 0.05
+"""Modified Newton refreshes its kept matrix (at the current iterate) when a correction
+reduced the residual by less than this factor. Measured on the 8-element planar cable (one
+pinned CPU, µs per step, HHT and Newmark): at h = 2.5e-4, 0.25 let the matrix age over
+hundreds of steps (3 → 7 evaluations per step), 0.05 gave 49, 0.01 51–53 and 0.002 120–130
+(a refresh nearly every step); at h = 5e-4 0.05 gave 64–66 against 95–117 for `"newton"`."""
+
+KEPT_CK_CHANGE = 0.25
+"""Modified Newton keeps its matrix from the last step while c_K changed by at most this
+fraction (an adaptive step size): see `TLISMNI._outer_aux0`."""
 
 
 def _rarely(pred, fn, otherwise):
@@ -199,11 +214,21 @@ class TLISMNI(eqx.Module):
           stiffness, and the cost of a banded factorization per iteration. With
           `newton_jacobian="iteration"`, the exact G_a by forward mode through one
           iteration (n − m directions, a dense (n − m) solve): for small systems.
-        - `"modified_newton"`: as `"newton"`, with the matrix (and its factorization) made
-          once at the start of the step and kept (section 5, item 1) while the iteration
-          contracts at least 4× per iteration, refreshed at the current iterate when it
-          does not: linear convergence, cheaper iterations. (With `"iteration"`, G_a from
-          the step's first iteration, kept.)
+        - `"modified_newton"`: as `"newton"`, with the matrix (and its factorization) kept
+          from iteration to iteration and from step to step (section 5, item 1) while the
+          iteration contracts at least 20× per correction (`KEPT_CONTRACTION`) and the
+          step size stays within 25 % in c_K (`KEPT_CK_CHANGE`), refreshed at the current
+          iterate when not: linear convergence, much cheaper iterations (back substitution;
+          for a small mesh with affine constraints one matrix–vector product,
+          `newton.with_operator`). The correction is `newton.kept_correction`, whose
+          contraction is the matrix's relative staleness. Kept across steps by `simulate`,
+          `simulate_adaptive`, `sweep` and `simulate_to_disk` (`TLISMNI.prepare`); a bare
+          `step` on a state without `kept` makes the matrix at the step's start. Measured on
+          the 8-element planar cable (`benchmarks/peers/interleaved.py`): at h ≤ 5e-4 it is
+          the fastest strategy (4–5 evaluations per step against Newton's 3, at a fraction
+          of the cost each); at h = 2e-3, where the first correction from q̈_n is poor with
+          a stale matrix, `"newton"` is as fast. (With `"iteration"`, G_a from the step's
+          first iteration, kept within the step.)
     - `anderson_depth`: how many past iterates Anderson mixing uses.
     - `newton_jacobian`: `"structured"` or `"iteration"` (see `outer`).
     - `stall_factor`: how far above the tolerance an iteration that has stopped improving
@@ -408,9 +433,20 @@ class TLISMNI(eqx.Module):
         # q̇_n, λ_n): the first iterate's multipliers come from the fixed-point map, which
         # for a stiff system is far off, and the curvature of the constraints weighs them.
         c_k, c_d = newton.coefficients(self.integrator, h)
-        Cq = kin.constraint_jacobian(model, state.q, state.t)
-        return newton.assemble(model, self.linear_solver_for(model), state.t, state.q, state.qd,
-                               state.lam, Cq, c_k, c_d)  # fmt: skip
+
+        def fresh():
+            Cq = kin.constraint_jacobian(model, state.q, state.t)
+            nm = newton.assemble(model, self.linear_solver_for(model), state.t, state.q,
+                                 state.qd, state.lam, Cq, c_k, c_d)  # fmt: skip
+            return newton.with_operator(model, nm, state.q, Cq, dep, ind)
+
+        if not state.kept:
+            return fresh()
+        # The matrix kept from the last step, unless it was made for another step size: a
+        # relative change δ of c_K = (1+α)βh² contracts the stiff modes by only δ.
+        nm, c_k_kept = state.kept
+        stale = ~(jnp.abs(c_k_kept - c_k) <= KEPT_CK_CHANGE * c_k)
+        return _rarely(stale, fresh, nm)
 
     def _outer_loop(self, model, state, h, dep, ind):
         """Iterate `_iterate` to convergence (a `lax.while_loop`). Returns the loop's carry."""
@@ -450,17 +486,22 @@ class TLISMNI(eqx.Module):
 
         def structured_matrix(out):
             q, qd, _, lam = out[:4]
-            return newton.assemble(model, linear_solver, state.t + h, q, qd, lam, out[7],
-                                   c_k, c_d)  # fmt: skip
+            nm = newton.assemble(model, linear_solver, state.t + h, q, qd, lam, out[7],
+                                 c_k, c_d)  # fmt: skip
+            if self.outer == "modified_newton":
+                nm = newton.with_operator(model, nm, q, out[7], dep, ind)
+            return nm
 
         def structured_step(a, out, nm):
             """a + Δ_i: the Newton correction with the matrix `nm` (`newton.correction`)."""
             q, qd, _, lam = out[:4]
             # Newton's matrix is at this iterate, so its element blocks are K̃ here and can
             # apply it; modified Newton's kept matrix is not, and K̃ρ stays exact.
-            blocks = nm if self.outer == "newton" else None
+            if self.outer == "modified_newton":
+                return a + newton.kept_correction(model, nm, state.t + h, q, qd, lam, out[7],
+                                                  dep, ind, out[2][ind] - a, c_k, c_d)  # fmt: skip
             Kv = lambda v: newton.apply_stiffness(model, state.t + h, q, qd, lam, c_k, c_d, v,  # noqa: E731
-                                                  blocks)  # fmt: skip
+                                                  nm)  # fmt: skip
             return a + newton.correction(model, nm, out[7], dep, ind, out[2][ind] - a, Kv)
 
         def anderson(a, g, aux, k):
@@ -505,7 +546,7 @@ class TLISMNI(eqx.Module):
             out = (c["q"], c["qd"], c["qdd"], c["lam"], None, None, None, c["Cq"])
             if self.outer == "newton":
                 return structured_step(c["a"], out, structured_matrix(out)), c["aux"]
-            slow = (c["k"] >= 2) & ~(c["err"] <= 0.25 * c["err_prev"])
+            slow = (c["k"] >= 2) & ~(c["err"] <= KEPT_CONTRACTION * c["err_prev"])
             nm = lax.cond(slow, lambda: structured_matrix(out), lambda: c["aux"])
             return structured_step(c["a"], out, nm), nm
 
@@ -583,11 +624,34 @@ class TLISMNI(eqx.Module):
         result = RESULTS.where(finite, result, broken)
         err = jnp.where(jnp.isfinite(c["err"]), c["err"], c["err_prev"])
 
+        kept = state.kept
+        if kept and self._keeps_matrix:
+            c_k = lax.stop_gradient(newton.coefficients(self.integrator, h)[0])
+            kept = (c["aux"], c_k)
         new_state = State(state.t + h, c["q"], c["qd"], c["qdd"], c["lam"], c["history"], dep,
-                          ind, rcond_ref, state.factors)  # fmt: skip
+                          ind, rcond_ref, state.factors, kept)  # fmt: skip
         res_c = _inf_norm(model.constraints(lax.stop_gradient(c["q"]), state.t + h))
         stats = StepStats(c["k"], c["n_inner"], repartitioned, result, err, res_c)
         return new_state, stats
+
+    @property
+    def _keeps_matrix(self) -> bool:
+        return self.outer == "modified_newton" and self.newton_jacobian == "structured"
+
+    def prepare(self, model, state: State) -> State:
+        """`state` ready for a run of steps: modified Newton (structured) keeps its matrix
+        from step to step in `State.kept`, which starts as the factored mass matrix
+        (c_K = 0, so the first step makes the matrix for its step size). Other strategies
+        keep nothing: `state` as it is. A state without `kept` still steps (modified Newton
+        then makes its matrix at the start of every step)."""
+        if not self._keeps_matrix or state.kept:
+            return state
+        zero = jnp.zeros((), state.q.dtype)
+        Cq = kin.constraint_jacobian(model, state.q, state.t)
+        nm = newton.assemble(model, self.linear_solver_for(model), state.t, state.q, state.qd,
+                             state.lam, Cq, zero, zero)  # fmt: skip
+        nm = newton.with_operator(model, nm, state.q, Cq, state.dep, state.ind)
+        return dataclasses.replace(state, kept=(lax.stop_gradient(nm), zero))
 
     # ---- consistent initial conditions --------------------------------------------------------
     def _project(self, model, q0, t0, rank_ok):
