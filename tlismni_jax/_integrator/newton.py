@@ -135,8 +135,29 @@ def _euler_shift_dense(model, q, A):
     return A.at[idx[:, :, None], idx[:, None, :]].add(blocks)
 
 
-def assemble(model, linear_solver, t, q, qd, lam, Cq, c_k, c_d) -> NewtonMatrix:
-    """Form and factor M + K̃ for `linear_solver` ("dense" or "sparse")."""
+def constants(model, linear_solver) -> dict:
+    """What `assemble` and `with_operator` take from the model alone (each mesh's
+    `ANCFMesh.newton_constants`, the dense M where `_operator_applies`): computed once
+    outside the outer loop, and passed in, so that a matrix refreshed inside a conditional
+    branch does not recompute it (XLA moves loop invariants out of loops, not out of
+    conditionals). Measured on the 8-element planar cable: ~25 µs less per refresh."""
+    if linear_solver == "dense":
+        return {}
+    meshes = []
+    for m in model.meshes:
+        mc = m.newton_constants()
+        if _block_applied(m):
+            mc["dense_mass"] = m.mass_matrix()
+        meshes.append(mc)
+    out = dict(meshes=tuple(meshes))
+    if _operator_applies(model):
+        out["mass"] = model.mass_matrix(model.q0)  # constant: meshes alone
+    return out
+
+
+def assemble(model, linear_solver, t, q, qd, lam, Cq, c_k, c_d, consts=None) -> NewtonMatrix:
+    """Form and factor M + K̃ for `linear_solver` ("dense" or "sparse"); `consts` from
+    `constants` (computed here if not given)."""
     if linear_solver == "dense":
         F = _reaction_force(model, t, lam)
         n = q.shape[0]
@@ -152,15 +173,17 @@ def assemble(model, linear_solver, t, q, qd, lam, Cq, c_k, c_d) -> NewtonMatrix:
             w, grad_c = shift
             bodies = bodies + w[:, None, None] * grad_c[:, :, None] * grad_c[:, None, :]
     bands, stiffness = [], []
-    for m in model.meshes:
+    mesh_consts = (consts or constants(model, linear_solver))["meshes"]
+    for m, mc in zip(model.meshes, mesh_consts, strict=True):
         idx = m.index.array.reshape(-1)
         if _block_applied(m):
-            K = banded.to_dense(m.newton_band(q[idx], qd[idx], c_k, c_d, mass=False))
-            A = K + jnp.kron(m.mass_scalar(), jnp.eye(m.element.dim, dtype=K.dtype))
+            K = banded.to_dense(m.newton_band(q[idx], qd[idx], c_k, c_d, mass=False,
+                                              constants=mc))  # fmt: skip
+            A = K + mc["dense_mass"]
             bands.append(jsl.cho_factor(A, lower=True)[0])
             stiffness.append(K)
             continue
-        band = m.newton_band(q[idx], qd[idx], c_k, c_d)
+        band = m.newton_band(q[idx], qd[idx], c_k, c_d, constants=mc)
         if _dense_block(m):
             bands.append(jsl.cho_factor(banded.to_dense(band), lower=True)[0])
         else:
@@ -255,22 +278,24 @@ def _operator_applies(model) -> bool:
             and model.bodies is None and not model.forces)  # fmt: skip
 
 
-def with_operator(model, nm: NewtonMatrix, q, Cq, dep, ind) -> NewtonMatrix:
+def with_operator(model, nm: NewtonMatrix, q, Cq, dep, ind, consts=None) -> NewtonMatrix:
     """`nm` with `operator` = the matrix of r ↦ `kept_correction` where `_operator_applies`
     (else `nm` as it is): the correction is then one matrix–vector product. Made once per
-    kept matrix, with n − m right-hand sides through the same solves; for the 8-element
-    planar cable (n = 36) 6.7 → ~1 µs per correction."""
+    kept matrix as matrix operations: B = ρ(I) (n × (n − m)), M B, the solves with n − m + m
+    right-hand sides, the m × m Schur complement. On the 8-element planar cable (n = 36):
+    ~6 µs per correction saved."""
     if not _operator_applies(model):
         return nm
-    n_ind = ind.shape[0]
-    eye = jnp.eye(n_ind, dtype=q.dtype)
-    rho = jax.vmap(lambda r: _lift(Cq, dep, ind, r), out_axes=1)(eye)  # (n, n − m)
-    rhs = jax.vmap(lambda v: _mass_times(model, q, v), in_axes=1, out_axes=1)(rho)
-    m = Cq.shape[0]
-    X = _solve_matrix(model, nm, jnp.concatenate([rhs, Cq.T], axis=1))
+    n, n_ind, m = Cq.shape[1], ind.shape[0], Cq.shape[0]
+    B = jnp.zeros((n, n_ind), q.dtype).at[ind].set(jnp.eye(n_ind, dtype=q.dtype),
+                                                    unique_indices=True)  # fmt: skip
+    if m:
+        B = B.at[dep].set(small.solve(Cq[:, dep], -Cq[:, ind]), unique_indices=True)
+    M = model.mass_matrix(q) if consts is None else consts["mass"]
+    X = _solve_matrix(model, nm, jnp.concatenate([M @ B, Cq.T], axis=1))
     x, Y = X[:, :n_ind], X[:, n_ind:]
     if m:
-        x = x - Y @ jnp.linalg.solve(Cq @ Y, Cq @ x)
+        x = x - Y @ small.solve(Cq @ Y, Cq @ x)
     return dataclasses.replace(nm, operator=x[ind])
 
 

@@ -417,7 +417,7 @@ class TLISMNI(eqx.Module):
         return q, qd, qdd, lam, history, n_inner, inner_ok, Cq
 
     # ---- the outer loop ------------------------------------------------------------------------
-    def _outer_aux0(self, model, state, h, dep, ind, n_ind):
+    def _outer_aux0(self, model, state, h, dep, ind, n_ind, consts=None):
         """The initial value of what a strategy carries from one outer iteration to the
         next: nothing (fixed point, Newton), Anderson's history, or the kept matrix of
         modified Newton."""
@@ -437,8 +437,8 @@ class TLISMNI(eqx.Module):
         def fresh():
             Cq = kin.constraint_jacobian(model, state.q, state.t)
             nm = newton.assemble(model, self.linear_solver_for(model), state.t, state.q,
-                                 state.qd, state.lam, Cq, c_k, c_d)  # fmt: skip
-            return newton.with_operator(model, nm, state.q, Cq, dep, ind)
+                                 state.qd, state.lam, Cq, c_k, c_d, consts)  # fmt: skip
+            return newton.with_operator(model, nm, state.q, Cq, dep, ind, consts)
 
         if not state.kept:
             return fresh()
@@ -483,13 +483,15 @@ class TLISMNI(eqx.Module):
 
         linear_solver = self.linear_solver_for(model)
         c_k, c_d = newton.coefficients(self.integrator, h)
+        # The matrix's model-only parts, outside the loop (and the refresh's conditional).
+        consts = newton.constants(model, linear_solver) if structured_newton else None
 
         def structured_matrix(out):
             q, qd, _, lam = out[:4]
             nm = newton.assemble(model, linear_solver, state.t + h, q, qd, lam, out[7],
-                                 c_k, c_d)  # fmt: skip
+                                 c_k, c_d, consts)  # fmt: skip
             if self.outer == "modified_newton":
-                nm = newton.with_operator(model, nm, q, out[7], dep, ind)
+                nm = newton.with_operator(model, nm, q, out[7], dep, ind, consts)
             return nm
 
         def structured_step(a, out, nm):
@@ -596,7 +598,7 @@ class TLISMNI(eqx.Module):
             qdd=state.qdd, lam=state.lam, q=state.q, qd=state.qd,
             history=state.history, k=jnp.array(0), n_inner=jnp.array(0), err=inf,
             err_prev=inf, err_prev2=inf, inner_ok=jnp.array(True), finite=jnp.array(True),
-            a=state.qdd[ind], aux=self._outer_aux0(model, state, h, dep, ind, n_ind),
+            a=state.qdd[ind], aux=self._outer_aux0(model, state, h, dep, ind, n_ind, consts),
         )  # fmt: skip
         if structured_newton:
             return lax.while_loop(cond, newton_body, evaluate(init, init["a"]))

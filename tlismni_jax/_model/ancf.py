@@ -524,7 +524,7 @@ class ANCFMesh(eqx.Module):
         return sum(jnp.sum(self._point_weights(e0_el, l, which) * jax.vmap(W)(strains_of(which)))
                    for which, W in self._energy_terms())  # fmt: skip
 
-    def _element_hessians(self, e, e0_el, l):
+    def _element_hessians(self, e, e0_el, l, consts=None):
         """(K_e, D_e): ∂²U_e/∂e² and, with damping, ∂²R_e/∂ė² (else None) of one element.
 
         The strain at a point depends on e only through the point coordinates u = B_g e
@@ -538,14 +538,13 @@ class ANCFMesh(eqx.Module):
         mode through the linear map. Equal to `jax.hessian` of the element energy (tested to
         round-off), at a fraction of its XLA:CPU kernels: on the 8-element planar cable,
         13 against 25 µs per mesh (one pinned CPU)."""
-        size = e.size
         K, D = 0.0, None if self.damping is None else 0.0
         hess = lambda f: jax.vmap(jax.jacfwd(jax.jacfwd(f)))  # noqa: E731
-        for which, W in self._energy_terms():
-            coords = lambda x, which=which: self._point_coordinates(x.reshape(e.shape), l, which)  # noqa: E731
-            u, u0 = coords(e.reshape(-1)), self._point_coordinates(e0_el, l, which)
-            B = jax.jacfwd(coords)(jnp.zeros(size, e.dtype))  # (G, n_u, size)
-            c = self._point_weights(e0_el, l, which)[:, None, None]
+        if consts is None:
+            consts = self._hessian_constants(e, e0_el, l)
+        for (which, W), (B, u0, c) in zip(self._energy_terms(), consts, strict=True):
+            u = self._point_coordinates(e, l, which)
+            c = c[:, None, None]
             K = K + _sandwich(B, c * hess(lambda v, v0, W=W: W(self._point_strain(v, v0)))(u, u0))
             if D is not None:
                 def rate_density(vd, v, v0, W=W):
@@ -553,6 +552,29 @@ class ANCFMesh(eqx.Module):
 
                 D = D + _sandwich(B, c * hess(rate_density)(jnp.zeros_like(u), u, u0))
         return K, (None if D is None else self.damping * D)
+
+    def _hessian_constants(self, e, e0_el, l):
+        """What `_element_hessians` takes from the reference configuration alone, per energy
+        term: B_g (G, n_u, size), u0 (G, n_u) and the point weights c_g (G,)."""
+        out = []
+        for which, _ in self._energy_terms():
+            coords = lambda x, which=which: self._point_coordinates(x.reshape(e.shape), l, which)  # noqa: E731
+            B = jax.jacfwd(coords)(jnp.zeros(e.size, e.dtype))
+            out.append((B, self._point_coordinates(e0_el, l, which),
+                        self._point_weights(e0_el, l, which)))  # fmt: skip
+        return tuple(out)
+
+    def newton_constants(self):
+        """What `newton_band` takes from the model alone (the reference configuration, the
+        element masses), per element: computed outside a loop or a conditional branch that
+        refreshes the matrix, so that it is not recomputed there (XLA moves loop invariants
+        out of loops, not out of conditionals)."""
+        e0 = self._elements(self.e0)
+        lengths = self._element_lengths()
+        terms = jax.vmap(self._hessian_constants)(e0, e0, lengths)
+        eye = jnp.eye(self.element.dim, dtype=e0.dtype)
+        mass = jax.vmap(lambda me: jnp.kron(me, eye))(self.element_mass_scalar())
+        return dict(e0=e0, lengths=lengths, terms=terms, mass=mass)
 
     def strain_energy(self, q_mesh):
         """U = Σ_elements ∫ W dV₀ (vmapped over the elements)."""
@@ -579,7 +601,8 @@ class ANCFMesh(eqx.Module):
         return self.damping * jnp.sum(jax.vmap(one)(el, eld, e0, self._element_lengths()))
 
     # ---- the outer loop's Newton matrix (`_integrator/newton.py`) ------------------------------
-    def newton_band(self, q_mesh, qd_mesh, c_k, c_d, mass=True) -> Float[Array, "n b"]:
+    def newton_band(self, q_mesh, qd_mesh, c_k, c_d, mass=True,
+                    constants=None) -> Float[Array, "n b"]:
         """M + c_K K + c_D D of this mesh in its physical nodal coordinates, in lower band
         storage (half-bandwidth 2·slots·d − 1): element by element, the mass m_e ⊗ I_d, the
         tangent stiffness K_e = ∂²U_e/∂e² and the damping matrix D_e = ∂²R_e/∂ė² (the
@@ -587,20 +610,21 @@ class ANCFMesh(eqx.Module):
         (`_element_hessians`) vmapped over the elements, scattered into the band. The
         damping force's dependence on the positions is left out (it is O(c ė) against K);
         D_e does not depend on the rates, so `qd_mesh` is not read. With `mass=False`, the
-        band of c_K K + c_D D alone."""
+        band of c_K K + c_D D alone. `constants`: `newton_constants()`, computed here if not
+        given."""
         k, d = self.element.slots, self.element.dim
         el = self._elements(self.nodal(q_mesh))
-        e0 = self._elements(self.e0)
-        lengths = self._element_lengths()
+        if constants is None:
+            constants = self.newton_constants()
         size = 2 * k * d
 
-        K, D = jax.vmap(self._element_hessians)(el, e0, lengths)
+        K, D = jax.vmap(self._element_hessians)(el, constants["e0"], constants["lengths"],
+                                                constants["terms"])  # fmt: skip
         A = c_k * K.reshape(-1, size, size)
         if D is not None:
             A = A + c_d * D.reshape(-1, size, size)
         if mass:
-            eye = jnp.eye(d, dtype=A.dtype)
-            A = A + jax.vmap(lambda me: jnp.kron(me, eye))(self.element_mass_scalar())
+            A = A + constants["mass"]
         # Element coordinates → mesh coordinates: node-major, slot, direction.
         conn = self.connectivity.array
         gidx = (conn[:, :, None] * (k * d) + np.arange(k * d)[None, None, :]).reshape(-1, size)
