@@ -88,10 +88,15 @@ class StepStats(eqx.Module):
 
 KEPT_CONTRACTION = 0.05
 """Modified Newton refreshes its kept matrix (at the current iterate) when a correction
-reduced the residual by less than this factor. Measured on the 8-element planar cable (one
-pinned CPU, µs per step, HHT and Newmark): at h = 2.5e-4, 0.25 let the matrix age over
-hundreds of steps (3 → 7 evaluations per step), 0.05 gave 49, 0.01 51–53 and 0.002 120–130
-(a refresh nearly every step); at h = 5e-4 0.05 gave 64–66 against 95–117 for `"newton"`."""
+reduced the residual by less than this factor. On the 8-element planar cable at h = 2.5e-4,
+0.25 let the matrix age over hundreds of steps (3 → 7 evaluations per step). µs per step,
+HHT / Newmark, one pinned CPU:
+
+- 0.02: 98 / 129 at h = 2e-3, 90 / 93 at 1e-3, 53 / 52 at 2.5e-4;
+- 0.05: 98 / 95 at 2e-3, 82 / 81 at 1e-3;
+- 0.1: 95 / 102, 81 / 77, 65 / 60.
+
+`"newton"` takes ~93 at every h (README, stop 24)."""
 
 KEPT_CK_CHANGE = 0.25
 """Modified Newton keeps its matrix from the last step while c_K changed by at most this
