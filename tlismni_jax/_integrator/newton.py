@@ -252,13 +252,19 @@ def _mass_times(model, q, v):
     return out
 
 
+def _no_other_stiffness(model) -> bool:
+    """Whether every stiffness is in the sparse path's matrix (static): meshes alone, no
+    force elements, an affine C (so C_qqᵀλ = 0)."""
+    return model.bodies is None and not model.forces and model.constant_constraint_jacobian
+
+
 def _other_stiffness(model, t, q, qd, lam, c_k, c_d, v):
     """K̃_o v: the stiffness of every force the sparse path's matrix leaves out (all but the
     meshes' elastic and damping forces: the rigid bodies' forces, force elements, the
     joints' curvature C_qqᵀλ), one forward-mode product; exactly zero, and skipped, for a
     model of meshes alone with an affine C and no force elements (gravity is linear in the
     nodal coordinates)."""
-    if model.bodies is None and not model.forces and model.constant_constraint_jacobian:
+    if _no_other_stiffness(model):
         return jnp.zeros_like(v)
     internal = (False,) * len(model.meshes) if model.meshes else None
     F = _reaction_force(model, t, lam, internal)
@@ -274,8 +280,7 @@ def _operator_applies(model) -> bool:
     """Whether modified Newton's correction is a constant linear map of r while its matrix is
     kept: C_q constant (so B is), no stiffness outside the matrix (`_other_stiffness` zero),
     and a system small enough for an (n − m) × (n − m) matrix."""
-    return (model.n_coordinates <= OPERATOR_MAX and model.constant_constraint_jacobian
-            and model.bodies is None and not model.forces)  # fmt: skip
+    return model.n_coordinates <= OPERATOR_MAX and _no_other_stiffness(model)
 
 
 def with_operator(model, nm: NewtonMatrix, q, Cq, dep, ind, consts=None) -> NewtonMatrix:

@@ -96,7 +96,7 @@ HHT / Newmark, one pinned CPU:
 - 0.05: 98 / 95 at 2e-3, 82 / 81 at 1e-3;
 - 0.1: 95 / 102, 81 / 77, 65 / 60.
 
-`"newton"` takes ~93 at every h (README, stop 24)."""
+`"newton"` takes 93–100 at every h (README, stop 24)."""
 
 KEPT_CK_CHANGE = 0.25
 """Modified Newton keeps its matrix from the last step while c_K changed by at most this
@@ -502,8 +502,9 @@ class TLISMNI(eqx.Module):
         def structured_step(a, out, nm):
             """a + Δ_i: the Newton correction with the matrix `nm` (`newton.correction`)."""
             q, qd, _, lam = out[:4]
-            # Newton's matrix is at this iterate, so its element blocks are K̃ here and can
-            # apply it; modified Newton's kept matrix is not, and K̃ρ stays exact.
+            # Modified Newton's matrix may be stale: its correction solves for Mρ − K̃_oρ,
+            # whose contraction is the staleness alone. Newton's matrix is at this iterate,
+            # so its element blocks are K̃ here and can apply it.
             if self.outer == "modified_newton":
                 return a + newton.kept_correction(model, nm, state.t + h, q, qd, lam, out[7],
                                                   dep, ind, out[2][ind] - a, c_k, c_d)  # fmt: skip
