@@ -98,6 +98,14 @@ HHT / Newmark, one pinned CPU:
 
 `"newton"` takes 93–100 at every h (README, stop 24)."""
 
+KEPT_FIRST_CONTRACTION = 0.3
+"""The same test for a step's first correction, from the last step's accelerations q̈_n:
+that one is limited by the nonlinearity over the step as well (a fresh matrix reduces the
+residual only 58× at h = 2e-3 on the 8-element cable, a kept one 6.5×), so refreshing after
+it pays only when it was far off. µs per step, HHT / Newmark, pinned, against 0.05 for it
+too: 97 / 94 against 102 / 104 at 2e-3, 72 / 69 against 85 / 84 at 1e-3, level (±3) at
+5e-4 and 2.5e-4 (5.6–5.9 evaluations per step against 4.7–5.5 there)."""
+
 KEPT_CK_CHANGE = 0.25
 """Modified Newton keeps its matrix from the last step while c_K changed by at most this
 fraction (an adaptive step size): see `TLISMNI._outer_aux0`."""
@@ -221,7 +229,8 @@ class TLISMNI(eqx.Module):
           iteration (n − m directions, a dense (n − m) solve): for small systems.
         - `"modified_newton"`: as `"newton"`, with the matrix (and its factorization) kept
           from iteration to iteration and from step to step (section 5, item 1) while the
-          iteration contracts at least 20× per correction (`KEPT_CONTRACTION`) and the
+          iteration contracts at least 20× per correction (`KEPT_CONTRACTION`; 3.3× for a
+          step's first, `KEPT_FIRST_CONTRACTION`) and the
           step size stays within 25 % in c_K (`KEPT_CK_CHANGE`), refreshed at the current
           iterate when not: linear convergence, much cheaper iterations (back substitution;
           for a small mesh with affine constraints one matrix–vector product,
@@ -230,10 +239,10 @@ class TLISMNI(eqx.Module):
           `simulate_adaptive`, `sweep` and `simulate_to_disk` (`TLISMNI.prepare`); a bare
           `step` on a state without `kept` makes the matrix at the step's start. Measured on
           the 8-element planar cable (`benchmarks/peers/interleaved.py`): at h ≤ 5e-4 it is
-          the fastest strategy (4–5 evaluations per step against Newton's 3, at a fraction
-          of the cost each); at h = 2e-3, where the first correction from q̈_n is poor with
-          a stale matrix, `"newton"` is as fast. (With `"iteration"`, G_a from the step's
-          first iteration, kept within the step.)
+          the fastest strategy (5–6 evaluations per step against Newton's 3, at a fraction
+          of the cost each), and at 1e-3 and 2e-3 faster than `"newton"` by 1.3× and
+          1.05×. (With `"iteration"`, G_a from the step's first iteration, kept within the
+          step.)
     - `anderson_depth`: how many past iterates Anderson mixing uses.
     - `newton_jacobian`: `"structured"` or `"iteration"` (see `outer`).
     - `stall_factor`: how far above the tolerance an iteration that has stopped improving
@@ -554,7 +563,9 @@ class TLISMNI(eqx.Module):
             out = (c["q"], c["qd"], c["qdd"], c["lam"], None, None, None, c["Cq"])
             if self.outer == "newton":
                 return structured_step(c["a"], out, structured_matrix(out)), c["aux"]
-            slow = (c["k"] >= 2) & ~(c["err"] <= KEPT_CONTRACTION * c["err_prev"])
+            # (c["k"] == 2: the step's first correction, from q̈_n, has just been tested)
+            theta = jnp.where(c["k"] == 2, KEPT_FIRST_CONTRACTION, KEPT_CONTRACTION)
+            slow = (c["k"] >= 2) & ~(c["err"] <= theta * c["err_prev"])
             nm = lax.cond(slow, lambda: structured_matrix(out), lambda: c["aux"])
             return structured_step(c["a"], out, nm), nm
 
