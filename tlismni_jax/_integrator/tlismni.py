@@ -241,8 +241,8 @@ class TLISMNI(eqx.Module):
           the 8-element planar cable (`benchmarks/peers/interleaved.py`): at h ≤ 5e-4 it is
           the fastest strategy (5–6 evaluations per step against Newton's 3, at a fraction
           of the cost each), and at 1e-3 and 2e-3 faster than `"newton"` by 1.3× and
-          1.05×. (With `"iteration"`, G_a from the step's first iteration, kept within the
-          step.)
+          1.03–1.07× (two runs). (With `"iteration"`, G_a from the step's first
+          iteration, kept within the step.)
     - `anderson_depth`: how many past iterates Anderson mixing uses.
     - `newton_jacobian`: `"structured"` or `"iteration"` (see `outer`).
     - `stall_factor`: how far above the tolerance an iteration that has stopped improving
