@@ -90,7 +90,8 @@ KEPT_CONTRACTION = 0.05
 """Modified Newton refreshes its kept matrix (at the current iterate) when a correction
 reduced the residual by less than this factor. On the 8-element planar cable at h = 2.5e-4,
 0.25 let the matrix age over hundreds of steps (3 → 7 evaluations per step). µs per step,
-HHT / Newmark, one pinned CPU:
+HHT / Newmark, one pinned CPU, this threshold for every correction (before
+`KEPT_FIRST_CONTRACTION`):
 
 - 0.02: 98 / 129 at h = 2e-3, 90 / 93 at 1e-3, 53 / 52 at 2.5e-4;
 - 0.05: 98 / 95 at 2e-3, 82 / 81 at 1e-3;
