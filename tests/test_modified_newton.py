@@ -139,3 +139,21 @@ def test_modified_newton_to_disk_is_the_unchunked_run(cable, tmp_path):
     sol = tj.simulate_to_disk(cable, solver, 0.0, STEPS * DT, DT, directory=tmp_path,
                               chunk_steps=STEPS // 2, progress=False)  # fmt: skip
     np.testing.assert_allclose(sol.q, ref.q, rtol=0, atol=1e-13)
+
+
+def test_gradient_through_the_kept_matrix_matches_finite_differences():
+    """Reverse mode through 80 modified-Newton steps (the kept matrix rides in the state,
+    with no tangent; the loops differentiate implicitly at their converged points): d(tip
+    y at 0.02 s)/d(E scale) against a central difference at step 1e-4, whose truncation
+    error is ~5e-10 relative (measured 5.7e-8 at step 1e-3, as h²); measured 5e-10."""
+    solver = tj.TLISMNI(outer="modified_newton", rtol=1e-12, atol=1e-12)
+
+    def tip_y(s):
+        model = tj.scenes.flexible_pendulum(n_elements=3, element="planar_cable", young=2e7 * s)
+        sol = tj.simulate(model, solver, 0.0, 80 * DT, DT, saveat=tj.SaveAt(every=80))
+        return tj.beam_position(model, sol, xi=1.0)[-1, 1]
+
+    g = float(jax.jit(jax.grad(tip_y))(1.0))
+    f = jax.jit(tip_y)
+    fd = (float(f(1.0 + 1e-4)) - float(f(1.0 - 1e-4))) / 2e-4
+    assert abs(g - fd) <= 1e-7 * abs(fd), (g, fd)

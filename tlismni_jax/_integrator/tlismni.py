@@ -949,7 +949,8 @@ def _outer_loop_jvp(primals, tangents, *, solver):
     model, state, h, dep, ind = primals
     c = solver._outer_loop(model, state, h, dep, ind)
     floats = ("q", "qd", "qdd", "lam", "history")
-    none = {k: None for k in c}
+    # (per leaf: modified Newton's kept matrix is a pytree, whose tangent is None leaf by leaf)
+    none = {k: jax.tree.map(lambda _: None, v) for k, v in c.items()}
     if implicit.all_none(tangents):
         return c, none
 
