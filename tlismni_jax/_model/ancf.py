@@ -541,7 +541,7 @@ class ANCFMesh(eqx.Module):
         K, D = 0.0, None if self.damping is None else 0.0
         hess = lambda f: jax.vmap(jax.jacfwd(jax.jacfwd(f)))  # noqa: E731
         if consts is None:
-            consts = self._hessian_constants(e, e0_el, l)
+            consts = self._hessian_constants(e0_el, l)
         for (which, W), (B, u0, c) in zip(self._energy_terms(), consts, strict=True):
             u = self._point_coordinates(e, l, which)
             c = c[:, None, None]
@@ -553,13 +553,14 @@ class ANCFMesh(eqx.Module):
                 D = D + _sandwich(B, c * hess(rate_density)(jnp.zeros_like(u), u, u0))
         return K, (None if D is None else self.damping * D)
 
-    def _hessian_constants(self, e, e0_el, l):
+    def _hessian_constants(self, e0_el, l):
         """What `_element_hessians` takes from the reference configuration alone, per energy
         term: B_g (G, n_u, size), u0 (G, n_u) and the point weights c_g (G,)."""
         out = []
         for which, _ in self._energy_terms():
-            coords = lambda x, which=which: self._point_coordinates(x.reshape(e.shape), l, which)  # noqa: E731
-            B = jax.jacfwd(coords)(jnp.zeros(e.size, e.dtype))
+            coords = lambda x, which=which: self._point_coordinates(x.reshape(e0_el.shape), l,  # noqa: E731
+                                                                    which)  # fmt: skip
+            B = jax.jacfwd(coords)(jnp.zeros(e0_el.size, e0_el.dtype))
             out.append((B, self._point_coordinates(e0_el, l, which),
                         self._point_weights(e0_el, l, which)))  # fmt: skip
         return tuple(out)
@@ -571,7 +572,7 @@ class ANCFMesh(eqx.Module):
         out of loops, not out of conditionals)."""
         e0 = self._elements(self.e0)
         lengths = self._element_lengths()
-        terms = jax.vmap(self._hessian_constants)(e0, e0, lengths)
+        terms = jax.vmap(self._hessian_constants)(e0, lengths)
         eye = jnp.eye(self.element.dim, dtype=e0.dtype)
         mass = jax.vmap(lambda me: jnp.kron(me, eye))(self.element_mass_scalar())
         return dict(e0=e0, lengths=lengths, terms=terms, mass=mass)
