@@ -39,6 +39,7 @@ from helpers import central_difference_gradient, timoshenko_cantilever_frequenci
 
 import tlismni_jax as tj
 from tlismni_jax._linalg import banded
+from tlismni_jax._model.ancf import POINT_MAP_MAX
 
 jax.config.update("jax_enable_x64", True)
 
@@ -323,6 +324,75 @@ def test_element_hessians_equal_the_autodiff_hessian_of_the_energy(kind, remedy)
         scale = np.max(np.abs(ref))
         assert scale > 0
         np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-13 * scale)
+
+
+@pytest.mark.parametrize("kind,remedy,cholesky", [
+    ("beam", None, False),  # 3-D continuum, two energy terms (the centreline remedy)
+    ("cable", None, False), ("planar_cable", None, False)])  # fmt: skip
+def test_point_maps_give_the_element_by_element_forces_and_matrix(kind, remedy, cholesky):
+    """`Model.precompute` changes how a small mesh's strains are evaluated (every point's
+    coordinates at once, u = G q: `ANCFMesh.precompute`), not what. At a random deformed
+    state (reference + 1e-2 random, random rates) the elastic, damping and gravity forces,
+    the Newton matrix block c_K K + c_D D and the gradient of a force with respect to Young's
+    modulus and the section width (G is a function of the geometry; planar cable) equal the
+    element-by-element forms. The same sums in another order: measured ≤ 1.1e-14 of the largest entry;
+    bound 1e-12. (Cholesky coordinates: `test_cholesky_run_matches_physical_run`.)"""
+    d = _dim(kind)
+    b = tj.ModelBuilder(dim=d)
+    w, h = _free_section(kind)
+    b.add_beam("bar", element=kind, start=FREE_START[:d], direction=FREE_DIRECTION[:d],
+               damping=1e-3, poisson_remedy=remedy, cholesky=cholesky,
+               **{**FREE, "width": w, "height": h})  # fmt: skip
+    model = b.build(project=False)
+    pre = model.precompute()
+    assert pre.meshes[0].point_maps is not None and model.meshes[0].point_maps is None
+    assert pre.precompute().meshes[0].point_maps[0][0] is pre.meshes[0].point_maps[0][0]
+    rng = np.random.default_rng(5)
+    n = model.n_coordinates
+    q = jnp.asarray(np.asarray(model.q0) + 1e-2 * rng.standard_normal(n))
+    qd = jnp.asarray(rng.standard_normal(n))
+    v = jnp.asarray(rng.standard_normal(n))
+
+    def close(ours, ref):
+        scale = np.max(np.abs(ref))
+        assert scale > 0
+        np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-12 * scale)
+
+    @eqx.filter_jit
+    def forces_and_matrix(m):
+        return (m.generalized_forces(jnp.zeros(()), q, qd),
+                m.meshes[0].newton_dense(q, 1e-6, 1e-3))  # fmt: skip
+
+    for ours, ref in zip(forces_and_matrix(pre), forces_and_matrix(model), strict=True):
+        close(ours, ref)
+    if kind != "planar_cable" or cholesky:
+        return  # (the gradient once: it compiles for ~10 s)
+
+    @eqx.filter_jit
+    def grad_of_force(params, precompute):
+        def f(p):
+            m = eqx.tree_at(lambda m: (m.meshes[0].young, m.meshes[0].width), model,
+                            (p[0], p[1]))  # fmt: skip
+            m = m.precompute() if precompute else m
+            return m.generalized_forces(jnp.zeros(()), q, qd) @ v
+
+        return jax.grad(f)(params)
+
+    params = jnp.array([FREE["young"], w])
+    g_pre, g_ref = grad_of_force(params, True), grad_of_force(params, False)
+    assert np.all(np.abs(np.asarray(g_ref)) > 0)
+    np.testing.assert_allclose(g_pre, g_ref, rtol=1e-12)
+
+
+def test_large_meshes_keep_the_element_by_element_forms():
+    """A mesh of more than `POINT_MAP_MAX` coordinates gets no dense point map (it would
+    grow as n²)."""
+    b = tj.ModelBuilder(dim=2)
+    b.add_beam("bar", element="planar_cable", start=(0.0, 0.0), direction=(1.0, 0.0),
+               **{**FREE, "n_elements": 16})  # 17 nodes × 4 = 68 coordinates
+    model = b.build(project=False)
+    assert model.n_coordinates > POINT_MAP_MAX
+    assert model.precompute().meshes[0].point_maps is None
 
 
 # ---- 3. cantilever statics -----------------------------------------------------------------------

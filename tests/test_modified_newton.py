@@ -104,6 +104,7 @@ def test_modified_newton_keeps_its_matrix_and_solves_the_same_steps(cable):
     nm, c_k = sol.final_state.kept
     assert float(c_k) == pytest.approx(float(newton.coefficients(solver.integrator, DT)[0]))
     assert nm.operator is not None and nm.operator.shape == (cable.n_dof,) * 2
+    assert nm.bands == () and nm.stiffness == ()  # the operator alone is carried
     # Kept from step to step, the matrix makes more evaluations per step than Newton's
     # fresh one (measured 3 → 4–5 on the 8-element cable), never a failure.
     assert float(jnp.mean(sol.outer_iterations)) < 8

@@ -70,6 +70,7 @@ def _error_norm(beta, h, old: State, new: State, rtol, atol):
 @eqx.filter_jit
 def _integrate_adaptive(model, solver, state0, ts, rtol, atol, dt0, dt_min, max_steps: int):
     dtype = state0.q.dtype
+    model = model.precompute()  # outside the time loop (`Model.precompute`)
     state0 = solver.prepare(model, state0)
     beta = solver.integrator.beta
     S = ts.shape[0]

@@ -236,6 +236,7 @@ def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
     with `checkpoint`, the time loop is checkpointed every `checkpoint` steps (`_scan`)."""
     dtype = state0.q.dtype
     nan = jnp.array(jnp.nan, dtype)
+    model = model.precompute()  # outside the time loop (`Model.precompute`)
     state0 = solver.prepare(model, state0)
     carry = _Carry(state0, RESULTS.successful, jnp.array(-1), nan, nan, jnp.array(0))
     dt, last_dt = jnp.asarray(dt, dtype), jnp.asarray(last_dt, dtype)

@@ -235,6 +235,7 @@ def _store(buf_q, buf_qd, hit, q, qd):
 
 @eqx.filter_jit
 def _solve_fixed(model, tl, state0, h, n_steps: int, k: int, ts, save_index):
+    model = model.precompute()  # outside the time loop (`Model.precompute`)
     dep, ind = state0.dep, state0.ind
     dtype = state0.q.dtype
     t0 = state0.t
@@ -373,6 +374,7 @@ def _start_step(y, f, rtol, atol):
 @eqx.filter_jit
 def _solve_adaptive(model, tl, state0, t1, h0, rtol, atol, K: int, max_steps: int, ts,
                     repartition: str = "never"):  # fmt: skip
+    model = model.precompute()  # outside the time loop (`Model.precompute`)
     # One `_evaluate_full` per loop iteration (predictor, corrector or the completion of a
     # save time, by `stage`): XLA compiles each call site of the model's functions apart, so
     # one site instead of three (predictor, corrector, and the completions at the saved

@@ -111,6 +111,7 @@ def _vector_field(treedef, static, tl):
 def _solve(model, tl, state0, solver, t0, t1, dt0, ts, stepsize_controller, adjoint,
            max_steps: int, throw: bool):  # fmt: skip
     dep, ind = state0.dep, state0.ind
+    model = model.precompute()  # outside the solver's loop (`Model.precompute`)
     dynamic, static = eqx.partition(model, eqx.is_array)
     leaves, treedef = jax.tree_util.tree_flatten(dynamic)
     args = (tuple(leaves), dep, ind)

@@ -41,8 +41,6 @@ The 3-D bodies' Euler-parameter blocks are shifted by their normalization rows a
 
 from __future__ import annotations
 
-import dataclasses
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -145,8 +143,8 @@ def constants(model, linear_solver) -> dict:
         return {}
     meshes = []
     for m in model.meshes:
-        mc = m.newton_constants()
-        if _block_applied(m):
+        mc = {} if m.point_maps is not None and not m.cholesky else m.newton_constants()
+        if _dense_block(m):
             mc["dense_mass"] = m.mass_matrix()
         meshes.append(mc)
     out = dict(meshes=tuple(meshes))
@@ -176,18 +174,12 @@ def assemble(model, linear_solver, t, q, qd, lam, Cq, c_k, c_d, consts=None) -> 
     mesh_consts = (consts or constants(model, linear_solver))["meshes"]
     for m, mc in zip(model.meshes, mesh_consts, strict=True):
         idx = m.index.array.reshape(-1)
-        if _block_applied(m):
-            K = banded.to_dense(m.newton_band(q[idx], qd[idx], c_k, c_d, mass=False,
-                                              constants=mc))  # fmt: skip
-            A = K + mc["dense_mass"]
-            bands.append(jsl.cho_factor(A, lower=True)[0])
-            stiffness.append(K)
-            continue
-        band = m.newton_band(q[idx], qd[idx], c_k, c_d, constants=mc)
         if _dense_block(m):
-            bands.append(jsl.cho_factor(banded.to_dense(band), lower=True)[0])
-        else:
-            bands.append(banded.cholesky(band))
+            K = m.newton_dense(q[idx], c_k, c_d, constants=mc)
+            bands.append(jsl.cho_factor(K + mc["dense_mass"], lower=True)[0])
+            stiffness.append(K if _block_applied(m) else None)
+            continue
+        bands.append(banded.cholesky(m.newton_band(q[idx], qd[idx], c_k, c_d, constants=mc)))
         stiffness.append(None)
     return NewtonMatrix(bodies=bodies, bands=tuple(bands), stiffness=tuple(stiffness))
 
@@ -301,7 +293,9 @@ def with_operator(model, nm: NewtonMatrix, q, Cq, dep, ind, consts=None) -> Newt
     x, Y = X[:, :n_ind], X[:, n_ind:]
     if m:
         x = x - Y @ small.solve(Cq @ Y, Cq @ x)
-    return dataclasses.replace(nm, operator=x[ind])
+    # The operator is all a kept correction reads: the factor is not carried along (the
+    # outer and time loops copy what they carry).
+    return NewtonMatrix(operator=x[ind])
 
 
 def kept_correction(model, nm: NewtonMatrix, t, q, qd, lam, Cq, dep, ind, r, c_k, c_d):

@@ -45,6 +45,7 @@ Everything per element is written for one element and `jax.vmap`ped over the mes
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import ClassVar
 
@@ -56,6 +57,11 @@ from jaxtyping import Array, Float
 
 from .._linalg import banded, small
 from .._misc import Index, take_rows
+
+POINT_MAP_MAX = 64
+"""Meshes of at most this many coordinates evaluate their strains from one dense point map
+(`ANCFMesh.precompute`): a (points · n_u) × n matrix, so its size grows as n², and larger
+meshes go element by element."""
 
 # ---- shape functions ---------------------------------------------------------------------------
 
@@ -214,6 +220,33 @@ def _sandwich(B, H):
     return B.reshape(-1, B.shape[2]).T @ T.reshape(-1, B.shape[2])
 
 
+def _mapped(G, u0, q_ref, q):
+    """u = u0 + G (q − q_ref): the point coordinates from the displacement, so that u = u0
+    exactly in the reference configuration, as element by element (where u and u0 come from
+    the same arithmetic). From G q directly, the two differ by round-off there, and the axial
+    strain's cancellation |r_x|² − |r₀ₓ|² turns that into a force noise of E A ε_mach: q̈
+    off by 1e-2 relative in float32 on the 4-element cable, against 2e-6 this way."""
+    return u0 + G @ (q - q_ref)
+
+
+def _hess(f):
+    return jax.vmap(jax.jacfwd(jax.jacfwd(f)))
+
+
+def _point_hessians(strain, W, u, u0):
+    """∂²W(s(u))/∂u² at each point (G, n_u, n_u), by forward-over-forward mode."""
+    return _hess(lambda v, v0: W(strain(v, v0)))(u, u0)
+
+
+def _rate_hessians(strain, W, u, u0):
+    """∂²W(ṡ)/∂u̇² at each point, ṡ = (∂s/∂u) u̇ (W is a quadratic form in ṡ, so this does not
+    depend on u̇)."""
+    def rate_density(vd, v, v0):
+        return W(jax.jvp(lambda x: strain(x, v0), (v,), (vd,))[1])
+
+    return _hess(rate_density)(jnp.zeros_like(u), u, u0)
+
+
 def lame(young, nu, plane_stress):
     """Lamé constants (λ, μ); plane stress λ* = Eν/(1 − ν²) for planar continua."""
     mu = young / (2 * (1 + nu))
@@ -259,6 +292,12 @@ class ANCFMesh(eqx.Module):
     quadrature: tuple[int, ...] = eqx.field(static=True)
     poisson_remedy: str = eqx.field(static=True)
     cholesky: bool = eqx.field(static=True)
+    point_maps: tuple | None = None
+    """Per energy term, (G, u0, c, B, q_ref): the point coordinates' linear map u = G q_mesh
+    at every quadrature point of the mesh (`(points, n_u, n)`), their reference values
+    `(points, n_u)`, the point weights `(points,)`, each element's block of G (`(elements,
+    points per element, n_u, 2·slots·d)`) and the reference q_mesh; set by `precompute`
+    (small meshes, inside a compiled run), else None."""
 
     # ---- sizes ---------------------------------------------------------------------------
     @property
@@ -539,18 +578,14 @@ class ANCFMesh(eqx.Module):
         round-off), at a fraction of its XLA:CPU kernels: on the 8-element planar cable,
         13 against 25 µs per mesh (one pinned CPU)."""
         K, D = 0.0, None if self.damping is None else 0.0
-        hess = lambda f: jax.vmap(jax.jacfwd(jax.jacfwd(f)))  # noqa: E731
         if consts is None:
             consts = self._hessian_constants(e0_el, l)
         for (which, W), (B, u0, c) in zip(self._energy_terms(), consts, strict=True):
             u = self._point_coordinates(e, l, which)
             c = c[:, None, None]
-            K = K + _sandwich(B, c * hess(lambda v, v0, W=W: W(self._point_strain(v, v0)))(u, u0))
+            K = K + _sandwich(B, c * _point_hessians(self._point_strain, W, u, u0))
             if D is not None:
-                def rate_density(vd, v, v0, W=W):
-                    return W(jax.jvp(lambda x: self._point_strain(x, v0), (v,), (vd,))[1])
-
-                D = D + _sandwich(B, c * hess(rate_density)(jnp.zeros_like(u), u, u0))
+                D = D + _sandwich(B, c * _rate_hessians(self._point_strain, W, u, u0))
         return K, (None if D is None else self.damping * D)
 
     def _hessian_constants(self, e0_el, l):
@@ -577,8 +612,95 @@ class ANCFMesh(eqx.Module):
         mass = jax.vmap(lambda me: jnp.kron(me, eye))(self.element_mass_scalar())
         return dict(e0=e0, lengths=lengths, terms=terms, mass=mass)
 
+    # ---- the dense point map of a small mesh ----------------------------------------------------
+    def _all_point_coordinates(self, q_mesh, which):
+        """u at every point of the rule over the mesh, (elements · points, n_u)."""
+        el = self._elements(self.nodal(q_mesh))
+        u = jax.vmap(lambda e, l: self._point_coordinates(e, l, which))(el,
+                                                                        self._element_lengths())
+        return u.reshape(-1, u.shape[-1])
+
+    def precompute(self) -> ANCFMesh:
+        """This mesh with `point_maps` computed, if it has at most `POINT_MAP_MAX`
+        coordinates (else itself). The strain at a point depends on q only through the point
+        coordinates u, linear in q (`_point_coordinates`), so for a small mesh u at all its
+        points is one product u = G q, and the elastic and damping forces (by autodiff of
+        the energy, as ever) are then a product, the point densities' gradients, and the
+        transposed product. On the 8-element planar cable: 12 XLA:CPU kernels against 25
+        element by element, 2.5 against 5.4 µs (one pinned CPU). G depends on the reference
+        geometry, so it is computed from the model's parameters (differentiably) once per
+        compiled run, outside the time loop: `tlismni_jax.simulate` and the other drivers
+        call `Model.precompute`; a mesh edited afterwards needs it called again."""
+        if self.n_coordinates > POINT_MAP_MAX or self.point_maps is not None:
+            return self
+        zero = jnp.zeros(self.n_coordinates, self.e0.dtype)
+        q_ref = self.from_nodal(self.e0)
+        e0, lengths = self._elements(self.e0), self._element_lengths()
+        maps = []
+        for which, _ in self._energy_terms():
+            G = jax.jacfwd(lambda x, which=which: self._all_point_coordinates(x, which))(zero)
+            c = jax.vmap(lambda e, l, which=which: self._point_weights(e, l, which))(e0, lengths)
+            # each element's block of G: its points' rows, its coordinates' columns
+            B = jax.vmap(lambda Ge, idx: Ge[:, :, idx])(
+                G.reshape(lengths.shape[0], -1, *G.shape[1:]), self._element_dofs())
+            maps.append((G, self._all_point_coordinates(q_ref, which), c.reshape(-1), B,
+                         q_ref))
+        return dataclasses.replace(self, point_maps=tuple(maps))
+
+    def _dense_energy(self, q_mesh, qd_mesh=None):
+        """Σ over the terms of Σ_p c_p W(s_p) with u = G q (`point_maps`), or with
+        qd_mesh the dissipation's Σ_p c_p W(ṡ_p), ṡ = (∂s/∂u) G q̇ (the damping factor
+        apart)."""
+        total = 0.0
+        for (_, W), (G, u0, c, _, q_ref) in zip(self._energy_terms(), self.point_maps,
+                                                strict=True):  # fmt: skip
+            u = _mapped(G, u0, q_ref, q_mesh)
+            if qd_mesh is None:
+                dens = jax.vmap(lambda v, v0, W=W: W(self._point_strain(v, v0)))(u, u0)
+            else:
+                def rate(v, vd, v0, W=W):
+                    return W(jax.jvp(lambda x: self._point_strain(x, v0), (v,), (vd,))[1])
+
+                dens = jax.vmap(rate)(u, G @ qd_mesh, u0)
+            total = total + jnp.sum(c * dens)
+        return total
+
+    def newton_dense(self, q_mesh, c_k, c_d, constants=None) -> Float[Array, "n n"]:
+        """c_K K + c_D D of this mesh as a dense n × n matrix (no mass): with `point_maps`,
+        K = Σ_p c_p G_pᵀ (∂²W/∂u²) G_p over all the mesh's points at once (one product, no
+        scatter), likewise D; else (or in Cholesky coordinates, whose maps are of p, while
+        this matrix is of the physical e) the band of `newton_band`, expanded."""
+        if self.point_maps is None or self.cholesky:
+            return banded.to_dense(self.newton_band(q_mesh, None, c_k, c_d, mass=False,
+                                                    constants=constants))  # fmt: skip
+        Ke, dofs = 0.0, self._element_dofs()
+        for (_, W), (G, u0, c, B, q_ref) in zip(self._energy_terms(), self.point_maps,
+                                                strict=True):  # fmt: skip
+            u = _mapped(G, u0, q_ref, q_mesh)
+            H = c_k * _point_hessians(self._point_strain, W, u, u0)
+            if self.damping is not None:
+                H = H + (c_d * self.damping) * _rate_hessians(self._point_strain, W, u, u0)
+            # Element by element: a point's row of G is nonzero on its element's coordinates
+            # only, and the dense product Gᵀ H G would cost (n / element size)² as many flops
+            # (8-element planar cable: 12.7 against 4.7 µs with the scatter below).
+            Ke = Ke + jax.vmap(_sandwich)(B, (c[:, None, None] * H).reshape(B.shape[0], -1,
+                                                                           *H.shape[1:]))
+        n = self.n_coordinates
+        return jnp.zeros((n, n), Ke.dtype).at[dofs[:, :, None], dofs[:, None, :]].add(Ke)
+
+    def _element_dofs(self) -> np.ndarray:
+        """The mesh coordinates of each element's coordinates (static): (elements, 2·slots·d),
+        node-major, slot, direction."""
+        k, d = self.element.slots, self.element.dim
+        conn = self.connectivity.array
+        return (conn[:, :, None] * (k * d) + np.arange(k * d)[None, None, :]).reshape(
+            conn.shape[0], -1)
+
     def strain_energy(self, q_mesh):
-        """U = Σ_elements ∫ W dV₀ (vmapped over the elements)."""
+        """U = Σ_elements ∫ W dV₀ (vmapped over the elements; by the point map where
+        `point_maps` is set)."""
+        if self.point_maps is not None:
+            return self._dense_energy(q_mesh)
         el = self._elements(self.nodal(q_mesh))
         e0 = self._elements(self.e0)
 
@@ -589,6 +711,8 @@ class ANCFMesh(eqx.Module):
 
     def dissipation(self, q_mesh, qd_mesh):
         """Kelvin–Voigt dissipation function R = c ∫ W(Ė) dV₀; damping forces are −∂R/∂q̇."""
+        if self.point_maps is not None:
+            return self.damping * self._dense_energy(q_mesh, qd_mesh)
         el = self._elements(self.nodal(q_mesh))
         eld = self._elements(self.nodal(qd_mesh))
         e0 = self._elements(self.e0)
@@ -628,7 +752,7 @@ class ANCFMesh(eqx.Module):
             A = A + constants["mass"]
         # Element coordinates → mesh coordinates: node-major, slot, direction.
         conn = self.connectivity.array
-        gidx = (conn[:, :, None] * (k * d) + np.arange(k * d)[None, None, :]).reshape(-1, size)
+        gidx = self._element_dofs()
         rows = np.broadcast_to(gidx[:, :, None], (conn.shape[0], size, size))
         offsets = rows - gidx[:, None, :]
         lower = offsets >= 0

@@ -51,6 +51,18 @@ class Model(eqx.Module):
     the multipliers λ then belong to the kept equations (`constraint_names`), and
     `full_multipliers` gives the dropped ones λ = 0."""
 
+    def precompute(self) -> Model:
+        """This model with what its force evaluations take from the parameters alone computed
+        once (`ANCFMesh.precompute`: the dense point maps of small meshes). The drivers
+        (`simulate`, `simulate_adaptive`, `sweep`, `simulate_to_disk`, the baselines) call it
+        inside their compiled programs, outside the time loop, where XLA would not hoist it
+        (a loop invariant larger than its inputs). Differentiable: the cached arrays are
+        functions of the parameters. The result is for the run at hand: edit the original
+        model, not this one."""
+        if not self.meshes:
+            return self
+        return eqx.tree_at(lambda m: m.meshes, self, tuple(m.precompute() for m in self.meshes))
+
     # ---- sizes and names -------------------------------------------------------------------
     @property
     def n_coordinates(self) -> int:
