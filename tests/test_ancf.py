@@ -335,8 +335,9 @@ def test_point_maps_give_the_element_by_element_forces_and_matrix(kind, remedy, 
     state (reference + 1e-2 random, random rates) the elastic, damping and gravity forces,
     the Newton matrix block c_K K + c_D D and the gradient of a force with respect to Young's
     modulus and the section width (G is a function of the geometry; planar cable) equal the
-    element-by-element forms. The same sums in another order: measured ≤ 1.1e-14 of the largest entry;
-    bound 1e-12. (Cholesky coordinates: `test_cholesky_run_matches_physical_run`.)"""
+    element-by-element forms. The same sums in another order: measured ≤ 1.1e-14 of the
+    largest entry; bound 1e-12. (Cholesky coordinates: `test_cholesky_run_matches_physical_run`
+    and `test_float32_pendulum` run through the point maps too.)"""
     d = _dim(kind)
     b = tj.ModelBuilder(dim=d)
     w, h = _free_section(kind)

@@ -40,7 +40,11 @@ Cholesky coordinates (section 5, item 2): with the mesh's scalar mass matrix m =
 coordinates p = (Lᵀ ⊗ I_d) e have the identity mass matrix. A mesh with `cholesky=True` stores
 p in q; `physical` maps back (a triangular solve).
 
-Everything per element is written for one element and `jax.vmap`ped over the mesh.
+Everything per element is written for one element and `jax.vmap`ped over the mesh. A small
+mesh (at most `POINT_MAP_MAX` coordinates) run by a driver evaluates the same energy from all
+its quadrature points at once: the point coordinates are linear in q, u = u₀ + G (q − q_ref),
+with G computed once per run (`ANCFMesh.precompute`); the forces are still the autodiff
+gradient of the energy, now through one matrix product instead of gathers element by element.
 """
 
 from __future__ import annotations
