@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
 from .._linalg import banded, range_space, small
+from .._system import kinematics as kin
 
 DENSE_BLOCK_MAX = 64
 """Meshes of at most this many coordinates factor and solve their Newton block densely (one
@@ -133,7 +134,7 @@ def _euler_shift_dense(model, q, A):
     return A.at[idx[:, :, None], idx[:, None, :]].add(blocks)
 
 
-def constants(model, linear_solver) -> dict:
+def constants(model, linear_solver, dep=None, ind=None) -> dict:
     """What `assemble` and `with_operator` take from the model alone (each mesh's
     `ANCFMesh.newton_constants`, the dense M where `_operator_applies`): computed once
     outside the outer loop, and passed in, so that a matrix refreshed inside a conditional
@@ -150,6 +151,10 @@ def constants(model, linear_solver) -> dict:
     out = dict(meshes=tuple(meshes))
     if _operator_applies(model):
         out["mass"] = model.mass_matrix(model.q0)  # constant: meshes alone
+        if dep is not None:  # and so are B (C_q is constant) and M B
+            Cq = kin.constraint_jacobian(model, model.q0, jnp.zeros((), model.q0.dtype))
+            out["B"] = _lift_matrix(Cq, dep, ind)
+            out["MB"] = out["mass"] @ out["B"]
     return out
 
 
@@ -224,6 +229,16 @@ def _lift(Cq, dep, ind, r):
     return rho
 
 
+def _lift_matrix(Cq, dep, ind):
+    """B = [I; −C_qd⁻¹C_qi] (n × (n − m), rows in coordinate order): `_lift` as a matrix."""
+    n, n_ind = Cq.shape[1], ind.shape[0]
+    B = jnp.zeros((n, n_ind), Cq.dtype).at[ind].set(jnp.eye(n_ind, dtype=Cq.dtype),
+                                                     unique_indices=True)  # fmt: skip
+    if Cq.shape[0]:
+        B = B.at[dep].set(small.solve(Cq[:, dep], -Cq[:, ind]), unique_indices=True)
+    return B
+
+
 def _mass_times(model, q, v):
     """M(q) v block by block, M never formed: each body's block, each mesh's constant
     m ⊗ I_d (a dense product up to `DENSE_BLOCK_MAX` coordinates, element by element above:
@@ -283,13 +298,12 @@ def with_operator(model, nm: NewtonMatrix, q, Cq, dep, ind, consts=None) -> Newt
     ~6 µs per correction saved."""
     if not _operator_applies(model):
         return nm
-    n, n_ind, m = Cq.shape[1], ind.shape[0], Cq.shape[0]
-    B = jnp.zeros((n, n_ind), q.dtype).at[ind].set(jnp.eye(n_ind, dtype=q.dtype),
-                                                    unique_indices=True)  # fmt: skip
-    if m:
-        B = B.at[dep].set(small.solve(Cq[:, dep], -Cq[:, ind]), unique_indices=True)
-    M = model.mass_matrix(q) if consts is None else consts["mass"]
-    X = _solve_matrix(model, nm, jnp.concatenate([M @ B, Cq.T], axis=1))
+    n_ind, m = ind.shape[0], Cq.shape[0]
+    if consts is not None and "MB" in consts:
+        MB = consts["MB"]
+    else:
+        MB = model.mass_matrix(q) @ _lift_matrix(Cq, dep, ind)
+    X = _solve_matrix(model, nm, jnp.concatenate([MB, Cq.T], axis=1))
     x, Y = X[:, :n_ind], X[:, n_ind:]
     if m:
         x = x - Y @ small.solve(Cq @ Y, Cq @ x)

@@ -145,11 +145,17 @@ def _solve_eq5(model, alpha, t, q, qd, Cq, history, linear_solver="dense", facto
             idx = model.bodies.index.array
             rhs = add_rows(rhs, idx, (w * Qd[:k])[:, None] * grad_c)
         solve_M = lambda B: model.mass_solve(q, B, factors or None, shift)  # noqa: E731
-        qdd, mu = range_space.solve_augmented(solve_M, Cq, rhs, Qd)
+        qdd, mu = range_space.solve_augmented(solve_M, Cq, rhs, Qd,
+                                              separate=_constant_mass_and_jacobian(model))
     else:
         qdd, mu = dense.solve_augmented(model.mass_matrix(q), Cq, rhs, Qd)
     lam = mu / (1 + alpha)
     return qdd, lam, Cq.T @ lam - Q
+
+
+def _constant_mass_and_jacobian(model) -> bool:
+    """Meshes alone (a constant mass matrix) and a constant C_q (static)."""
+    return model.bodies is None and model.n_constraints > 0 and model.constant_constraint_jacobian
 
 
 def _accelerations(model, integrator, t, q, qd, Cq, dep, ind, history, linear_solver, factors):
@@ -423,6 +429,11 @@ class TLISMNI(eqx.Module):
         q_start = jnp.where(use_latest, q_prev, q_pred)
         # Step 4: inner loop.
         q, Cq, n_inner, inner_ok = self._inner_loop(model, q_start, t1, dep)
+        if _constant_mass_and_jacobian(model):
+            # The same C_q as a function of the model alone: what eq. 5 and the Newton
+            # operator derive from it (M⁻¹C_qᵀ, the Schur complement, B) XLA then computes
+            # once, outside the loops.
+            Cq = kin.constraint_jacobian(model, model.q0, jnp.zeros_like(t1))
         # Step 5: dependent velocities.
         qd = self._dependent_velocities(model, q, qd_pred, t1, Cq, dep, ind)
         # Step 6 (eq. 5 / 11).
@@ -499,7 +510,7 @@ class TLISMNI(eqx.Module):
         linear_solver = self.linear_solver_for(model)
         c_k, c_d = newton.coefficients(self.integrator, h)
         # The matrix's model-only parts, outside the loop (and the refresh's conditional).
-        consts = newton.constants(model, linear_solver) if structured_newton else None
+        consts = newton.constants(model, linear_solver, dep, ind) if structured_newton else None
 
         def structured_matrix(out):
             q, qd, _, lam = out[:4]

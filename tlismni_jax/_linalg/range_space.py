@@ -17,11 +17,17 @@ import jax.numpy as jnp
 from . import small
 
 
-def solve_augmented(solve_M, Cq, rhs_q, rhs_c):
-    """Eq. 5 by the range-space method; `solve_M(B)` solves M X = B for B of shape (n, r)."""
+def solve_augmented(solve_M, Cq, rhs_q, rhs_c, separate=False):
+    """Eq. 5 by the range-space method; `solve_M(B)` solves M X = B for B of shape (n, r).
+    `separate`: solve for rhs_q and for C_qᵀ apart (else as one block of 1 + m columns), so
+    that where M and C_q are loop invariants (constant C_q and mass), XLA computes
+    M⁻¹C_qᵀ and the Schur complement once, outside the loop."""
     m = Cq.shape[0]
-    X = solve_M(jnp.concatenate([rhs_q[:, None], Cq.T], axis=1))  # (n, 1 + m)
-    x, Y = X[:, 0], X[:, 1:]
+    if separate:
+        x, Y = solve_M(rhs_q[:, None])[:, 0], solve_M(Cq.T)
+    else:
+        X = solve_M(jnp.concatenate([rhs_q[:, None], Cq.T], axis=1))  # (n, 1 + m)
+        x, Y = X[:, 0], X[:, 1:]
     if m == 0:
         return x, jnp.zeros(0, rhs_q.dtype)
     S = Cq @ Y
