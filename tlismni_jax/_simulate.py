@@ -285,8 +285,9 @@ def _initial_state(model, solver, t0, q0, qd0):
 
 @eqx.filter_jit
 def prepared_state(model, solver, state):
-    """`solver.prepare`, compiled (a chunked run prepares its state once, before the chunks)."""
-    return solver.prepare(model, state)
+    """`solver.prepare`, compiled (a chunked run prepares its state once, before the chunks),
+    with the model as `_integrate` sees it (`Model.precompute`)."""
+    return solver.prepare(model.precompute(), state)
 
 
 # ---- public entry point -----------------------------------------------------------------------

@@ -77,7 +77,8 @@ class NewtonMatrix(eqx.Module):
     nodal coordinates: in band storage, or dense and lower for a mesh of at most
     `DENSE_BLOCK_MAX` coordinates); `stiffness` (per mesh, its dense K̃ block where
     `_block_applied`, else None). `operator`: modified Newton's whole correction r ↦ Δ_i as
-    an (n − m) × (n − m) matrix where `with_operator` formed it, else None.
+    an (n − m) × (n − m) matrix where `with_operator` formed it (the matrix then holds it
+    alone), else None.
     """
 
     lu: jax.Array | None = None
@@ -136,7 +137,8 @@ def _euler_shift_dense(model, q, A):
 
 def constants(model, linear_solver, dep=None, ind=None) -> dict:
     """What `assemble` and `with_operator` take from the model alone (each mesh's
-    `ANCFMesh.newton_constants`, the dense M where `_operator_applies`): computed once
+    `ANCFMesh.newton_constants` or, with point maps, its dense mass; where
+    `_operator_applies`, the dense M and, given the partition, B and M B): computed once
     outside the outer loop, and passed in, so that a matrix refreshed inside a conditional
     branch does not recompute it (XLA moves loop invariants out of loops, not out of
     conditionals). Measured on the 8-element planar cable: ~25 µs less per refresh."""
@@ -293,9 +295,9 @@ def _operator_applies(model) -> bool:
 def with_operator(model, nm: NewtonMatrix, q, Cq, dep, ind, consts=None) -> NewtonMatrix:
     """`nm` with `operator` = the matrix of r ↦ `kept_correction` where `_operator_applies`
     (else `nm` as it is): the correction is then one matrix–vector product. Made once per
-    kept matrix as matrix operations: B = ρ(I) (n × (n − m)), M B, the solves with n − m + m
-    right-hand sides, the m × m Schur complement. On the 8-element planar cable (n = 36):
-    ~6 µs per correction saved."""
+    kept matrix as matrix operations: M B for B = ρ(I) (n × (n − m); from `consts` when
+    given, C_q being constant), the solves with n − m + m right-hand sides, the m × m Schur
+    complement. On the 8-element planar cable (n = 36): ~6 µs per correction saved."""
     if not _operator_applies(model):
         return nm
     n_ind, m = ind.shape[0], Cq.shape[0]
