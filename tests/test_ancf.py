@@ -331,13 +331,14 @@ def test_element_hessians_equal_the_autodiff_hessian_of_the_energy(kind, remedy)
     ("cable", None, False), ("planar_cable", None, False)])  # fmt: skip
 def test_point_maps_give_the_element_by_element_forces_and_matrix(kind, remedy, cholesky):
     """`Model.precompute` changes how a small mesh's strains are evaluated (every point's
-    coordinates at once, u = G q: `ANCFMesh.precompute`), not what. At a random deformed
-    state (reference + 1e-2 random, random rates) the elastic, damping and gravity forces,
-    the Newton matrix block c_K K + c_D D and the gradient of a force with respect to Young's
-    modulus and the section width (G is a function of the geometry; planar cable) equal the
-    element-by-element forms. The same sums in another order: measured ≤ 1.1e-14 of the
+    coordinates at once, u = u₀ + G (q − q_ref): `ANCFMesh.precompute`), not what. At a random
+    deformed state (reference + 1e-2 random, random rates) the elastic, damping and gravity
+    forces, the Newton matrix block c_K K + c_D D and the gradient of a force with respect to
+    Young's modulus and the section width (G is a function of the geometry; planar cable) equal
+    the element-by-element forms. The same sums in another order: measured ≤ 1.1e-14 of the
     largest entry; bound 1e-12. (Cholesky coordinates: `test_cholesky_run_matches_physical_run`
-    and `test_float32_pendulum` run through the point maps too.)"""
+    and `test_float32_pendulum` run through the point maps too.) A precomputed model edited and
+    precomputed again has the edited model's maps."""
     d = _dim(kind)
     b = tj.ModelBuilder(dim=d)
     w, h = _free_section(kind)
@@ -347,7 +348,6 @@ def test_point_maps_give_the_element_by_element_forces_and_matrix(kind, remedy, 
     model = b.build(project=False)
     pre = model.precompute()
     assert pre.meshes[0].point_maps is not None and model.meshes[0].point_maps is None
-    assert pre.precompute().meshes[0].point_maps[0][0] is pre.meshes[0].point_maps[0][0]
     rng = np.random.default_rng(5)
     n = model.n_coordinates
     q = jnp.asarray(np.asarray(model.q0) + 1e-2 * rng.standard_normal(n))
@@ -368,6 +368,15 @@ def test_point_maps_give_the_element_by_element_forces_and_matrix(kind, remedy, 
         close(ours, ref)
     if kind != "planar_cable" or cholesky:
         return  # (the gradient once: it compiles for ~10 s)
+
+    # A precomputed model edited and precomputed again has the edited model's maps, not stale
+    # ones (the drivers precompute whatever model they are given).
+    def widened(m):
+        return eqx.tree_at(lambda m: m.meshes[0].width, m, 2 * w).precompute()
+
+    weights = lambda m: np.asarray(m.meshes[0].point_maps[0][2])  # noqa: E731
+    np.testing.assert_allclose(weights(widened(pre)), weights(widened(model)), rtol=1e-15)
+    assert not np.allclose(weights(widened(pre)), weights(pre))
 
     @eqx.filter_jit
     def grad_of_force(params, precompute):

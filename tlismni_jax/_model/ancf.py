@@ -297,11 +297,11 @@ class ANCFMesh(eqx.Module):
     poisson_remedy: str = eqx.field(static=True)
     cholesky: bool = eqx.field(static=True)
     point_maps: tuple | None = None
-    """Per energy term, (G, u0, c, B, q_ref): the point coordinates' linear map u = G q_mesh
-    at every quadrature point of the mesh (`(points, n_u, n)`), their reference values
-    `(points, n_u)`, the point weights `(points,)`, each element's block of G (`(elements,
-    points per element, n_u, 2·slots·d)`) and the reference q_mesh; set by `precompute`
-    (small meshes, inside a compiled run), else None."""
+    """Per energy term, (G, u0, c, B, q_ref): the point coordinates' affine map
+    u = u0 + G (q_mesh − q_ref) at every quadrature point of the mesh (G: `(points, n_u, n)`),
+    their reference values `(points, n_u)`, the point weights `(points,)`, each element's
+    block of G (`(elements, points per element, n_u, 2·slots·d)`) and the reference q_mesh;
+    set by `precompute` (small meshes, inside a compiled run), else None."""
 
     # ---- sizes ---------------------------------------------------------------------------
     @property
@@ -625,17 +625,19 @@ class ANCFMesh(eqx.Module):
         return u.reshape(-1, u.shape[-1])
 
     def precompute(self) -> ANCFMesh:
-        """This mesh with `point_maps` computed, if it has at most `POINT_MAP_MAX`
-        coordinates (else itself). The strain at a point depends on q only through the point
-        coordinates u, linear in q (`_point_coordinates`), so for a small mesh u at all its
-        points is one product u = G q, and the elastic and damping forces (by autodiff of
-        the energy, as ever) are then a product, the point densities' gradients, and the
-        transposed product. On the 8-element planar cable: 12 XLA:CPU kernels against 25
-        element by element, 2.5 against 5.4 µs (one pinned CPU). G depends on the reference
-        geometry, so it is computed from the model's parameters (differentiably) once per
-        compiled run, outside the time loop: `tlismni_jax.simulate` and the other drivers
-        call `Model.precompute`; a mesh edited afterwards needs it called again."""
-        if self.n_coordinates > POINT_MAP_MAX or self.point_maps is not None:
+        """This mesh with `point_maps` computed, if it has at most `POINT_MAP_MAX` coordinates
+        (else itself). The strain at a point depends on q only through the point coordinates
+        u, linear in q (`_point_coordinates`), so for a small mesh u at all its points is
+        one product, u = u₀ + G (q − q_ref) (`_mapped`), and the elastic and damping forces
+        (by autodiff of the energy, as ever) are then a product, the point densities'
+        gradients, and the transposed product. On the 8-element planar cable: 12 XLA:CPU
+        kernels against 25 element by element, 2.5 against 5.4 µs (one pinned CPU). G
+        depends on the reference geometry, so it is computed from the model's parameters
+        (differentiably) once per compiled run, outside the time loop:
+        `tlismni_jax.simulate` and the other drivers call `Model.precompute` on the model
+        they are given, so maps made before an edit are made again (the cost of one force
+        evaluation's Jacobian, once per run)."""
+        if self.n_coordinates > POINT_MAP_MAX:
             return self
         zero = jnp.zeros(self.n_coordinates, self.e0.dtype)
         q_ref = self.from_nodal(self.e0)
@@ -671,8 +673,9 @@ class ANCFMesh(eqx.Module):
 
     def newton_dense(self, q_mesh, c_k, c_d, constants=None) -> Float[Array, "n n"]:
         """c_K K + c_D D of this mesh as a dense n × n matrix (no mass): with `point_maps`,
-        K = Σ_p c_p G_pᵀ (∂²W/∂u²) G_p over all the mesh's points at once (one product, no
-        scatter), likewise D; else (or in Cholesky coordinates, whose maps are of p, while
+        K = Σ_p c_p G_pᵀ (∂²W/∂u²) G_p, the point Hessians from the mapped u of all the
+        mesh's points at once, each element's sum formed from its block of G and scattered
+        into the matrix; likewise D; else (or in Cholesky coordinates, whose maps are of p, while
         this matrix is of the physical e) the band of `newton_band`, expanded."""
         if self.point_maps is None or self.cholesky:
             return banded.to_dense(self.newton_band(q_mesh, None, c_k, c_d, mass=False,

@@ -57,8 +57,8 @@ class Model(eqx.Module):
         (`simulate`, `simulate_adaptive`, `sweep`, `simulate_to_disk`, the baselines) call it
         inside their compiled programs, outside the time loop, where XLA would not hoist it
         (a loop invariant larger than its inputs). Differentiable: the cached arrays are
-        functions of the parameters. The result is for the run at hand: edit the original
-        model, not this one."""
+        functions of the parameters. The maps are remade on every call (a model edited after
+        one keeps stale maps until the next: the drivers make them anew)."""
         if not self.meshes:
             return self
         return eqx.tree_at(lambda m: m.meshes, self, tuple(m.precompute() for m in self.meshes))
