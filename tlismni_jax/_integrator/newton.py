@@ -146,7 +146,9 @@ def constants(model, linear_solver, dep=None, ind=None) -> dict:
         return {}
     meshes = []
     for m in model.meshes:
-        mc = {} if m.point_maps is not None and not m.cholesky else m.newton_constants()
+        # (a mesh with point maps is assembled from them, `newton_dense`, where dense)
+        mapped = m.point_maps is not None and not m.cholesky and _dense_block(m)
+        mc = {} if mapped else m.newton_constants()
         if _dense_block(m):
             mc["dense_mass"] = m.mass_matrix()
         meshes.append(mc)
