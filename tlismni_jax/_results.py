@@ -49,3 +49,10 @@ class RESULTS(eqx.Enumeration):
         "ones (conflicting constraints, or an initial state far from the one the redundancy "
         "was decided at). Call tlismni_jax.remove_redundant_constraints(model, q0) with this q0."
     )
+    singular_partition = (
+        "The dependent block C_qd of the fixed coordinate partition became singular along the "
+        "trajectory (its conditioning fell below `PARTITION_RCOND_MIN`), so the reduced "
+        "equations no longer determine the motion. Use the default partition policy, which "
+        "re-chooses the partition where the block degrades (do not fix it with "
+        "repartition='never')."
+    )
