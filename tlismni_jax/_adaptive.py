@@ -25,12 +25,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from ._integrator.tlismni import TLISMNI, State, default_solver
 from ._misc import is_concrete
 from ._results import RESULTS
-from ._simulate import check_init_result, check_values, initial_state, raise_if_failed
+from ._simulate import (
+    check_init_result,
+    check_model_and_solver,
+    check_real_scalar,
+    check_values,
+    initial_state,
+    raise_if_failed,
+)
 
 
 class AdaptiveSolution(eqx.Module):
@@ -41,8 +48,8 @@ class AdaptiveSolution(eqx.Module):
     `num_rejected_steps` (error too large or loops failed), `num_failed_attempts` (the part
     of the rejections whose loops failed); `outer_iterations`: summed over all attempts (each
     is one evaluation of eq. 5, i.e. of the forces); `step_sizes_min`/`max` over accepted
-    steps; `result`; `t_fail` (the time the integration stopped at, NaN on success);
-    `final_state`.
+    steps; `result` (`succeeded`: whether it is `RESULTS.successful`); `t_fail` (the time
+    the integration stopped at, NaN on success); `final_state`.
     """
 
     ts: Float[Array, " S"]
@@ -59,6 +66,11 @@ class AdaptiveSolution(eqx.Module):
     result: RESULTS
     t_fail: Float[Array, ""]
     final_state: State
+
+    @property
+    def succeeded(self) -> Bool[Array, "*B"]:
+        """Whether the run reached t1 without a failure (`result == RESULTS.successful`)."""
+        return self.result == RESULTS.successful
 
 
 def _error_norm(beta, h, old: State, new: State, rtol, atol):
@@ -170,8 +182,11 @@ def simulate_adaptive(
 
     **Returns:** an [`AdaptiveSolution`][].
     """
+    check_model_and_solver("simulate_adaptive(model, solver, t0, t1, rtol=, atol=)", model,
+                           solver)  # fmt: skip
     solver = default_solver() if solver is None else solver
     for name, v in (("t0", t0), ("t1", t1), ("rtol", rtol), ("atol", atol)):
+        check_real_scalar(name, v)
         if not is_concrete(v) or np.ndim(v) != 0 or not np.isfinite(float(v)):
             raise ValueError(f"{name} must be a finite Python or NumPy scalar; got {v!r}.")
     t0, t1 = float(t0), float(t1)
@@ -182,6 +197,12 @@ def simulate_adaptive(
     if abs(solver.integrator.beta - 1.0 / 6.0) < 1e-12:
         raise ValueError("The error estimate (β − 1/6)h²Δq̈ vanishes for β = 1/6 (the linear "
                          "acceleration method); use β = 1/4 (trapezoidal) or HHT.")
+    for name, v in (("dt0", dt0), ("dt_min", dt_min)):
+        if v is not None:
+            check_real_scalar(name, v)
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) \
+            or max_steps < 1:  # fmt: skip
+        raise ValueError(f"max_steps must be an integer >= 1; got {max_steps!r}.")
     dt0 = (t1 - t0) / 100 if dt0 is None else float(dt0)
     dt_min = 1e-12 * (t1 - t0) if dt_min is None else float(dt_min)
     if not (dt0 > 0 and dt_min > 0):

@@ -44,6 +44,7 @@ from ._simulate import (
     _snapshot,
     _time_grid,
     check_init_result,
+    check_model_and_solver,
     check_values,
     initial_state,
     prepared_state,
@@ -352,6 +353,8 @@ def simulate_to_disk(
     counts its times from its own start.) Read a directory later with
     [`load_results`][].
     """
+    check_model_and_solver("simulate_to_disk(model, solver, t0, t1, dt, directory=, "
+                           "chunk_steps=)", model, solver)  # fmt: skip
     solver = default_solver() if solver is None else solver
     if not isinstance(saveat, SaveAt):
         raise ValueError(f"saveat must be a tlismni_jax.SaveAt; got {type(saveat).__name__}.")

@@ -5,7 +5,10 @@ import equinox as eqx
 
 
 class RESULTS(eqx.Enumeration):
-    successful = ""
+    # A readable message for success too: a printed result shows `RESULTS<successful>`.
+    # `error_if` raises only where its predicate (result != successful) holds, so this
+    # message is never raised.
+    successful = "successful"
     outer_max_iterations = (
         "The outer loop (eq. 5 fixed point on q̈, λ) did not converge within "
         "`max_outer_iterations`. Reduce `dt`, loosen `rtol`/`atol`, or raise the cap."

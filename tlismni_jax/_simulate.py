@@ -51,8 +51,49 @@ class SimulationError(RuntimeError):
 # ---- input checks ---------------------------------------------------------------------------
 
 
+def check_real_scalar(name, v):
+    """A real number (Python, NumPy, or an array of shape () and a real dtype): not a string
+    (`float("1e-3")` would accept one silently), a bool or a complex number."""
+    if not isinstance(v, (bool, np.bool_)):
+        if isinstance(v, (int, float, np.integer, np.floating)):
+            return
+        dtype = getattr(v, "dtype", None)
+        if dtype is not None and (jnp.issubdtype(dtype, jnp.integer)
+                                  or jnp.issubdtype(dtype, jnp.floating)):  # fmt: skip
+            return
+    raise ValueError(f"{name} must be a real number (e.g. {name}=1e-3, not a string); got "
+                     f"{v!r} of type {type(v).__name__}.")  # fmt: skip
+
+
+def check_model_and_solver(call, model, solver=None, *, scene=False):
+    """The entry points' structural checks: `model` a `Model` (with `scene=True` also a
+    function that builds one, as `sweep` takes) and `solver` a `TLISMNI` or None; swapped
+    arguments are named as such. `call` is the entry point's signature, e.g.
+    "simulate(model, solver, t0, t1, dt)", which every message quotes."""
+    from ._model.model import Model
+
+    if isinstance(model, TLISMNI) or isinstance(solver, Model):
+        raise ValueError(f"model and solver are swapped: call {call}, the "
+                         f"{'scene' if scene else 'Model'} first, then the solver (e.g. "
+                         "tj.TLISMNI()).")  # fmt: skip
+    if not (isinstance(model, Model) or (scene and callable(model))):
+        what = "a function that returns a Model (e.g. tj.scenes.rigid_pendulum) or " if scene \
+            else ""  # fmt: skip
+        raise ValueError(f"{call}: {'scene' if scene else 'model'} must be {what}a "
+                         "tlismni_jax.Model (from ModelBuilder.build() or a scene such as "
+                         f"tj.scenes.rigid_pendulum()); got {type(model).__name__}.")
+    if solver is not None and not isinstance(solver, TLISMNI):
+        from ._integrator.newmark import AbstractNewmarkFamily
+
+        hint = (f" Wrap the integrator: TLISMNI(integrator={type(solver).__name__}(...))."
+                if isinstance(solver, AbstractNewmarkFamily) else "")  # fmt: skip
+        raise ValueError(f"{call}: solver must be a tlismni_jax.TLISMNI, or None for the "
+                         f"default; got {type(solver).__name__}.{hint}")  # fmt: skip
+
+
 def _time_grid(t0, t1, dt):
     for name, v in (("t0", t0), ("t1", t1), ("dt", dt)):
+        check_real_scalar(name, v)
         if not is_concrete(v) or np.ndim(v) != 0:
             raise ValueError(
                 f"{name} must be a Python or NumPy scalar (the number of steps is static). "
@@ -92,6 +133,12 @@ def check_values(model, q0=None, qd0=None):
     """Wrong shapes of q0/q̇0 (`ValueError`); NaN/Inf in parameters or the initial state,
     and non-physical masses or materials: `ValueError` naming the leaf when the values are
     concrete; `eqx.error_if` checks when traced."""
+    from ._model.model import Model
+
+    if not isinstance(model, Model):  # every entry point passes its model through here
+        raise ValueError("model must be a tlismni_jax.Model (from ModelBuilder.build() or a "
+                         "scene such as tj.scenes.rigid_pendulum()), passed first: e.g. "
+                         f"simulate(model, solver, t0, t1, dt); got {type(model).__name__}.")
     n = model.n_coordinates
     for name, v in (("q0", q0), ("qd0", qd0)):
         if v is not None and jnp.shape(v) != (n,):
@@ -337,6 +384,7 @@ def simulate(
     of each converged step (`tlismni_jax._integrator.implicit`): the solver's iterations are
     not differentiated, so they cost one linear solve per step, not one per iteration.
     """
+    check_model_and_solver("simulate(model, solver, t0, t1, dt)", model, solver)
     solver = default_solver() if solver is None else solver
     if not isinstance(saveat, SaveAt):
         raise ValueError(f"saveat must be a tlismni_jax.SaveAt; got {type(saveat).__name__}.")

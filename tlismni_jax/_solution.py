@@ -19,7 +19,8 @@ class Solution(eqx.Module):
     - `lam`: Lagrange multipliers at `ts`, `(S, m)`.
     - `outer_iterations`, `inner_iterations`: per step `(N,)` (inner: summed over the step's
       outer iterations); `repartitioned`: per step, whether the partition was re-chosen.
-    - `result`: `RESULTS.successful`, or the first failure.
+    - `result`: `RESULTS.successful`, or the first failure (`succeeded`: whether it is
+      the former, a bool array, batched under `jax.vmap`).
     - `failed_step`, `t_fail`: index and start time of the first failed step (−1 and NaN
       when none failed). After a failure the state is frozen: later saved values repeat the
       last good state.
@@ -46,3 +47,8 @@ class Solution(eqx.Module):
     @property
     def n_steps(self) -> int:
         return int(self.outer_iterations.shape[-1])
+
+    @property
+    def succeeded(self) -> Bool[Array, "*B"]:
+        """Whether the run reached t1 without a failure (`result == RESULTS.successful`)."""
+        return self.result == RESULTS.successful

@@ -26,7 +26,7 @@ from ._misc import is_concrete
 from ._model.model import Model
 from ._results import RESULTS
 from ._saveat import SaveAt
-from ._simulate import _integrate, _time_grid, check_values
+from ._simulate import _integrate, _time_grid, check_model_and_solver, check_values
 from ._solution import Solution
 
 _AXIS = "batch"
@@ -369,9 +369,16 @@ def sweep(
     member that needs many iterations sets the pace of all; once a member has failed, its
     later steps are of zero length (and discarded) and cost next to nothing.
     """
+    check_model_and_solver("sweep(scene, params, solver, t0, t1, dt)", scene, solver,
+                           scene=True)  # fmt: skip
     solver = default_solver() if solver is None else solver
     if not isinstance(saveat, SaveAt):
         raise ValueError(f"saveat must be a tlismni_jax.SaveAt; got {type(saveat).__name__}.")
+    for name, v in (("params", params), ("fixed", fixed)):
+        if v is not None and not isinstance(v, Mapping):
+            raise ValueError(f"{name} must be a dict {{name: value}} of scene keywords (e.g. "
+                             f"params={{'length': np.linspace(0.3, 0.5, 8)}}); got "
+                             f"{type(v).__name__}.")  # fmt: skip
     params = {} if params is None else dict(params)
     fixed = {} if fixed is None else dict(fixed)
     if isinstance(scene, Model):
