@@ -36,6 +36,26 @@ GROUND = -1
 DEFAULT_POISSON_REMEDY = "centerline"
 
 
+class BodyHandle(int):
+    """What `add_body` and `add_box` return: the body's index (an int, usable wherever one
+    is), which also remembers the body's name and the builder that made it, so that a
+    handle passed to another builder is refused instead of naming that builder's body of the
+    same index."""
+
+    def __new__(cls, index: int, name: str, owner: object):
+        handle = super().__new__(cls, index)
+        handle.name, handle._owner = name, owner
+        return handle
+
+    def __reduce__(self):
+        return BodyHandle, (int(self), self.name, self._owner)
+
+    def __repr__(self):
+        return f"BodyHandle({int(self)}, {self.name!r})"
+
+    __str__ = int.__repr__  # str() and f-strings give the index, as for a plain int
+
+
 class MeshHandle(NamedTuple):
     """What `add_beam` returns: refers to a flexible mesh in node joints and loads."""
 
@@ -80,18 +100,58 @@ class ModelBuilder:
         self._meshes: list[dict] = []
         self._joints: list[tuple[type, str, dict]] = []
         self._forces: list[tuple[type, str, dict]] = []
+        self._token = object()  # the owner of this builder's body handles
+
 
     # ---- helpers -----------------------------------------------------------------------------
-    def _vec(self, x, what, n=None):
+    def _array(self, x, what, finite=True):
+        """`x` as an array of the model's dtype: numbers only (a string such as "0.4" is
+        refused, not parsed), and (`finite`) finite when concrete."""
+        if isinstance(x, (jax.Array, jax.core.Tracer)):
+            ok = jnp.issubdtype(x.dtype, jnp.integer) or jnp.issubdtype(x.dtype, jnp.floating)
+        else:
+            try:
+                a = np.asarray(x)
+            except (TypeError, ValueError) as e:  # ragged nested lists
+                raise ValueError(f"{what} must be a number or an array of numbers; got {x!r} "
+                                 f"({e}).") from None  # fmt: skip
+            ok = a.dtype.kind in "iuf"
+        if not ok:
+            raise ValueError(f"{what} must be a number or an array of numbers (not a string, "
+                             f"a bool or None); got {x!r}.")  # fmt: skip
         x = jnp.asarray(x, dtype=self.dtype)
+        if finite and is_concrete(x) and not np.all(np.isfinite(np.asarray(x))):
+            raise ValueError(f"{what} must be finite; got {np.asarray(x)}.")
+        return x
+
+    def _vec(self, x, what, n=None):
+        x = self._array(x, what)
         n = self.dim if n is None else n
         if x.shape != (n,):
-            raise ValueError(f"{what} must have shape ({n},); got {x.shape}.")
+            raise ValueError(f"{what} must have shape ({n},) (a {n}-vector in a {self.dim}-D "
+                             f"builder); got {x.shape}.")  # fmt: skip
+        return x
+
+    def _axis(self, x, what="axis"):
+        """A direction: a nonzero vector (its length is irrelevant)."""
+        x = self._vec(x, what)
+        if is_concrete(x) and not float(np.linalg.norm(np.asarray(x))) > 0:
+            raise ValueError(f"{what} must be a nonzero vector (it gives a direction, e.g. "
+                             f"{what}=(0, 0, 1)[:dim]); got {np.asarray(x).tolist()}.")
         return x
 
     def _check_body(self, body, what="body") -> int:
+        if isinstance(body, MeshHandle):
+            raise ValueError(f"{what} is the mesh handle of {body.name!r}, not a rigid body: "
+                             "join a mesh node with add_node_spherical, add_node_rigid or "
+                             "add_node_clamp.")  # fmt: skip
         if not isinstance(body, (int, np.integer)) or isinstance(body, bool):
-            raise ValueError(f"{what} must be a body handle returned by add_body (an int).")
+            raise ValueError(f"{what} must be a body handle returned by add_body (an int), or "
+                             f"builder.ground; got {body!r}.")  # fmt: skip
+        if isinstance(body, BodyHandle) and body._owner is not self._token:
+            raise ValueError(f"{what}: body {body.name!r} belongs to another ModelBuilder; use "
+                             "the handle this builder's add_body/add_box returned (body handles "
+                             "are per builder).")  # fmt: skip
         if body != GROUND and not (0 <= body < len(self._bodies)):
             raise ValueError(
                 f"{what}={body} refers to a body that is not in the model (it has "
@@ -113,7 +173,16 @@ class ModelBuilder:
     def _local_frame(self, body, Fglobal):
         return _to_body(self._pose(body)[1], Fglobal)
 
-    def _name(self, kind, name):
+    def _name(self, kind, name, joint=True):
+        """The element's name (default: its kind and a serial number); a name already taken
+        by another joint (or force) is refused: constraint and force names label results."""
+        if name is not None and not isinstance(name, str):
+            raise ValueError(f"name must be a string; got {name!r}.")
+        if name:
+            items = self._joints if joint else self._forces
+            if any(other == name for _, other, _ in items):
+                raise ValueError(f"A {'joint' if joint else 'force'} named {name!r} already "
+                                 "exists; give each one its own name.")  # fmt: skip
         return name or f"{kind}{len(self._joints) + len(self._forces)}"
 
     # ---- bodies ------------------------------------------------------------------------------
@@ -131,11 +200,18 @@ class ModelBuilder:
         - `velocity`, `angular_velocity`: initial velocity of the centre of mass and global
           angular velocity (zero by default).
         """
-        if any(b["name"] == name for b in self._bodies):
-            raise ValueError(f"A body named {name!r} already exists.")
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"A body's name must be a non-empty string; got {name!r}.")
+        if any(b["name"] == name for b in self._bodies) or any(
+            m["name"] == name for m in self._meshes
+        ):
+            raise ValueError(f"A body or mesh named {name!r} already exists; give each body "
+                             "its own name.")  # fmt: skip
         d = self.dim
-        mass = jnp.asarray(mass, self.dtype)
-        inertia = jnp.asarray(inertia, self.dtype)
+        mass = self._array(mass, f"body {name!r}: mass", finite=False)
+        if mass.shape != ():
+            raise ValueError(f"body {name!r}: mass must be a scalar; got shape {mass.shape}.")
+        inertia = self._array(inertia, f"body {name!r}: inertia", finite=False)
         if d == 3 and inertia.shape != (3, 3):
             raise ValueError(f"inertia of a 3-D body must be 3×3; got shape {inertia.shape}.")
         if d == 2 and inertia.shape != ():
@@ -162,20 +238,24 @@ class ModelBuilder:
         qd = jnp.concatenate([v, pd])
         self._bodies.append(dict(name=name, mass=mass, inertia=inertia, position=position,
                                  rotation=rot, q=q, qd=qd))  # fmt: skip
-        return len(self._bodies) - 1
+        return BodyHandle(len(self._bodies) - 1, name, self._token)
 
     def add_box(self, name: str, *, size, density, position, orientation=None, **kw) -> int:
         """A homogeneous box of edge lengths `size` (body axes) and `density`: mass and
         inertia follow (m = ρabc, J = m/12 diag(b²+c², a²+c², a²+b²); planar: a, b)."""
-        size = jnp.asarray(size, self.dtype)
+        size = self._array(size, f"box {name!r}: size", finite=False)
         if size.shape != (self.dim,):
             raise ValueError(f"size must have shape ({self.dim},); got {size.shape}.")
+        density = self._array(density, f"box {name!r}: density", finite=False)
         if is_concrete(size, density):
             if np.any(np.asarray(size) <= 0) or not np.all(np.isfinite(np.asarray(size))):
                 raise ValueError(f"box {name!r}: size must be positive and finite; got {size}.")
-            if not (np.isfinite(density) and density > 0):
+            if not (np.all(np.isfinite(density)) and np.all(np.asarray(density) > 0)):
                 raise ValueError(f"box {name!r}: density must be positive; got {density}.")
-        mass, inertia = _box_mass_properties(size, jnp.asarray(density, self.dtype))
+        if density.shape != ():
+            raise ValueError(f"box {name!r}: density must be a scalar; got shape "
+                             f"{density.shape}.")  # fmt: skip
+        mass, inertia = _box_mass_properties(size, density)
         return self.add_body(name, mass=mass, inertia=inertia, position=position,
                              orientation=orientation, **kw)  # fmt: skip
 
@@ -184,8 +264,12 @@ class ModelBuilder:
         if self.dim not in cls.dims:
             raise ValueError(f"A {kind} joint is not defined for dim={self.dim}.")
         i, j = self._check_body(i, "body_i"), self._check_body(j, "body_j")
+        if i == GROUND and j == GROUND:
+            raise ValueError(f"A {kind} joint between the ground and itself does nothing; "
+                             "join a body.")  # fmt: skip
         if i == j:
-            raise ValueError(f"A {kind} joint needs two different bodies; got {i} twice.")
+            raise ValueError(f"A {kind} joint needs two different bodies; got body {i} "
+                             "twice (use builder.ground for the fixed frame).")  # fmt: skip
         self._joints.append((cls, self._name(kind, name), dict(i=i, j=j, **params)))
 
     def add_spherical(self, body_i, body_j, point, name=None):
@@ -211,7 +295,7 @@ class ModelBuilder:
         self._require_3d(kind)
         if axis is None and frame is None:
             raise ValueError(f"A 3-D {kind} joint needs an axis.")
-        Fg = _perp_frame(self._vec(axis, "axis")) if frame is None else frame
+        Fg = _perp_frame(self._axis(axis)) if frame is None else frame
         self._add_joint(
             cls, kind, name, body_i, body_j,
             s_i=self._local_point(body_i, point), s_j=self._local_point(body_j, point),
@@ -222,7 +306,7 @@ class ModelBuilder:
         """Prismatic (translational) joint sliding along global `axis` through `point`."""
         if self.dim == 2:
             s_i, s_j = self._local_point(body_i, point), self._local_point(body_j, point)
-            a = self._vec(axis, "axis")
+            a = self._axis(axis)
             normal = jnp.stack([-a[1], a[0]]) / jnp.linalg.norm(a)
             n_j = self._pose(body_j)[1].T @ normal
             theta0 = self._angle(body_i) - self._angle(body_j)
@@ -239,7 +323,7 @@ class ModelBuilder:
         """Universal joint (3-D) at `point`; the cross axes `axis_i` (on body i) and `axis_j`
         (on body j) must be perpendicular."""
         self._require_3d("universal")
-        ai, aj = self._vec(axis_i, "axis_i"), self._vec(axis_j, "axis_j")
+        ai, aj = self._axis(axis_i, "axis_i"), self._axis(axis_j, "axis_j")
         if is_concrete(ai, aj) and abs(float(ai @ aj)) > 1e-9 * float(
             jnp.linalg.norm(ai) * jnp.linalg.norm(aj)
         ):
@@ -263,7 +347,7 @@ class ModelBuilder:
     def add_distance(self, body_i, body_j, point_i, point_j, length=None, name=None):
         """Distance constraint between two global points (default length: their distance)."""
         pi, pj = self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
-        length = jnp.linalg.norm(pi - pj) if length is None else jnp.asarray(length, self.dtype)
+        length = jnp.linalg.norm(pi - pj) if length is None else self._array(length, "length")
         if is_concrete(length) and not float(length) > 0:
             raise ValueError(f"A distance constraint needs length > 0; got {float(length)}.")
         self._add_joint(J.Distance, "distance", name, body_i, body_j,
@@ -280,19 +364,31 @@ class ModelBuilder:
             c = names.index(coordinate)
         if not isinstance(c, int) or not 0 <= c < len(names):
             raise ValueError(f"coordinate must be one of {names} or an index; got {coordinate!r}.")
-        _check_callable(fn, "fn")
+        params = self._array(params, "params")
+        _check_fn(fn, "add_drive", "fn(t, params) -> a scalar (the coordinate's prescribed "
+                  "value; a drive depends on time only)", (self._spec(()), self._spec(params)),
+                  ())  # fmt: skip
         self._add_joint(J.DriveCoordinate, "drive", name, body, relative_to,
-                        coordinate=c, fn=fn, params=jnp.asarray(params, self.dtype))  # fmt: skip
+                        coordinate=c, fn=fn, params=params)  # fmt: skip
 
     def add_angle_drive(self, body_i, body_j, axis, fn: Callable, params=(), name=None):
         """Driving constraint (3-D) on the rotation of body j relative to body i about the
         global `axis`: θ(q) = fn(t, params)."""
         self._require_3d("angle drive")
-        Fg = _perp_frame(self._vec(axis, "axis"))
-        _check_callable(fn, "fn")
+        Fg = _perp_frame(self._axis(axis))
+        params = self._array(params, "params")
+        _check_fn(fn, "add_angle_drive", "fn(t, params) -> a scalar (the prescribed angle in "
+                  "radians; a drive depends on time only)", (self._spec(()), self._spec(params)),
+                  ())  # fmt: skip
         self._add_joint(J.DriveAngle, "angle_drive", name, body_i, body_j,
                         F_i=self._local_frame(body_i, Fg), F_j=self._local_frame(body_j, Fg),
-                        fn=fn, params=jnp.asarray(params, self.dtype))  # fmt: skip
+                        fn=fn, params=params)  # fmt: skip
+
+    def _spec(self, like):
+        """A stand-in for an argument of a user function, for `jax.eval_shape`: of shape
+        `like` (a tuple), or of `like`'s shape (an array)."""
+        shape = like if isinstance(like, tuple) else tuple(jnp.shape(like))
+        return jax.ShapeDtypeStruct(shape, self.dtype)
 
     def _angle(self, body):
         body = self._check_body(body)
@@ -300,7 +396,7 @@ class ModelBuilder:
 
     # ---- forces ------------------------------------------------------------------------------
     def _add_force(self, cls, kind, name, **params):
-        self._forces.append((cls, self._name(kind, name), params))
+        self._forces.append((cls, self._name(kind, name, joint=False), params))
 
     def add_spring_damper(self, body_i, body_j, point_i, point_j, stiffness, damping=0.0,
                           rest_length=None, name=None):  # fmt: skip
@@ -308,6 +404,10 @@ class ModelBuilder:
         initial distance)."""
         i, j = self._check_body(body_i, "body_i"), self._check_body(body_j, "body_j")
         pi, pj = self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
+        if is_concrete(pi, pj) and not float(np.linalg.norm(np.asarray(pi - pj))) > 0:
+            raise ValueError("A spring-damper needs two distinct points: its line of action "
+                             "is undefined at zero length (for a torsion spring use "
+                             "add_rotational_spring_damper).")  # fmt: skip
         rest = jnp.linalg.norm(pi - pj) if rest_length is None else rest_length
         _check_nonnegative(stiffness=stiffness, damping=damping)
         self._add_force(F.SpringDamper, "spring", name, i=i, j=j,
@@ -323,7 +423,7 @@ class ModelBuilder:
         if self.dim == 3:
             if axis is None:
                 raise ValueError("A 3-D rotational spring-damper needs an axis.")
-            Fg = _perp_frame(self._vec(axis, "axis"))
+            Fg = _perp_frame(self._axis(axis))
         else:
             Fg = jnp.eye(3, dtype=self.dtype)
             rest_angle = rest_angle + self._angle(j) - self._angle(i)
@@ -341,7 +441,7 @@ class ModelBuilder:
         _check_callable(fn, "fn")
         point = self._pose(b)[0] if point is None else point
         self._add_force(F.AppliedForce, "force", name, i=b, s=self._local_point(b, point), fn=fn,
-                        params=jnp.asarray(params, self.dtype))  # fmt: skip
+                        params=self._array(params, "params"))  # fmt: skip
 
     def add_torque(self, body, fn: Callable, params=(), name=None):
         """Applied torque fn(t, q, q̇, params) (global components; scalar in the plane)."""
@@ -350,7 +450,7 @@ class ModelBuilder:
             raise ValueError("A torque on the ground does nothing; pick a moving body.")
         _check_callable(fn, "fn")
         self._add_force(F.AppliedTorque, "torque", name, i=b, fn=fn,
-                        params=jnp.asarray(params, self.dtype))  # fmt: skip
+                        params=self._array(params, "params"))  # fmt: skip
 
     # ---- flexible bodies (ANCF) ---------------------------------------------------------------
     def add_beam(self, name: str, *, n_elements: int, length, width, height, density, young,
@@ -441,10 +541,15 @@ class ModelBuilder:
 
     def _beam_frame(self, direction, section_axis):
         if self.dim == 2:
-            x = self._vec(direction if direction is not None else [1.0, 0.0], "direction")
+            x = self._axis(direction if direction is not None else [1.0, 0.0], "direction")
             return _planar_beam_frame(x)
-        x = self._vec(direction if direction is not None else [1.0, 0.0, 0.0], "direction")
-        y = None if section_axis is None else self._vec(section_axis, "section_axis")
+        x = self._axis(direction if direction is not None else [1.0, 0.0, 0.0], "direction")
+        y = None if section_axis is None else self._axis(section_axis, "section_axis")
+        if y is not None and is_concrete(x, y):
+            a, b = np.asarray(x), np.asarray(y)
+            if np.linalg.norm(np.cross(a, b)) <= 1e-9 * np.linalg.norm(a) * np.linalg.norm(b):
+                raise ValueError(f"section_axis {b.tolist()} is parallel to the beam's "
+                                 f"direction {a.tolist()}; give one across the beam.")
         return _spatial_beam_frame(x, y)
 
     def _check_node(self, mesh, node) -> tuple[int, int]:
@@ -496,7 +601,7 @@ class ModelBuilder:
         k, node = self._check_node(mesh, node)
         _check_callable(fn, "fn")
         self._add_force(F.NodeForce, "node_force", name, node=("node", k, node), fn=fn,
-                        params=jnp.asarray(params, self.dtype))  # fmt: skip
+                        params=self._array(params, "params"))  # fmt: skip
 
     # ---- build -------------------------------------------------------------------------------
     def _mesh_offsets(self):
@@ -555,6 +660,7 @@ class ModelBuilder:
         if not self._bodies and not self._meshes:
             raise ValueError("The model has no bodies; add one with add_body, add_box or "
                              "add_beam.")  # fmt: skip
+        self._check_force_functions()
         dt = self.dtype
         bodies = None
         if self._bodies:
@@ -578,6 +684,24 @@ class ModelBuilder:
         if any(m.cholesky for m in meshes):
             model = eqx.tree_at(lambda m: (m.q0, m.qd0), model, _stored_initial_state(model))
         return make_consistent(model, redundant=redundant) if project else model
+
+    def _check_force_functions(self):
+        """The applied loads' `fn(t, q, q̇, params)`, traced once on stand-ins (q has every
+        coordinate, known only now): a wrong signature or output shape is a ValueError here,
+        not an error from inside JAX at the first step."""
+        n = self._n_total()
+        torque = "a 3-vector" if self.dim == 3 else "a scalar"
+        for cls, name, p in self._forces:
+            if cls is F.AppliedTorque:
+                what, shape = f"{torque} (the torque, global components)", \
+                    ((3,) if self.dim == 3 else ())  # fmt: skip
+            elif cls in (F.AppliedForce, F.NodeForce):
+                what, shape = f"a {self.dim}-vector (the force, global components)", (self.dim,)
+            else:
+                continue
+            args = (self._spec(()), self._spec((n,)), self._spec((n,)), self._spec(p["params"]))
+            _check_fn(p["fn"], f"force {name!r}", f"fn(t, q, qd, params) -> {what}, with q and "
+                      f"qd of shape ({n},)", args, shape)  # fmt: skip
 
     def _group(self, cls, items, joint):
         names = tuple(name for name, _ in items)
@@ -707,6 +831,24 @@ def _groups(items):
 def _check_callable(fn, what):
     if not callable(fn):
         raise ValueError(f"{what} must be a callable pure JAX function; got {type(fn).__name__}.")
+
+
+def _check_fn(fn, where, signature, args, shape):
+    """Trace a user function once on stand-ins for its arguments (`jax.eval_shape`: no
+    compilation) and check that it returns one real array of `shape`."""
+    _check_callable(fn, f"{where}: fn")
+    try:
+        out = jax.eval_shape(fn, *args)
+    except Exception as e:  # any failure of the user's code, on arguments of the right kind
+        raise ValueError(f"{where}: fn must be {signature}; calling it so failed with "
+                         f"{type(e).__name__}: {e}") from e  # fmt: skip
+    ok = isinstance(out, jax.ShapeDtypeStruct) and out.shape == shape and (
+        jnp.issubdtype(out.dtype, jnp.floating) or jnp.issubdtype(out.dtype, jnp.integer))
+    if not ok:
+        got = (f"shape {out.shape} and dtype {out.dtype}" if isinstance(out, jax.ShapeDtypeStruct)
+               else f"a {type(out).__name__}")  # fmt: skip
+        raise ValueError(f"{where}: fn must be {signature}; it returned {got}, not shape "
+                         f"{shape}.")  # fmt: skip
 
 
 def _check_nonnegative(**values):
