@@ -224,7 +224,34 @@ def _verified_chunks(directory: Path, manifest: dict, *, strict: bool):
 # ---- reading ----------------------------------------------------------------------------------
 
 
-def load_results(path, *, allow_incomplete: bool = False) -> dict[str, np.ndarray]:
+#: The arrays without which a file is not a results file (`load_results`).
+REQUIRED = ("ts", "q")
+
+
+def _package_version() -> str:
+    import tlismni_jax
+
+    return tlismni_jax.__version__
+
+
+def settings_array(settings: dict) -> np.ndarray:
+    """A run's settings as an npz member: a JSON string (npz files hold no dicts without
+    pickle). `load_results` turns it back into the dict."""
+    return np.asarray(json.dumps(settings, sort_keys=True, allow_nan=False), dtype=np.str_)
+
+
+def _read_settings(path, a) -> dict:
+    try:
+        settings = json.loads(str(np.asarray(a)))
+    except (json.JSONDecodeError, TypeError) as e:
+        raise ValueError(f"{path}: its settings array is not the JSON a results file records "
+                         f"({e}). {_fix_hint(path)}") from e  # fmt: skip
+    if not isinstance(settings, dict):
+        raise ValueError(f"{path}: its settings array is not a JSON object. {_fix_hint(path)}")
+    return settings
+
+
+def load_results(path, *, allow_incomplete: bool = False) -> dict:
     """Read results written by `tlismni simulate` (an `.npz` file) or by
     [`simulate_to_disk`][] (a run directory), without pickle.
 
@@ -235,11 +262,14 @@ def load_results(path, *, allow_incomplete: bool = False) -> dict[str, np.ndarra
       resumed) is a `ValueError` unless this is True; then the chunks written so far are
       returned.
 
-    **Returns:** `{name: np.ndarray}`. An npz file: its arrays. A run directory: `ts`, `q`,
-    `qd`, `qdd`, `lam` (saved rows), `outer_iterations`, `inner_iterations`,
-    `repartitioned` (per step), `result` (the RESULTS code, 0 = successful),
-    `result_message`, `failed_step`, `t_fail`, `complete`, `steps_done`, `n_steps`,
-    `coordinate_names`, `constraint_names`.
+    **Returns:** `{name: np.ndarray}`, and `settings`, a dict of the run's settings where
+    the file records them. An npz file: its arrays (it must hold at least `ts` and `q`);
+    `tlismni simulate` records the scene and its parameters, the solver, t0, t1, dt, the
+    tolerances and the package version. A run directory: `ts`, `q`, `qd`, `qdd`, `lam`
+    (saved rows), `outer_iterations`, `inner_iterations`, `repartitioned` (per step),
+    `result` (the RESULTS code, 0 = successful), `result_message`, `failed_step`, `t_fail`,
+    `complete`, `steps_done`, `n_steps`, `coordinate_names`, `constraint_names`, and
+    `settings` (the manifest's, with the `metadata` given to `simulate_to_disk`).
 
     A file that is not an npz, is truncated or corrupted (zip CRC, or the chunk's SHA-256 in
     the manifest), holds pickled objects, or a chunk the manifest lists but that is missing:
@@ -249,7 +279,16 @@ def load_results(path, *, allow_incomplete: bool = False) -> dict[str, np.ndarra
     if not path.exists():
         raise ValueError(f"{path} does not exist.")
     if not path.is_dir():
-        return _read_npz(path)
+        arrays = _read_npz(path)
+        if missing := [k for k in REQUIRED if k not in arrays]:
+            raise ValueError(f"{path} is not a results file: it has no {' or '.join(missing)} "
+                             f"array (it holds {', '.join(sorted(arrays)) or 'no arrays'}). "
+                             "load_results reads the .npz files of `tlismni simulate` (and any "
+                             "npz with at least ts and q) and simulate_to_disk's run "
+                             "directories.")  # fmt: skip
+        if "settings" in arrays:
+            arrays["settings"] = _read_settings(path, arrays["settings"])
+        return arrays
     manifest = _read_manifest(path)
     if not manifest["complete"] and not allow_incomplete:
         raise ValueError(f"the run in {path} is incomplete ({manifest['steps_done']} of "
@@ -274,7 +313,9 @@ def _assemble(manifest, chunks) -> dict:
                 for k in _PER_STEP})  # fmt: skip
     out.update(
         result=np.asarray(manifest["result"], np.int32),
-        result_message=np.asarray(manifest["result_message"], np.str_),
+        result_message=np.asarray(manifest["result_message"]
+                                  or (RESULTS[RESULTS.successful] if manifest["complete"]
+                                      else ""), np.str_),  # fmt: skip
         failed_step=np.asarray(manifest["failed_step"], np.int64),
         t_fail=np.asarray(np.nan if manifest["t_fail"] is None else manifest["t_fail"], dtype),
         complete=np.asarray(manifest["complete"]),
@@ -283,6 +324,7 @@ def _assemble(manifest, chunks) -> dict:
         coordinate_names=np.asarray(manifest["coordinate_names"], np.str_),
         constraint_names=np.asarray(manifest["constraint_names"], np.str_),
     )
+    out["settings"] = {**manifest["settings"], **manifest.get("metadata", {})}
     return out
 
 
@@ -328,6 +370,7 @@ def simulate_to_disk(
     resume: bool = True,
     progress: bool = True,
     throw: bool = True,
+    metadata: dict | None = None,
 ) -> Solution:
     """[`simulate`][], written to `directory` chunk by chunk so that a long run loses
     nothing when it is killed: run it again and it continues from its last complete chunk.
@@ -346,6 +389,9 @@ def simulate_to_disk(
       recomputed from the chunk before it. `False`: start over, replacing the directory's
       run.
     - `progress`: a tqdm progress bar, advanced chunk by chunk.
+    - `metadata`: a JSON-serializable dict recorded in the manifest beside the package
+      version (the scene and its parameters, say: `tlismni simulate` records them), returned
+      in `load_results(directory)["settings"]`; not part of the settings a resume compares.
 
     **Returns:** the whole run's [`Solution`][], read back from the chunks; identical to an
     uninterrupted run with the same `chunk_steps`, however often it was killed and resumed.
@@ -367,6 +413,12 @@ def simulate_to_disk(
     if not is_concrete(model, q0, qd0):
         raise ValueError("simulate_to_disk writes files as it goes: call it outside "
                          "jax.jit/vmap/grad (use simulate there).")  # fmt: skip
+    metadata = {"package_version": _package_version(), **(metadata or {})}
+    try:
+        json.dumps(metadata, allow_nan=False)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"metadata must be a JSON-serializable dict (numbers, strings, "
+                         f"lists, dicts; no NaN); {e}.") from None  # fmt: skip
     t0, dt, n_steps, last_dt = _time_grid(t0, t1, dt)
     model = check_values(model, q0, qd0)
     directory = Path(directory)
@@ -418,6 +470,7 @@ def simulate_to_disk(
                             failure_residual=None,
                             steps_done=min(k * chunk_steps, n_steps))  # fmt: skip
 
+    manifest["metadata"] = metadata  # written with the next chunk's manifest
     from tqdm.auto import tqdm
 
     every = n_steps if saveat.t1_only else saveat.every

@@ -44,25 +44,66 @@ from ._analysis import zero_crossings
 # ---- helpers shared by the subcommands ---------------------------------------------------------
 
 
+def _float(s):
+    try:
+        return float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number (e.g. 1e-3); got {s!r}") from None
+
+
 def _positive_float(s):
-    v = float(s)
+    v = _float(s)
     if not (math.isfinite(v) and v > 0):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0; got {s!r}")
     return v
 
 
 def _finite_float(s):
-    v = float(s)
+    v = _float(s)
     if not math.isfinite(v):
         raise argparse.ArgumentTypeError(f"must be a finite number; got {s!r}")
     return v
 
 
 def _positive_int(s):
-    v = int(s)
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1; got {s!r}") from None
     if v < 1:
         raise argparse.ArgumentTypeError(f"must be an integer >= 1; got {s!r}")
     return v
+
+
+def _error(parser, message):
+    """argparse's exit 2 with `message`; a ValueError when called without a parser."""
+    if parser is None:
+        raise ValueError(message)
+    parser.error(message)
+
+
+def _check_out(parser, out, kind) -> Path:
+    """Refuse an --out path that cannot be written, before any simulation: its parent must
+    be an existing, writable directory (no directories are created above it), and `kind`
+    says what `out` itself must be if it exists ('file' or 'dir')."""
+    out = Path(out)
+    parent = out.parent
+    if not parent.exists():
+        _error(parser, f"--out {out}: its parent directory {parent} does not exist; create it "
+                       f"first (mkdir -p {parent}) or choose another --out")  # fmt: skip
+    if not parent.is_dir():
+        _error(parser, f"--out {out}: {parent} is a file, not a directory; choose another "
+                       "--out")  # fmt: skip
+    if not os.access(parent, os.W_OK | os.X_OK):
+        _error(parser, f"--out {out}: the directory {parent} is not writable; choose another "
+                       "--out")  # fmt: skip
+    if kind == "file" and out.is_dir():
+        _error(parser, f"--out {out} is a directory; give a file name (FILE.npz), or add "
+                       "--chunk-steps K to write a chunked run into a directory")  # fmt: skip
+    if kind == "dir" and out.exists() and not out.is_dir():
+        _error(parser, f"--out {out} is an existing file, not a directory; choose a directory "
+                       "(it is created if missing)")  # fmt: skip
+    return out
 
 
 def _timed_simulate(model, solver, t0, t1, dt, **kwargs):
@@ -998,11 +1039,9 @@ def cmd_paper(args, parser=None) -> int:
                f"fixed-point loop converges only while h·ω_max < 2, and ω_max ≈ 1.3e4 rad/s "
                f"for its 6- and 8-element beams (E = 2e7 N/m²); use --flex-dt <= "
                f"{FLEX_DT_MAX:g} (default 1e-4)")  # fmt: skip
-        if parser is None:
-            raise ValueError(msg)
-        parser.error(msg)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+        _error(parser, msg)
+    out = _check_out(parser, args.out, "dir")
+    out.mkdir(exist_ok=True)
     cfg = PaperConfig(out=out, dt=args.dt, t1=args.t1, flex_dt=args.flex_dt,
                       flex_t1=args.flex_t1)  # fmt: skip
     start = time.perf_counter()
@@ -1028,10 +1067,33 @@ def cmd_paper(args, parser=None) -> int:
 # ---- `tlismni simulate` ------------------------------------------------------------------------
 
 
+def _run_settings(args, scene, solver) -> dict:
+    """What the results file records of the run: the scene and its parameters (the scene's
+    defaults: the command line sets none), the solver, the time grid, the tolerances and the
+    package version (`load_results(...)["settings"]`)."""
+    import inspect
+
+    import tlismni_jax as tj
+
+    def plain(v):
+        return v if v is None or isinstance(v, (bool, int, float, str)) else repr(v)
+
+    params = {k: plain(p.default) for k, p in inspect.signature(scene).parameters.items()
+              if p.default is not inspect.Parameter.empty}  # fmt: skip
+    return {
+        "command": "tlismni simulate", "scene": args.scene, "scene_params": params,
+        "solver": repr(solver), "integrator": args.integrator,
+        "alpha": args.alpha if args.integrator == "hht" else None,
+        "rtol": args.tol, "atol": args.tol, "t0": args.t0, "t1": args.t1, "dt": args.dt,
+        "every": args.every, "chunk_steps": args.chunk_steps,
+        "package_version": tj.__version__,
+    }  # fmt: skip
+
+
 def cmd_simulate(args, parser) -> int:
     import tlismni_jax as tj
 
-    from ._disk import MANIFEST
+    from ._disk import MANIFEST, settings_array
 
     if args.t1 <= args.t0:
         parser.error(f"--t1 must be greater than --t0; got t0={args.t0}, t1={args.t1}")
@@ -1043,16 +1105,23 @@ def cmd_simulate(args, parser) -> int:
     chunked = args.chunk_steps is not None
     if args.resume and not chunked:
         parser.error("--resume continues a chunked run: give --chunk-steps too")
-    if chunked and not args.resume and (Path(args.out) / MANIFEST).exists():
+    out = Path(args.out)
+    if not chunked and out.suffix != ".npz" and out.name and not out.is_dir():
+        out = out.with_name(out.name + ".npz")  # what np.savez would do; the real name
+    out = _check_out(parser, out, "dir" if chunked else "file")
+    if chunked and not args.resume and (out / MANIFEST).exists():
         parser.error(f"{args.out} already holds a run: pass --resume to continue it, or "
                      "choose another --out directory")  # fmt: skip
-    model = tj.scenes.SCENES[args.scene]()
+    scene = tj.scenes.SCENES[args.scene]
+    model = scene()
+    settings = _run_settings(args, scene, solver)
     try:
         saveat = tj.SaveAt(every=args.every)
         if chunked:
             sol = tj.simulate_to_disk(model, solver, args.t0, args.t1, args.dt,
-                                      directory=args.out, chunk_steps=args.chunk_steps,
-                                      saveat=saveat, resume=True, progress=True)  # fmt: skip
+                                      directory=out, chunk_steps=args.chunk_steps,
+                                      saveat=saveat, resume=True, progress=True,
+                                      metadata=settings)  # fmt: skip
         else:
             sol = tj.simulate(model, solver, args.t0, args.t1, args.dt, saveat=saveat,
                               throw=True, progress=True)  # fmt: skip
@@ -1082,13 +1151,10 @@ def cmd_simulate(args, parser) -> int:
         "residual_acceleration": R["acceleration"],
     }
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
-    out = Path(args.out)
     if not chunked:
         arrays["coordinate_names"] = np.array(model.coordinate_names(), dtype=np.str_)
         arrays["constraint_names"] = np.array(model.constraint_names(), dtype=np.str_)
-        if out.suffix != ".npz":
-            out = out.with_name(out.name + ".npz")  # what np.savez would do; the real name
-        out.parent.mkdir(parents=True, exist_ok=True)
+        arrays["settings"] = settings_array(settings)
         np.savez(out, **arrays)
     dE = float(np.max(np.abs(arrays["total"] - arrays["total"][0])))
     res = max(float(np.max(arrays[f"residual_{k}"])) for k in
@@ -1145,7 +1211,7 @@ def _assignment(convert):
 
 
 def _non_negative_float(s):
-    v = float(s)
+    v = _float(s)
     if not (math.isfinite(v) and v >= 0):
         raise argparse.ArgumentTypeError(f"must be a finite number >= 0; got {s!r}")
     return v
@@ -1246,6 +1312,7 @@ def cmd_fit(args, parser) -> int:
 
     scene = tj.scenes.SCENES[args.scene]
     fixed, guess, truth = _fit_inputs(args, parser, scene)
+    out = _check_out(parser, args.out, "dir")
     try:
         model0 = scene(**fixed, **(truth or guess))
     except (TypeError, ValueError) as e:
@@ -1299,8 +1366,7 @@ def cmd_fit(args, parser) -> int:
         "compile_time_s": res.compile_time, "run_time_s": res.run_time,
         "data_time_s": data_time, "n_samples": len(ts), "machine": _machine(),
     })  # fmt: skip
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out.mkdir(exist_ok=True)
     text = json.dumps(results, indent=2, allow_nan=False, ensure_ascii=False)
     (out / "fit.json").write_text(text + "\n", encoding="utf-8")
     _fit_figures(out, ts, y, clean, res, truth, columns, what)
