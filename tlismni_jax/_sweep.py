@@ -391,6 +391,8 @@ def sweep(
     else:
         raise ValueError(f"scene must be a function returning a Model, or a Model; got "
                          f"{type(scene).__name__}.")  # fmt: skip
+    # lists and tuples as arrays (tracers and arrays stay as they are)
+    params = {k: v if hasattr(v, "dtype") else np.asarray(v) for k, v in params.items()}
     B = _batch_size(params, q0, qd0)
     params = {k: jnp.asarray(v) for k, v in params.items()}
     q0 = None if q0 is None else jnp.asarray(q0)

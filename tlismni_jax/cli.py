@@ -1313,6 +1313,8 @@ def cmd_fit(args, parser) -> int:
     scene = tj.scenes.SCENES[args.scene]
     fixed, guess, truth = _fit_inputs(args, parser, scene)
     out = _check_out(parser, args.out, "dir")
+    # measured data read before anything is built or simulated: a bad file fails at once
+    data = None if truth is not None else _load_data(parser, args.data)
     try:
         model0 = scene(**fixed, **(truth or guess))
     except (TypeError, ValueError) as e:
@@ -1323,7 +1325,7 @@ def cmd_fit(args, parser) -> int:
              "observation": what, "dt": args.dt, "max_iterations": args.max_iterations}  # fmt: skip
 
     if truth is None:
-        ts, y = _load_data(parser, args.data)
+        ts, y = data
         setup.update(data=str(args.data), t0=float(ts[0]), t1=float(ts[-1]))
         clean, data_time = None, 0.0
     else:
