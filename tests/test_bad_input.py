@@ -76,6 +76,35 @@ def test_bad_inertia_or_material_set_after_build(pendulum):
         tj.simulate(soft, tj.TLISMNI(), 0.0, 0.01, 1e-3)
 
 
+def test_success_reads_as_such_and_failures_still_raise():
+    """`RESULTS.successful` prints as "successful" (equinox shows an item's message), and
+    `error_if` raises only the failures' messages, under jit too."""
+    assert repr(tj.RESULTS.successful).endswith("RESULTS<successful>")
+    assert tj.RESULTS[tj.RESULTS.successful] == "successful"
+
+    @jax.jit
+    def check(x):
+        result = tj.RESULTS.where(x > 0, tj.RESULTS.nonfinite, tj.RESULTS.successful)
+        return result.error_if(x, result != tj.RESULTS.successful)
+
+    assert float(check(-1.0)) == -1.0
+    with pytest.raises(Exception, match="A non-finite value"):
+        jax.block_until_ready(check(1.0))
+
+
+def test_adaptive_solution_succeeded(pendulum):
+    z = jnp.zeros(())
+    sol = tj.AdaptiveSolution(ts=z[None], q=pendulum.q0[None], qd=pendulum.qd0[None],
+                              qdd=pendulum.q0[None], lam=jnp.zeros((1, 4)),
+                              num_accepted_steps=0, num_rejected_steps=0,
+                              num_failed_attempts=0, outer_iterations=0, step_sizes_min=z,
+                              step_sizes_max=z, result=tj.RESULTS.successful, t_fail=z,
+                              final_state=None)  # fmt: skip
+    assert bool(sol.succeeded)
+    failed = eqx.tree_at(lambda s: s.result, sol, tj.RESULTS.max_steps_reached)
+    assert not bool(failed.succeeded)
+
+
 def test_defaults_and_init_views_are_built_once():
     """Building an equinox Module costs ~0.3 ms: the default solver and `for_init`'s views are
     cached, and equal solvers share one view."""
@@ -193,7 +222,280 @@ def test_failed_step_is_reported_not_nan(pendulum):
     with pytest.raises(tj.SimulationError, match=r"outer loop.*\(step 0, from t = 0 s\)"):
         tj.simulate(pendulum, solver, 0.0, 0.01, 1e-3)
     sol = tj.simulate(pendulum, solver, 0.0, 0.01, 1e-3, throw=False)
-    assert sol.result == tj.RESULTS.outer_max_iterations
+    assert sol.result == tj.RESULTS.outer_max_iterations and not bool(sol.succeeded)
+    assert bool(eqx.tree_at(lambda s: s.result, sol, tj.RESULTS.successful).succeeded)
     assert int(sol.failed_step) == 0 and float(sol.t_fail) == 0.0
     assert np.all(np.isfinite(np.asarray(sol.q)))
     np.testing.assert_array_equal(sol.q[-1], sol.q[0])
+
+
+# ---- the catalogue: plausible mistakes, each a clear error naming the fix, before any compile --
+
+
+class CLIError(Exception):
+    """`tlismni ...` exited with an error; the message is what it printed on stderr."""
+
+
+def _cli(*args):
+    import contextlib
+    import io
+
+    from tlismni_jax import cli
+
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            cli.main([str(a) for a in args])
+    except SystemExit as e:
+        raise CLIError(f"exit {e.code}: {err.getvalue()}") from None
+    raise AssertionError("the command line accepted the input")
+
+
+def _b(dim=3):
+    """A builder holding one bar, its handle."""
+    b = tj.ModelBuilder(dim=dim)
+    size, pos = ((0.4, 0.02, 0.02), (0.2, 0, 0)) if dim == 3 else ((0.4, 0.02), (0.2, 0))
+    return b, b.add_box("bar", size=size, density=7800, position=pos)
+
+
+def _with_force(fn, torque=False, dim=3):
+    b, bar = _b(dim)
+    (b.add_torque if torque else b.add_force)(bar, fn)
+    return b.build()
+
+
+def _other_builder(ctx):
+    _, bar = _b()
+    b, _ = _b()
+    b.add_spherical(b.ground, bar, point=(0, 0, 0))
+
+
+def _twice(first, second):
+    b, bar = _b()
+    first(b, bar)
+    second(b, bar)
+
+
+def _beam(b, **kw):
+    args = dict(n_elements=1, length=0.4, width=0.02, height=0.02, density=7800, young=2e7)
+    return b.add_beam("beam", **{**args, **kw})
+
+
+def _npz(ctx, name, **arrays):
+    path = ctx.tmp / name
+    np.savez(path, **arrays)
+    return path
+
+
+def _foreign_manifest(ctx):
+    (ctx.tmp / "run").mkdir()
+    (ctx.tmp / "run" / "manifest.json").write_text('{"format": "something else"}')
+    return tj.load_results(ctx.tmp / "run")
+
+
+def _sim(ctx, *args, **kw):
+    return tj.simulate(ctx.model, tj.TLISMNI(), *args, **kw)
+
+
+_ramp = lambda t, p: t  # noqa: E731
+_zero3 = lambda t, q, qd, p: jnp.zeros(3)  # noqa: E731
+# (name, exception, callable of the test's context, regex of the message)
+# fmt: off
+CATALOGUE = [
+    # -- the builder --
+    ("handle from another builder", ValueError, _other_builder, "belongs to another ModelBuilder"),
+    ("zero-length revolute axis", ValueError, lambda c: (lambda b, h: b.add_revolute(
+        b.ground, h, (0, 0, 0), axis=(0, 0, 0)))(*_b()), r"axis must be a nonzero vector"),
+    ("zero-length planar prismatic axis", ValueError, lambda c: (lambda b, h: b.add_prismatic(
+        b.ground, h, (0, 0), axis=(0, 0)))(*_b(2)), "axis must be a nonzero vector"),
+    ("zero-length universal axis", ValueError, lambda c: (lambda b, h: b.add_universal(
+        b.ground, h, (0, 0, 0), (1, 0, 0), (0, 0, 0)))(*_b()), "axis_j must be a nonzero"),
+    ("non-perpendicular universal axes", ValueError, lambda c: (lambda b, h: b.add_universal(
+        b.ground, h, (0, 0, 0), (1, 0, 0), (1, 1, 0)))(*_b()), "must be perpendicular"),
+    ("drive returning a vector", ValueError, lambda c: (lambda b, h: b.add_drive(
+        h, "x", lambda t, p: jnp.stack([t, t])))(*_b()),
+     r"fn must be fn\(t, params\) -> a scalar.*returned shape \(2,\)"),
+    ("drive with the forces' signature", ValueError, lambda c: (lambda b, h: b.add_drive(
+        h, "x", lambda t, q, qd, p: t))(*_b()), r"fn\(t, params\) -> a scalar.*TypeError"),
+    ("angle drive returning a vector", ValueError, lambda c: (lambda b, h: b.add_angle_drive(
+        b.ground, h, (0, 1, 0), lambda t, p: jnp.zeros(2)))(*_b()), r"fn\(t, params\)"),
+    ("drive fn not callable", ValueError,
+     lambda c: (lambda b, h: b.add_drive(h, "x", 0.5))(*_b()), "must be a callable"),
+    ("force with the drives' signature", ValueError,
+     lambda c: _with_force(lambda t, p: jnp.zeros(3)),
+     r"fn must be fn\(t, q, qd, params\) -> a 3-vector.*TypeError"),
+    ("force returning a scalar", ValueError, lambda c: _with_force(lambda t, q, qd, p: t),
+     r"fn\(t, q, qd, params\).*returned shape \(\)"),
+    ("planar torque returning a vector", ValueError,
+     lambda c: _with_force(_zero3, torque=True, dim=2),
+     r"-> a scalar .*returned shape \(3,\)"),
+    ("force on the ground", ValueError,
+     lambda c: (lambda b, h: b.add_force(b.ground, _zero3))(*_b()),
+     "force on the ground does nothing"),
+    ("mass as a string", ValueError, lambda c: tj.ModelBuilder().add_body(
+        "b", mass="1.0", inertia=np.eye(3), position=(0, 0, 0)), "mass must be a number"),
+    ("position with NaN", ValueError, lambda c: tj.ModelBuilder().add_body(
+        "b", mass=1.0, inertia=np.eye(3), position=(0, np.nan, 0)), "position must be finite"),
+    ("2-vector point in 3-D", ValueError, lambda c: (lambda b, h: b.add_spherical(
+        b.ground, h, point=(0, 0)))(*_b()), r"point must have shape \(3,\)"),
+    ("orientation not 3x3", ValueError, lambda c: tj.ModelBuilder().add_body(
+        "b", mass=1.0, inertia=np.eye(3), position=(0, 0, 0), orientation=np.eye(2)),
+     "3×3 rotation matrix"),
+    ("gravity of the wrong length", ValueError, lambda c: tj.ModelBuilder(gravity=(0, -9.81)),
+     r"gravity must have shape \(3,\)"),
+    ("dim 4", ValueError, lambda c: tj.ModelBuilder(dim=4), "dim must be 2 .* or 3"),
+    ("body name not a string", ValueError, lambda c: tj.ModelBuilder().add_body(
+        3, mass=1.0, inertia=np.eye(3), position=(0, 0, 0)), "name must be a non-empty string"),
+    ("duplicate body name", ValueError, lambda c: (lambda b, h: b.add_box(
+        "bar", size=(1, 1, 1), density=1, position=(0, 0, 0)))(*_b()), "named 'bar' already"),
+    ("duplicate joint name", ValueError, lambda c: _twice(
+        lambda b, h: b.add_spherical(b.ground, h, (0, 0, 0), name="pin"),
+        lambda b, h: b.add_spherical(b.ground, h, (0.4, 0, 0), name="pin")),
+     "joint named 'pin' already exists"),
+    ("joint between a body and itself", ValueError, lambda c: (lambda b, h: b.add_spherical(
+        h, h, (0, 0, 0)))(*_b()), "needs two different bodies"),
+    ("joint between the ground and itself", ValueError, lambda c: (lambda b, h: b.add_spherical(
+        b.ground, b.ground, (0, 0, 0)))(*_b()), "ground and itself"),
+    ("body handle as a float", ValueError, lambda c: (lambda b, h: b.add_spherical(
+        b.ground, 0.0, (0, 0, 0)))(*_b()), "must be a body handle"),
+    ("mesh handle as a body", ValueError, lambda c: (lambda b, h: b.add_spherical(
+        b.ground, _beam(b), (0, 0, 0)))(*_b()), "mesh handle of 'beam'.*add_node_spherical"),
+    ("spring between coincident points", ValueError, lambda c: (lambda b, h: b.add_spring_damper(
+        b.ground, h, (0, 0, 0), (0, 0, 0), stiffness=1.0))(*_b()), "two distinct points"),
+    ("negative spring stiffness", ValueError, lambda c: (lambda b, h: b.add_spring_damper(
+        b.ground, h, (0, 0, 0), (0.2, 0, 0), stiffness=-1.0))(*_b()),
+     "stiffness must be finite and >= 0"),
+    ("negative distance", ValueError, lambda c: (lambda b, h: b.add_distance(
+        b.ground, h, (0, 0, 0), (0.4, 0, 0), length=-1.0))(*_b()), "length > 0"),
+    ("box of negative size", ValueError, lambda c: tj.ModelBuilder().add_box(
+        "b", size=(1, -1, 1), density=1, position=(0, 0, 0)), "size must be positive"),
+    ("beam of zero elements", ValueError, lambda c: _beam(tj.ModelBuilder(), n_elements=0),
+     "n_elements must be an integer >= 1"),
+    ("unknown beam element", ValueError, lambda c: _beam(tj.ModelBuilder(), element="shell"),
+     "element must be one of"),
+    ("beam section axis along the beam", ValueError, lambda c: _beam(
+        tj.ModelBuilder(), section_axis=(2, 0, 0)), "parallel to the beam's direction"),
+    ("node out of range", ValueError, lambda c: (lambda b: b.add_node_clamp(_beam(b), 5))(
+        tj.ModelBuilder()), "node 5 does not exist"),
+    ("empty model", ValueError, lambda c: tj.ModelBuilder().build(), "no bodies"),
+    ("unknown redundant policy", ValueError, lambda c: _b()[0].build(redundant="drop"),
+     "redundant must be 'remove' or 'error'"),
+    # -- the drivers --
+    ("simulate(solver, model)", ValueError, lambda c: tj.simulate(tj.TLISMNI(), c.model),
+     r"swapped: call simulate\(model, solver"),
+    ("simulate(None)", ValueError, lambda c: tj.simulate(None, tj.TLISMNI()),
+     r"simulate\(model, solver.*model must be a tlismni_jax.Model.*got NoneType"),
+    ("an integrator as the solver", ValueError, lambda c: tj.simulate(c.model, tj.HHT()),
+     r"TLISMNI\(integrator=HHT\(...\)\)"),
+    ("dt as a string", ValueError, lambda c: _sim(c, 0.0, 1.0, "1e-3"), "dt must be a real number"),
+    ("t1 as a string", ValueError, lambda c: _sim(c, 0.0, "2"), "t1 must be a real number"),
+    ("t0 as a bool", ValueError, lambda c: _sim(c, True, 1.0), "t0 must be a real number"),
+    ("dt NaN", ValueError, lambda c: _sim(c, 0.0, 1.0, np.nan), "dt must be finite"),
+    ("saveat an int", ValueError, lambda c: _sim(c, saveat=5),
+     "saveat must be a tlismni_jax.SaveAt"),
+    ("checkpoint 0", ValueError, lambda c: _sim(c, checkpoint=0),
+     "checkpoint must be None or an integer"),
+    ("velocities of the wrong shape", ValueError, lambda c: _sim(c, qd0=np.zeros(3)),
+     r"qd0 must have shape \(7,\)"),
+    ("simulate_adaptive swapped", ValueError, lambda c: tj.simulate_adaptive(tj.TLISMNI(), c.model),
+     r"swapped: call simulate_adaptive\(model, solver"),
+    ("adaptive rtol a string", ValueError, lambda c: tj.simulate_adaptive(c.model, rtol="1e-6"),
+     "rtol must be a real number"),
+    ("adaptive max_steps 0", ValueError, lambda c: tj.simulate_adaptive(c.model, max_steps=0),
+     "max_steps must be an integer >= 1"),
+    ("adaptive ts not ending at t1", ValueError, lambda c: tj.simulate_adaptive(
+        c.model, t1=1.0, ts=[0.5, 0.9]), "end at t1"),
+    ("simulate_adams(None)", ValueError, lambda c: tj.simulate_adams(None, dt=1e-3),
+     r"model must be a tlismni_jax.Model.*simulate\(model, solver"),
+    ("simulate_diffrax with a TLISMNI solver", ValueError, lambda c: tj.simulate_diffrax(
+        c.model, tj.TLISMNI()), "solver must be a diffrax solver"),
+    ("simulate_to_disk swapped", ValueError, lambda c: tj.simulate_to_disk(
+        tj.TLISMNI(), c.model, directory=c.tmp, chunk_steps=5),
+     r"swapped: call simulate_to_disk\(model, solver"),
+    ("simulate_to_disk into a file", ValueError, lambda c: tj.simulate_to_disk(
+        c.model, directory=_npz(c, "f.npz", ts=np.zeros(1)), chunk_steps=5),
+     "exists and is not a directory"),
+    ("sweep(solver)", ValueError, lambda c: tj.sweep(tj.TLISMNI()), r"swapped: call sweep\(scene"),
+    ("sweep params not a dict", ValueError, lambda c: tj.sweep(tj.scenes.rigid_pendulum,
+                                                    tj.scenes.rigid_pendulum),
+     "params must be a dict"),
+    ("sweep a Model's keywords", ValueError, lambda c: tj.sweep(c.model, {"length": [0.3, 0.4]}),
+     "there are no keywords to sweep"),
+    ("sweep a scalar", ValueError, lambda c: tj.sweep(tj.scenes.rigid_pendulum, {"length": 0.4}),
+     "must have a leading batch axis"),
+    ("sweep a NaN member", ValueError, lambda c: tj.sweep(tj.scenes.rigid_pendulum,
+                                              {"length": [0.3, np.nan]}),
+     r"not finite for members \[1\]"),
+    ("sweep batch sizes disagree", ValueError, lambda c: tj.sweep(
+        tj.scenes.rigid_pendulum, {"length": [0.3, 0.4]}, q0=np.zeros((3, 7))),
+     "batch sizes disagree"),
+    ("sweep workers 0", ValueError, lambda c: tj.sweep(tj.scenes.rigid_pendulum, {"length": [0.3]},
+                                           workers=0), "workers must be a positive integer"),
+    # -- the files read --
+    ("load_results of an unrelated npz", ValueError, lambda c: tj.load_results(
+        _npz(c, "weights.npz", w=np.zeros(3))), r"not a results file: it has no ts or q"),
+    ("load_results without q", ValueError,
+     lambda c: tj.load_results(_npz(c, "t.npz", ts=np.zeros(3))),
+     "has no q array"),
+    ("load_results of broken settings", ValueError, lambda c: tj.load_results(_npz(
+        c, "s.npz", ts=np.zeros(1), q=np.zeros((1, 7)), settings=np.array("{oops"))),
+     "settings array is not the JSON"),
+    ("load_results of a foreign manifest", ValueError, _foreign_manifest,
+     "not a tlismni_jax.simulate_to_disk manifest"),
+    # -- the command line: bad paths refused before anything is simulated --
+    ("CLI --out under a missing parent", CLIError, lambda c: _cli(
+        "simulate", "rigid_pendulum", "--out", c.tmp / "no" / "such" / "run.npz"),
+     r"parent directory .*no/such does not exist"),
+    ("CLI --out under a file", CLIError, lambda c: _cli(
+        "simulate", "rigid_pendulum", "--out", _npz(c, "f.npz", ts=np.zeros(1)) / "run.npz"),
+     "f.npz is a file, not a directory"),
+    ("CLI --out an existing directory", CLIError, lambda c: _cli(
+        "simulate", "rigid_pendulum", "--out", c.tmp), "is a directory; give a file name"),
+    ("CLI chunked --out an existing file", CLIError, lambda c: _cli(
+        "simulate", "rigid_pendulum", "--chunk-steps", 5,
+        "--out", _npz(c, "f.npz", ts=np.zeros(1))), "is an existing file, not a directory"),
+    ("CLI --dt not a number", CLIError, lambda c: _cli(
+        "simulate", "rigid_pendulum", "--dt", "1ms", "--out", c.tmp / "r.npz"),
+     "argument --dt: must be a number"),
+    ("CLI --resume without --chunk-steps", CLIError, lambda c: _cli(
+        "simulate", "rigid_pendulum", "--resume", "--out", c.tmp / "r.npz"),
+     "give --chunk-steps too"),
+    ("CLI paper --out under a missing parent", CLIError, lambda c: _cli(
+        "paper", "--out", c.tmp / "no" / "figs"), "parent directory .* does not exist"),
+    ("CLI fit --out under a file", CLIError, lambda c: _cli(
+        "fit", "--fit", "young=3e7", "--out", _npz(c, "f.npz", ts=np.zeros(1)) / "fit"),
+     "is a file, not a directory"),
+    ("CLI fit --data missing", CLIError, lambda c: _cli(
+        "fit", "--fit", "young=3e7", "--data", c.tmp / "none.npz", "--out", c.tmp / "fit"),
+     "--data .*none.npz: cannot read it"),
+    ("CLI fit --data without y", CLIError, lambda c: _cli(
+        "fit", "--fit", "young=3e7", "--data", _npz(c, "d.npz", ts=np.zeros(3)),
+        "--out", c.tmp / "fit"), r"missing array\(s\) y"),
+]
+# fmt: on
+
+
+@pytest.fixture
+def ctx(pendulum, tmp_path):
+    class Ctx:
+        model, tmp = pendulum, tmp_path
+
+    return Ctx
+
+
+def test_catalogue_is_large():
+    assert len(CATALOGUE) >= 40 and len({name for name, *_ in CATALOGUE}) == len(CATALOGUE)
+
+
+@pytest.mark.parametrize("exc, call, match", [case[1:] for case in CATALOGUE],
+                         ids=[case[0] for case in CATALOGUE])  # fmt: skip
+def test_catalogue(ctx, exc, call, match):
+    """Each mistake raises at once, before anything is compiled (one compilation of the time
+    loop takes several seconds; the bound leaves room for a loaded machine), with a message
+    naming the problem and its fix."""
+    import time
+
+    start = time.perf_counter()
+    with pytest.raises(exc, match=match):
+        call(ctx)
+    assert time.perf_counter() - start < 5.0

@@ -355,6 +355,13 @@ def test_simulate_writes_npz_without_pickle(tmp_path, capsys):
     assert data["coordinate_names"].dtype.kind == "U"
     assert np.max(np.abs(data["total"] - data["total"][0])) < 1e-3
     assert np.max(data["residual_position"]) < 1e-11
+    # the run's settings, recorded as JSON and read back as a dict
+    settings = tj.load_results(out)["settings"]
+    assert settings["scene"] == "rigid_pendulum" and settings["scene_params"]["length"] == 0.4
+    assert (settings["dt"], settings["t0"], settings["t1"], settings["every"]) == (4e-3, 0, 0.4, 5)
+    assert settings["rtol"] == settings["atol"] == 1e-8 and settings["integrator"] == "newmark"
+    assert settings["solver"].startswith("TLISMNI(")
+    assert settings["package_version"] == tj.__version__
 
 
 def test_unknown_scene_lists_available(tmp_path, capsys):
