@@ -81,7 +81,7 @@ def check_model_and_solver(call, model, solver=None, *, scene=False):
             else ""  # fmt: skip
         raise ValueError(f"{call}: {'scene' if scene else 'model'} must be {what}a "
                          "tlismni_jax.Model (from ModelBuilder.build() or a scene such as "
-                         f"tj.scenes.rigid_pendulum()); got {type(model).__name__}.")
+                         f"tj.scenes.rigid_pendulum()); got {type(model).__name__}.")  # fmt: skip
     if solver is not None and not isinstance(solver, TLISMNI):
         from ._integrator.newmark import AbstractNewmarkFamily
 
@@ -138,7 +138,8 @@ def check_values(model, q0=None, qd0=None):
     if not isinstance(model, Model):  # every entry point passes its model through here
         raise ValueError("model must be a tlismni_jax.Model (from ModelBuilder.build() or a "
                          "scene such as tj.scenes.rigid_pendulum()), passed first: e.g. "
-                         f"simulate(model, solver, t0, t1, dt); got {type(model).__name__}.")
+                         "simulate(model, solver, t0, t1, dt); got "
+                         f"{type(model).__name__}.")  # fmt: skip
     n = model.n_coordinates
     for name, v in (("q0", q0), ("qd0", qd0)):
         if v is not None and jnp.shape(v) != (n,):

@@ -102,7 +102,6 @@ class ModelBuilder:
         self._forces: list[tuple[type, str, dict]] = []
         self._token = object()  # the owner of this builder's body handles
 
-
     # ---- helpers -----------------------------------------------------------------------------
     def _array(self, x, what, finite=True):
         """`x` as an array of the model's dtype: numbers only (a string such as "0.4" is
@@ -137,7 +136,7 @@ class ModelBuilder:
         x = self._vec(x, what)
         if is_concrete(x) and not float(np.linalg.norm(np.asarray(x))) > 0:
             raise ValueError(f"{what} must be a nonzero vector (it gives a direction, e.g. "
-                             f"{what}=(0, 0, 1)[:dim]); got {np.asarray(x).tolist()}.")
+                             f"{what}=(0, 0, 1)[:dim]); got {np.asarray(x).tolist()}.")  # fmt: skip
         return x
 
     def _check_body(self, body, what="body") -> int:
@@ -549,7 +548,7 @@ class ModelBuilder:
             a, b = np.asarray(x), np.asarray(y)
             if np.linalg.norm(np.cross(a, b)) <= 1e-9 * np.linalg.norm(a) * np.linalg.norm(b):
                 raise ValueError(f"section_axis {b.tolist()} is parallel to the beam's "
-                                 f"direction {a.tolist()}; give one across the beam.")
+                                 f"direction {a.tolist()}; give one across the beam.")  # fmt: skip
         return _spatial_beam_frame(x, y)
 
     def _check_node(self, mesh, node) -> tuple[int, int]:
@@ -842,8 +841,8 @@ def _check_fn(fn, where, signature, args, shape):
     except Exception as e:  # any failure of the user's code, on arguments of the right kind
         raise ValueError(f"{where}: fn must be {signature}; calling it so failed with "
                          f"{type(e).__name__}: {e}") from e  # fmt: skip
-    ok = isinstance(out, jax.ShapeDtypeStruct) and out.shape == shape and (
-        jnp.issubdtype(out.dtype, jnp.floating) or jnp.issubdtype(out.dtype, jnp.integer))
+    real = lambda d: jnp.issubdtype(d, jnp.floating) or jnp.issubdtype(d, jnp.integer)  # noqa: E731
+    ok = isinstance(out, jax.ShapeDtypeStruct) and out.shape == shape and real(out.dtype)
     if not ok:
         got = (f"shape {out.shape} and dtype {out.dtype}" if isinstance(out, jax.ShapeDtypeStruct)
                else f"a {type(out).__name__}")  # fmt: skip
