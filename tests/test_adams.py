@@ -134,33 +134,52 @@ def plane_swing_cg_height(ts):
 
 
 def test_repartitioning_carries_the_3d_pendulum_through_the_swing(adaptive_runs):
-    """Over 1 s (past the bottoms of the swing at T/4 ≈ 0.31 s and 3T/4 ≈ 0.92 s) the partition
-    chosen at t0 degrades and the CG height (reference: the plane 1-DOF ODE, scipy at 1e-12)
-    is off by 1.1e-4 m at rtol = atol = 1e-10 (measured) although every Newton solve
-    converges; with `repartition="every_step"` the run switches coordinates twice (once per
-    bottom) and the error is 1.1e-10 m, as on the planar pendulum (4e-10 over 2 s at this
-    tolerance). Bounds: 1e-8 m (90× the measured error, still 10⁴× below the fixed
-    partition's) and 1e-6 m the other way. Constraints hold at every saved time in the
-    partition of its step (1e-11, the inner tolerance), and the evaluation count is that of
-    a run without switches (1 + 2 per accepted step + 1 per rejection: a switch costs none).
-    The fixed-partition run reuses `adaptive_runs`' program (traced t1 and tolerances)."""
+    """Over 1 s (past the bottoms of the swing at T/4 ≈ 0.31 s and 3T/4 ≈ 0.92 s) the default
+    policy switches coordinates twice (once per bottom), and the CG height (reference: the
+    plane 1-DOF ODE, scipy at 1e-12) is off by 1.1e-10 m at rtol = atol = 1e-10, as on the
+    planar pendulum (4e-10 over 2 s at this tolerance). Bound: 1e-8 m, 90× the measured
+    error. Constraints hold at every saved time in the partition of its step (1e-11, the
+    inner tolerance), and the evaluation count is that of a run without switches (1 + 2 per
+    accepted step + 1 per rejection: a switch costs none). The run reuses `adaptive_runs`'
+    program (traced t1 and tolerances)."""
     del adaptive_runs  # only so that its program is compiled first
     t1, tol = 1.0, jnp.asarray(1e-10)
     ts = np.linspace(0.0, t1, 5)  # the shape of TS: the same compiled programs
     z_ref = plane_swing_cg_height(ts)
     iz = pendulum().coordinate_names().index("bar.z")
-    fixed = tj.simulate_adams(pendulum(), t1=t1, ts=ts, rtol=tol, atol=tol)
-    switching = tj.simulate_adams(pendulum(), t1=t1, ts=ts, rtol=tol, atol=tol,
-                                  repartition="every_step")  # fmt: skip
-    e_fixed = np.max(np.abs(np.asarray(fixed.q)[:, iz] - z_ref))
+    switching = tj.simulate_adams(pendulum(), t1=t1, ts=ts, rtol=tol, atol=tol)
     e_switch = np.max(np.abs(np.asarray(switching.q)[:, iz] - z_ref))
-    assert e_switch < 1e-8 < 1e-6 < e_fixed, (e_switch, e_fixed)
-    assert int(fixed.num_repartitions) == 0 and int(switching.num_repartitions) == 2
+    assert e_switch < 1e-8, e_switch
+    assert int(switching.num_repartitions) == 2
     for level, r in tj.constraint_residuals(pendulum(), switching).items():
         assert float(np.max(r)) <= 1e-11, (level, np.max(r))
     acc, rej = int(switching.num_steps), int(switching.num_rejected_steps)
     assert int(switching.num_force_evaluations) == 1 + 2 * acc + rej
     assert switching.result == tj.RESULTS.successful and float(switching.t_final) == t1
+
+
+PERIOD = tj.scenes.rigid_pendulum_period()  # the plane swing's, exact: 1.23 s
+
+
+@pytest.mark.parametrize("mode", ["fixed", pytest.param("adaptive", marks=pytest.mark.slow)])
+def test_fixed_partition_stops_where_its_block_degrades(mode):
+    """With `repartition="never"` the partition of t0 (the Euler parameter e0 dependent)
+    is kept; its block C_qd turns singular at the far end of the first swing (PERIOD/2),
+    where the reduced ODE loses the error control of q_d (such a run returned 1.1e-4 m at
+    rtol = 1e-10 as a success). The run stops with `singular_partition` once the block's
+    conditioning falls below `repartition_ratio` (0.1) of its value at t0, between the
+    bottom (PERIOD/4) and PERIOD/2, with the saved times it reached finite and the others
+    NaN; `throw=True` raises it."""
+    step = dict(dt=1e-2, order=4) if mode == "fixed" else dict(rtol=1e-8, atol=1e-8)
+    kw = dict(t1=1.0, tlismni=tj.TLISMNI(repartition="never"), **step)
+    sol = tj.simulate_adams(pendulum(), ts=np.linspace(0.0, 1.0, 5), throw=False, **kw)
+    assert sol.result == tj.RESULTS.singular_partition
+    assert PERIOD / 4 < float(sol.t_final) < PERIOD / 2, float(sol.t_final)
+    reached = np.asarray(sol.ts) <= float(sol.t_final)
+    assert np.all(np.isfinite(np.asarray(sol.q)[reached]))
+    assert np.all(np.isnan(np.asarray(sol.q)[~reached]))
+    with pytest.raises(tj.SimulationError, match="degraded"):
+        tj.simulate_adams(pendulum(), **kw)
 
 
 def test_running_out_of_steps_is_a_result_code():
@@ -206,8 +225,6 @@ def test_failed_newton_solve_is_a_result_code_and_one_error():
         (dict(rtol=0.0, atol=0.0), "not both be zero"),
         (dict(dt=0.01, max_steps=5), "exceed max_steps"),
         (dict(dt=0.01, tlismni=diffrax.Tsit5()), "tlismni must be a tlismni_jax.TLISMNI"),
-        (dict(rtol=1e-6, atol=1e-6, repartition="often"), "'never' or 'every_step'"),
-        (dict(dt=0.01, repartition="every_step"), "needs the adaptive mode"),
     ],
 )
 def test_bad_input(kwargs, match):

@@ -92,7 +92,7 @@ def test_trajectory_matches_tlismni_within_discretization_error(ode_solution):
 
 def test_diffrax_solution_satisfies_the_constraints(ode_solution):
     sol = ode_solution
-    assert sol.result == diffrax.RESULTS.successful and int(sol.num_steps) < 1000
+    assert sol.result == tj.RESULTS.successful and int(sol.num_steps) < 1000
     for level, r in tj.constraint_residuals(pendulum(), sol).items():
         assert float(np.max(r)) <= 1e-13, level  # round-off (the pin's C is linear: 0)
     assert float(np.min(sol.rcond)) > 0.5  # the pivot node's block stays the identity
@@ -163,3 +163,24 @@ def test_bad_input(kwargs, match):
     kwargs = {"t1": 0.1, **kwargs}
     with pytest.raises(ValueError, match=match):
         tj.simulate_diffrax(pendulum(), **kwargs)
+
+
+def test_fixed_partition_stops_at_an_event_where_its_block_degrades():
+    """The seed's 3-D pendulum with `repartition="never"`: the partition of t0 (e0
+    dependent) turns singular at the far end of the first swing (half the exact period),
+    where the reduced ODE no longer controls q_d's error (such a run returned 0.19 m at
+    rtol = 1e-6 as a success). A terminating event stops the run once the block's
+    conditioning falls below `repartition_ratio` of its value at t0, after the bottom of the
+    swing: `singular_partition`, the time reached, NaN at the save times beyond it."""
+    period = tj.scenes.rigid_pendulum_period()
+    model = tj.scenes.rigid_pendulum()
+    kw = dict(t1=1.0, ts=np.linspace(0.0, 1.0, 5), tlismni=tj.TLISMNI(repartition="never"),
+              stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-6))
+    sol = tj.simulate_diffrax(model, throw=False, **kw)
+    assert sol.result == tj.RESULTS.singular_partition
+    assert period / 4 < float(sol.t_final) < period / 2, float(sol.t_final)
+    reached = np.asarray(sol.ts) <= float(sol.t_final)
+    assert np.all(np.isfinite(np.asarray(sol.q)[reached]))
+    assert np.all(np.isnan(np.asarray(sol.q)[~reached]))
+    with pytest.raises(tj.SimulationError, match="degraded"):
+        tj.simulate_diffrax(model, **kw)

@@ -53,9 +53,12 @@ class RESULTS(eqx.Enumeration):
         "was decided at). Call tlismni_jax.remove_redundant_constraints(model, q0) with this q0."
     )
     singular_partition = (
-        "The dependent block C_qd of the fixed coordinate partition became singular along the "
-        "trajectory (its conditioning fell below `PARTITION_RCOND_MIN`), so the reduced "
-        "equations no longer determine the motion. Use the default partition policy, which "
-        "re-chooses the partition where the block degrades (do not fix it with "
-        "repartition='never')."
+        "The dependent block C_qd of the fixed coordinate partition degraded along the "
+        "trajectory (its conditioning fell below `repartition_ratio` times its value at t0), "
+        "so the reduced equations no longer determine the motion accurately. Use a policy "
+        "that re-chooses the partition: TLISMNI(repartition='every_step'), the default."
+    )
+    ode_solver_failed = (
+        "The diffrax ODE solver failed (its step-size controller or nonlinear solver broke "
+        "down). Loosen rtol/atol, pass a smaller dt0, or try another diffrax solver."
     )

@@ -122,7 +122,7 @@ def _timed_simulate(model, solver, t0, t1, dt, **kwargs):
     return sol, max(times[0] - times[1], 0.0), times[1]
 
 
-def _timed_adams(model, t0, t1, ts, tol, repartition="never"):
+def _timed_adams(model, t0, t1, ts, tol):
     """The adaptive explicit Adams baseline (`simulate_adams`, rtol = atol = `tol`) saved at
     `ts`, timed without a second full run: a first call over [t0, t0 + 1e-6 (t1 − t0)] with as
     many save times compiles the same program (times and tolerances are traced; a few steps),
@@ -133,7 +133,7 @@ def _timed_adams(model, t0, t1, ts, tol, repartition="never"):
     import tlismni_jax as tj
 
     ts = np.asarray(ts, dtype=float)
-    kwargs = dict(rtol=jnp.asarray(tol), atol=jnp.asarray(tol), repartition=repartition)
+    kwargs = dict(rtol=jnp.asarray(tol), atol=jnp.asarray(tol))
     short = t0 + 1e-6 * (t1 - t0)
     start = time.perf_counter()
     jax.block_until_ready(tj.simulate_adams(model, t0, short, ts=np.full_like(ts, short),
@@ -326,13 +326,12 @@ def example_rigid_pendulum(cfg: PaperConfig) -> dict:
         curves[key] = dict(label=label, ts=ts, z=q[:, iz], z_ref=z_ref, E=E)
 
     label = f"explicit Adams PECE, tol {cfg.adams_tol:g}"
-    m = {"label": label, "integrator": f"simulate_adams(rtol=atol={cfg.adams_tol:g}, "
-         "repartition='every_step')", "tolerance": cfg.adams_tol}  # fmt: skip
+    m = {"label": label, "integrator": f"simulate_adams(rtol=atol={cfg.adams_tol:g})",
+         "tolerance": cfg.adams_tol}  # fmt: skip
     methods["adams"] = m
     try:
         sol, t_compile, t_run = _timed_adams(model, cfg.t0, cfg.t1,
-                                             np.minimum(ts_saved, cfg.t1), cfg.adams_tol,
-                                             repartition="every_step")  # fmt: skip
+                                             np.minimum(ts_saved, cfg.t1), cfg.adams_tol)
     except tj.SimulationError as e:
         m["error"] = str(e)
     else:

@@ -12,30 +12,27 @@ latest evaluation are only the Newton starting guess of the next. At the saved t
 is completed once more (as in the diffrax baseline), so the returned q, q̇, q̈ satisfy the
 constraints at position, velocity and acceleration level to the inner tolerance / round-off.
 
-The partition is the one `TLISMNI.init` chooses at t0, fixed for the whole run by default (as
-in `simulate_diffrax`); it must then stay nonsingular along the trajectory (C_qd invertible).
-It does for the planar pendulums and for the seed's 3-D rigid pendulum over a quarter period;
-not over long runs of the latter, whose Euler parameters force TLISMNI to re-partition: near
-the bottom of the swing the dependent block degrades, and although Newton still converges,
-the reduced ODE there is nearly singular and the error jumps (at rtol = atol = 1e-10, from
-5e-11 m in the CG height before 0.3 s to 3e-4 m over 2 s).
+The partition follows the policy of the `tlismni` argument (`partition`), applied after each
+accepted step. A partition is valid only while its dependent block C_qd stays well
+conditioned: the seed's 3-D pendulum's initial one (an Euler parameter dependent) degrades
+at the far end of the first swing, where the reduced ODE is nearly singular and an error
+controlled in q_i alone is not controlled in q_d.
 
-**Re-partitioning** (adaptive mode, `repartition="every_step"`): after each accepted step the
+**Re-partitioning** (the default policy, `"every_step"`): after each accepted step the
 partition is chosen afresh at the new configuration (full pivoting of C_q, as in
 `TLISMNI.init`), and where it differs the integration goes on in the new independent
 coordinates without a restart. The Adams formulas are linear in the derivatives, so the
 history of any coordinate is the same slice of the full history: the run keeps the full
 (q̇, q̈) of its last K accepted steps (complete, consistent values), and the new y and its
 history are gathered from them and from the complete state at the switch (no extra
-evaluation; one m × n elimination per step). Order, step and error control carry on. Each
-saved time is completed in the partition of the step that served it. On the 3-D pendulum
-over 2 s the partition changes 3 times (TLISMNI's every-step partition changes at 0.31, 0.92
-and 1.53 s, the bottoms of the swing), and the CG height's
-error at rtol = atol = 1e-6, 1e-8, 1e-10, 1e-12 is 1.6e-5, 6.1e-8, 5.7e-10, 1.2e-11 m
-(against the plane 1-DOF reference), what the planar pin pendulum gives at the same
-tolerances. (Switching only once the block's conditioning has fallen to 0.1 of its value
-at the choice, TLISMNI's `"on_ill_conditioning"` criterion, was tried: the errors were
-10–100× larger, the nearly singular stretch before each switch amplifying them.)
+evaluation; one m × n elimination per step). Order, step and error control carry on, in
+both modes. Each saved time is completed in the partition of the step that served it
+(fixed mode: the one full pivoting gives there). On the 3-D pendulum over 2 s the partition
+changes 3 times, at the bottoms of the swing. (`"on_ill_conditioning"`, switching only once
+the block's conditioning has fallen to `repartition_ratio` of its value at the choice,
+gives errors 10–100× larger: the nearly singular stretch before each switch amplifies
+them.) With `"never"` a run whose block degrades that far stops with
+`RESULTS.singular_partition`.
 
 **Fixed-step, fixed-order mode** (`dt`, `order` = k): PECE with the Adams–Bashforth k-step
 predictor (order k) and the Adams–Moulton corrector of order k (the implicit (k−1)-step
@@ -45,7 +42,8 @@ formula on t_{n+1}, …, t_{n−k+2}), both evaluated:
     C: y_{n+1} = y_n + h (β_0 f^P + Σ_{1≤j<k} β_j f_{n+1−j})      E: f_{n+1} = f(t_{n+1}, y_{n+1})
 
 Two force evaluations per step; global order k (the classical ABM pairs, e.g. AB4–AM4 for
-k = 4). The k most recent derivatives live in a (k, 2 n_i) array in the `lax.scan` carry.
+k = 4). The k most recent derivatives live in a (k, 2 n_i) array in the `lax.scan` carry
+(and in full, (k, 2n), for a change of partition).
 *Start-up*: the first k − 1 steps are one block, solved by Picard iteration of the
 collocation formulas y_j = y_0 + h Σ_i W_ji f_i (W: integrals over [0, j] of the Lagrange basis
 on the nodes 0, …, k−1) — k sweeps, each evaluating f at the k − 1 new points in parallel.
@@ -102,10 +100,12 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Float, Int
 
+from .._integrator import partition
 from .._integrator.tlismni import TLISMNI, default_solver
 from .._misc import is_concrete
 from .._results import RESULTS
 from .._simulate import check_init_result, check_values, initial_state, raise_if_failed
+from .._system import kinematics as kin
 from .diffrax_ode import _check_times, _complete
 
 _MAX_ORDER = 12
@@ -129,9 +129,10 @@ class AdamsSolution(eqx.Module):
       eq. 5), the initial one at t0 included, the completions at `ts` not. Fixed mode:
       1 + k(k−1) + 2 (n_steps − k + 1), the count of a run that completes.
     - `order`: the order in use at the end (fixed mode: `order`).
-    - `num_repartitions`: changes of the partition (0 unless `repartition="every_step"`).
+    - `num_repartitions`: changes of the partition (the `repartition` policy of `tlismni`).
     - `t_final`: the time the integration reached (t1 unless it stopped early).
-    - `result`: a [`RESULTS`][] code (`successful`, `inner_max_iterations` or `nonfinite`).
+    - `result`: a [`RESULTS`][] code (`successful`, `inner_max_iterations`, `nonfinite`,
+      `max_steps_reached`, or `singular_partition` where a fixed partition degrades).
 
     The fields `ts`, `q`, `qd`, `qdd` are those of a [`Solution`][], so `tj.beam_position`,
     `tj.energies` and `tj.constraint_residuals` take an `AdamsSolution` too.
@@ -198,8 +199,14 @@ def _first_failure(a, b):
 
 def _finish(model, tl, ts, buf_q, buf_qd, dep, ind):
     """The full consistent state at the saved times (a no-op Newton solve where the saved
-    configuration is already complete), NaN where nothing was saved."""
-    complete = lambda t, q, qd: _complete(model, tl, t, q, qd, dep, ind)  # noqa: E731
+    configuration is already complete), NaN where nothing was saved. Each in the partition
+    full pivoting gives there: the one at t0 may be singular at a later saved time."""
+
+    def complete(t, q, qd):
+        d, i = (dep, ind) if partition.is_fixed(model) else partition.choose(
+            kin.constraint_jacobian(model, q, t))[:2]
+        return _complete(model, tl, t, q, qd, d, i)
+
     q, qd, qdd, lam, _, _ = jax.vmap(complete)(ts, buf_q, buf_qd)
     saved = jnp.all(jnp.isfinite(buf_q), axis=1)[:, None]
     nan = jnp.array(jnp.nan, q.dtype)
@@ -215,6 +222,11 @@ class _FixedCarry(eqx.Module):
     q: Array
     qd: Array
     F: Array  # (k, 2 n_i): f_n, f_{n-1}, ..., f_{n-k+1}
+    G: Array  # (k, 2 n): the full (q̇, q̈) behind F, for a change of partition
+    dep: Array
+    ind: Array
+    rcond_ref: Array
+    num_repartitions: Array
     buf_q: Array
     buf_qd: Array
     result: RESULTS
@@ -233,6 +245,24 @@ def _store(buf_q, buf_qd, hit, q, qd):
     return (jnp.where(hit[:, None], q[None], buf_q), jnp.where(hit[:, None], qd[None], buf_qd))
 
 
+def _repartition(model, tl, c, t, t1, q, qd, G, Cq):
+    """After an accepted step to t (complete state q, q̇; full history G, newest first; C_q
+    at q): the partition policy (`partition.update`). Where the partition changes, y and the
+    history F become slices of the complete state and of G (the Adams formulas are linear
+    in f, so a coordinate's history is its slice of the full one); for `"never"` a degraded
+    block stops the run. Returns the carry's (y, F, dep, ind, rcond_ref, num_repartitions,
+    result)."""
+    n = q.shape[0]
+    dep, ind, ref, changed, degraded = partition.update(
+        tl.repartition, tl.repartition_ratio, Cq, c.dep, c.ind, c.rcond_ref)
+    changed = changed & (t < t1)
+    y = jnp.concatenate([q[c.ind], qd[c.ind]])
+    y = jnp.where(changed, jnp.concatenate([q[ind], qd[ind]]), y)
+    F = jnp.where(changed, G[:, jnp.concatenate([ind, n + ind])], c.F)
+    result = RESULTS.where(degraded, RESULTS.singular_partition, c.result)
+    return y, F, dep, ind, ref, c.num_repartitions + changed, result
+
+
 @eqx.filter_jit
 def _solve_fixed(model, tl, state0, h, n_steps: int, k: int, ts, save_index):
     model = model.precompute()  # outside the time loop (`Model.precompute`)
@@ -240,12 +270,17 @@ def _solve_fixed(model, tl, state0, h, n_steps: int, k: int, ts, save_index):
     dtype = state0.q.dtype
     t0 = state0.t
     q0, qd0 = state0.q, state0.qd
+    n = q0.shape[0]
+    t1 = t0 + n_steps * h
     y0 = jnp.concatenate([q0[ind], qd0[ind]])
     f0 = jnp.concatenate([qd0[ind], state0.qdd[ind]])
+    g0 = jnp.concatenate([qd0, state0.qdd])
     S = ts.shape[0]
-    nan = jnp.full((S, q0.shape[0]), jnp.nan, dtype)
+    nan = jnp.full((S, n), jnp.nan, dtype)
     buf_q, buf_qd = _store(nan, nan, save_index == 0, q0, qd0)
     evaluate = lambda t, y, q, qd: _evaluate(model, tl, t, y, q, qd, dep, ind)  # noqa: E731
+    i32 = lambda x: jnp.array(x, jnp.int32)  # noqa: E731
+    fixed = partition.is_fixed(model)
 
     if k > 1:  # start-up block: Picard iteration on the collocation formulas
         nodes = jnp.arange(k, dtype=dtype)
@@ -253,26 +288,28 @@ def _solve_fixed(model, tl, state0, h, n_steps: int, k: int, ts, save_index):
         tj = t0 + h * jnp.arange(1, k, dtype=dtype)
 
         def sweep(c, _):
-            Fs, Q, QD, _, _ = c
+            Fs, Q, QD, _, _, _ = c
             Y = y0 + h * (W @ Fs)
-            f, Q, QD, codes = jax.vmap(evaluate)(tj, Y, Q, QD)
+            full = lambda t, y, q, qd: _evaluate_full(model, tl, t, y, q, qd, dep, ind)  # noqa: E731
+            f, Q, QD, QDD, _, _, codes = jax.vmap(full)(tj, Y, Q, QD)
             code = _any_failure(codes)
-            return (jnp.concatenate([f0[None], f]), Q, QD, Y, code), None
+            return (jnp.concatenate([f0[None], f]), Q, QD, QDD, Y, code), None
 
-        Q = jnp.broadcast_to(q0, (k - 1, q0.shape[0]))
-        QD = jnp.broadcast_to(qd0, (k - 1, q0.shape[0]))
-        c0 = (jnp.broadcast_to(f0, (k, f0.shape[0])), Q, QD, jnp.zeros((k - 1, y0.shape[0]),
-              dtype), RESULTS.successful)  # fmt: skip
-        (Fs, Q, QD, Y, result), _ = lax.scan(sweep, c0, None, length=k)
+        Q = jnp.broadcast_to(q0, (k - 1, n))
+        QD = jnp.broadcast_to(qd0, (k - 1, n))
+        c0 = (jnp.broadcast_to(f0, (k, f0.shape[0])), Q, QD, jnp.zeros((k - 1, n), dtype),
+              jnp.zeros((k - 1, y0.shape[0]), dtype), RESULTS.successful)  # fmt: skip
+        (Fs, Q, QD, QDD, Y, result), _ = lax.scan(sweep, c0, None, length=k)
         for j in range(1, k):
             buf_q, buf_qd = _store(buf_q, buf_qd, save_index == j, Q[j - 1], QD[j - 1])
         ok = result == RESULTS.successful
-        carry = _FixedCarry(Y[-1], Q[-1], QD[-1], Fs[::-1], buf_q, buf_qd, result,
-                            jnp.where(ok, t0 + (k - 1) * h, t0),
+        G = jnp.concatenate([g0[None], jnp.concatenate([QD, QDD], axis=1)])[::-1]
+        carry = _FixedCarry(Y[-1], Q[-1], QD[-1], Fs[::-1], G, dep, ind, state0.rcond_ref,
+                            i32(0), buf_q, buf_qd, result, jnp.where(ok, t0 + (k - 1) * h, t0),
                             jnp.where(ok, k - 1, 0).astype(jnp.int32))  # fmt: skip
     else:
-        carry = _FixedCarry(y0, q0, qd0, f0[None], buf_q, buf_qd, RESULTS.successful, t0,
-                            jnp.array(0, jnp.int32))  # fmt: skip
+        carry = _FixedCarry(y0, q0, qd0, f0[None], g0[None], dep, ind, state0.rcond_ref,
+                            i32(0), buf_q, buf_qd, RESULTS.successful, t0, i32(0))  # fmt: skip
 
     zero = jnp.zeros((), dtype)
     wP = _weights(-jnp.arange(k, dtype=dtype), k, 1.0 + zero)  # nodes 0, −1, …, −(k−1)
@@ -281,27 +318,37 @@ def _solve_fixed(model, tl, state0, h, n_steps: int, k: int, ts, save_index):
     def step(c: _FixedCarry, i):
         t_new = t0 + (i + 1) * h
         yP = c.y + h * (wP @ c.F)
-        fP, qP, qdP, code1 = evaluate(t_new, yP, c.q, c.qd)
+        fP, qP, qdP, code1 = _evaluate(model, tl, t_new, yP, c.q, c.qd, c.dep, c.ind)
         yC = c.y + h * (wC @ jnp.concatenate([fP[None], c.F[:-1]]))
-        fC, qC, qdC, code2 = evaluate(t_new, yC, qP, qdP)
+        fC, qC, qdC, qddC, _, CqC, code2 = _evaluate_full(model, tl, t_new, yC, qP, qdP,
+                                                          c.dep, c.ind)  # fmt: skip
         good = (c.result == RESULTS.successful) & (_first_failure(code1, code2)
                                                    == RESULTS.successful)  # fmt: skip
         result = RESULTS.where(c.result == RESULTS.successful, _first_failure(code1, code2),
                                c.result)  # fmt: skip
         keep = lambda a, b: jnp.where(good, a, b)  # noqa: E731
         buf_q, buf_qd = _store(c.buf_q, c.buf_qd, good & (save_index == i + 1), qC, qdC)
-        return _FixedCarry(keep(yC, c.y), keep(qC, c.q), keep(qdC, c.qd),
-                           keep(jnp.concatenate([fC[None], c.F[:-1]]), c.F), buf_q, buf_qd,
-                           result, keep(t_new, c.t_final), c.num_steps + good), None  # fmt: skip
+        new = _FixedCarry(yC, qC, qdC, jnp.concatenate([fC[None], c.F[:-1]]),
+                          jnp.concatenate([jnp.concatenate([qdC, qddC])[None], c.G[:-1]]),
+                          c.dep, c.ind, c.rcond_ref, c.num_repartitions, buf_q, buf_qd,
+                          result, t_new, c.num_steps + 1)  # fmt: skip
+        if not fixed:
+            y, F, dep, ind, ref, n_rep, result = _repartition(model, tl, new, t_new, t1, qC,
+                                                              qdC, new.G, CqC)  # fmt: skip
+            new = eqx.tree_at(lambda c: (c.y, c.F, c.dep, c.ind, c.rcond_ref,
+                                         c.num_repartitions, c.result),
+                              new, (y, F, dep, ind, ref, n_rep, result))  # fmt: skip
+        out = jax.tree.map(keep, new, c)
+        return eqx.tree_at(lambda c: (c.buf_q, c.buf_qd, c.result), out,
+                           (buf_q, buf_qd, RESULTS.where(good, new.result, result))), None
 
     carry, _ = lax.scan(step, carry, jnp.arange(k - 1, n_steps))
     q, qd, qdd, lam = _finish(model, tl, ts, carry.buf_q, carry.buf_qd, dep, ind)
-    i32 = lambda x: jnp.array(x, jnp.int32)  # noqa: E731
     return AdamsSolution(
         ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, num_steps=carry.num_steps,
         num_rejected_steps=i32(0), order=i32(k), t_final=carry.t_final, result=carry.result,
         num_force_evaluations=i32(1 + k * (k - 1) + 2 * (n_steps - (k - 1))),
-        num_repartitions=i32(0),
+        num_repartitions=carry.num_repartitions,
     )  # fmt: skip
 
 
@@ -347,8 +394,9 @@ class _Carry(eqx.Module):
     result: RESULTS
     dep: Array  # the current partition
     ind: Array
+    rcond_ref: Array
     num_repartitions: Array
-    G: Array  # (K, 2n) with re-partitioning, else (K, 0): the full (q̇, q̈) behind F
+    G: Array  # (K, 2n): the full (q̇, q̈) behind F, for a change of partition
     # The one evaluation of a loop iteration serves `stage`: 0 the predictor of a new
     # attempt, 1 its corrector, 2 the completion of a save time the last step passed.
     stage: Array
@@ -372,8 +420,7 @@ def _start_step(y, f, rtol, atol):
 
 
 @eqx.filter_jit
-def _solve_adaptive(model, tl, state0, t1, h0, rtol, atol, K: int, max_steps: int, ts,
-                    repartition: str = "never"):  # fmt: skip
+def _solve_adaptive(model, tl, state0, t1, h0, rtol, atol, K: int, max_steps: int, ts):
     model = model.precompute()  # outside the time loop (`Model.precompute`)
     # One `_evaluate_full` per loop iteration (predictor, corrector or the completion of a
     # save time, by `stage`): XLA compiles each call site of the model's functions apart, so
@@ -408,9 +455,8 @@ def _solve_adaptive(model, tl, state0, t1, h0, rtol, atol, K: int, max_steps: in
         F=jnp.zeros((K, y0.shape[0]), dtype).at[0].set(f0), T=jnp.full((K,), t0, dtype),
         n_hist=i32(1), phase1=jnp.array(True), n_const=i32(0), fails=i32(0), num_steps=i32(0),
         num_rejected=i32(0), nfe=i32(1), result=ok, dep=dep0, ind=ind0,
-        num_repartitions=i32(0),
-        G=(jnp.zeros((K, 0), dtype) if repartition == "never"
-           else jnp.zeros((K, 2 * n), dtype).at[0].set(jnp.concatenate([qd0, state0.qdd]))),
+        rcond_ref=state0.rcond_ref, num_repartitions=i32(0),
+        G=jnp.zeros((K, 2 * n), dtype).at[0].set(jnp.concatenate([qd0, state0.qdd])),
         stage=i32(0), a=a0, save_i=jnp.sum(at_t0).astype(jnp.int32), buf_q=buf[0],
         buf_qd=buf[1], buf_qdd=buf[2], buf_lam=buf[3],
     )  # fmt: skip
@@ -494,24 +540,13 @@ def _solve_adaptive(model, tl, state0, t1, h0, rtol, atol, K: int, max_steps: in
             )  # fmt: skip
             pending = (c.save_i < S) & (ts[jnp.minimum(c.save_i, S - 1)] <= a.t1)
             c = eqx.tree_at(lambda c: c.stage, c, jnp.where(pending, 2, 0).astype(jnp.int32))
-            if repartition == "never":
+            if partition.is_fixed(model):
                 return c
             G = jnp.concatenate([jnp.concatenate([qdC, qddC])[None], c.G[:-1]])
             c = eqx.tree_at(lambda c: c.G, c, G)
-            dep2, ind2, _ = tl._partition(CqC)  # "every_step"
-            changed = jnp.any(jnp.sort(dep2) != jnp.sort(c.dep)) & (a.t1 < t1)
-
-            def switch(c):
-                # the accepted state is complete; y and the history in the new coordinates
-                # are slices of it and of the full history G
-                y2 = jnp.concatenate([qC[ind2], qdC[ind2]])
-                return eqx.tree_at(
-                    lambda c: (c.dep, c.ind, c.y, c.F, c.num_repartitions),
-                    c, (dep2, ind2, y2, G[:, jnp.concatenate([ind2, n + ind2])],
-                        c.num_repartitions + 1),
-                )  # fmt: skip
-
-            return lax.cond(changed, switch, lambda c: c, c)
+            out = _repartition(model, tl, c, a.t1, t1, qC, qdC, G, CqC)
+            return eqx.tree_at(lambda c: (c.y, c.F, c.dep, c.ind, c.rcond_ref,
+                                          c.num_repartitions, c.result), c, out)  # fmt: skip
 
         return lax.cond(code2 == ok, accept, lambda c: reject(c, code2), c)
 
@@ -592,7 +627,6 @@ def simulate_adams(
     atol=None,
     max_order: int = _MAX_ORDER,
     max_steps: int = 100_000,
-    repartition: str = "never",
     q0=None,
     qd0=None,
     throw: bool = True,
@@ -615,19 +649,15 @@ def simulate_adams(
       one compilation across tolerances).
     - `max_order`: the adaptive mode's highest order, 1..12 (the fixed mode ignores it).
     - `max_steps`: cap on the step attempts (adaptive) or on the steps (fixed mode).
-    - `repartition`: `"never"` (the partition chosen at t0 throughout) or, in the adaptive
-      mode, `"every_step"`: chosen again after each accepted step, the run going on in the
-      new coordinates where it changes (the module docstring: **Re-partitioning**). Needed
-      where the initial partition degrades, as for the Euler parameters of the 3-D pendulum
-      beyond a quarter swing.
     - `q0`, `qd0`: initial coordinates and velocities (default: the model's), made
       consistent with the constraints as in `simulate`.
     - `throw`: raise [`SimulationError`][] when an evaluation fails (inner Newton loop or a
       non-finite value, `max_steps` reached before t1); with
       `False`, check `result` and `t_final`.
     - `tlismni`: the [`TLISMNI`][] whose `init` gives the consistent initial state and the
-      partition, and whose inner loop (`inner_tol`, `max_inner_iterations`) solves eq. 9;
-      default `TLISMNI()`.
+      partition at t0, whose `repartition` policy applies after each accepted step (the
+      module docstring: **Re-partitioning**), and whose inner loop (`inner_tol`,
+      `max_inner_iterations`) solves eq. 9; default `TLISMNI()`.
 
     **Returns:** an [`AdamsSolution`][].
     """
@@ -643,11 +673,6 @@ def simulate_adams(
                          "mode).")  # fmt: skip
     order = _check_order("order", order)
     max_order = _check_order("max_order", max_order)
-    if repartition not in ("never", "every_step"):
-        raise ValueError(f"repartition must be 'never' or 'every_step'; got {repartition!r}.")
-    if repartition != "never" and not adaptive:
-        raise ValueError(f"repartition={repartition!r} needs the adaptive mode (rtol, atol); "
-                         "the fixed mode keeps the partition chosen at t0.")  # fmt: skip
     if not (isinstance(max_steps, (int, np.integer)) and max_steps >= 1):
         raise ValueError(f"max_steps must be an integer >= 1; got {max_steps!r}.")
     ts = _check_times(t0, t1, ts)
@@ -670,7 +695,7 @@ def simulate_adams(
         h0 = None if dt is None else jnp.asarray(dt, dtype)
         sol = _solve_adaptive(model, tl, state0, t1a, h0, jnp.asarray(rtol, dtype),
                               jnp.asarray(atol, dtype), max_order, int(max_steps),
-                              ts.astype(dtype), repartition)  # fmt: skip
+                              ts.astype(dtype))  # fmt: skip
     else:
         for name, v in (("t0", t0), ("t1", t1), ("dt", dt)):
             if not is_concrete(v) or np.ndim(v) != 0 or not math.isfinite(float(v)):

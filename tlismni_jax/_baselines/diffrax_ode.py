@@ -23,11 +23,13 @@ function theorem (`TLISMNI._inner_loop`) and does not depend on the guess, so di
 coordinates and velocities are solved again, so the returned configurations satisfy the
 constraints at all three levels to round-off.
 
-The partition is the one `TLISMNI.init` chooses at t0, fixed for the whole run. It must stay
-nonsingular along the trajectory (C_qd invertible). For the planar pendulums, whose dependent
-coordinates are the pivot node's position, it always is; for the 3-D rigid pendulum in Euler
-parameters it need not be (TLISMNI re-chooses its partition twice per period there).
-`DiffraxSolution.rcond` reports the conditioning of C_qd at the saved times.
+The partition follows the policy of the `tlismni` argument (`partition`), applied at each
+right-hand side: by default the one full pivoting gives at y's configuration. On the
+constraint manifold the vector field is the same in every partition, so a change needs no
+hand-over; the 3-D pendulum's Euler parameters need it twice per period. With
+`repartition="never"` an event stops the run where the fixed block degrades
+(`RESULTS.singular_partition`). `DiffraxSolution.rcond` reports the conditioning of the
+dependent block at the saved times.
 """
 
 from __future__ import annotations
@@ -40,10 +42,13 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Float, Int
 
+from .._integrator import partition
 from .._integrator.tlismni import TLISMNI, _solve_eq5, default_solver
 from .._linalg import dense
 from .._misc import is_concrete
-from .._simulate import check_init_result, check_values, initial_state
+from .._results import RESULTS
+from .._simulate import check_init_result, check_values, initial_state, raise_if_failed
+from .._system import kinematics as kin
 
 
 class DiffraxSolution(eqx.Module):
@@ -54,11 +59,13 @@ class DiffraxSolution(eqx.Module):
     - `ts`: saved times, `(S,)`.
     - `q`, `qd`, `qdd`: coordinates, velocities and accelerations at `ts`, `(S, n)`, with the
       dependent parts solved from the constraints (eqs. 9, 10 and 5).
-    - `lam`: Lagrange multipliers at `ts`, `(S, m)`.
-    - `rcond`: conditioning indicator of the fixed dependent block C_qd at `ts`
+    - `lam`: Lagrange multipliers at `ts`, `(S, m)`. NaN at the times a failed run did not
+      reach.
+    - `rcond`: conditioning indicator of the dependent block C_qd in use at `ts`
       (`dense.dependent_block_rcond`; ≈ 0 means the partition has become singular).
     - `num_steps`, `num_accepted_steps`, `num_rejected_steps`: diffrax's step counts.
-    - `result`: diffrax's result code (`diffrax.RESULTS`).
+    - `t_final`: the time the integration reached (t1 unless it stopped early).
+    - `result`: a [`RESULTS`][] code: diffrax's, or `singular_partition`.
 
     The fields `ts`, `q`, `qd`, `qdd` are those of a [`Solution`][], so `tj.beam_position`,
     `tj.energies` and `tj.constraint_residuals` take a `DiffraxSolution` too.
@@ -73,7 +80,8 @@ class DiffraxSolution(eqx.Module):
     num_steps: Int[Array, ""]
     num_accepted_steps: Int[Array, ""]
     num_rejected_steps: Int[Array, ""]
-    result: diffrax.RESULTS
+    t_final: Float[Array, ""]
+    result: RESULTS
 
 
 def _complete(model, tl, t, q, qd, dep, ind):
@@ -87,50 +95,103 @@ def _complete(model, tl, t, q, qd, dep, ind):
     return q, qd, qdd, lam, Cq, ok
 
 
+def _partition_at(model, tl, t, q, p0):
+    """The partition the policy gives at configuration q (each right-hand side): a function
+    of q alone, so the vector field stays a function of (t, y). `p0 = (dep, ind, rcond)` is
+    the one chosen at t0. For `"never"` it is p0 (the run's event stops where it degrades)."""
+    dep0, ind0, ref0 = p0
+    if partition.is_fixed(model) or tl.repartition == "never":
+        return dep0, ind0
+    Cq = kin.constraint_jacobian(model, q, t)
+    dep, ind, _, _, _ = partition.update(tl.repartition, tl.repartition_ratio, Cq, dep0, ind0,
+                                         ref0)  # fmt: skip
+    return dep, ind
+
+
 def _vector_field(treedef, static, tl):
     """d/dt (q, q̇) = (q̇, q̈), exact for the independent part, as a function of
-    `args = (the model's array leaves, dep, ind)`. Only arrays go into `args`: with an empty
-    tuple anywhere in `args` (models have some) diffrax 0.7.2's `BacksolveAdjoint` fails in
-    its backward solve ("Argument '()' ... is not a valid JAX type"). A failed Newton solve
-    returns NaN, which diffrax's adaptive controllers treat as a rejected step."""
+    `args = (the model's array leaves, the partition at t0)`. Only arrays go into `args`: with
+    an empty tuple anywhere in `args` (models have some) diffrax 0.7.2's `BacksolveAdjoint`
+    fails in its backward solve ("Argument '()' ... is not a valid JAX type"). A failed
+    Newton solve returns NaN, which diffrax's adaptive controllers treat as a rejected step.
+
+    On the constraint manifold the field is the same in every partition; off it (by the
+    integration error of y's dependent part) a change of partition moves it by as much,
+    a jump the error control absorbs."""
 
     def f(t, y, args):
-        leaves, dep, ind = args
+        leaves, p0 = args
         model = eqx.combine(jax.tree_util.tree_unflatten(treedef, leaves), static)
+        dep, ind = _partition_at(model, tl, t, y[0], p0)
         q, qd, qdd, _, _, ok = _complete(model, tl, t, *y, dep, ind)
         nan = jnp.array(jnp.nan, q.dtype)
         return jnp.where(ok, qd, nan), jnp.where(ok, qdd, nan)
 
     # Jitted: diffrax traces the vector field several times (step-size selection, the stages,
     # the adjoint's vjp); a jitted function reuses one jaxpr and its cached derivatives
-    # (measured: tracing BacksolveAdjoint's gradient took 17 CPU-s, now 6).
+    # (tracing BacksolveAdjoint's gradient: 17 CPU-s without, 6 with).
     return jax.jit(f)
+
+
+def _degraded_event(treedef, static, tl):
+    """`"never"`: a terminating event where the fixed block C_qd degrades (`partition`)."""
+
+    def cond(t, y, args, **_):
+        leaves, (dep0, ind0, ref0) = args
+        model = eqx.combine(jax.tree_util.tree_unflatten(treedef, leaves), static)
+        Cq = kin.constraint_jacobian(model, y[0], t)
+        return partition.update("never", tl.repartition_ratio, Cq, dep0, ind0, ref0)[4]
+
+    return diffrax.Event(cond)
 
 
 @eqx.filter_jit
 def _solve(model, tl, state0, solver, t0, t1, dt0, ts, stepsize_controller, adjoint,
-           max_steps: int, throw: bool):  # fmt: skip
-    dep, ind = state0.dep, state0.ind
+           max_steps: int):  # fmt: skip
+    p0 = (state0.dep, state0.ind, state0.rcond_ref)
     model = model.precompute()  # outside the solver's loop (`Model.precompute`)
     dynamic, static = eqx.partition(model, eqx.is_array)
     leaves, treedef = jax.tree_util.tree_flatten(dynamic)
-    args = (tuple(leaves), dep, ind)
+    args = (tuple(leaves), p0)
     term = diffrax.ODETerm(_vector_field(treedef, static, tl))
+    watch = tl.repartition == "never" and not partition.is_fixed(model)
+    event = _degraded_event(treedef, static, tl) if watch else None
     sol = diffrax.diffeqsolve(
-        term, solver, t0, t1, dt0, (state0.q, state0.qd), args, saveat=diffrax.SaveAt(ts=ts),
-        stepsize_controller=stepsize_controller, adjoint=adjoint, max_steps=max_steps,
-        throw=throw,
+        term, solver, t0, t1, dt0, (state0.q, state0.qd), args,
+        saveat=diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)]), stepsize_controller=stepsize_controller,
+        adjoint=adjoint, max_steps=max_steps, throw=False, event=event,
     )  # fmt: skip
+    stopped = jnp.array(False) if event is None else sol.event_mask
+    result = RESULTS.where(stopped, RESULTS.singular_partition, _ours(sol.result))
+    t_final = sol.ts[1][-1]
+    ys = sol.ys[0]
+    reached = ts <= t_final
+
     # The projected configuration at the saved times (the state there is only approximate
-    # in its dependent part).
-    q, qd, qdd, lam, Cq, _ = jax.vmap(
-        lambda t, q, qd: _complete(model, tl, t, q, qd, dep, ind))(sol.ts, *sol.ys)
-    rcond = jax.vmap(lambda c: dense.dependent_block_rcond(lax.stop_gradient(c)[:, dep]))(Cq)
+    # in its dependent part), each in the partition the policy gives there.
+    def complete(t, q, qd):
+        dep, ind = _partition_at(model, tl, t, q, p0)
+        q, qd, qdd, lam, Cq, _ = _complete(model, tl, t, q, qd, dep, ind)
+        return q, qd, qdd, lam, dense.dependent_block_rcond(lax.stop_gradient(Cq)[:, dep])
+
+    q, qd, qdd, lam, rcond = jax.vmap(complete)(jnp.where(reached, ts, t0), *ys)
+    nan = lambda x: jnp.where(reached.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.nan)  # noqa: E731
     return DiffraxSolution(
-        ts=sol.ts, q=q, qd=qd, qdd=qdd, lam=lam, rcond=rcond,
+        ts=ts, q=nan(q), qd=nan(qd), qdd=nan(qdd), lam=nan(lam), rcond=nan(rcond),
         num_steps=sol.stats["num_steps"], num_accepted_steps=sol.stats["num_accepted_steps"],
-        num_rejected_steps=sol.stats["num_rejected_steps"], result=sol.result,
+        num_rejected_steps=sol.stats["num_rejected_steps"], t_final=t_final, result=result,
     )  # fmt: skip
+
+
+def _ours(result):
+    """diffrax's result code as a [`RESULTS`][] item."""
+    codes = [(diffrax.RESULTS.max_steps_reached, RESULTS.max_steps_reached),
+             (diffrax.RESULTS.dt_min_reached, RESULTS.step_size_too_small)]  # fmt: skip
+    out = RESULTS.where(result == diffrax.RESULTS.successful, RESULTS.successful,
+                        RESULTS.ode_solver_failed)  # fmt: skip
+    for theirs, mine in codes:
+        out = RESULTS.where(result == theirs, mine, out)
+    return out
 
 
 def _check_times(t0, t1, ts):
@@ -191,10 +252,11 @@ def simulate_diffrax(
     - `max_steps`: diffrax's cap on the number of steps.
     - `q0`, `qd0`: initial coordinates and velocities (default: the model's), made
       consistent with the constraints as in `simulate`.
-    - `throw`: raise when diffrax fails; with `False`, check `result`.
+    - `throw`: raise [`SimulationError`][] when the run fails; with `False`, check `result`
+      and `t_final`.
     - `tlismni`: the [`TLISMNI`][] whose `init` gives the consistent initial state and the
-      partition, and whose inner loop (`inner_tol`, `max_inner_iterations`) solves eq. 9;
-      default `TLISMNI()`.
+      partition at t0, whose `repartition` policy applies at each right-hand side, and whose
+      inner loop (`inner_tol`, `max_inner_iterations`) solves eq. 9; default `TLISMNI()`.
 
     **Returns:** a [`DiffraxSolution`][].
 
@@ -226,5 +288,6 @@ def simulate_diffrax(
     t0, t1 = xp.asarray(t0, dtype), xp.asarray(t1, dtype)
     state0 = check_init_result(result, state0)
     dt0 = None if dt0 is None else xp.asarray(dt0, dtype)
-    return _solve(model, tl, state0, solver, t0, t1, dt0, ts.astype(dtype), stepsize_controller,
-                  adjoint, max_steps, throw)  # fmt: skip
+    sol = _solve(model, tl, state0, solver, t0, t1, dt0, ts.astype(dtype), stepsize_controller,
+                 adjoint, max_steps)  # fmt: skip
+    return raise_if_failed(sol, sol.num_steps, sol.t_final) if throw else sol
