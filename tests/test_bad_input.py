@@ -1,5 +1,6 @@
 """Bad input gets a clear message naming the problem, never a traceback from inside JAX."""
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -406,7 +407,14 @@ CATALOGUE = [
     ("adaptive ts not ending at t1", ValueError, lambda c: tj.simulate_adaptive(
         c.model, t1=1.0, ts=[0.5, 0.9]), "end at t1"),
     ("simulate_adams(None)", ValueError, lambda c: tj.simulate_adams(None, dt=1e-3),
-     r"model must be a tlismni_jax.Model.*simulate\(model, solver"),
+     r"simulate_adams\(model, .*model must be a tlismni_jax.Model"),
+    ("simulate_adams swapped", ValueError, lambda c: tj.simulate_adams(tj.TLISMNI(), dt=1e-3),
+     r"swapped: call simulate_adams\(model"),
+    ("simulate_diffrax(None)", ValueError, lambda c: tj.simulate_diffrax(None),
+     r"simulate_diffrax\(model, .*model must be a tlismni_jax.Model"),
+    ("simulate_diffrax swapped", ValueError, lambda c: tj.simulate_diffrax(diffrax.Tsit5(),
+                                                                            c.model),
+     r"swapped: call simulate_diffrax\(model, solver"),
     ("simulate_diffrax with a TLISMNI solver", ValueError, lambda c: tj.simulate_diffrax(
         c.model, tj.TLISMNI()), "solver must be a diffrax solver"),
     ("simulate_to_disk swapped", ValueError, lambda c: tj.simulate_to_disk(

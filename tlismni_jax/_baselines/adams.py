@@ -98,13 +98,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from .._integrator import partition
 from .._integrator.tlismni import TLISMNI, default_solver
 from .._misc import is_concrete
 from .._results import RESULTS
-from .._simulate import check_init_result, check_values, initial_state, raise_if_failed
+from .._simulate import (check_init_result, check_model_and_solver, check_values,
+                         initial_state, raise_if_failed)
 from .._system import kinematics as kin
 from .diffrax_ode import _check_times, _complete
 
@@ -150,6 +151,11 @@ class AdamsSolution(eqx.Module):
     t_final: Float[Array, ""]
     result: RESULTS
     num_repartitions: Int[Array, ""]
+
+    @property
+    def succeeded(self) -> Bool[Array, ""]:
+        """Whether the run reached t1 without a failure (`result == RESULTS.successful`)."""
+        return self.result == RESULTS.successful
 
 
 # ---- the quadrature coefficients -------------------------------------------------------------
@@ -661,6 +667,7 @@ def simulate_adams(
 
     **Returns:** an [`AdamsSolution`][].
     """
+    check_model_and_solver("simulate_adams(model, t0, t1, dt, ...)", model)
     tl = default_solver() if tlismni is None else tlismni
     if not isinstance(tl, TLISMNI):
         raise ValueError(f"tlismni must be a tlismni_jax.TLISMNI; got {type(tl).__name__}.")

@@ -40,14 +40,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from .._integrator import partition
 from .._integrator.tlismni import TLISMNI, _solve_eq5, default_solver
 from .._linalg import dense
 from .._misc import is_concrete
 from .._results import RESULTS
-from .._simulate import check_init_result, check_values, initial_state, raise_if_failed
+from .._simulate import (check_init_result, check_model_and_solver, check_values,
+                         initial_state, raise_if_failed)
 from .._system import kinematics as kin
 
 
@@ -82,6 +83,11 @@ class DiffraxSolution(eqx.Module):
     num_rejected_steps: Int[Array, ""]
     t_final: Float[Array, ""]
     result: RESULTS
+
+    @property
+    def succeeded(self) -> Bool[Array, ""]:
+        """Whether the run reached t1 without a failure (`result == RESULTS.successful`)."""
+        return self.result == RESULTS.successful
 
 
 def _complete(model, tl, t, q, qd, dep, ind):
@@ -266,6 +272,11 @@ def simulate_diffrax(
     `diffrax.diffeqsolve`, Python floats in `stepsize_controller` are compile-time constants:
     pass `rtol`/`atol` as JAX arrays to reuse one compilation across tolerances.
     """
+    call = "simulate_diffrax(model, solver, t0, t1, dt0, ...)"
+    if isinstance(model, diffrax.AbstractSolver):
+        raise ValueError(f"model and solver are swapped: call {call}, the Model first, then "
+                         "the diffrax solver (e.g. diffrax.Tsit5()).")  # fmt: skip
+    check_model_and_solver(call, model)
     tl = default_solver() if tlismni is None else tlismni
     if not isinstance(tl, TLISMNI):
         raise ValueError(f"tlismni must be a tlismni_jax.TLISMNI; got {type(tl).__name__}.")
