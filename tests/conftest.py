@@ -13,7 +13,7 @@ memory allows:
 
 Compiling is the bulk of the suite's time, so the suite compiles with most of XLA's
 optimizations off (`jax_disable_most_optimizations`: LLVM's cheap pipeline), which cuts the
-whole suite from 1995 s to 1263 s on a 2-core machine (stop 18). The programs compute the
+whole suite by about a third on a 2-core machine. The programs compute the
 same arithmetic, so the tests' numbers differ from an optimized build's by rounding only;
 users, the CLI and the benchmarks run fully optimized. `TLISMNI_TEST_OPTIMIZE=1` runs the
 suite optimized too. Set in the environment, so the workers, notebook kernels and CLI
@@ -75,7 +75,7 @@ def _release_compiled_programs():
     memory maps. XLA's CPU backend maps each executable's code into memory in many pieces
     (measured: ~600 memory maps per compiled `simulate`, ~4000 per gradient program), and Linux
     caps a process at vm.max_map_count = 65530 maps. An xdist worker that ran many modules
-    reached it (stop 11): XLA then aborted while compiling (SIGABRT) or segfaulted while loading
+    reached it: XLA then aborted while compiling (SIGABRT) or segfaulted while loading
     an executable. `jax.clear_caches()` returns the maps (3294 → 847 after three compilations).
     Releasing only past `MAP_BUDGET` keeps programs (and the small ones compiled for eager
     operations) shared between modules until then."""
