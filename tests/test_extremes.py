@@ -9,6 +9,8 @@ periods; here 25 periods, the long variant is `slow`).
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -73,3 +75,22 @@ def test_tolerance_1e_13_converges_and_agrees(pendulum):
     assert tight.result == tj.RESULTS.successful
     assert float(np.mean(tight.outer_iterations)) > float(np.mean(loose.outer_iterations))
     np.testing.assert_allclose(tight.q, loose.q, rtol=0, atol=1e-9)
+
+
+def test_float32_flexible_pendulum_agrees_with_float64():
+    """The 4-element planar cable pendulum (E = 2×10⁷) in float32, default solver, 300 steps
+    of 1e-4 s: every step converges (the stiff elastic forces turn an ulp of q into a change
+    of q̈ of 1e-3–1e-2 relative, far above float32's 10-ulp tolerance floor; the outer loop
+    accepts that floor where βh²Δq̈ is below an ulp of q), and the tip agrees with the
+    float64 run to 1e-6 m: float32's spacing at the 0.4 m tip is 3e-8 m, the accepted
+    increments move q by < 1 ulp per step, and 300 such steps in a random walk reach
+    √300 ≈ 17 ulps, 5e-7 m (measured 2.5e-7 m)."""
+    tips = {}
+    for dtype in (jnp.float32, jnp.float64):
+        model = tj.scenes.flexible_pendulum(n_elements=4, element="planar_cable", dtype=dtype)
+        sol = tj.simulate(model, tj.TLISMNI(), 0.0, 0.03, 1e-4, saveat=tj.SaveAt(every=20))
+        assert sol.result == tj.RESULTS.successful
+        assert sol.q.dtype == dtype
+        idx = model.meshes[0].index.array[-1, :2]
+        tips[dtype] = np.asarray(jax.vmap(model.physical)(sol.q))[:, idx].astype(float)
+    np.testing.assert_allclose(tips[jnp.float32], tips[jnp.float64], rtol=0, atol=1e-6)

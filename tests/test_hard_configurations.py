@@ -313,32 +313,39 @@ def _parallelogram():
     return model, theta0, omega
 
 
-def test_parallelogram_change_point_is_reported():
+@pytest.mark.parametrize("policy", [
+    "every_step", "never", pytest.param("on_ill_conditioning", marks=pytest.mark.slow)])
+def test_parallelogram_passes_its_change_point(policy):
     """A parallelogram (a = c, b = d) without gravity turns uniformly, θ = θ0 + ωt exactly,
     and reaches its change point at θ = π (all links collinear), where C_q loses rank for
-    every partition and the parallelogram and anti-parallelogram branches cross. What
-    TLISMNI does, measured: up to it the motion is exact (1e-9 rad); the step that ends
-    within ~1e-3 rad of θ = π fails with the default tolerances, in every repartition mode
-    — the multipliers' component along the vanishing singular direction of C_q is amplified
-    by 1/σ_min and the outer increments stall at 1e4–1e6 × tolerance. The failure is
-    reported (`outer_max_iterations`, the step and time), the state frozen before it.
-    (With rtol = atol = 1e-6 the run passes: `test_parallelogram_passes_with_looser_tolerance`.)"""
+    every partition and the parallelogram and anti-parallelogram branches cross. There λ is
+    ill-determined along the vanishing singular direction (amplified by 1/σ_min), while the
+    constraint force C_qᵀλ the outer loop tests stays well defined, and the accelerations'
+    round-off floor (κ(C_qd)-amplified) is accepted as such (`_position_resolution`). With
+    the default tolerances, in every repartition mode, the linkage carries through and
+    stays on the parallelogram branch: against the exact motion, crank angle θ0 + ωt, rocker
+    ∥ crank, coupler level to 1e-6 rad (measured 2e-7, 1.5e-8 and 4e-7 rad for every_step,
+    never, on_ill_conditioning: round-off at the crossing step; 1e-9 before it), and the
+    energy (all kinetic) conserved to 1e-6 E (measured ≤ 3.2e-7)."""
     model, theta0, omega = _parallelogram()
-    sol = run(model, tj.TLISMNI(), 1e-3, N_PLANAR)
-    assert any(sol.result == c for c in LOOP_FAILURES)
-    t_change = (np.pi - theta0) / omega
-    assert t_change - 2e-3 < float(sol.t_fail) < t_change
+    sol = run(model, tj.TLISMNI(repartition=policy), 1e-3, N_PLANAR)
+    assert sol.result == tj.RESULTS.successful
     ts, q = np.asarray(sol.ts), np.asarray(sol.q)
-    before = ts <= float(sol.t_fail)
+    assert theta0 + omega * ts[-1] > np.pi + 1.0  # well past the change point
+    before = ts < (np.pi - theta0) / omega - 2e-3
     np.testing.assert_allclose(q[before, 2], theta0 + omega * ts[before], atol=1e-9)
-    assert np.all(np.isfinite(q))
+    np.testing.assert_allclose(q[:, 2], theta0 + omega * ts, atol=1e-6)
+    np.testing.assert_allclose(q[:, 8], q[:, 2], atol=1e-6)  # rocker ∥ crank
+    np.testing.assert_allclose(q[:, 5], 0.0, atol=1e-6)  # coupler level
+    E = energy(model, sol)
+    assert np.max(np.abs(E - E[0])) < 1e-6 * E[0]
 
 
 @pytest.mark.slow
 def test_parallelogram_passes_with_looser_tolerance():
-    """The same parallelogram with rtol = atol = 1e-6: the step near θ = π converges, and the
-    linkage stays on the parallelogram branch through the change point (rocker angle =
-    crank angle, coupler level, θ = θ0 + ωt), energy error ~1e-9 of E."""
+    """The same parallelogram with rtol = atol = 1e-6: the same motion through the change
+    point (θ = θ0 + ωt, rocker = crank angle, coupler level), energy error 1.7e-7 of E,
+    as at the default tolerances: the crossing step's round-off, not the tolerance."""
     model, theta0, omega = _parallelogram()
     sol = run(model, tj.TLISMNI(rtol=1e-6, atol=1e-6), 1e-3, N_PLANAR)
     assert sol.result == tj.RESULTS.successful

@@ -185,12 +185,16 @@ class TLISMNI(eqx.Module):
 
     - `integrator`: [`Newmark`][] (default: trapezoidal) or [`HHT`][].
     - `rtol`, `atol`: outer-loop tolerances; a step has converged when
-      ‖Δq̈‖∞ ≤ atol + rtol‖q̈‖∞ and ‖Δλ‖∞ ≤ atol + rtol‖λ‖∞ for the increments of one outer
-      iteration (fixed point, Anderson), or when the residual of the equation the Newton
-      strategies solve is ‖G(a) − a‖∞ ≤ atol + rtol‖q̈‖∞ (a = q̈_i; λ is a function of a).
-      When the decreasing increments stop decreasing while within 100× of the tolerance,
-      the iteration has reached the round-off floor (NOTES.md) and is accepted; a
-      monotonically growing increment (divergence) never is.
+      ‖Δq̈‖∞ ≤ atol + rtol‖q̈‖∞ and ‖C_qᵀΔλ‖∞ ≤ atol + rtol‖C_qᵀλ‖∞ for the increments of one
+      outer iteration (fixed point, Anderson; the constraint force, which stays well defined
+      where λ does not: at a change point, where C_q loses rank), or when the residual of the
+      equation the Newton strategies solve is ‖G(a) − a‖∞ ≤ atol + rtol‖q̈‖∞ (a = q̈_i; λ is
+      a function of a). When the decreasing increments stop decreasing while within
+      `stall_factor` × the tolerance, or while βh²‖Δq̈‖∞ is below the resolution of the
+      positions (max(inner_tol, ε‖q‖∞) over the dependent block's conditioning: float32 on
+      stiff meshes, near-singular configurations), the iteration has reached the round-off
+      floor (NOTES.md) and is accepted; a monotonically growing increment (divergence) never
+      is.
     - `max_outer_iterations`: cap on the outer loop.
     - `inner_tol`: the inner Newton loop stops when ‖C(q, t)‖∞ ≤ inner_tol.
     - `max_inner_iterations`: cap on each inner loop.
@@ -479,10 +483,29 @@ class TLISMNI(eqx.Module):
         dtype = state.q.dtype
         rtol, atol = tol_floor(dtype, self.rtol), tol_floor(dtype, self.atol)
 
-        def error(qdd_new, lam_new, qdd_old, lam_old):
-            e_a = _inf_norm(qdd_new - qdd_old) / (atol + rtol * _inf_norm(qdd_new))
-            e_l = _inf_norm(lam_new - lam_old) / (atol + rtol * _inf_norm(lam_new))
-            return jnp.maximum(e_a, e_l)
+        limit = self._stall_limit
+        # Where the iteration has stalled, the floor its increments settle at: a q̈ increment
+        # moves the positions by βh²Δq̈ (eq. 7), and one that moves them less than the step
+        # resolves them is round-off (`_position_resolution`). A stall is accepted within
+        # `limit` × the tolerance, or with the accelerations at that floor and the constraint
+        # force resolved relatively no worse than they are (both are images of the same
+        # round-off in q: M q̈ + C_qᵀλ = Q).
+        beta_h2 = self.integrator.beta * h**2
+        resolution = _position_resolution(self, model, state, dep)
+
+        def at_floor(d_a):
+            return beta_h2 * d_a <= resolution
+
+        def error(qdd_new, lam_new, qdd_old, lam_old, Cq):
+            """(err, stall_ok). The multipliers' increment is tested as the constraint force
+            C_qᵀΔλ it makes: near a singular configuration (a change point) λ is ill-determined
+            along the vanishing singular direction of C_q, while C_qᵀλ stays well defined."""
+            d_a = _inf_norm(qdd_new - qdd_old)
+            e_a = d_a / (atol + rtol * _inf_norm(qdd_new))
+            e_l = _inf_norm(Cq.T @ (lam_new - lam_old)) / (atol + rtol * _inf_norm(Cq.T @ lam_new))
+            floor = at_floor(d_a)
+            stall_ok = (((e_a <= limit) | floor) & ((e_l <= limit) | (floor & (e_l <= e_a))))
+            return jnp.maximum(e_a, e_l), stall_ok
 
         # The Newton strategies solve F(a) = a − G(a) = 0, and their test is its residual
         # at the point just evaluated: ‖G(a) − a‖∞ ≤ atol + rtol‖q̈‖∞. (For the fixed point
@@ -495,11 +518,13 @@ class TLISMNI(eqx.Module):
         structured_newton = newton_like and self.newton_jacobian == "structured"
 
         def residual(qdd_new, a):
-            return _inf_norm(qdd_new[ind] - a) / (atol + rtol * _inf_norm(qdd_new))
+            d_a = _inf_norm(qdd_new[ind] - a)
+            e_a = d_a / (atol + rtol * _inf_norm(qdd_new))
+            return e_a, (e_a <= limit) | at_floor(d_a)
 
         def cond(c):
             ok = c["inner_ok"] & c["finite"]
-            return (~_converged(c, self._stall_limit)) & (c["k"] < self.max_outer_iterations) & ok
+            return (~_converged(c)) & (c["k"] < self.max_outer_iterations) & ok
 
         def G(a, c):
             """One outer iteration from the independent accelerations a: (G(a), outputs)."""
@@ -587,7 +612,7 @@ class TLISMNI(eqx.Module):
             finite = jnp.all(jnp.isfinite(qdd)) & jnp.all(jnp.isfinite(lam))
             new = dict(
                 qdd=qdd, lam=lam, q=q, qd=qd, history=history, k=c["k"] + 1,
-                n_inner=c["n_inner"] + n_inner, err=err, err_prev=c["err"],
+                n_inner=c["n_inner"] + n_inner, err=err[0], stall_ok=err[1], err_prev=c["err"],
                 err_prev2=c["err_prev"], inner_ok=inner_ok, finite=finite, a=a, aux=aux,
             )  # fmt: skip
             return dict(new, Cq=Cq) if structured_newton else new
@@ -603,7 +628,7 @@ class TLISMNI(eqx.Module):
             else:
                 a_next, out, aux = iteration_newton(a, c)
             qdd, lam = out[2], out[3]
-            err = residual(qdd, a) if newton_like else error(qdd, lam, c["qdd"], c["lam"])
+            err = residual(qdd, a) if newton_like else error(qdd, lam, c["qdd"], c["lam"], out[7])
             return record(c, a_next, out, err, aux)
 
         def evaluate(c, a):
@@ -626,6 +651,7 @@ class TLISMNI(eqx.Module):
         init = dict(
             qdd=state.qdd, lam=state.lam, q=state.q, qd=state.qd,
             history=state.history, k=jnp.array(0), n_inner=jnp.array(0), err=inf,
+            stall_ok=jnp.array(False),
             err_prev=inf, err_prev2=inf, inner_ok=jnp.array(True), finite=jnp.array(True),
             a=state.qdd[ind], aux=self._outer_aux0(model, state, h, dep, ind, n_ind, consts),
         )  # fmt: skip
@@ -642,7 +668,7 @@ class TLISMNI(eqx.Module):
         dep, ind, rcond_ref, repartitioned = self._maybe_repartition(model, state, h)
         c = _outer_loop(model, state, h, dep, ind, solver=self)
 
-        converged = _converged(c, self._stall_limit)
+        converged = _converged(c)
         result = RESULTS.where(converged, RESULTS.successful, RESULTS.outer_max_iterations)
         result = RESULTS.where(c["inner_ok"], result, RESULTS.inner_max_iterations)
         finite = c["finite"] & jnp.all(jnp.isfinite(c["q"])) & jnp.all(jnp.isfinite(c["qd"]))
@@ -894,13 +920,33 @@ def _dropped_rows_hold(model, q, t, tol):
 # ---- implicit differentiation of the loops (see implicit.py) ------------------------------------
 
 
-def _converged(c, limit=100.0):
+def _converged(c):
     """The outer loop's stopping test: within tolerance, or at the round-off floor — the
-    increments were decreasing and have just stopped (a turn, not a trend: a divergence grows
-    monotonically), while within `limit` × the tolerance (`TLISMNI.stall_factor`)."""
-    turned = (c["err"] >= c["err_prev"]) & (c["err_prev"] < c["err_prev2"])
-    stalled = (c["k"] >= 3) & turned & (c["err"] <= limit)
+    increments have stopped decreasing (a turn or a plateau, not a trend: a divergence grows
+    monotonically), while within `TLISMNI.stall_factor` × the tolerance or, for the
+    accelerations, within the positions' resolution (`c["stall_ok"]`, `_position_resolution`)."""
+    turned = (c["err"] >= c["err_prev"]) & (c["err_prev"] <= c["err_prev2"])
+    stalled = (c["k"] >= 3) & turned & c["stall_ok"]
     return (c["err"] <= 1) | stalled
+
+
+def _position_resolution(solver, model, state, dep):
+    """How finely a step resolves the positions: the inner loop stops at ‖C‖∞ ≤ inner_tol, and
+    q itself is known to an ulp, so q_d is determined to max(inner_tol, ε‖q‖∞) over the
+    dependent block's conditioning (`dense.dependent_block_rcond` at the step's start, which
+    → 0 at a singular configuration). An outer increment that moves q by less than this is
+    round-off: the fixed point's map is only that smooth. (Stiff elastic forces turn an ulp
+    of q into a change of q̈ ~ ω²_max·ε|q|, which βh² brings back below an ulp wherever the
+    fixed point contracts, βh²ω²_max < 1.)"""
+    q = lax.stop_gradient(state.q)
+    floor = jnp.maximum(solver.inner_tol, jnp.finfo(q.dtype).eps * _inf_norm(q))
+    if model.n_constraints == 0:
+        return floor
+    if model.constant_constraint_jacobian:
+        Cq = kin.constraint_jacobian(model, model.q0, jnp.zeros_like(state.t))
+    else:
+        Cq = kin.constraint_jacobian(model, q, lax.stop_gradient(state.t))
+    return floor / dense.dependent_block_rcond(lax.stop_gradient(Cq)[:, dep])
 
 
 @functools.lru_cache(maxsize=64)

@@ -50,7 +50,9 @@ def four_bar_configuration(a, b, c, d, theta, crank_speed=0.0, branch=1.0):
     # a θ̇ ⊥u_a + b φ̇_b ⊥u_b = c φ̇_c ⊥u_c (the loop O → A → B = O' → B, differentiated)
     vA = crank_speed * perp(A)
     M = jnp.stack([perp(B - A), -perp(B - O2)], axis=1)
-    wb, wc = jnp.linalg.solve(M, -vA)
+    # (At rest the rates are zero even where M is singular — a change point — so that the
+    # builder, not a NaN, reports the singular configuration.)
+    wb, wc = jnp.where(crank_speed == 0, 0.0, jnp.linalg.solve(M, -vA))
     omega = jnp.stack([jnp.asarray(crank_speed, float), wb, wc])
     cg = jnp.stack([A / 2, (A + B) / 2, (O2 + B) / 2])
     vcg = jnp.stack([vA / 2, vA + wb * perp(B - A) / 2, wc * perp(B - O2) / 2])
