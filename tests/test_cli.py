@@ -22,6 +22,9 @@ jax.config.update("jax_enable_x64", True)
 
 import tlismni_jax as tj  # noqa: E402
 from tlismni_jax import cli  # noqa: E402
+from tlismni_jax._records import jsonable  # noqa: E402
+from tlismni_jax.paper import ADAMS_TOL, FLEX_DT_MAX, PaperConfig, flexible, rigid  # noqa: E402
+from tlismni_jax.paper.report import print_summary  # noqa: E402
 
 DT, T1 = 4e-3, 1.4
 FLEX_DT, FLEX_T1 = 1e-4, 0.02
@@ -53,7 +56,7 @@ def test_paper_writes_figures_and_results(paper):
     assert sec["figures"] == ["fig2_cg_vertical.png", "fig3_energy_balance.png"]
     assert sec["period_exact_s"] == pytest.approx(tj.scenes.rigid_pendulum_period())
     assert set(sec["methods"]) == {"newmark", "hht_alpha_-0.1", "adams"}
-    assert sec["adams_tol"] == cli.ADAMS_TOL == 3e-7
+    assert sec["adams_tol"] == ADAMS_TOL == 3e-7
 
 
 @pytest.mark.parametrize("method", ["newmark", "hht_alpha_-0.1"])
@@ -286,11 +289,11 @@ def test_paper_flexible_warns_and_records_failures(paper, tmp_path, capsys, monk
     def failing(*a, **k):
         raise tj.SimulationError(tj.RESULTS.outer_max_iterations, 7, 7e-4)
 
-    monkeypatch.setattr(cli, "_flex_omega_max", lambda model: 2.0e4)
-    monkeypatch.setattr(cli, "_timed_simulate", failing)
-    monkeypatch.setattr(cli, "_timed_adams", failing)
-    cfg = cli.PaperConfig(out=tmp_path, flex_dt=FLEX_DT, flex_t1=FLEX_T1)
-    sec = cli._jsonable(cli.example_flexible_pendulum(cfg))
+    monkeypatch.setattr(flexible, "highest_frequency", lambda model: 2.0e4)
+    monkeypatch.setattr(flexible, "timed_simulate", failing)
+    monkeypatch.setattr(flexible, "timed_adams", failing)
+    cfg = PaperConfig(out=tmp_path, flex_dt=FLEX_DT, flex_t1=FLEX_T1)
+    sec = jsonable(flexible.example_flexible_pendulum(cfg))
     err = capsys.readouterr().err
     assert sec["figures"] == [] and not list(tmp_path.iterdir())
     rates = {"beam6_newmark": 1.0, "beam8_newmark": 1.0, "beam8_hht_alpha_-0.1": 1.089}
@@ -303,7 +306,7 @@ def test_paper_flexible_warns_and_records_failures(paper, tmp_path, capsys, monk
         assert m["outer_rate_estimate"] == pytest.approx(rates[key])
         assert "--flex-dt <=" in m["warning"] and f"flexible pendulum {key}: " in err
     buf = io.StringIO()
-    cli._print_summary({"examples": {"flexible_pendulum": sec}}, file=buf)
+    print_summary({"examples": {"flexible_pendulum": sec}}, file=buf)
     assert buf.getvalue().count("FAILED: ") == 4
 
 
@@ -325,12 +328,12 @@ def test_pendulum_period_from_hermite_crossings():
     T, h = 1.2231, 0.05
     ts = np.arange(0.0, 1.4, h)
     w = 2 * np.pi / T
-    period, c = cli.pendulum_period(ts, np.cos(w * ts), -w * np.sin(w * ts))
+    period, c = rigid.pendulum_period(ts, np.cos(w * ts), -w * np.sin(w * ts))
     assert c[:2] == pytest.approx([T / 4, 3 * T / 4], abs=1e-5)
     assert period == pytest.approx(T, rel=1e-5)
     # Too short a run for two crossings: no period.
     short = ts[ts < 0.6]
-    assert cli.pendulum_period(short, np.cos(w * short), -w * np.sin(w * short))[0] is None
+    assert rigid.pendulum_period(short, np.cos(w * short), -w * np.sin(w * short))[0] is None
 
 
 def test_simulate_writes_npz_without_pickle(tmp_path, capsys):
@@ -518,7 +521,25 @@ def test_help(capsys):
 
 
 def test_python_dash_m():
-    r = subprocess.run([sys.executable, "-m", "tlismni_jax.cli", "simulate", "--help"],
-                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    # -X importtime lists every module imported (on stderr): the help imports neither the
+    # commands' work, nor the paper's examples, nor matplotlib.
+    r = subprocess.run([sys.executable, "-X", "importtime", "-m", "tlismni_jax.cli", "simulate",
+                        "--help"], capture_output=True, text=True, timeout=120)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert "rigid_pendulum" in r.stdout
+    imported = {line.rsplit("|", 1)[-1].strip() for line in r.stderr.splitlines()
+                if line.startswith("import time:")}  # fmt: skip
+    assert "tlismni_jax.paper" in imported  # its FLEX_DT_MAX, standard library only
+    heavy = ("matplotlib", "tlismni_jax.paper.", "tlismni_jax._commands")
+    assert not [m for m in imported if m.startswith(heavy)]
+
+
+def test_scene_names_are_the_scenes():
+    # the parser spells the scenes out (building it imports none); they must be SCENES'
+    assert list(cli.SCENE_NAMES) == sorted(tj.scenes.SCENES)
+
+
+def test_paper_help_names_the_largest_flex_dt(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["paper", "--help"])
+    assert f"at most {FLEX_DT_MAX:g} " in " ".join(capsys.readouterr().out.split())
