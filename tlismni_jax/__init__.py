@@ -53,7 +53,9 @@ from ._model.redundancy import remove_redundant_constraints as remove_redundant_
 from ._results import RESULTS as RESULTS
 from ._saveat import SaveAt as SaveAt
 from ._simulate import SimulationError as SimulationError
-from ._simulate import simulate as simulate
+from ._driver import ODE as ODE
+from ._driver import Adams as Adams
+from ._driver import simulate as simulate
 from ._solution import Solution as Solution
 from ._sweep import SweepError as SweepError
 from ._sweep import SweepSolution as SweepSolution

@@ -22,7 +22,7 @@ import numpy as np
 from ._integrator.tlismni import TLISMNI, default_solver
 from ._results import RESULTS
 from ._saveat import SaveAt
-from ._simulate import simulate
+from ._simulate import simulate_fixed_step as simulate
 
 _TRANSFORMS = ("log", "linear")
 

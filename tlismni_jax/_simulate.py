@@ -341,7 +341,7 @@ def prepared_state(model, solver, state):
 # ---- public entry point -----------------------------------------------------------------------
 
 
-def simulate(
+def simulate_fixed_step(
     model,
     solver: TLISMNI | None = None,
     t0=0.0,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import equinox as eqx
+import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._integrator.tlismni import State
@@ -52,3 +53,15 @@ class Solution(eqx.Module):
     def succeeded(self) -> Bool[Array, "*B"]:
         """Whether the run reached t1 without a failure (`result == RESULTS.successful`)."""
         return self.result == RESULTS.successful
+
+    @property
+    def stats(self) -> dict:
+        """The run's counts, the same keys as every solver's where they apply: steps taken,
+        rejections (none at constant steps), outer and inner iterations, force evaluations
+        (one per outer iteration: eq. 5), changes of the partition."""
+        outer = jnp.sum(self.outer_iterations, axis=-1)
+        return dict(num_steps=jnp.sum(self.outer_iterations > 0, axis=-1),
+                    num_rejected_steps=jnp.zeros_like(outer), num_outer_iterations=outer,
+                    num_inner_iterations=jnp.sum(self.inner_iterations, axis=-1),
+                    num_force_evaluations=outer,
+                    num_repartitions=jnp.sum(self.repartitioned, axis=-1))  # fmt: skip

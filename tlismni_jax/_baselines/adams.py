@@ -157,6 +157,13 @@ class AdamsSolution(eqx.Module):
         """Whether the run reached t1 without a failure (`result == RESULTS.successful`)."""
         return self.result == RESULTS.successful
 
+    @property
+    def stats(self) -> dict:
+        """The run's counts (`Solution.stats`' keys where they apply)."""
+        return dict(num_steps=self.num_steps, num_rejected_steps=self.num_rejected_steps,
+                    num_force_evaluations=self.num_force_evaluations,
+                    num_repartitions=self.num_repartitions)  # fmt: skip
+
 
 # ---- the quadrature coefficients -------------------------------------------------------------
 

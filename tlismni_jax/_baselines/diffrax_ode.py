@@ -89,6 +89,13 @@ class DiffraxSolution(eqx.Module):
         """Whether the run reached t1 without a failure (`result == RESULTS.successful`)."""
         return self.result == RESULTS.successful
 
+    @property
+    def stats(self) -> dict:
+        """The run's counts (`Solution.stats`' keys where they apply): diffrax's accepted and
+        rejected steps."""
+        return dict(num_steps=self.num_accepted_steps,
+                    num_rejected_steps=self.num_rejected_steps)  # fmt: skip
+
 
 def _complete(model, tl, t, q, qd, dep, ind):
     """(q_i, q̇_i) from (q, q̇) → the full (q, q̇, q̈, λ) on the constraint manifold, and
@@ -153,7 +160,7 @@ def _degraded_event(treedef, static, tl):
 
 @eqx.filter_jit
 def _solve(model, tl, state0, solver, t0, t1, dt0, ts, stepsize_controller, adjoint,
-           max_steps: int):  # fmt: skip
+           max_steps: int, progress_meter):  # fmt: skip
     p0 = (state0.dep, state0.ind, state0.rcond_ref)
     model = model.precompute()  # outside the solver's loop (`Model.precompute`)
     dynamic, static = eqx.partition(model, eqx.is_array)
@@ -166,6 +173,7 @@ def _solve(model, tl, state0, solver, t0, t1, dt0, ts, stepsize_controller, adjo
         term, solver, t0, t1, dt0, (state0.q, state0.qd), args,
         saveat=diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)]), stepsize_controller=stepsize_controller,
         adjoint=adjoint, max_steps=max_steps, throw=False, event=event,
+        progress_meter=progress_meter,
     )  # fmt: skip
     stopped = jnp.array(False) if event is None else sol.event_mask
     result = RESULTS.where(stopped, RESULTS.singular_partition, _ours(sol.result))
@@ -239,6 +247,7 @@ def simulate_diffrax(
     qd0=None,
     throw: bool = True,
     tlismni: TLISMNI | None = None,
+    progress_meter: diffrax.AbstractProgressMeter | None = None,
 ) -> DiffraxSolution:
     """Integrate a multibody model with a diffrax ODE solver on the independent coordinates
     (the module docstring gives the formulation).
@@ -260,6 +269,7 @@ def simulate_diffrax(
       consistent with the constraints as in `simulate`.
     - `throw`: raise [`SimulationError`][] when the run fails; with `False`, check `result`
       and `t_final`.
+    - `progress_meter`: diffrax's (default `diffrax.NoProgressMeter()`).
     - `tlismni`: the [`TLISMNI`][] whose `init` gives the consistent initial state and the
       partition at t0, whose `repartition` policy applies at each right-hand side, and whose
       inner loop (`inner_tol`, `max_inner_iterations`) solves eq. 9; default `TLISMNI()`.
@@ -287,6 +297,7 @@ def simulate_diffrax(
     if stepsize_controller is None:
         stepsize_controller = diffrax.PIDController(rtol=1e-8, atol=1e-8)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    progress_meter = diffrax.NoProgressMeter() if progress_meter is None else progress_meter
     if not (isinstance(max_steps, int) and max_steps >= 1):
         raise ValueError(f"max_steps must be an integer >= 1; got {max_steps!r}.")
     ts = _check_times(t0, t1, ts)
@@ -300,5 +311,5 @@ def simulate_diffrax(
     state0 = check_init_result(result, state0)
     dt0 = None if dt0 is None else xp.asarray(dt0, dtype)
     sol = _solve(model, tl, state0, solver, t0, t1, dt0, ts.astype(dtype), stepsize_controller,
-                 adjoint, max_steps)  # fmt: skip
+                 adjoint, max_steps, progress_meter)  # fmt: skip
     return raise_if_failed(sol, sol.num_steps, sol.t_final) if throw else sol
