@@ -1,10 +1,10 @@
 """Adaptive TLISMNI steps (`tj.simulate_adaptive`; section 5, item 4).
 
 References: a fixed-step run at h = 1e-4 with the loops converged to 1e-12 (its own error,
-O(h²), is ~1e-8 m against the errors ≥ 1e-5 m checked here). The estimator is the local
-error of Newmark's position update, O(h³), so the trapezoidal rule's global error scales
-as tol^(2/3): a 100× tighter tolerance gives 21.5× less error (measured 23 and 21 at
-1e-4 → 1e-6 → 1e-8).
+O(h²), is ~1e-8 m against the errors checked here). The estimator is the local error of
+Newmark's position update, O(h³), held below the step's share h/(t1 − t0) of the tolerance
+(error per unit step), so the global error follows the tolerance: measured 0.37–0.41 tol
+on the seed's pendulum over 2 s at 1e-4, 1e-6 and 1e-8, with O(tol^(−1/2)) steps.
 """
 
 from __future__ import annotations
@@ -35,8 +35,11 @@ def test_error_follows_the_tolerance(pendulum):
     model, ref, runs = pendulum
     err = {tol: float(jnp.max(jnp.abs(s.q - ref.q[1:]))) for tol, s in runs.items()}
     ratio = err[1e-5] / err[1e-7]
-    assert 8 < ratio < 60, err  # tol^(2/3): 21.5
-    assert int(runs[1e-7].num_accepted_steps) > 3 * int(runs[1e-5].num_accepted_steps)
+    assert 30 < ratio < 300, err  # O(tol): 100
+    for tol, e in err.items():
+        assert e < 3 * tol, err  # the tolerance is the global error's
+    # steps O(tol^(-1/2)): 10×
+    assert int(runs[1e-7].num_accepted_steps) > 5 * int(runs[1e-5].num_accepted_steps)
     for s in runs.values():
         assert s.result == tj.RESULTS.successful
         np.testing.assert_array_equal(s.ts, TS)  # saved exactly at the requested times
@@ -48,11 +51,12 @@ def test_error_follows_the_tolerance(pendulum):
 def test_the_controller_finds_the_fixed_point_step_limit_of_a_stiff_cable():
     """From dt0 = 1e-2 (40× what the fixed-point outer loop tolerates on this cable) failed
     attempts are rejected and retried smaller; the cap below the failed size keeps them rare
-    (measured 14 failures for 121 accepted steps). Newton's outer loop has no such limit and
-    no failed attempt."""
+    (measured 15 failures for 145 accepted steps). Newton's outer loop has no such limit and
+    no failed attempt. At rtol = atol = 1e-4 over 0.05 s the accuracy-limited step (measured
+    6.8e-4) is above the fixed point's limit (5.1e-4)."""
     model = tj.scenes.flexible_pendulum(n_elements=3, element="planar_cable")
-    runs = {outer: tj.simulate_adaptive(model, tj.TLISMNI(outer=outer), 0.0, 0.05, rtol=1e-5,
-                                        atol=1e-5, dt0=1e-2)
+    runs = {outer: tj.simulate_adaptive(model, tj.TLISMNI(outer=outer), 0.0, 0.05, rtol=1e-4,
+                                        atol=1e-4, dt0=1e-2)
             for outer in ("fixed_point", "newton")}  # fmt: skip
     fixed, newton = runs["fixed_point"], runs["newton"]
     assert fixed.result == tj.RESULTS.successful and newton.result == tj.RESULTS.successful
@@ -60,9 +64,8 @@ def test_the_controller_finds_the_fixed_point_step_limit_of_a_stiff_cable():
     assert float(fixed.step_sizes_max) < 1e-3
     assert int(newton.num_failed_attempts) == 0
     assert float(newton.step_sizes_max) > float(fixed.step_sizes_max)
-    # Both carry the global error a 1e-5 local tolerance allows over ~60–120 steps
-    # (measured difference 1.3e-4 m in the cable's coordinates).
-    np.testing.assert_allclose(newton.q[-1], fixed.q[-1], rtol=0, atol=1e-3)
+    # Both within the tolerance of the global error (measured difference 1e-5 m).
+    np.testing.assert_allclose(newton.q[-1], fixed.q[-1], rtol=0, atol=2e-4)
 
 
 def test_bad_arguments_name_the_fix():

@@ -5,17 +5,26 @@ position update is exact through the h² term; its local error is the h³ term,
 
     e = (β − 1/6) h³ q⃛ ≈ (β − 1/6) h² (q̈_{n+1} − q̈_n),
 
-available from the two accelerations a step has anyway: no extra force evaluation. It is
-measured in the mixed norm max_i |e_i| / (atol + rtol·max(|q_n,i|, |q_{n+1},i|)) and a step
-is accepted when that is ≤ 1. As e = O(h³), the next step is h·min(5, max(0.2, 0.9·err^(−1/3)))
-(at most h/2 after a rejection). A step whose loops fail (the outer fixed point does not
+available from the two accelerations a step has anyway: no extra force evaluation.
+
+`rtol` and `atol` bound the global error of the run, not the error of a step: a step of
+length h is accepted when its local error is within the share h/(t1 − t0) of the tolerance,
+
+    err = max_i |e_i| / ((atol + rtol·max(|q_n,i|, |q_{n+1},i|)) · h/(t1 − t0)) ≤ 1,
+
+so the local errors of all steps add up to at most the tolerance (error per unit step). A
+per-step test (err without the factor) lets the global error of this second-order method
+grow as tol^(2/3), 100–1000× the tolerance at 1e-6…1e-8 on the seed's pendulum. As
+err = O(h²), the next step is h·min(5, max(0.2, 0.9·err^(−1/2))) (at most h/2 after a
+rejection). A step whose loops fail (the outer fixed point does not
 contract at this h, the inner Newton loop does not converge, a non-finite value) is rejected
 too and retried with h/4, and later steps are capped just below the failed size (the cap
 relaxing by 2% per accepted step): that is how the controller finds the step size the
 fixed-point outer loop needs on a stiff system. Everything runs in one `lax.while_loop`;
 rejected steps are retried inside it. Steps are shortened to land exactly on the save times.
 
-The trapezoidal rule's global error is then O(tol^(2/3)) (local O(h³), global O(h²)).
+The global error is then O(tol): a second-order method pays for it with steps of
+O(tol^(1/2)).
 """
 
 from __future__ import annotations
@@ -72,11 +81,22 @@ class AdaptiveSolution(eqx.Module):
         """Whether the run reached t1 without a failure (`result == RESULTS.successful`)."""
         return self.result == RESULTS.successful
 
+    @property
+    def stats(self) -> dict:
+        """The run's counts (`Solution.stats`' keys where they apply): accepted and rejected
+        steps, outer iterations and force evaluations (one per outer iteration) over all
+        attempts."""
+        return dict(num_steps=self.num_accepted_steps,
+                    num_rejected_steps=self.num_rejected_steps,
+                    num_outer_iterations=self.outer_iterations,
+                    num_force_evaluations=self.outer_iterations)  # fmt: skip
 
-def _error_norm(beta, h, old: State, new: State, rtol, atol):
+
+def _error_norm(beta, h, old: State, new: State, rtol, atol, span):
+    """The local error in units of the step's share h/span of the tolerance."""
     e = (beta - 1.0 / 6.0) * h**2 * (new.qdd - old.qdd)
     scale = atol + rtol * jnp.maximum(jnp.abs(old.q), jnp.abs(new.q))
-    return jnp.max(jnp.abs(e) / scale)
+    return jnp.max(jnp.abs(e) / scale) * span / h
 
 
 @eqx.filter_jit
@@ -86,6 +106,7 @@ def _integrate_adaptive(model, solver, state0, ts, rtol, atol, dt0, dt_min, max_
     state0 = solver.prepare(model, state0)
     beta = solver.integrator.beta
     S = ts.shape[0]
+    span = ts[-1] - state0.t  # the saved times end at t1
     out0 = jax.tree.map(lambda x: jnp.zeros((S,) + x.shape, x.dtype),
                         (state0.q, state0.qd, state0.qdd, state0.lam))  # fmt: skip
 
@@ -114,9 +135,9 @@ def _integrate_adaptive(model, solver, state0, ts, rtol, atol, dt0, dt_min, max_
         h_try = jnp.where(lands, gap, h)
         new, stats = solver.step(model, state, h_try)
         ok = stats.result == RESULTS.successful
-        err = jnp.where(ok, _error_norm(beta, h_try, state, new, rtol, atol), inf)
+        err = jnp.where(ok, _error_norm(beta, h_try, state, new, rtol, atol, span), inf)
         accept = ok & (err <= 1)
-        factor = jnp.clip(0.9 * err ** (-1.0 / 3.0), 0.2, 5.0)
+        factor = jnp.clip(0.9 * err ** (-1.0 / 2.0), 0.2, 5.0)
         factor = jnp.where(ok, jnp.where(accept, factor, jnp.minimum(factor, 0.5)), 0.25)
         # A failed attempt caps later steps just below its size; the cap relaxes by 2% per
         # accepted step, so the controller probes the loops' limit rarely, not every step.
@@ -171,7 +192,8 @@ def simulate_adaptive(
 
     - `model`, `solver` (default `TLISMNI()`), `t0`, `t1`: as in [`simulate`][]. The solver's
       own `rtol`/`atol` are the loops' tolerances; keep them well below the ones here.
-    - `rtol`, `atol`: the local error tolerance on the coordinates (mixed absolute/relative).
+    - `rtol`, `atol`: the tolerance on the coordinates' global error (mixed absolute/relative;
+      the module docstring: error per unit step).
     - `ts`: times to save, increasing in (t0, t1], t1 included; default `[t1]`. A time equal
       to t0 saves the initial state.
     - `dt0`: the first step tried (default (t1 − t0)/100); `dt_min`: the run fails with
