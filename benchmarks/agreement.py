@@ -1,9 +1,10 @@
-"""Cross-driver agreement (issue 27): every driver on every ready-made scene at its default
-setting and two more tolerances, against an independent reference.
+"""Cross-driver agreement: every solver on every ready-made scene at its default setting and
+two more tolerances, against an independent reference.
 
-Drivers: `simulate` (TLISMNI, fixed step: the "tolerance" is the step h), `simulate_adaptive`
-(TLISMNI, rtol = atol), `simulate_adams` (adaptive rtol = atol, and fixed step at order 4),
-`simulate_diffrax` (Tsit5, `PIDController(rtol, atol)`). Scenes, references, error metric
+Drivers (all `tj.simulate`, each solver at its defaults): `tlismni` (`TLISMNI()`, constant
+steps: the "tolerance" is the step h), `tlismni_pid` (`TLISMNI()` with
+`diffrax.PIDController(rtol, atol)`), `adams_pid` and `adams` (`Adams()`, error-controlled,
+and at constant steps at order 4), `tsit5_pid` (`ODE(diffrax.Tsit5())`). Scenes, references, error metric
 and pass rule: `tests/agreement_cases.py` (shared with `tests/test_agreement.py`). In short:
 a failure code passes; an adaptive success passes when err ≤ 100·tol; a fixed-step success
 passes when its error is below the scene's constant·hᵖ and the steps h, h/2, h/4 show the
@@ -67,7 +68,7 @@ def run_matrix(scene_names, drivers):
                                  success=r.success, result=r.result, compile_s=compile_s,
                                  run_s=run_s, ref_error=ref_err))  # fmt: skip
             if driver in ac.FIXED_DRIVERS:
-                const = scene.h2_constant if driver == "simulate" else scene.h4_constant
+                const = scene.h2_constant if driver == "tlismni" else scene.h4_constant
                 verdicts, orders = ac.fixed_step_verdicts(
                     tols, [c["error"] for c in case], [c["success"] for c in case],
                     ac.ORDER[driver], const, floor=10 * ref_err)

@@ -193,7 +193,7 @@ def richardson_reference(scene, model, hs=REFERENCE_STEPS):
     v = []
     for h in hs:
         every = int(round((ts[1] - ts[0]) / h))
-        sol = tj.simulate(model, solver, 0.0, scene.t1, h, saveat=tj.SaveAt(every=every))
+        sol = tj.simulate(model, solver, 0.0, scene.t1, h, saveat=tj.SaveAt(steps=every))
         assert np.allclose(np.asarray(sol.ts)[1:], ts, atol=1e-9)
         v.append(scene.metric(model, np.asarray(sol.q)[1:]))
     coarse, fine = (4 * v[1] - v[0]) / 3, (4 * v[2] - v[1]) / 3
@@ -342,17 +342,18 @@ def scenes():
 
 
 TOLERANCES = {
-    "simulate_adaptive": (1e-4, 1e-6, 1e-8),  # default 1e-6
-    "simulate_adams": (1e-6, 1e-8, 1e-10),  # no default: rtol/atol or dt is required
-    "simulate_diffrax": (1e-6, 1e-8, 1e-10),  # default PIDController(1e-8, 1e-8)
+    "tlismni_pid": (1e-4, 1e-6, 1e-8),
+    "adams_pid": (1e-6, 1e-8, 1e-10),
+    "tsit5_pid": (1e-6, 1e-8, 1e-10),  # the ODE solver's default PIDController(1e-8, 1e-8)
 }
-"""rtol = atol of the adaptive drivers; the fixed-step ones run at `Scene.dts`/`adams_dts`."""
+"""rtol = atol of the error-controlled runs; the constant-step ones run at `Scene.dts` /
+`adams_dts`."""
 
 
 def tolerances(driver, scene):
-    if driver == "simulate":
+    if driver == "tlismni":
         return scene.dts
-    if driver == "simulate_adams_fixed":
+    if driver == "adams":
         return scene.adams_dts
     return TOLERANCES[driver]
 
@@ -368,11 +369,13 @@ def reference(scene, model):
 
 # ---- the drivers -----------------------------------------------------------------------------
 
-FIXED_DRIVERS = ("simulate", "simulate_adams_fixed")
-DRIVERS = ("simulate", "simulate_adaptive", "simulate_adams", "simulate_adams_fixed",
-           "simulate_diffrax")  # fmt: skip
-ORDER = {"simulate": 2, "simulate_adams_fixed": 4}
-"""Global order of the fixed-step drivers: trapezoidal Newmark, Adams PECE k = 4 (default)."""
+FIXED_DRIVERS = ("tlismni", "adams")
+ADAPTIVE_DRIVERS = ("tlismni_pid", "adams_pid", "tsit5_pid")
+DRIVERS = ("tlismni", "tlismni_pid", "adams_pid", "adams", "tsit5_pid")
+"""`tj.simulate` with `TLISMNI()`, `Adams()` or `ODE(diffrax.Tsit5())`, each solver at its
+defaults, at constant steps (`tlismni`, `adams`) or with `diffrax.PIDController` (`_pid`)."""
+ORDER = {"tlismni": 2, "adams": 4}
+"""Global order of the constant-step runs: trapezoidal Newmark, Adams PECE k = 4 (default)."""
 
 
 @dataclasses.dataclass
@@ -386,76 +389,40 @@ class Run:
     result: str
 
 
-def _succeeded(code):
-    """Whether a result code (the package's `RESULTS`, or diffrax's) is the success one."""
-    import diffrax
-
-    import tlismni_jax as tj
-
-    for enum in (tj.RESULTS, diffrax.RESULTS):
-        try:
-            return bool(code == enum.successful)
-        except ValueError:  # an enumeration of the other type
-            continue
-    raise TypeError(f"unknown result code {code!r}")
-
-
 def _name(code):
-    """The result code's name (its item in `tj.RESULTS` or diffrax's `RESULTS`)."""
-    import diffrax
-
+    """The result code's name, its item in `tj.RESULTS`."""
     import tlismni_jax as tj
 
-    for enum in (tj.RESULTS, diffrax.RESULTS):
-        for name, item in enum._name_to_item.items():
-            try:
-                if bool(code == item):
-                    return name
-            except ValueError:  # an enumeration of the other type
-                break
-    return str(code)
+    return next(name for name, item in tj.RESULTS._name_to_item.items() if bool(code == item))
+
+
+SOLVERS = {"tlismni": "TLISMNI", "tlismni_pid": "TLISMNI", "adams": "Adams",
+           "adams_pid": "Adams", "tsit5_pid": "ODE"}
 
 
 def run(driver, scene, model, tol):
-    """Run `driver` on `scene` at tolerance `tol` (rtol = atol, passed as a JAX array so one
-    compiled program serves every tolerance) or, for the fixed-step drivers, step `tol`,
-    with throw=False. A `tj.SimulationError` raised all the same is returned as a failed
-    run."""
+    """Run `driver` on `scene` through `tj.simulate` at tolerance `tol` (rtol = atol of a
+    `diffrax.PIDController`, as JAX arrays so one compiled program serves every tolerance)
+    or, at constant steps, step `tol`, with throw=False. A `tj.SimulationError` raised all
+    the same is returned as a failed run."""
     import diffrax
     import jax.numpy as jnp
 
     import tlismni_jax as tj
 
     ts, t1 = scene.ts, scene.t1
+    solver = {"TLISMNI": tj.TLISMNI(), "Adams": tj.Adams(),
+              "ODE": tj.ODE(diffrax.Tsit5())}[SOLVERS[driver]]  # fmt: skip
+    if driver in FIXED_DRIVERS:
+        kw = dict(dt0=tol, stepsize_controller=diffrax.ConstantStepSize())
+    else:
+        kw = dict(stepsize_controller=diffrax.PIDController(rtol=jnp.asarray(tol),
+                                                            atol=jnp.asarray(tol)))
     try:
-        if driver == "simulate":
-            every = int(round((ts[1] - ts[0]) / tol))
-            assert abs(every * tol - (ts[1] - ts[0])) < 1e-12, "dt must divide the save step"
-            sol = tj.simulate(model, tj.TLISMNI(), 0.0, t1, tol, saveat=tj.SaveAt(every=every),
-                              throw=False)  # fmt: skip
-            ok = _succeeded(sol.result)
-            assert not ok or np.allclose(np.asarray(sol.ts)[1:], ts, atol=1e-9)
-            q = np.asarray(sol.q)[1:]
-            return Run(scene.metric(model, q), int(round(t1 / tol)), ok, _name(sol.result))
-        if driver == "simulate_adaptive":
-            sol = tj.simulate_adaptive(model, tj.TLISMNI(), 0.0, t1, rtol=jnp.asarray(tol),
-                                       atol=jnp.asarray(tol), ts=ts, throw=False)  # fmt: skip
-            steps = sol.num_accepted_steps
-        elif driver == "simulate_adams":
-            sol = tj.simulate_adams(model, 0.0, t1, ts=ts, rtol=jnp.asarray(tol),
-                                    atol=jnp.asarray(tol), throw=False)  # fmt: skip
-            steps = sol.num_steps
-        elif driver == "simulate_adams_fixed":
-            sol = tj.simulate_adams(model, 0.0, t1, tol, ts=ts, throw=False)
-            steps = sol.num_steps
-        elif driver == "simulate_diffrax":
-            ctrl = diffrax.PIDController(rtol=jnp.asarray(tol), atol=jnp.asarray(tol))
-            sol = tj.simulate_diffrax(model, None, 0.0, t1, ts=ts, stepsize_controller=ctrl,
-                                      throw=False)  # fmt: skip
-            steps = sol.num_accepted_steps
-        else:
-            raise ValueError(driver)
+        sol = tj.simulate(model, solver, 0.0, t1, saveat=tj.SaveAt(t0=False, ts=ts),
+                          throw=False, **kw)  # fmt: skip
     except tj.SimulationError as e:
         return Run(np.full(len(ts), np.nan), 0, False, f"SimulationError: {e}"[:80])
-    code = sol.result
-    return Run(scene.metric(model, np.asarray(sol.q)), int(steps), _succeeded(code), _name(code))
+    assert not bool(sol.succeeded) or np.allclose(np.asarray(sol.ts), ts, atol=1e-9)
+    return Run(scene.metric(model, np.asarray(sol.q)), int(sol.stats["num_steps"]),
+               bool(sol.succeeded), _name(sol.result))

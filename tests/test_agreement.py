@@ -1,6 +1,6 @@
-"""Cross-driver agreement (issue 27): `simulate`, `simulate_adaptive`, `simulate_adams`
-(adaptive and fixed-step) and `simulate_diffrax` on the ready-made scenes against independent
-references, with one pass rule. Scenes, references, metric and rule: `agreement_cases`
+"""Cross-driver agreement: `tj.simulate` with TLISMNI, Adams and ODE(Tsit5), at constant
+steps and with a PIDController, on the ready-made scenes against independent references,
+with one pass rule. Scenes, references, metric and rule: `agreement_cases`
 (shared with `benchmarks/agreement.py`, which prints the whole table).
 
 The rule: a run that fails loudly (a failure code, or `tj.SimulationError`) passes; an
@@ -98,7 +98,7 @@ def test_four_bar_scene_passes_its_toggle(cases):
 PENDULUM_BOTTOM = dataclasses.replace(SCENES["rigid_pendulum"], t1=0.4, n_save=20)
 
 
-@pytest.mark.parametrize("driver", ["simulate_adams", "simulate_diffrax"])
+@pytest.mark.parametrize("driver", ["adams_pid", "tsit5_pid"])
 def test_pendulum_through_the_bottom_at_1e_8(cases, driver):
     """The 3-D rigid pendulum for 0.4 s, through the bottom of the swing at 0.31 s where its
     t0 partition turns singular: at rtol = atol = 1e-8 the CG's error against the exact
@@ -114,7 +114,7 @@ def test_pendulum_through_the_bottom_at_1e_8(cases, driver):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scene", list(SCENES))
-@pytest.mark.parametrize("driver", ["simulate_adaptive", "simulate_adams", "simulate_diffrax"])
+@pytest.mark.parametrize("driver", ac.ADAPTIVE_DRIVERS)
 def test_adaptive_driver_agrees(cases, driver, scene):
     """Each of the driver's three tolerances (one compiled program) on the scene passes the
     rule: err ≤ 100·tol or a failure code."""
@@ -138,7 +138,7 @@ def test_fixed_step_driver_converges(cases, driver, scene):
     hs = ac.tolerances(driver, scene)
     runs = [ac.run(driver, scene, model, h) for h in hs]
     errors = [ac.max_error(r.values, ref) for r in runs]
-    const = scene.h2_constant if driver == "simulate" else scene.h4_constant
+    const = scene.h2_constant if driver == "tlismni" else scene.h4_constant
     verdicts, orders = ac.fixed_step_verdicts(hs, errors, [r.success for r in runs],
                                               ac.ORDER[driver], const, floor=10 * ref_err)
     assert verdicts == ["pass"] * len(hs), (errors, orders, [r.result for r in runs])
