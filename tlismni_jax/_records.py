@@ -1,5 +1,6 @@
-"""What the command line's JSON records share: values made JSON-safe, the machine that ran
-them, and the tables' number format."""
+"""What the command line's JSON records (results.json, fit.json) share: values made JSON-safe
+(`jsonable`), the machine that ran them (`machine`), writing them (`write_json`), and the
+tables' number format (`fmt`)."""
 
 from __future__ import annotations
 

@@ -21,6 +21,11 @@
         `fit_trajectory.png` and `fit_convergence.png`. Exit code 1 when it does not converge.
 
 `python -m tlismni_jax.cli` is the same command.
+
+This module parses and checks the arguments and nothing else: the work of `paper` is
+`tlismni_jax.paper` (section 6's examples), that of `simulate` and `fit` is
+`tlismni_jax._commands`. Each is imported only when its command runs, so that building the
+parser (`tlismni --help`) imports neither JAX, matplotlib nor the experiments.
 """
 
 from __future__ import annotations

@@ -1,8 +1,16 @@
-"""Section 6, second example (Figs. 4–7): the flexible pendulum."""
+"""Section 6, second example (Figs. 4–7): the flexible pendulum.
+
+The rigid pendulum's bar made flexible and meshed with ANCF beam elements:
+`example_flexible_pendulum` runs 6 and 8 elements with TLISMNI (Newmark; HHT α = −0.1 on 8)
+and the explicit Adams baseline on 8 (`_flexible_adams`), records energies, constraint
+residuals, the cross-section's area ratio at the joint and the mid-point deflection, and
+draws Figs. 4–7 and the energy balance (`_flexible_pendulum_figures`). `highest_frequency`
+gives ω_max, which bounds the step TLISMNI's outer loop converges at (`FLEX_DT_MAX`,
+`FLEX_RATE_WARN`).
+"""
 
 from __future__ import annotations
 
-import functools
 import math
 import sys
 
@@ -25,31 +33,30 @@ FLEX_RATE_WARN = 0.75
 FLEX_SAVE_INTERVAL = 1e-3
 
 
-@functools.cache
-def _flex_programs():
-    """The flexible example's compiled post-processing, made once per process (jax is imported
-    lazily so that `tlismni --help` stays fast); `eqx.filter_jit` then compiles each once per
-    model shape, and the persistent compilation cache (when enabled) keeps them. (The `tj.*`
-    post-processing functions evaluated op by op cost more than the short runs.)"""
-    @eqx.filter_jit
-    def stiffness_and_mass(model, q):
-        return jax.hessian(model.strain_energy)(q), model.mass_matrix(q)
+# The post-processing, compiled: `eqx.filter_jit` compiles each once per model shape, and the
+# persistent compilation cache (when enabled) keeps them. (The `tj.*` post-processing
+# functions evaluated op by op cost more than the short runs.)
 
-    @eqx.filter_jit
-    def outputs(model, sol):
-        return dict(
-            E=tj.energies(model, sol),
-            R=tj.constraint_residuals(model, sol),
-            area_ratio=tj.area_ratio(model, sol.q, xi=0.0),
-            delta=tj.midpoint_deflection(model, sol.q, normal=(0.0, 1.0, 0.0)),
-            tip=tj.beam_position(model, sol.q, 1.0),
-        )
 
-    @eqx.filter_jit
-    def points(model, q, xs):  # xs: a tuple of floats, static
-        return jnp.stack([tj.beam_position(model, q, s) for s in xs], axis=-2)
+@eqx.filter_jit
+def _stiffness_and_mass(model, q):
+    return jax.hessian(model.strain_energy)(q), model.mass_matrix(q)
 
-    return stiffness_and_mass, outputs, points
+
+@eqx.filter_jit
+def _outputs(model, sol):
+    return dict(
+        E=tj.energies(model, sol),
+        R=tj.constraint_residuals(model, sol),
+        area_ratio=tj.area_ratio(model, sol.q, xi=0.0),
+        delta=tj.midpoint_deflection(model, sol.q, normal=(0.0, 1.0, 0.0)),
+        tip=tj.beam_position(model, sol.q, 1.0),
+    )
+
+
+@eqx.filter_jit
+def _points(model, q, xs):  # xs: a tuple of floats, static
+    return jnp.stack([tj.beam_position(model, q, s) for s in xs], axis=-2)
 
 
 def highest_frequency(model) -> float:
@@ -59,7 +66,7 @@ def highest_frequency(model) -> float:
     rigid translations)."""
     import scipy.linalg
 
-    K, M = (np.asarray(a) for a in _flex_programs()[0](model, model.q0))
+    K, M = (np.asarray(a) for a in _stiffness_and_mass(model, model.q0))
     n = K.shape[0]
     w2 = scipy.linalg.eigh(0.5 * (K + K.T), 0.5 * (M + M.T), eigvals_only=True,
                            subset_by_index=[n - 1, n - 1])  # fmt: skip
@@ -69,7 +76,7 @@ def highest_frequency(model) -> float:
 def _flex_outputs(model, sol):
     """Energies, constraint residuals, the area ratio at the joint (xi = 0), the signed
     mid-point deflection (normal +y) and the tip position at the saved times, as NumPy."""
-    out = _flex_programs()[1](model, trajectory(sol))
+    out = _outputs(model, trajectory(sol))
     return {k: {kk: np.asarray(vv) for kk, vv in v.items()} if isinstance(v, dict)
             else np.asarray(v) for k, v in out.items()}  # fmt: skip
 
@@ -77,7 +84,7 @@ def _flex_outputs(model, sol):
 def _beam_points(model, q, xs):
     """Beam centreline points r(ξ) by `tj.beam_position` at the fractions `xs` of the length,
     for q of shape (n,) or (S, n): returns (len(xs), 3) or (S, len(xs), 3)."""
-    return np.asarray(_flex_programs()[2](model, jnp.asarray(q), tuple(float(s) for s in xs)))
+    return np.asarray(_points(model, jnp.asarray(q), tuple(float(s) for s in xs)))
 
 
 def example_flexible_pendulum(cfg: PaperConfig) -> dict:
@@ -87,9 +94,9 @@ def example_flexible_pendulum(cfg: PaperConfig) -> dict:
     Newmark, 8 with HHT α = −0.1, and 8 with the paper's second method, the explicit Adams
     predictor–corrector (`simulate_adams`, adaptive, rtol = atol = `cfg.adams_tol`; the
     joint's constraint is linear, so the partition chosen at t0 holds). Writes
-    fig4_area_ratio.png,
-    fig5_area_ratio_methods.png, fig6_midpoint_measure.png, fig7_midpoint_deflection.png and
-    fig_flex_energy_balance.png; returns this example's section of results.json."""
+    fig4_area_ratio.png, fig5_area_ratio_methods.png, fig6_midpoint_measure.png,
+    fig7_midpoint_deflection.png and fig_flex_energy_balance.png; returns this example's
+    section of results.json."""
     params = dict(length=0.4, width=0.02, height=0.02, density=7800.0, young=2e7, poisson=0.3,
                   g=9.81)  # fmt: skip
     mass = params["density"] * params["length"] * params["width"] * params["height"]

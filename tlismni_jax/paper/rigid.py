@@ -1,4 +1,11 @@
-"""Section 6, first example (Figs. 2–3): the rigid pendulum."""
+"""Section 6, first example (Figs. 2–3): the rigid pendulum.
+
+A steel bar on a spherical joint released from the horizontal: `example_rigid_pendulum` runs it
+with TLISMNI (Newmark and HHT α = −0.1) and the explicit Adams baseline, measures the period
+(`pendulum_period`), the energy balance, the constraint residuals and the CG height against a
+1-DOF reference (`_reference_pendulum`), and draws Fig. 2 (CG vertical position) and Fig. 3
+(energy balance) (`_rigid_pendulum_figures`).
+"""
 
 from __future__ import annotations
 
