@@ -33,7 +33,7 @@ def run(element, n, t1, quadrature=None):
     dt = 1e-4 * 8 / n
     every = max(1, round(1e-3 / dt))
     model = tj.scenes.flexible_pendulum(n_elements=n, element=element, quadrature=quadrature)
-    args = dict(t0=0.0, t1=t1, dt=dt, saveat=tj.SaveAt(every=every))
+    args = dict(t0=0.0, t1=t1, dt0=dt, saveat=tj.SaveAt(steps=every))
     t = time.perf_counter()
     sol = tj.simulate(model, tj.TLISMNI(), **args)
     jax.block_until_ready(sol.q)

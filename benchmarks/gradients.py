@@ -21,6 +21,7 @@ import platform
 import time
 from pathlib import Path
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -46,8 +47,9 @@ def make_loss(scene, n_steps, checkpoint=None):
 
     def loss(p):
         model = build(p)
-        sol = tj.simulate(model, None, 0.0, n_steps * dt, dt, saveat=tj.SaveAt(every=10),
-                          checkpoint=checkpoint)  # fmt: skip
+        adjoint = None if checkpoint is None else diffrax.RecursiveCheckpointAdjoint(checkpoint)
+        sol = tj.simulate(model, None, 0.0, n_steps * dt, dt, saveat=tj.SaveAt(steps=10),
+                          adjoint=adjoint)  # fmt: skip
         return jnp.sum(observe(model, sol) ** 2) + 1e-6 * jnp.sum(sol.lam**2)
 
     return loss

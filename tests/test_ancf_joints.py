@@ -57,7 +57,7 @@ def beam_and_bar():
     bar = b.add_box("bar", size=(0.2, 0.02, 0.02), density=RHO, position=(L + 0.1, 0.0, 0.0))
     b.add_node_spherical(beam, -1, bar)  # at the node's position: the bar's end face centre
     model = b.build()
-    sol = tj.simulate(model, t1=0.05, dt=1e-4, saveat=tj.SaveAt(every=10))
+    sol = tj.simulate(model, t1=0.05, dt0=1e-4, saveat=tj.SaveAt(steps=10))
     return model, sol
 
 

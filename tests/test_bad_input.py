@@ -212,8 +212,8 @@ def test_bad_solver_and_integrator_settings():
         tj.Newmark(gamma=0.4)
     with pytest.raises(ValueError, match="repartition"):
         tj.TLISMNI(repartition="sometimes")
-    with pytest.raises(ValueError, match="every"):
-        tj.SaveAt(every=0)
+    with pytest.raises(ValueError, match="steps"):
+        tj.SaveAt(steps=0)
 
 
 def test_failed_step_is_reported_not_nan(pendulum):
@@ -388,15 +388,15 @@ CATALOGUE = [
      r"simulate\(model, solver.*model must be a tlismni_jax.Model.*got NoneType"),
     ("an integrator as the solver", ValueError, lambda c: tj.simulate(c.model, tj.HHT()),
      r"TLISMNI\(integrator=HHT\(...\)\)"),
-    ("dt as a string", ValueError, lambda c: _sim(c, 0.0, 1.0, "1e-3"), "dt must be a real number"),
+    ("dt as a string", ValueError, lambda c: _sim(c, 0.0, 1.0, "1e-3"), "dt0 must be a real number"),
     ("t1 as a string", ValueError, lambda c: _sim(c, 0.0, "2"), "t1 must be a real number"),
     ("t0 as a bool", ValueError, lambda c: _sim(c, True, 1.0), "t0 must be a real number"),
     ("dt NaN", ValueError, lambda c: _sim(c, 0.0, 1.0, np.nan), "dt must be finite"),
     ("saveat an int", ValueError, lambda c: _sim(c, saveat=5),
      "saveat must be a tlismni_jax.SaveAt"),
-    ("checkpoint 0", ValueError, lambda c: _sim(c, checkpoint=0),
-     "checkpoint must be None or an integer"),
-    ("velocities of the wrong shape", ValueError, lambda c: _sim(c, qd0=np.zeros(3)),
+    ("backsolve adjoint for TLISMNI", ValueError, lambda c: _sim(
+        c, 0.0, 0.01, 1e-3, adjoint=diffrax.BacksolveAdjoint()), "adjoint=BacksolveAdjoint"),
+    ("velocities of the wrong shape", ValueError, lambda c: _sim(c, 0.0, 0.01, 1e-3, qd0=np.zeros(3)),
      r"qd0 must have shape \(7,\)"),
     ("simulate_adaptive swapped", ValueError, lambda c: tj.simulate_adaptive(tj.TLISMNI(), c.model),
      r"swapped: call simulate_adaptive\(model, solver"),

@@ -14,6 +14,7 @@ mode is the transpose of the same custom JVP rules, which the finite differences
 
 from __future__ import annotations
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -61,12 +62,13 @@ RIGID_NAMES = ["length", "density", "initial velocity", "q0 offset"]
 RIGID_P = [0.4, 7800.0, 0.5, 1e-3]
 
 
-def rigid_loss(p, solver=TIGHT, checkpoint=None):
+def rigid_loss(p, solver=TIGHT, checkpoints=None):
     length, density, v, s = p[0], p[1], p[2], p[3]
     model = tj.scenes.rigid_pendulum(length=length, density=density)
     q0 = model.q0 + s * jnp.asarray(_OFF)
-    sol = tj.simulate(model, solver, 0.0, 0.2, 1e-3, saveat=tj.SaveAt(every=10), q0=q0,
-                      qd0=v * jnp.asarray(_VEL), checkpoint=checkpoint)  # fmt: skip
+    adjoint = None if checkpoints is None else diffrax.RecursiveCheckpointAdjoint(checkpoints)
+    sol = tj.simulate(model, solver, 0.0, 0.2, 1e-3, saveat=tj.SaveAt(steps=10), q0=q0,
+                      qd0=v * jnp.asarray(_VEL), adjoint=adjoint)  # fmt: skip
     # CG trajectory and the pivot reaction (λ ∝ mass: the motion alone does not see it).
     return jnp.sum(sol.q[:, :3] ** 2) + 1e-6 * jnp.sum(sol.lam[:, :3] ** 2)
 
@@ -97,10 +99,11 @@ def test_rigid_pendulum_forward_mode_equals_reverse_mode(rigid):
 @pytest.mark.slow  # the suite's time budget (15 min on 2 cores); run with -m slow
 def test_hht_checkpointed_gradient_matches_finite_difference():
     """HHT carries the eq.-5 accelerations of the previous step, so the history term is
-    differentiated too; `checkpoint` recomputes steps in the backward pass."""
+    differentiated too; checkpointing (every 7th of the 200 steps kept) recomputes steps in
+    the backward pass."""
     solver = tj.TLISMNI(tj.HHT(alpha=-0.1), rtol=1e-12, atol=1e-12, inner_tol=1e-14)
     rest = jnp.array(RIGID_P[1:])
-    f = lambda p: rigid_loss(jnp.concatenate([p, rest]), solver, checkpoint=7)  # noqa: E731
+    f = lambda p: rigid_loss(jnp.concatenate([p, rest]), solver, checkpoints=29)  # noqa: E731
     p = np.array([0.4])
     g = float(jax.jit(jax.grad(f))(p)[0])
     fd = central_difference(jax.jit(f), p, 0)

@@ -23,6 +23,7 @@ import numpy as np
 from ._adaptive import simulate_adaptive
 from ._baselines.adams import simulate_adams
 from ._baselines.diffrax_ode import simulate_diffrax
+from ._integrator.newmark import AbstractNewmarkFamily
 from ._integrator.tlismni import TLISMNI, default_solver
 from ._misc import is_concrete
 from ._saveat import SaveAt
@@ -158,8 +159,11 @@ def simulate(
     check_model_and_solver(CALL, model, None if not isinstance(solver, TLISMNI) else solver)
     solver = default_solver() if solver is None else solver
     if not isinstance(solver, (TLISMNI, Adams, ODE)):
-        hint = (" Wrap a diffrax solver: tj.ODE(diffrax.Tsit5())."
-                if isinstance(solver, diffrax.AbstractSolver) else "")  # fmt: skip
+        hint = ""
+        if isinstance(solver, diffrax.AbstractSolver):
+            hint = " Wrap a diffrax solver: tj.ODE(diffrax.Tsit5())."
+        elif isinstance(solver, AbstractNewmarkFamily):
+            hint = f" Wrap the integrator: TLISMNI(integrator={type(solver).__name__}(...))."
         raise ValueError(f"{CALL}: solver must be tj.TLISMNI(...), tj.Adams(...) or "
                          f"tj.ODE(diffrax solver); got {type(solver).__name__}.{hint}")
     if not isinstance(saveat, SaveAt):
