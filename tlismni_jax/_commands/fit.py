@@ -138,7 +138,7 @@ def run(args, parser, scene, fixed, guess, truth, out) -> int:
         seed = 0 if args.seed is None else args.seed
         start = time.perf_counter()
         try:
-            sol = tj.simulate(model0, solver, 0.0, ts[-1], args.dt, saveat=tj.SaveAt(every=every))
+            sol = tj.simulate(model0, solver, 0.0, ts[-1], args.dt, saveat=tj.SaveAt(steps=every))
         except tj.SimulationError as e:
             print(f"tlismni fit: the synthetic data's simulation (truth {truth}) failed at step "
                   f"{e.step} (t = {e.t:.6g} s): {e.reason}", file=sys.stderr)  # fmt: skip

@@ -6,6 +6,7 @@ from __future__ import annotations
 import inspect
 import sys
 
+import diffrax
 import numpy as np
 
 import tlismni_jax as tj
@@ -54,7 +55,7 @@ def run(args, parser, solver, out) -> int:
     model = scene()
     settings = _run_settings(args, scene, solver)
     try:
-        saveat = tj.SaveAt(every=args.every)
+        saveat = tj.SaveAt(steps=args.every)
         if chunked:
             sol = tj.simulate_to_disk(model, solver, args.t0, args.t1, args.dt,
                                       directory=out, chunk_steps=args.chunk_steps,
@@ -62,7 +63,7 @@ def run(args, parser, solver, out) -> int:
                                       metadata=settings)  # fmt: skip
         else:
             sol = tj.simulate(model, solver, args.t0, args.t1, args.dt, saveat=saveat,
-                              throw=True, progress=True)  # fmt: skip
+                              throw=True, progress_meter=diffrax.TqdmProgressMeter())  # fmt: skip
     except tj.SimulationError as e:
         print(f"tlismni simulate: simulation failed at step {e.step} (t = {e.t:.6g} s): "
               f"{e.reason}", file=sys.stderr)  # fmt: skip

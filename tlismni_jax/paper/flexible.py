@@ -148,7 +148,7 @@ def example_flexible_pendulum(cfg: PaperConfig) -> dict:
                   file=sys.stderr)  # fmt: skip
         try:
             sol, t_compile, t_run = timed_simulate(
-                model, solver, cfg.t0, cfg.flex_t1, cfg.flex_dt, saveat=tj.SaveAt(every=every)
+                model, solver, cfg.t0, cfg.flex_t1, cfg.flex_dt, saveat=tj.SaveAt(steps=every)
             )
         except tj.SimulationError as e:
             m["error"] = str(e)

@@ -88,7 +88,7 @@ def example_rigid_pendulum(cfg: PaperConfig) -> dict:
         try:
             sol, t_compile, t_run = timed_simulate(
                 model, tj.TLISMNI(integrator=integrator), cfg.t0, cfg.t1, cfg.dt,
-                saveat=tj.SaveAt(every=1),
+                saveat=tj.SaveAt(steps=1),
             )  # fmt: skip
             sol_np = tj.simulate(model, tj.TLISMNI(integrator=integrator, predict_dependent=False),
                                  cfg.t0, cfg.t1, cfg.dt)  # fmt: skip
