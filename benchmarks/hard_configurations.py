@@ -36,6 +36,9 @@ import tlismni_jax as tj
 from tlismni_jax._model.redundancy import _evaluate
 from tlismni_jax._simulate import _integrate, check_init_result, initial_state
 
+POLICIES = {"never": tj.Fixed(), "on_ill_conditioning": tj.OnIllConditioning(),
+            "every_step": tj.EveryStep()}  # fmt: skip
+
 NON_GRASHOF = dict(crank=0.2, coupler=0.25, rocker=0.22, ground=0.35)
 PARALLELOGRAM = dict(crank=0.1, coupler=0.3, rocker=0.1, ground=0.3)
 CRANK_ROCKER = dict(crank=0.1, coupler=0.3, rocker=0.25, ground=0.3)
@@ -89,8 +92,8 @@ def singular_positions():
     }  # fmt: skip
     rows, curves = [], {}
     for name, (model, dt, n, kw) in cases.items():
-        for policy in ("never", "on_ill_conditioning", "every_step"):
-            sol, tc, tr = run(model, tj.TLISMNI(repartition=policy, **kw), dt, n, every=5)
+        for policy, rule in POLICIES.items():
+            sol, tc, tr = run(model, tj.TLISMNI(repartition=rule, **kw), dt, n, every=5)
             E = np.asarray(tj.energies(model, sol)["total"])
             ok = np.asarray(sol.ts) <= (float(sol.t_fail) if sol.failed_step >= 0 else np.inf)
             E0 = E[0] if abs(E[0]) > 1e-12 else 1.0
@@ -170,7 +173,7 @@ def hht():
     print("\n| α | q diff (h, h/2) | (h/2, h/4) | ratio | observed order |")
     print("|---|---|---|---|---|")
     for alpha in (0.0, -0.1, -1 / 3):
-        solver = tj.TLISMNI(integrator=tj.HHT(alpha=alpha), repartition="never", rtol=1e-12,
+        solver = tj.TLISMNI(integrator=tj.HHT(alpha=alpha), repartition=tj.Fixed(), rtol=1e-12,
                             atol=1e-12)  # fmt: skip
         q = {h: np.asarray(run(model, solver, h, n)[0].q[int(round(n * hs[-1] / h))]) for h in hs}
         d = [np.max(np.abs(q[a] - q[b])) for a, b in zip(hs, hs[1:])]

@@ -21,11 +21,13 @@ import numpy as np
 
 import tlismni_jax as tj
 
+POLICIES = {"every_step": tj.EveryStep(), "on_ill_conditioning": tj.OnIllConditioning()}
+
 
 def run(policy, dt, periods):
     model = tj.scenes.rigid_pendulum()
     T = tj.scenes.rigid_pendulum_period()
-    solver = tj.TLISMNI(repartition=policy)
+    solver = tj.TLISMNI(repartition=POLICIES[policy])
     times = []
     for _ in range(2):  # first call compiles, second is run time only
         t = time.perf_counter()

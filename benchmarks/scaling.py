@@ -11,7 +11,7 @@ and `beam` are the 3-D ones). For each N and each path:
 - `dense`: eq. 5 by LU of the (n + m) augmented matrix (up to `--dense-max` elements: it is
   cubic in n);
 - `sparse`: the range-space method with the mesh's banded mass factor computed once at init
-  and reused (`TLISMNI(linear_solver="sparse")`, the default `reuse_factorization=True`);
+  and reused (`TLISMNI(linear_solver=RangeSpace())`, default `reuse_factorization=True`);
 - `refactor`: the same, refactoring the band in every solve (`reuse_factorization=False`),
   which measures what factoring once saves.
 
@@ -46,9 +46,9 @@ OUT = Path(__file__).resolve().parent / "results"
 # h at N = 8 elements: about half the largest step the outer fixed-point loop takes there.
 DT8 = {"planar_cable": 2e-5, "cable": 2e-5, "planar_beam": 5e-6, "beam": 5e-6}
 PATHS = {
-    "dense": dict(linear_solver="dense"),
-    "sparse": dict(linear_solver="sparse"),
-    "refactor": dict(linear_solver="sparse", reuse_factorization=False),
+    "dense": dict(linear_solver=tj.Dense()),
+    "sparse": dict(linear_solver=tj.RangeSpace()),
+    "refactor": dict(linear_solver=tj.RangeSpace(), reuse_factorization=False),
 }
 
 

@@ -33,7 +33,9 @@ from tlismni_jax._simulate import _integrate, initial_state
 OUT = Path(__file__).resolve().parent / "results"
 YOUNG = [2e5, 2e6, 2e7, 2e8, 2e9, 2e10, 2e11]
 DTS = [1e-6, 3e-6, 1e-5, 3e-5, 1e-4, 3e-4, 1e-3, 3e-3, 1e-2]
-STRATEGIES = ["fixed_point", "anderson", "newton", "modified_newton"]
+OUTER = {"fixed_point": tj.FixedPoint(), "anderson": tj.Anderson(), "newton": tj.Newton(),
+         "modified_newton": tj.ModifiedNewton()}  # fmt: skip
+STRATEGIES = list(OUTER)
 INTEGRATORS = {"newmark": tj.Newmark(), "hht": tj.HHT(alpha=-0.1)}
 
 
@@ -73,7 +75,7 @@ def main():
     rows = []
     for iname, integ in INTEGRATORS.items():
         for strategy in args.strategies:
-            solver = tj.TLISMNI(integrator=integ, outer=strategy)
+            solver = tj.TLISMNI(integrator=integ, outer=OUTER[strategy])
             t = time.perf_counter()
             cell(scene(young[0]), solver, dts[0], steps)  # compile
             compile_s = time.perf_counter() - t

@@ -13,7 +13,7 @@ Scenes:
   half the largest step its fixed-point outer loop takes). The paper's 3-D beam (n = 108) is
   left out: at batch 4096 it would not finish in minutes on 2 cores.
 
-The sweep uses the default solver, `TLISMNI()`, whose `linear_solver="auto"` takes the
+The sweep uses the default solver, `TLISMNI()`, whose `linear_solver=Auto()` takes the
 sparse path of eq. 5 (closed-form body blocks, banded back substitution and written-out small
 solves, which vectorize across the batch). The loop is timed with both paths, sparse and
 dense, and the faster is the baseline: whichever a user running one scene at a time would
@@ -191,7 +191,8 @@ def main():
     for key in args.scenes:
         cfg = SCENES[key]
         steps = 20 if args.quick else getattr(args, f"steps_{key}")
-        singles = {ls: single_run(cfg, steps, ls) for ls in ("sparse", "dense")}
+        paths = {"sparse": tj.RangeSpace(), "dense": tj.Dense()}
+        singles = {ls: single_run(cfg, steps, paths[ls]) for ls in paths}
         angles = np.linspace(*ANGLES, args.loop_calls)
         loop_compile = {ls: timed(f, {"initial_angle": jnp.asarray(angles[0])})[1]
                         for ls, f in singles.items()}  # fmt: skip

@@ -143,20 +143,20 @@ def methods(scene, quick):
             out.append((f"TLISMNI {name}", "tlismni", dt, tl_fixed(tj.TLISMNI(integ), dt)))
         for dt in newton_dts:
             out.append((f"TLISMNI {name} Newton", "tlismni", dt,
-                        tl_fixed(tj.TLISMNI(integ, outer="newton"), dt)))  # fmt: skip
+                        tl_fixed(tj.TLISMNI(integ, outer=tj.Newton()), dt)))  # fmt: skip
         if name != "Newmark":
             continue
         # the other Newton variants a user would try for speed: the matrix kept while the
         # iteration contracts (modified Newton), and the dense eq. 5 / Newton matrix
         # (jacfwd + LU; at n = 36 below the banded kernels' loop overhead)
-        for label, kw in (("mod. Newton", dict(outer="modified_newton")),
-                          ("Newton, dense", dict(outer="newton", linear_solver="dense")),
-                          ("mod. Newton, dense", dict(outer="modified_newton",
-                                                      linear_solver="dense"))):  # fmt: skip
+        for label, kw in (("mod. Newton", dict(outer=tj.ModifiedNewton())),
+                          ("Newton, dense", dict(outer=tj.Newton(), linear_solver=tj.Dense())),
+                          ("mod. Newton, dense", dict(outer=tj.ModifiedNewton(),
+                                                      linear_solver=tj.Dense()))):  # fmt: skip
             for dt in newton_dts:
                 out.append((f"TLISMNI {name} {label}", "tlismni", dt,
                             tl_fixed(tj.TLISMNI(integ, **kw), dt)))  # fmt: skip
-    outer = "newton" if scene == "cable" else "fixed_point"
+    outer = tj.Newton() if scene == "cable" else tj.FixedPoint()
     for tol in tols:
         def adaptive(tol=tol):
             s = tj.simulate_adaptive(model, tj.TLISMNI(rtol=1e-11, atol=1e-11, outer=outer),

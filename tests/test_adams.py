@@ -163,15 +163,15 @@ PERIOD = tj.scenes.rigid_pendulum_period()  # the plane swing's, exact: 1.23 s
 
 @pytest.mark.parametrize("mode", ["fixed", pytest.param("adaptive", marks=pytest.mark.slow)])
 def test_fixed_partition_stops_where_its_block_degrades(mode):
-    """With `repartition="never"` the partition of t0 (the Euler parameter e0 dependent)
+    """With `repartition=tj.Fixed()` the partition of t0 (the Euler parameter e0 dependent)
     is kept; its block C_qd turns singular at the far end of the first swing (PERIOD/2),
     where the reduced ODE loses the error control of q_d (such a run returned 1.1e-4 m at
     rtol = 1e-10 as a success). The run stops with `singular_partition` once the block's
-    conditioning falls below `repartition_ratio` (0.1) of its value at t0, between the
+    conditioning falls below `Fixed().ratio` (0.1) of its value at t0, between the
     bottom (PERIOD/4) and PERIOD/2, with the saved times it reached finite and the others
     NaN; `throw=True` raises it."""
     step = dict(dt=1e-2, order=4) if mode == "fixed" else dict(rtol=1e-8, atol=1e-8)
-    kw = dict(t1=1.0, tlismni=tj.TLISMNI(repartition="never"), **step)
+    kw = dict(t1=1.0, tlismni=tj.TLISMNI(repartition=tj.Fixed()), **step)
     sol = tj.simulate_adams(pendulum(), ts=np.linspace(0.0, 1.0, 5), throw=False, **kw)
     assert sol.result == tj.RESULTS.singular_partition
     assert PERIOD / 4 < float(sol.t_final) < PERIOD / 2, float(sol.t_final)

@@ -57,8 +57,8 @@ def test_the_controller_finds_the_fixed_point_step_limit_of_a_stiff_cable():
     model = tj.scenes.flexible_pendulum(n_elements=3, element="planar_cable")
     runs = {outer: tj.simulate_adaptive(model, tj.TLISMNI(outer=outer), 0.0, 0.05, rtol=1e-4,
                                         atol=1e-4, dt0=1e-2)
-            for outer in ("fixed_point", "newton")}  # fmt: skip
-    fixed, newton = runs["fixed_point"], runs["newton"]
+            for outer in (tj.FixedPoint(), tj.Newton())}  # fmt: skip
+    fixed, newton = runs[tj.FixedPoint()], runs[tj.Newton()]
     assert fixed.result == tj.RESULTS.successful and newton.result == tj.RESULTS.successful
     assert 0 < int(fixed.num_failed_attempts) < 0.25 * int(fixed.num_accepted_steps)
     assert float(fixed.step_sizes_max) < 1e-3

@@ -112,7 +112,7 @@ def test_defaults_and_init_views_are_built_once():
     from tlismni_jax._integrator.tlismni import default_solver
 
     assert default_solver() is default_solver() and default_solver() == tj.TLISMNI()
-    view = tj.TLISMNI(rtol=1e-6, outer="newton").for_init()
+    view = tj.TLISMNI(rtol=1e-6, outer=tj.Newton()).for_init()
     assert view is tj.TLISMNI().for_init()
     assert tj.TLISMNI(tj.HHT(alpha=-0.1, form="eq11")).for_init().integrator.alpha == -0.1
 

@@ -78,12 +78,12 @@ def test_range_space_solve_matches_dense_augmented():
     ("planar_cable", False), ("cable", True), ("beam", False),
 ])  # fmt: skip
 def test_sparse_path_matches_dense_path(element, cholesky):
-    """TLISMNI(linear_solver="sparse") — eq. 5 by the range-space method with the banded mesh
-    mass factor — gives the dense path's trajectory to round-off."""
+    """TLISMNI(linear_solver=tj.RangeSpace()) — eq. 5 by the range-space method with the
+    banded mesh mass factor — gives the dense path's trajectory to round-off."""
     model = tj.scenes.flexible_pendulum(n_elements=3, element=element, cholesky=cholesky)
     dt = 1e-4 if element == "beam" else 2.5e-4
     runs = [tj.simulate(model, tj.TLISMNI(linear_solver=s), 0.0, 20 * dt, dt)
-            for s in ("dense", "sparse")]  # fmt: skip
+            for s in (tj.Dense(), tj.RangeSpace())]  # fmt: skip
     scale = float(jnp.max(jnp.abs(runs[0].qdd)))
     np.testing.assert_allclose(runs[1].q, runs[0].q, rtol=0, atol=1e-12)
     np.testing.assert_allclose(runs[1].qdd, runs[0].qdd, rtol=0, atol=1e-9 * scale)
@@ -98,12 +98,12 @@ def test_sparse_path_shifts_euler_parameter_blocks():
     round-off amplified by the outer loop's 1e-8 tolerance; measured 1e-15)."""
     model = tj.scenes.rigid_pendulum()
     runs = [tj.simulate(model, tj.TLISMNI(linear_solver=s), 0.0, 0.05, 1e-3)
-            for s in ("dense", "sparse")]  # fmt: skip
+            for s in (tj.Dense(), tj.RangeSpace())]  # fmt: skip
     np.testing.assert_allclose(runs[1].q, runs[0].q, rtol=0, atol=1e-12)
     np.testing.assert_allclose(runs[1].lam, runs[0].lam, rtol=1e-9, atol=1e-9)
     with pytest.raises(ValueError, match="normalization_shift"):
         model.mass_solve(model.q0, jnp.ones(model.n_coordinates))
-    with pytest.raises(ValueError, match="'auto', 'dense' or 'sparse'"):
+    with pytest.raises(ValueError, match=r"Auto\(\), Dense\(\) or RangeSpace\(\)"):
         tj.TLISMNI(linear_solver="lu")
 
 
@@ -139,18 +139,18 @@ def test_reverse_mode_constraint_jacobian_equals_forward_mode():
 
 
 def test_auto_is_sparse_and_explicit_choices_are_kept():
-    """`"auto"` takes the sparse path for every model, alone or in a batch; an explicit
+    """`Auto` takes the sparse path for every model, alone or in a batch; an explicit
     choice is kept by `linear_solver_for` and `for_batch`."""
     auto = tj.TLISMNI()
     small = tj.scenes.flexible_pendulum(n_elements=1, element="planar_cable")  # n = 8
     big = tj.scenes.flexible_pendulum(n_elements=16, element="planar_cable")  # n = 68
     rigid = tj.scenes.rigid_pendulum()
     for model in (small, big, rigid):
-        assert auto.linear_solver_for(model) == "sparse"
-        assert auto.for_batch(model).linear_solver == "sparse"
-    assert tj.TLISMNI(linear_solver="dense").for_batch(rigid).linear_solver == "dense"
-    assert tj.TLISMNI(linear_solver="dense").linear_solver_for(big) == "dense"
-    assert tj.TLISMNI(linear_solver="sparse").linear_solver_for(small) == "sparse"
+        assert auto.linear_solver_for(model) == tj.RangeSpace()
+        assert auto.for_batch(model).linear_solver == tj.RangeSpace()
+    assert tj.TLISMNI(linear_solver=tj.Dense()).for_batch(rigid).linear_solver == tj.Dense()
+    assert tj.TLISMNI(linear_solver=tj.Dense()).linear_solver_for(big) == tj.Dense()
+    assert tj.TLISMNI(linear_solver=tj.RangeSpace()).linear_solver_for(small) == tj.RangeSpace()
 
 
 def test_factor_once_gives_the_numbers_of_refactoring():
@@ -158,13 +158,13 @@ def test_factor_once_gives_the_numbers_of_refactoring():
     the factor in the state; refactoring in every solve gives the same trajectory (the same
     arithmetic, so to the last bits up to XLA's fusion choices)."""
     model = tj.scenes.flexible_pendulum(n_elements=3, element="planar_cable")
-    runs = [tj.simulate(model, tj.TLISMNI(linear_solver="sparse", reuse_factorization=r),
+    runs = [tj.simulate(model, tj.TLISMNI(linear_solver=tj.RangeSpace(), reuse_factorization=r),
                         0.0, 5e-3, 2.5e-4) for r in (True, False)]  # fmt: skip
     np.testing.assert_allclose(runs[0].q, runs[1].q, rtol=0, atol=1e-15)
-    state, _ = tj.TLISMNI(linear_solver="sparse").init(model, 0.0)
+    state, _ = tj.TLISMNI(linear_solver=tj.RangeSpace()).init(model, 0.0)
     k = model.meshes[0].n_scalar  # 8 rows: the factor is the dense inverse (banded.DENSE_MAX)
     assert len(state.factors) == 1 and state.factors[0].shape == (k, k)
-    assert tj.TLISMNI(linear_solver="dense").init(model, 0.0)[0].factors == ()
+    assert tj.TLISMNI(linear_solver=tj.Dense()).init(model, 0.0)[0].factors == ()
 
 
 @pytest.mark.parametrize("n, b", [(8, 3), (64, 3), (65, 3)])
@@ -224,8 +224,8 @@ def test_no_n_by_n_array_in_a_sparse_step_of_a_256_element_beam():
         # (n − m) × n counts too: half of n² is far above any O(n) intermediate
         return {s for s in shapes if np.prod(s, dtype=float) >= n * n / 2}
 
-    assert big_shapes("sparse") == set()
-    assert (n, n) in big_shapes("dense")
+    assert big_shapes(tj.RangeSpace()) == set()
+    assert (n, n) in big_shapes(tj.Dense())
 
 
 def test_gradient_through_the_sparse_path_equals_the_dense_one():
@@ -242,7 +242,8 @@ def test_gradient_through_the_sparse_path_equals_the_dense_one():
         return jnp.sum(sol.q[-1] ** 2) + 1e-6 * jnp.sum(sol.lam[-1] ** 2)
 
     p = jnp.array([2e7, 7800.0])
-    out = {s: jax.jit(jax.value_and_grad(loss), static_argnums=1)(p, s)
+    paths = {"dense": tj.Dense(), "sparse": tj.RangeSpace()}
+    out = {s: jax.jit(jax.value_and_grad(loss), static_argnums=1)(p, paths[s])
            for s in ("dense", "sparse")}  # fmt: skip
     # The forward runs: the same trajectory to round-off (the final state and multipliers).
     np.testing.assert_allclose(out["sparse"][0], out["dense"][0], rtol=1e-12)

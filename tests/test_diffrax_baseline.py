@@ -166,15 +166,15 @@ def test_bad_input(kwargs, match):
 
 
 def test_fixed_partition_stops_at_an_event_where_its_block_degrades():
-    """The seed's 3-D pendulum with `repartition="never"`: the partition of t0 (e0
+    """The seed's 3-D pendulum with `repartition=tj.Fixed()`: the partition of t0 (e0
     dependent) turns singular at the far end of the first swing (half the exact period),
     where the reduced ODE no longer controls q_d's error (such a run returned 0.19 m at
     rtol = 1e-6 as a success). A terminating event stops the run once the block's
-    conditioning falls below `repartition_ratio` of its value at t0, after the bottom of the
+    conditioning falls below `Fixed().ratio` of its value at t0, after the bottom of the
     swing: `singular_partition`, the time reached, NaN at the save times beyond it."""
     period = tj.scenes.rigid_pendulum_period()
     model = tj.scenes.rigid_pendulum()
-    kw = dict(t1=1.0, ts=np.linspace(0.0, 1.0, 5), tlismni=tj.TLISMNI(repartition="never"),
+    kw = dict(t1=1.0, ts=np.linspace(0.0, 1.0, 5), tlismni=tj.TLISMNI(repartition=tj.Fixed()),
               stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-6))
     sol = tj.simulate_diffrax(model, throw=False, **kw)
     assert sol.result == tj.RESULTS.singular_partition

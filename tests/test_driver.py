@@ -20,8 +20,8 @@ TS = np.array([0.1, 0.2, T_RIGID])
 PID = diffrax.PIDController(rtol=1e-8, atol=1e-8)
 
 SOLVERS = {
-    "tlismni_fixed_point": tj.TLISMNI(outer="fixed_point"),
-    "tlismni_newton": tj.TLISMNI(outer="newton"),
+    "tlismni_fixed_point": tj.TLISMNI(outer=tj.FixedPoint()),
+    "tlismni_newton": tj.TLISMNI(outer=tj.Newton()),
     "adams": tj.Adams(),
     "ode_tsit5": tj.ODE(diffrax.Tsit5()),
 }
@@ -77,7 +77,7 @@ T_CABLE = 0.02
 def cable_reference(cable):
     """TLISMNI at dt = 2.5e-5 with tight loops: within ~1e-9 m of the exact tip path here
     (second order; the tip moves ~2 mm in 20 ms)."""
-    tight = tj.TLISMNI(outer="newton", rtol=1e-12, atol=1e-12)
+    tight = tj.TLISMNI(outer=tj.Newton(), rtol=1e-12, atol=1e-12)
     sol = tj.simulate(cable, tight, 0.0, T_CABLE, 2.5e-5, saveat=tj.SaveAt(t0=False, steps=False))
     return np.asarray(tj.beam_position(cable, sol.q[-1], 1.0))
 

@@ -91,8 +91,8 @@ def pendulum():
 
 N_PENDULUM = 300  # steps of every pendulum run
 #: HHT at α = −1/3 on a fixed partition: the order test (t ≤ 0.3 s, before the partition
-#: goes singular) and the failure of `repartition="never"` share its program.
-HHT_NEVER = tj.TLISMNI(integrator=tj.HHT(alpha=-1 / 3), repartition="never", rtol=1e-12,
+#: goes singular) and the failure of `repartition=tj.Fixed()` share its program.
+HHT_NEVER = tj.TLISMNI(integrator=tj.HHT(alpha=-1 / 3), repartition=tj.Fixed(), rtol=1e-12,
                        atol=1e-12)  # fmt: skip
 
 
@@ -282,7 +282,7 @@ def test_toggle_position_needs_repartitioning():
     """A non-Grashof four-bar (no link turns fully) without gravity, sent towards the
     crank's limit θ* (coupler and rocker collinear, cos θ* = (a² + d² − (b + c)²)/2ad): the
     initial independent coordinate is the crank angle, stationary along the mechanism's
-    path at θ*, so the dependent block C_qd is singular there. With `repartition="never"`
+    path at θ*, so the dependent block C_qd is singular there. With `repartition=tj.Fixed()`
     the step that reaches it fails (a RESULTS code, the state finite and frozen); the
     default carries the linkage around its whole loop (every link reverses), with the
     constraints at tolerance and the energy error bounded: transient spikes at the toggles
@@ -291,7 +291,7 @@ def test_toggle_position_needs_repartitioning():
     a, b, c, d = (NON_GRASHOF[k] for k in ("crank", "coupler", "rocker", "ground"))
     limit = np.arccos((a**2 + d**2 - (b + c) ** 2) / (2 * a * d))
     model = tj.scenes.four_bar(**NON_GRASHOF, crank_angle=1.5, crank_speed=10.0, g=0.0)
-    never = run(model, tj.TLISMNI(repartition="never"), 1e-3, N_PLANAR)
+    never = run(model, tj.TLISMNI(repartition=tj.Fixed()), 1e-3, N_PLANAR)
     assert any(never.result == c for c in LOOP_FAILURES)
     assert model.coordinate_names()[int(never.final_state.ind[0])] == "crank.phi"
     assert abs(float(never.final_state.q[2]) - limit) < 0.01
@@ -313,6 +313,10 @@ def _parallelogram():
     return model, theta0, omega
 
 
+POLICIES = {"every_step": tj.EveryStep(), "never": tj.Fixed(),
+            "on_ill_conditioning": tj.OnIllConditioning()}  # fmt: skip
+
+
 @pytest.mark.parametrize("policy", [
     "every_step", "never", pytest.param("on_ill_conditioning", marks=pytest.mark.slow)])
 def test_parallelogram_passes_its_change_point(policy):
@@ -328,7 +332,7 @@ def test_parallelogram_passes_its_change_point(policy):
     never, on_ill_conditioning: round-off at the crossing step; 1e-9 before it), and the
     energy (all kinetic) conserved to 1e-6 E (measured ≤ 3.2e-7)."""
     model, theta0, omega = _parallelogram()
-    sol = run(model, tj.TLISMNI(repartition=policy), 1e-3, N_PLANAR)
+    sol = run(model, tj.TLISMNI(repartition=POLICIES[policy]), 1e-3, N_PLANAR)
     assert sol.result == tj.RESULTS.successful
     ts, q = np.asarray(sol.ts), np.asarray(sol.q)
     assert theta0 + omega * ts[-1] > np.pi + 1.0  # well past the change point
@@ -365,7 +369,7 @@ def test_spinning_pendulum_needs_repartitioning(pendulum, pendulum_default):
     """The seed's bar released from the horizontal with a spin of 4 rad/s about the
     vertical: a conical, 3-D swing. At init full pivoting makes e0 dependent; e0 → 0 as the
     bar turns over (at t ≈ 0.48 s), where the dependent block is singular: with
-    `repartition="never"` that step fails with a loop's RESULTS code (here under HHT,
+    `repartition=tj.Fixed()` that step fails with a loop's RESULTS code (here under HHT,
     whose program the order test shares; Newmark fails at the same step). The default
     re-partitions and carries it through: constraints at the inner tolerance, energy error
     ~1e-4 J at h = 2e-3 (4e-5 of m g L/2), bounded."""

@@ -1,4 +1,4 @@
-"""Modified Newton's kept matrix (`TLISMNI(outer="modified_newton")`, `_integrator/newton.py`).
+"""Modified Newton's kept matrix (`TLISMNI(outer=tj.ModifiedNewton())`, `_integrator/newton.py`).
 
 References:
 - `newton.kept_correction` is `newton.correction` rearranged: with the matrix Â = M + K̃_Â at
@@ -51,9 +51,9 @@ def cable_bar_spring():
 def _both_corrections(model, state, h, r):
     """(correction, kept_correction) with the matrix at the state, for the residual r."""
     t, q, qd, lam = state.t, state.q, state.qd, state.lam
-    c_k, c_d = newton.coefficients(tj.Newmark(), h)
+    c_k, c_d = tj.Newmark().newton_coefficients(h)
     Cq = kin.constraint_jacobian(model, q, t)
-    nm = newton.assemble(model, "sparse", t, q, qd, lam, Cq, c_k, c_d)
+    nm = newton.assemble(model, tj.RangeSpace(), t, q, qd, lam, Cq, c_k, c_d)
     Kv = lambda v: newton.apply_stiffness(model, t, q, qd, lam, c_k, c_d, v, nm)  # noqa: E731
     full = newton.correction(model, nm, Cq, state.dep, state.ind, r, Kv)
     kept = newton.kept_correction(model, nm, t, q, qd, lam, Cq, state.dep, state.ind, r, c_k,
@@ -66,7 +66,7 @@ def _both_corrections(model, state, h, r):
 
 def test_kept_correction_is_newtons_step_with_a_fresh_matrix():
     model = cable_bar_spring()
-    state, _ = tj.TLISMNI(outer="newton").init(model, 0.0)
+    state, _ = tj.TLISMNI(outer=tj.Newton()).init(model, 0.0)
     # h = 2e-2: the stiffness outside the matrix (spring, joint curvature) weighs against M.
     r = jnp.asarray(np.random.default_rng(0).standard_normal(state.ind.shape[0]))
     full, kept, no_other = _both_corrections(model, state, 2e-2, r)
@@ -79,16 +79,16 @@ def test_kept_correction_is_newtons_step_with_a_fresh_matrix():
 @eqx.filter_jit
 def _operator_and_solves(model, state, h, r):
     t, q, qd, lam = state.t, state.q, state.qd, state.lam
-    c_k, c_d = newton.coefficients(tj.HHT(alpha=-0.1), h)
+    c_k, c_d = tj.HHT(alpha=-0.1).newton_coefficients(h)
     Cq = kin.constraint_jacobian(model, q, t)
-    nm = newton.assemble(model, "sparse", t, q, qd, lam, Cq, c_k, c_d)
+    nm = newton.assemble(model, tj.RangeSpace(), t, q, qd, lam, Cq, c_k, c_d)
     with_op = newton.with_operator(model, nm, q, Cq, state.dep, state.ind)
     args = (t, q, qd, lam, Cq, state.dep, state.ind, r, c_k, c_d)
     return newton.kept_correction(model, with_op, *args), newton.kept_correction(model, nm, *args)
 
 
 def test_kept_operator_is_the_correction_as_a_matrix(cable):
-    state, _ = tj.TLISMNI(outer="modified_newton").init(cable, 0.0)
+    state, _ = tj.TLISMNI(outer=tj.ModifiedNewton()).init(cable, 0.0)
     assert newton._operator_applies(cable) and not newton._operator_applies(cable_bar_spring())
     r = jnp.asarray(np.random.default_rng(1).standard_normal(state.ind.shape[0]))
     by_operator, by_solves = _operator_and_solves(cable, state, 1e-3, r)
@@ -97,12 +97,12 @@ def test_kept_operator_is_the_correction_as_a_matrix(cable):
 
 
 def test_modified_newton_keeps_its_matrix_and_solves_the_same_steps(cable):
-    newton_run = tj.simulate(cable, tj.TLISMNI(outer="newton"), 0.0, STEPS * DT, DT)
-    solver = tj.TLISMNI(outer="modified_newton")
+    newton_run = tj.simulate(cable, tj.TLISMNI(outer=tj.Newton()), 0.0, STEPS * DT, DT)
+    solver = tj.TLISMNI(outer=tj.ModifiedNewton())
     sol = tj.simulate(cable, solver, 0.0, STEPS * DT, DT)
     np.testing.assert_allclose(sol.q, newton_run.q, rtol=0, atol=1e-10)
     nm, c_k = sol.final_state.kept
-    assert float(c_k) == pytest.approx(float(newton.coefficients(solver.integrator, DT)[0]))
+    assert float(c_k) == pytest.approx(float(solver.integrator.newton_coefficients(DT)[0]))
     assert nm.operator is not None and nm.operator.shape == (cable.n_dof,) * 2
     assert nm.bands == () and nm.stiffness == ()  # the operator alone is carried
     # Kept from step to step, the matrix makes more evaluations per step than Newton's
@@ -118,12 +118,12 @@ def _step(model, solver, state, h):
 def test_kept_matrix_is_remade_for_a_new_step_size(cable):
     """c_K = βh²: a step size whose c_K is more than 25 % off the kept one remakes the
     matrix (it would contract the stiff modes by only |1 − c_K/c_K,kept|)."""
-    solver = tj.TLISMNI(outer="modified_newton")
+    solver = tj.TLISMNI(outer=tj.ModifiedNewton())
     state, _ = solver.init(cable, 0.0)
     assert state.kept == ()
     state = tj._simulate.prepared_state(cable, solver, state)
     assert float(state.kept[1]) == 0.0  # the mass matrix, made for no step size
-    c_k = lambda h: float(newton.coefficients(solver.integrator, h)[0])  # noqa: E731
+    c_k = lambda h: float(solver.integrator.newton_coefficients(h)[0])  # noqa: E731
     state, stats = _step(cable, solver, state, jnp.asarray(DT))
     assert stats.result == tj.RESULTS.successful
     assert float(state.kept[1]) == pytest.approx(c_k(DT))
@@ -135,7 +135,7 @@ def test_kept_matrix_is_remade_for_a_new_step_size(cable):
 def test_modified_newton_to_disk_is_the_unchunked_run(cable, tmp_path):
     """Chunks hand the kept matrix on, so a chunked run takes the same iterations as one
     loop (the same numbers to round-off)."""
-    solver = tj.TLISMNI(outer="modified_newton")
+    solver = tj.TLISMNI(outer=tj.ModifiedNewton())
     ref = tj.simulate(cable, solver, 0.0, STEPS * DT, DT)
     sol = tj.simulate_to_disk(cable, solver, 0.0, STEPS * DT, DT, directory=tmp_path,
                               chunk_steps=STEPS // 2, progress=False)  # fmt: skip
@@ -147,7 +147,7 @@ def test_gradient_through_the_kept_matrix_matches_finite_differences():
     with no tangent; the loops differentiate implicitly at their converged points): d(tip
     y at 0.02 s)/d(E scale) against a central difference at step 1e-4, whose truncation
     error is ~5e-10 relative (measured 5.7e-8 at step 1e-3, as h²); measured 5e-10."""
-    solver = tj.TLISMNI(outer="modified_newton", rtol=1e-12, atol=1e-12)
+    solver = tj.TLISMNI(outer=tj.ModifiedNewton(), rtol=1e-12, atol=1e-12)
 
     def tip_y(s):
         model = tj.scenes.flexible_pendulum(n_elements=3, element="planar_cable", young=2e7 * s)

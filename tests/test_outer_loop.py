@@ -1,6 +1,7 @@
-"""Outer-loop strategies (`TLISMNI(outer=...)`): the paper's fixed-point iteration, Anderson
-mixing, and Newton's method on eq. 8 — with the structured Newton matrix M + βh²K + γhD
-bordered by C_q (dense and banded), or the exact Jacobian of one iteration by autodiff.
+"""Outer-loop strategies (`TLISMNI(outer=...)`, `_integrator/outer/`): the paper's fixed-point
+iteration, Anderson mixing, and Newton's method on eq. 8 — with the structured Newton matrix
+M + βh²K + γhD bordered by C_q (dense and banded), or the exact Jacobian of one iteration by
+autodiff.
 
 Reference: both solve the same nonlinear system of eq. 8 per step, so where both converge
 their trajectories agree to the outer tolerance (1e-8 relative on q̈, a few 1e-11 m in q over
@@ -35,11 +36,11 @@ def test_newton_solves_the_same_steps_in_fewer_iterations(cable):
     structured matrix takes 2 iterations per step, tested on the residual G(a) − a (3 on the
     increments of the outputs, before stop 21; measured), against 5–7 for the fixed point;
     Anderson 5.7 against 5.8."""
-    fixed = run(cable, "fixed_point", 2.5e-4)
+    fixed = run(cable, tj.FixedPoint(), 2.5e-4)
     assert fixed.result == tj.RESULTS.successful
     runs = {
-        "newton dense": run(cable, "newton", 2.5e-4, linear_solver="dense"),
-        "anderson": run(cable, "anderson", 2.5e-4),
+        "newton dense": run(cable, tj.Newton(), 2.5e-4, linear_solver=tj.Dense()),
+        "anderson": run(cable, tj.Anderson(), 2.5e-4),
     }
     for name, sol in runs.items():
         assert sol.result == tj.RESULTS.successful, name
@@ -57,11 +58,11 @@ def test_newton_converges_where_the_fixed_point_diverges(cable):
     trapezoidal rule's energy error small against the energy exchanged (measured ~1e-4 of
     it)."""
     dt = 4e-3
-    assert run(cable, "fixed_point", dt).result != tj.RESULTS.successful
+    assert run(cable, tj.FixedPoint(), dt).result != tj.RESULTS.successful
     variants = {
-        "newton banded": dict(outer="newton", linear_solver="sparse"),
-        "newton iteration": dict(outer="newton", newton_jacobian="iteration"),
-        "modified_newton": dict(outer="modified_newton"),
+        "newton banded": dict(outer=tj.Newton(), linear_solver=tj.RangeSpace()),
+        "newton iteration": dict(outer=tj.Newton(jacobian="iteration")),
+        "modified_newton": dict(outer=tj.ModifiedNewton()),
     }
     for outer, kw in variants.items():
         sol = tj.simulate(cable, tj.TLISMNI(**kw), 0.0, STEPS * dt, dt, throw=False)
@@ -76,12 +77,16 @@ def test_newton_converges_where_the_fixed_point_diverges(cable):
 
 
 def test_outer_strategy_is_validated():
-    with pytest.raises(ValueError, match="'fixed_point', 'anderson', 'newton' or"):
+    with pytest.raises(ValueError, match="outer-loop strategy"):
         tj.TLISMNI(outer="broyden")
     with pytest.raises(ValueError, match="'structured' or 'iteration'"):
-        tj.TLISMNI(newton_jacobian="finite_differences")
-    with pytest.raises(ValueError, match="anderson_depth"):
-        tj.TLISMNI(anderson_depth=0)
+        tj.Newton(jacobian="finite_differences")
+    with pytest.raises(ValueError, match="'structured' or 'iteration'"):
+        tj.ModifiedNewton(jacobian="finite_differences")
+    with pytest.raises(ValueError, match="depth"):
+        tj.Anderson(depth=0)
+    with pytest.raises(ValueError, match="contraction"):
+        tj.ModifiedNewton(contraction=2.0)
 
 
 def test_failure_names_the_loop_its_residual_step_and_time(cable):
@@ -89,7 +94,7 @@ def test_failure_names_the_loop_its_residual_step_and_time(cable):
     loop, its last finite increment (in tolerance units, > 1) and the step; throw=False
     returns the same as data, with the state frozen at the last good step."""
     dt = 4e-3
-    sol = run(cable, "fixed_point", dt)
+    sol = run(cable, tj.FixedPoint(), dt)
     assert sol.result == tj.RESULTS.outer_diverged
     assert int(sol.failed_step) == 0 and float(sol.t_fail) == 0.0
     assert float(sol.failure_residual) > 1
@@ -105,12 +110,12 @@ def test_newton_hht_converges_for_a_steel_cable_at_dt_1e_3():
     h·ω_max ≈ 100× the fixed point's limit. Newton (banded structured matrix) converges
     every step; the constraints hold to the inner tolerance; the fixed point fails."""
     steel = tj.scenes.flexible_pendulum(n_elements=3, element="planar_cable", young=2e11)
-    kw = dict(integrator=tj.HHT(alpha=-0.1), linear_solver="sparse")
-    sol = run(steel, "newton", 1e-3, **kw)
+    kw = dict(integrator=tj.HHT(alpha=-0.1), linear_solver=tj.RangeSpace())
+    sol = run(steel, tj.Newton(), 1e-3, **kw)
     assert sol.result == tj.RESULTS.successful
     assert float(np.max(tj.constraint_residuals(steel, sol)["position"])) < 1e-11
     assert float(jnp.max(sol.outer_iterations)) <= 10
-    assert run(steel, "fixed_point", 1e-3, **kw).result != tj.RESULTS.successful
+    assert run(steel, tj.FixedPoint(), 1e-3, **kw).result != tj.RESULTS.successful
 
 
 @pytest.mark.parametrize("dense_block_max", [0, 64])
@@ -130,21 +135,22 @@ def test_sparse_newton_matrix_solves_as_the_dense_one(monkeypatch, dense_block_m
     # M + c_K K indefinite, where neither Cholesky applies)
     q = state.q + 1e-5 * rng.standard_normal(state.q.shape)
     qd = rng.standard_normal(state.q.shape)
-    c_k, c_d = newton.coefficients(tj.HHT(alpha=-0.1), 1e-3)
+    c_k, c_d = tj.HHT(alpha=-0.1).newton_coefficients(1e-3)
     args = (0.0, q, qd, state.lam, None, c_k, c_d)
     B = jnp.asarray(rng.standard_normal((q.shape[0], 3)))
     # Compiled, not op by op (hundreds of single-operation compilations); defined here, so
     # that each value of the monkeypatched DENSE_BLOCK_MAX is traced anew.
     assemble = eqx.filter_jit(lambda s: newton.assemble(steel, s, *args))
     solve = eqx.filter_jit(lambda nm: newton._solve_matrix(steel, nm, B))
-    X = {s: solve(assemble(s)) for s in ("dense", "sparse")}
+    paths = {"dense": tj.Dense(), "sparse": tj.RangeSpace()}
+    X = {s: solve(assemble(paths[s])) for s in ("dense", "sparse")}
     scale = float(np.abs(X["dense"]).max())
     np.testing.assert_allclose(X["sparse"], X["dense"], rtol=1e-9, atol=1e-12 * scale)
     if dense_block_max:
         # The stiffness product of the correction: from the assembled element blocks (which
         # this dense, undamped mesh keeps, `newton._block_applied`) plus the forward-mode
         # product of the other forces, against the forward-mode product of the whole force.
-        nm = assemble("sparse")
+        nm = assemble(tj.RangeSpace())
         assert nm.stiffness[0] is not None
         v = jnp.asarray(rng.standard_normal(q.shape[0]))
         apply = eqx.filter_jit(

@@ -62,14 +62,14 @@ def test_step_is_pure(stepped):
 def test_without_repartitioning_the_pendulum_fails_at_the_far_horizontal(model):
     """With the initial partition (e0 dependent) kept, the dependent block becomes singular
     as e0 → 0 at the far turning point (t = T/2): the step fails, reported, not NaN."""
-    sol = tj.simulate(model, tj.TLISMNI(repartition="never"), 0.0, 0.7, 1e-3, throw=False)
+    sol = tj.simulate(model, tj.TLISMNI(repartition=tj.Fixed()), 0.0, 0.7, 1e-3, throw=False)
     assert sol.result != tj.RESULTS.successful
     assert abs(float(sol.t_fail) - T_EXACT / 2) < 0.05
     assert np.all(np.isfinite(np.asarray(sol.q)))
 
 
 def test_repartitioning_on_ill_conditioning_carries_the_pendulum_through(model):
-    solver = tj.TLISMNI(repartition="on_ill_conditioning")
+    solver = tj.TLISMNI(repartition=tj.OnIllConditioning())
     sol = tj.simulate(model, solver, 0.0, T_EXACT, 1e-3)
     assert int(np.sum(sol.repartitioned)) >= 2
     res = tj.constraint_residuals(model, sol)
@@ -147,9 +147,9 @@ def test_for_init_gives_the_same_initial_state():
     eager `init` call would run the shared program too)."""
     model = tj.scenes.rigid_pendulum()
     q0 = model.q0 + 1e-3 * jnp.arange(model.n_coordinates)
-    solver = tj.TLISMNI(tj.HHT(alpha=-0.1), rtol=1e-11, atol=1e-11, outer="newton")
+    solver = tj.TLISMNI(tj.HHT(alpha=-0.1), rtol=1e-11, atol=1e-11, outer=tj.Newton())
     view = solver.for_init()
-    assert view == tj.TLISMNI().for_init() and view.outer == "fixed_point"
+    assert view == tj.TLISMNI().for_init() and view.outer == tj.FixedPoint()
     full, r_full = eqx.filter_jit(solver.init)(model, 0.0, q0)
     shared, r_shared = view.init(model, 0.0, q0)
     assert r_full == r_shared == tj.RESULTS.successful

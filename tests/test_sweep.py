@@ -234,7 +234,7 @@ def test_batch_of_initial_states_equals_single_runs():
 
 
 def test_a_mesh_sweeps_on_the_sparse_path():
-    """`linear_solver="auto"` runs a batch of meshes on the sparse path (`TLISMNI.for_batch`,
+    """`linear_solver=tj.Auto()` runs a batch of meshes on the sparse path (`TLISMNI.for_batch`,
     as a single run does): a 2-element planar cable (n = 12) swept over E equals single
     runs with `solver.for_batch(model)` to round-off (1e-12 on O(0.1) m coordinates), and
     the sparse and dense single runs agree to the outer tolerance's effect (the two
@@ -244,10 +244,10 @@ def test_a_mesh_sweeps_on_the_sparse_path():
     sol = tj.sweep(tj.scenes.flexible_pendulum, {"young": np.array([2e7, 4e7])}, solver,
                    0.0, 2e-3, 2.5e-4, fixed=fixed)  # fmt: skip
     model = sol.member_model(1)
-    assert solver.linear_solver_for(model) == "sparse"
-    assert solver.for_batch(model).linear_solver == "sparse"
-    assert tj.TLISMNI(linear_solver="dense").for_batch(model).linear_solver == "dense"
+    assert solver.linear_solver_for(model) == tj.RangeSpace()
+    assert solver.for_batch(model).linear_solver == tj.RangeSpace()
+    assert tj.TLISMNI(linear_solver=tj.Dense()).for_batch(model).linear_solver == "dense"
     single = tj.simulate(model, solver.for_batch(model), 0.0, 2e-3, 2.5e-4)
     np.testing.assert_allclose(sol.member(1).q, single.q, rtol=0, atol=1e-12)
-    dense = tj.simulate(model, tj.TLISMNI(linear_solver="dense"), 0.0, 2e-3, 2.5e-4)
+    dense = tj.simulate(model, tj.TLISMNI(linear_solver=tj.Dense()), 0.0, 2e-3, 2.5e-4)
     np.testing.assert_allclose(dense.q, single.q, rtol=0, atol=1e-10)

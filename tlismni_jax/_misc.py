@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 
 class Index:
@@ -118,3 +119,12 @@ def add_rows(x, index, values, *, set_=False):
     if (a, b) == (0, x.shape[0]):
         return jnp.broadcast_to(values, x.shape).astype(x.dtype) if set_ else x + values
     return x.at[a:b].set(values) if set_ else x.at[a:b].add(values)
+
+
+def rarely(pred, fn, otherwise):
+    """`fn()` where `pred` holds, else `otherwise`: `lax.cond` for a branch that is rarely
+    taken, written as a `while` loop of at most one trip. Alone they are the same; under
+    `vmap` (the members of a sweep) `cond` becomes `select` and runs `fn` for every member at
+    every call, while the loop runs it only when some member's `pred` holds."""
+    return lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros_like(c[0]), fn()),
+                          (pred, otherwise))[1]  # fmt: skip

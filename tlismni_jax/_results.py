@@ -21,7 +21,7 @@ class RESULTS(eqx.Enumeration):
         "The outer loop diverged (increments far above the tolerance, then non-finite values): "
         "the paper's "
         "fixed point contracts only while βh²ω²_max < 1, so `dt` is too large for this "
-        "stiffness. Use TLISMNI(outer='newton'), or reduce `dt`."
+        "stiffness. Use TLISMNI(outer=Newton()), or reduce `dt`."
     )
     nonfinite = (
         "A non-finite value (NaN or Inf) appeared in the step. Reduce `dt` or check the "
@@ -30,7 +30,7 @@ class RESULTS(eqx.Enumeration):
     step_size_too_small = (
         "The adaptive step size fell below `dt_min`: the error estimate or the loops keep "
         "rejecting steps. Loosen rtol/atol, lower dt_min, or check the model for stiffness "
-        "the fixed-point outer loop cannot follow (TLISMNI(outer='newton'))."
+        "the fixed-point outer loop cannot follow (TLISMNI(outer=Newton()))."
     )
     max_steps_reached = (
         "The adaptive integration reached `max_steps` attempted steps before t1. Raise "
@@ -54,9 +54,9 @@ class RESULTS(eqx.Enumeration):
     )
     singular_partition = (
         "The dependent block C_qd of the fixed coordinate partition degraded along the "
-        "trajectory (its conditioning fell below `repartition_ratio` times its value at t0), "
+        "trajectory (its conditioning fell below `Fixed(ratio)` times its value at t0), "
         "so the reduced equations no longer determine the motion accurately. Use a policy "
-        "that re-chooses the partition: TLISMNI(repartition='every_step'), the default."
+        "that re-chooses the partition: TLISMNI(repartition=EveryStep()), the default."
     )
     ode_solver_failed = (
         "The diffrax ODE solver failed (its step-size controller or nonlinear solver broke "

@@ -313,7 +313,7 @@ def sweep(
       member (for a grid, flatten it: `E, a = np.meshgrid(...); {"young": E.ravel(),
       "initial_angle": a.ravel()}`).
     - `solver`: default `TLISMNI()`, shared by all members. With
-      `linear_solver="auto"` every model takes the sparse path of eq. 5
+      `linear_solver=Auto()` every model takes the sparse path of eq. 5
       (`TLISMNI.for_batch`): it vectorizes across the batch, where the dense path's LU is
       one LAPACK call per member. A member then equals
       `simulate(model, solver.for_batch(model), ...)` to round-off.

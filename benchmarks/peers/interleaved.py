@@ -12,7 +12,7 @@ integrators whose error at equal h is nearly equal (run.py: 3.75e-4 against 3.9e
 h = 2e-3, 4.7e-5 against 4.8e-5 m at 5e-4), so equal h is matched accuracy; the errors are
 printed to show it (each code against its own converged reference, as in run.py).
 
-- ours: `TLISMNI(HHT(α = −0.1) or Newmark(), outer="newton" or "modified_newton")`, sparse
+- ours: `TLISMNI(HHT(α = −0.1) or Newmark(), outer=Newton() or ModifiedNewton())`, sparse
   path, default tolerances; compile time apart (the first call); the best of the four counts.
 - Exudyn: `ObjectANCFCable2D`, generalized-α ρ∞ = 0.9 and 1, Newton tolerance 1e-10 (as
   run.py).
@@ -55,7 +55,7 @@ from run import err  # noqa: E402
 OUT = Path(__file__).parent.parent / "results"
 
 
-def ours(model, integrator, dt, outer="newton"):
+def ours(model, integrator, dt, outer=tj.Newton()):
     solver = tj.TLISMNI(integrator, outer=outer)
     every = int(round(wp.SAVE_DT / dt))
     return lambda: tj.simulate(model, solver, 0.0, 1.0, dt, saveat=tj.SaveAt(every=every))
@@ -81,10 +81,10 @@ def main(argv=None):
     ts = np.round(np.arange(0, 1.0 + 1e-12, wp.SAVE_DT), 10)
     ref_ours, ref_exudyn = wp.reference("cable", model, ts), exudyn_reference()
     print(f"references in {time.perf_counter() - t_start:.0f} s", flush=True)
-    ours_cfg = {"HHT -0.1 Newton": (tj.HHT(alpha=-0.1), "newton"),
-                "Newmark Newton": (tj.Newmark(), "newton"),
-                "HHT -0.1 mod. Newton": (tj.HHT(alpha=-0.1), "modified_newton"),
-                "Newmark mod. Newton": (tj.Newmark(), "modified_newton")}
+    ours_cfg = {"HHT -0.1 Newton": (tj.HHT(alpha=-0.1), tj.Newton()),
+                "Newmark Newton": (tj.Newmark(), tj.Newton()),
+                "HHT -0.1 mod. Newton": (tj.HHT(alpha=-0.1), tj.ModifiedNewton()),
+                "Newmark mod. Newton": (tj.Newmark(), tj.ModifiedNewton())}
     rows = []
     for h in args.steps:
         fns, times, errors, compile_s = {}, {}, {}, {}

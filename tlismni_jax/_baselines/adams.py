@@ -6,7 +6,7 @@ partitioning (section 4, step 1) reduces eqs. 1–2 to the ODE of the independen
     y = [q_i, q̇_i],   y' = f(t, y) = [q̇_i, q̈_i(t, q_i, q̇_i)],
 
 and every evaluation of f is one call of `diffrax_ode._complete`: the inner Newton loop (eq. 9,
-`TLISMNI._inner_loop`) for q_d, the velocity solve (eq. 10) for q̇_d, and eq. 5 for q̈ and λ —
+`steps.inner_loop`) for q_d, the velocity solve (eq. 10) for q̇_d, and eq. 5 for q̈ and λ —
 one force evaluation each. The dependent parts are never integrated: the full q, q̇ of the
 latest evaluation are only the Newton starting guess of the next. At the saved times the state
 is completed once more (as in the diffrax baseline), so the returned q, q̇, q̈ satisfy the
@@ -18,7 +18,7 @@ conditioned: the seed's 3-D pendulum's initial one (an Euler parameter dependent
 at the far end of the first swing, where the reduced ODE is nearly singular and an error
 controlled in q_i alone is not controlled in q_d.
 
-**Re-partitioning** (the default policy, `"every_step"`): after each accepted step the
+**Re-partitioning** (the default policy, `EveryStep`): after each accepted step the
 partition is chosen afresh at the new configuration (full pivoting of C_q, as in
 `TLISMNI.init`), and where it differs the integration goes on in the new independent
 coordinates without a restart. The Adams formulas are linear in the derivatives, so the
@@ -28,10 +28,10 @@ history are gathered from them and from the complete state at the switch (no ext
 evaluation; one m × n elimination per step). Order, step and error control carry on, in
 both modes. Each saved time is completed in the partition of the step that served it
 (fixed mode: the one full pivoting gives there). On the 3-D pendulum over 2 s the partition
-changes 3 times, at the bottoms of the swing. (`"on_ill_conditioning"`, switching only once
-the block's conditioning has fallen to `repartition_ratio` of its value at the choice,
+changes 3 times, at the bottoms of the swing. (`OnIllConditioning`, switching only once
+the block's conditioning has fallen to its `ratio` of its value at the choice,
 gives errors 10–100× larger: the nearly singular stretch before each switch amplifies
-them.) With `"never"` a run whose block degrades that far stops with
+them.) With `Fixed()` a run whose block degrades that far stops with
 `RESULTS.singular_partition`.
 
 **Fixed-step, fixed-order mode** (`dt`, `order` = k): PECE with the Adams–Bashforth k-step
@@ -260,14 +260,13 @@ def _store(buf_q, buf_qd, hit, q, qd):
 
 def _repartition(model, tl, c, t, t1, q, qd, G, Cq):
     """After an accepted step to t (complete state q, q̇; full history G, newest first; C_q
-    at q): the partition policy (`partition.update`). Where the partition changes, y and the
-    history F become slices of the complete state and of G (the Adams formulas are linear
-    in f, so a coordinate's history is its slice of the full one); for `"never"` a degraded
-    block stops the run. Returns the carry's (y, F, dep, ind, rcond_ref, num_repartitions,
+    at q): the partition policy (`AbstractPartitionPolicy.update`). Where the partition
+    changes, y and the history F become slices of the complete state and of G (the Adams
+    formulas are linear in f, so a coordinate's history is its slice of the full one); for
+    `Fixed` a degraded block stops the run. Returns the carry's (y, F, dep, ind, rcond_ref, num_repartitions,
     result)."""
     n = q.shape[0]
-    dep, ind, ref, changed, degraded = partition.update(
-        tl.repartition, tl.repartition_ratio, Cq, c.dep, c.ind, c.rcond_ref)
+    dep, ind, ref, changed, degraded = tl.repartition.update(Cq, c.dep, c.ind, c.rcond_ref)
     changed = changed & (t < t1)
     y = jnp.concatenate([q[c.ind], qd[c.ind]])
     y = jnp.where(changed, jnp.concatenate([q[ind], qd[ind]]), y)

@@ -17,7 +17,7 @@ solves eq. 9 for q_d by Newton's method started from y's q_d, and returns (q̇, 
 The independent part is the exact reduced ODE. The dependent part of y is integrated too but
 never read except as the Newton starting guess: it follows q_d(t) to about the ODE tolerance, so
 Newton needs few iterations. The derivative of the Newton solve comes from the implicit
-function theorem (`TLISMNI._inner_loop`) and does not depend on the guess, so diffrax's adjoints
+function theorem (`steps.inner_loop`) and does not depend on the guess, so diffrax's adjoints
 (discretise-then-optimise `RecursiveCheckpointAdjoint`, optimise-then-discretise
 `BacksolveAdjoint`) differentiate the reduced ODE. At the saved times the dependent
 coordinates and velocities are solved again, so the returned configurations satisfy the
@@ -27,7 +27,7 @@ The partition follows the policy of the `tlismni` argument (`partition`), applie
 right-hand side: by default the one full pivoting gives at y's configuration. On the
 constraint manifold the vector field is the same in every partition, so a change needs no
 hand-over; the 3-D pendulum's Euler parameters need it twice per period. With
-`repartition="never"` an event stops the run where the fixed block degrades
+`repartition=Fixed()` an event stops the run where the fixed block degrades
 (`RESULTS.singular_partition`). `DiffraxSolution.rcond` reports the conditioning of the
 dependent block at the saved times.
 """
@@ -42,8 +42,8 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
-from .._integrator import partition
-from .._integrator.tlismni import TLISMNI, _solve_eq5, default_solver
+from .._integrator import partition, steps
+from .._integrator.tlismni import TLISMNI, default_solver
 from .._linalg import dense
 from .._misc import is_concrete
 from .._results import RESULTS
@@ -100,24 +100,23 @@ class DiffraxSolution(eqx.Module):
 def _complete(model, tl, t, q, qd, dep, ind):
     """(q_i, q̇_i) from (q, q̇) → the full (q, q̇, q̈, λ) on the constraint manifold, and
     whether the Newton solve of eq. 9 converged. q's dependent part is only the starting
-    guess of that solve (its derivative with respect to it is zero: `TLISMNI._inner_loop`)."""
-    q, Cq, _, ok = tl._inner_loop(model, q, t, dep)
-    qd = TLISMNI._dependent_velocities(model, q, qd, t, Cq, dep, ind)
-    qdd, lam, _ = _solve_eq5(model, 0.0, t, q, qd, Cq, jnp.zeros_like(q),
-                            tl.linear_solver_for(model))
+    guess of that solve (its derivative with respect to it is zero: `steps.inner_loop`)."""
+    q, Cq, _, ok = steps.inner_loop(tl, model, q, t, dep)
+    qd = steps.dependent_velocities(model, q, qd, t, Cq, dep, ind)
+    qdd, lam, _ = steps.solve_eq5(model, tl.linear_solver_for(model), 0.0, t, q, qd, Cq,
+                                  jnp.zeros_like(q))
     return q, qd, qdd, lam, Cq, ok
 
 
 def _partition_at(model, tl, t, q, p0):
     """The partition the policy gives at configuration q (each right-hand side): a function
     of q alone, so the vector field stays a function of (t, y). `p0 = (dep, ind, rcond)` is
-    the one chosen at t0. For `"never"` it is p0 (the run's event stops where it degrades)."""
+    the one chosen at t0. For `Fixed` it is p0 (the run's event stops where it degrades)."""
     dep0, ind0, ref0 = p0
-    if partition.is_fixed(model) or tl.repartition == "never":
+    if partition.is_fixed(model) or isinstance(tl.repartition, partition.Fixed):
         return dep0, ind0
     Cq = kin.constraint_jacobian(model, q, t)
-    dep, ind, _, _, _ = partition.update(tl.repartition, tl.repartition_ratio, Cq, dep0, ind0,
-                                         ref0)  # fmt: skip
+    dep, ind, _, _, _ = tl.repartition.update(Cq, dep0, ind0, ref0)
     return dep, ind
 
 
@@ -147,13 +146,13 @@ def _vector_field(treedef, static, tl):
 
 
 def _degraded_event(treedef, static, tl):
-    """`"never"`: a terminating event where the fixed block C_qd degrades (`partition`)."""
+    """`Fixed`: a terminating event where the fixed block C_qd degrades (`partition`)."""
 
     def cond(t, y, args, **_):
         leaves, (dep0, ind0, ref0) = args
         model = eqx.combine(jax.tree_util.tree_unflatten(treedef, leaves), static)
         Cq = kin.constraint_jacobian(model, y[0], t)
-        return partition.update("never", tl.repartition_ratio, Cq, dep0, ind0, ref0)[4]
+        return tl.repartition.update(Cq, dep0, ind0, ref0)[4]
 
     return diffrax.Event(cond)
 
@@ -167,7 +166,7 @@ def _solve(model, tl, state0, solver, t0, t1, dt0, ts, stepsize_controller, adjo
     leaves, treedef = jax.tree_util.tree_flatten(dynamic)
     args = (tuple(leaves), p0)
     term = diffrax.ODETerm(_vector_field(treedef, static, tl))
-    watch = tl.repartition == "never" and not partition.is_fixed(model)
+    watch = isinstance(tl.repartition, partition.Fixed) and not partition.is_fixed(model)
     event = _degraded_event(treedef, static, tl) if watch else None
     sol = diffrax.diffeqsolve(
         term, solver, t0, t1, dt0, (state0.q, state0.qd), args,

@@ -28,6 +28,17 @@ class AbstractNewmarkFamily(eqx.Module):
         q = q_n + h * qd_n + 0.5 * h**2 * ((1 - 2 * self.beta) * qdd_n + 2 * self.beta * qdd)
         return q, qd
 
+    def newton_coefficients(self, h):
+        """(c_K, c_D) = ((1+α)βh², (1+α)γh): how much of the stiffness K and the damping D
+        the step's Newton matrix M + c_K K + c_D D holds (`_integrator/newton.py`), the
+        derivatives of (1+α) times the forces at t_{n+1} with respect to q̈ through eqs. 6–7."""
+        s = 1 + self.alpha
+        return s * self.beta * h**2, s * self.gamma * h
+
+    def position_coefficient(self, h):
+        """βh²: how far an acceleration increment moves the positions (eq. 7)."""
+        return self.beta * h**2
+
 
 class Newmark(AbstractNewmarkFamily):
     """Newmark's method. Defaults to the trapezoidal rule (γ = 1/2, β = 1/4): second order,

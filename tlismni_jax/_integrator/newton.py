@@ -12,7 +12,8 @@ step in a) for the residual r = G(a) − a is, with ρ = B r,
 
     [[M + K̃, C_qᵀ], [C_q, 0]] [z; μ] = [K̃ ρ; 0],      Δ = ρ − z.
 
-(Substitute Δ = B Δ_i into (I − G_a)Δ_i = r: Δ + S(K̃Δ) = ρ, and write z = S(K̃Δ).) This is
+(Substitute Δ = B Δ_i into (I − G_a)Δ_i = r: Δ + S(K̃Δ) = ρ, and write z = S(K̃Δ); c_K and
+c_D are the integrator's, `AbstractNewmarkFamily.newton_coefficients`.) This is
 the Newton matrix of implicit structural dynamics, M + βh²K + γhD, bordered by the
 constraints; the terms dropped are those of the velocity-level constraint derivatives
 (O(h) relative to what is kept), so the iteration converges superlinearly in practice.
@@ -48,6 +49,7 @@ import jax.scipy.linalg as jsl
 
 from .._linalg import banded, range_space, small
 from .._system import kinematics as kin
+from .linear_solver import Dense
 
 DENSE_BLOCK_MAX = 64
 """Meshes of at most this many coordinates factor and solve their Newton block densely (one
@@ -87,12 +89,6 @@ class NewtonMatrix(eqx.Module):
     bands: tuple = ()
     stiffness: tuple = ()
     operator: jax.Array | None = None
-
-
-def coefficients(integrator, h):
-    """(c_K, c_D) = ((1+α)βh², (1+α)γh)."""
-    s = 1 + integrator.alpha
-    return s * integrator.beta * h**2, s * integrator.gamma * h
 
 
 def _reaction_force(model, t, lam, internal=None):
@@ -142,7 +138,7 @@ def constants(model, linear_solver, dep=None, ind=None) -> dict:
     outside the outer loop, and passed in, so that a matrix refreshed inside a conditional
     branch does not recompute it (XLA moves loop invariants out of loops, not out of
     conditionals). Measured on the 8-element planar cable: ~25 µs less per refresh."""
-    if linear_solver == "dense":
+    if isinstance(linear_solver, Dense):
         return {}
     meshes = []
     for m in model.meshes:
@@ -163,9 +159,10 @@ def constants(model, linear_solver, dep=None, ind=None) -> dict:
 
 
 def assemble(model, linear_solver, t, q, qd, lam, Cq, c_k, c_d, consts=None) -> NewtonMatrix:
-    """Form and factor M + K̃ for `linear_solver` ("dense" or "sparse"); `consts` from
-    `constants` (computed here if not given)."""
-    if linear_solver == "dense":
+    """Form and factor M + K̃ for `linear_solver` (resolved: [`Dense`][] or [`RangeSpace`][]);
+    `consts` from `constants` (computed here if not given). (c_K, c_D) are the integrator's
+    `AbstractNewmarkFamily.newton_coefficients`."""
+    if isinstance(linear_solver, Dense):
         F = _reaction_force(model, t, lam)
         n = q.shape[0]
         J = jax.jacfwd(lambda s: -F(q + c_k * s, qd + c_d * s))(jnp.zeros(n, q.dtype))

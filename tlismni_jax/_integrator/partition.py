@@ -11,23 +11,26 @@ its first swing.
 Policies, `TLISMNI(repartition=...)`, applied where each driver can change coordinates (each
 step of TLISMNI, each accepted step of Adams, each right-hand side of the diffrax ODE):
 
-- `"every_step"` (default): chosen afresh each time.
-- `"on_ill_conditioning"`: kept until `dense.dependent_block_rcond` of C_qd falls below
+- [`EveryStep`][] (default): chosen afresh each time.
+- [`OnIllConditioning`][]: kept until `dense.dependent_block_rcond` of C_qd falls below
   `ratio` times its value when the partition was chosen.
-- `"never"`: kept. The reduced-ODE drivers stop with `RESULTS.singular_partition` where the
-  block degrades as in `"on_ill_conditioning"`.
+- [`Fixed`][]: kept. The reduced-ODE drivers stop with `RESULTS.singular_partition` where the
+  block degrades below `ratio` as in `OnIllConditioning`.
 
 The partition is a discrete choice: no derivative flows through it.
 """
 
 from __future__ import annotations
 
+import abc
+
+import equinox as eqx
 import jax.numpy as jnp
 from jax import lax
 
 from .._linalg import dense
-
-POLICIES = ("every_step", "on_ill_conditioning", "never")
+from .._misc import rarely
+from .._system import kinematics as kin
 
 
 def choose(Cq):
@@ -37,27 +40,118 @@ def choose(Cq):
     return dep, ind, dense.dependent_block_rcond(Cq[:, dep])
 
 
-def update(policy: str, ratio: float, Cq, dep, ind, rcond_ref):
-    """Apply `policy` at a configuration whose constraint Jacobian is `Cq`, given the current
-    partition `(dep, ind)` and `rcond_ref`, the conditioning of its block when chosen.
+def _changed(new_dep, dep, n):
+    return jnp.any(dense.column_mask(new_dep, n) != dense.column_mask(dep, n))
 
-    **Returns:** `(dep, ind, rcond_ref, changed, degraded)`: the partition to use from here,
-    whether it differs from the current one (as a set of columns), and, for `"never"`,
-    whether the kept block has degraded past `ratio` (the caller stops there)."""
-    Cq = lax.stop_gradient(Cq)
-    n = Cq.shape[1]
-    no = jnp.array(False)
-    if policy == "every_step":
+
+class AbstractPartitionPolicy(eqx.Module):
+    """When the partition of step 1 is re-chosen."""
+
+    @abc.abstractmethod
+    def update(self, Cq, dep, ind, rcond_ref):
+        """Apply the policy at a configuration whose constraint Jacobian is `Cq`, given the
+        current partition `(dep, ind)` and `rcond_ref`, the conditioning of its block when
+        chosen (the reduced-ODE drivers: each accepted step, each right-hand side).
+
+        **Returns:** `(dep, ind, rcond_ref, changed, degraded)`: the partition to use from
+        here, whether it differs from the current one (as a set of columns), and, for
+        [`Fixed`][], whether the kept block has degraded past `ratio` (the caller stops
+        there)."""
+
+    @abc.abstractmethod
+    def at_step(self, model, state, h):
+        """Step 1 of a TLISMNI step from `state` over `h` (a model with a varying C_q).
+
+        **Returns:** `(dep, ind, rcond_ref, changed)`."""
+
+
+class EveryStep(AbstractPartitionPolicy):
+    """Choose the partition afresh at every step, as section 4 states it. The partition is
+    then a function of the configuration alone, which keeps the trapezoidal rule
+    time-reversible: on the seed's 3-D pendulum (whose Euler parameters force a switch twice
+    per period) the energy error stays bounded (1.1e-5 J at h = 1e-3), where
+    history-dependent switching drifts (4e-4 J per period with [`OnIllConditioning`][];
+    `benchmarks/partitioning.py`)."""
+
+    def update(self, Cq, dep, ind, rcond_ref):
+        Cq = lax.stop_gradient(Cq)
         new_dep, new_ind, new_ref = choose(Cq)
-        changed = jnp.any(dense.column_mask(new_dep, n) != dense.column_mask(dep, n))
-        return new_dep, new_ind, new_ref, changed, no
-    degraded = dense.dependent_block_rcond(Cq[:, dep]) < ratio * rcond_ref
-    if policy == "never":
-        return dep, ind, rcond_ref, no, degraded
-    new_dep, new_ind, new_ref = lax.cond(degraded, lambda: choose(Cq),
-                                         lambda: (dep, ind, rcond_ref))  # fmt: skip
-    changed = jnp.any(dense.column_mask(new_dep, n) != dense.column_mask(dep, n))
-    return new_dep, new_ind, new_ref, changed, no
+        return new_dep, new_ind, new_ref, _changed(new_dep, dep, Cq.shape[1]), jnp.array(False)
+
+    def at_step(self, model, state, h):
+        # Chosen at the predicted mid-step configuration, so that a step and its time
+        # reverse see the same partition up to O(h²). (rcond_ref is not needed here.)
+        q_mid = state.q + 0.5 * h * state.qd + 0.125 * h**2 * state.qdd
+        Cq_mid = lax.stop_gradient(kin.constraint_jacobian(model, q_mid, state.t + h / 2))
+        dep, ind, _ = dense.full_pivot_partition(Cq_mid)
+        changed = _changed(dep, state.dep, state.q.shape[0])
+        return dep, ind, state.rcond_ref, changed
+
+
+class OnIllConditioning(AbstractPartitionPolicy):
+    """Keep the partition (and with it the sparsity pattern of eqs. 9–10, section 5 item 1)
+    until the dependent block's conditioning (`dense.dependent_block_rcond`) falls below
+    `ratio` times its value when the partition was chosen.
+
+    **Arguments:**
+
+    - `ratio`: in (0, 1); default 0.1.
+    """
+
+    ratio: float = eqx.field(default=0.1, static=True)
+
+    def __check_init__(self):
+        if not (0 < self.ratio < 1):
+            raise ValueError(f"OnIllConditioning needs 0 < ratio < 1; got {self.ratio!r}.")
+
+    def update(self, Cq, dep, ind, rcond_ref):
+        Cq = lax.stop_gradient(Cq)
+        degraded = dense.dependent_block_rcond(Cq[:, dep]) < self.ratio * rcond_ref
+        new_dep, new_ind, new_ref = lax.cond(degraded, lambda: choose(Cq),
+                                             lambda: (dep, ind, rcond_ref))  # fmt: skip
+        return new_dep, new_ind, new_ref, _changed(new_dep, dep, Cq.shape[1]), jnp.array(False)
+
+    def at_step(self, model, state, h):
+        Cq = lax.stop_gradient(kin.constraint_jacobian(model, state.q, state.t))
+        rcond = dense.dependent_block_rcond(Cq[:, state.dep])
+        need = rcond < self.ratio * state.rcond_ref
+        dep, ind, ref = rarely(need, lambda: choose(Cq), (state.dep, state.ind, state.rcond_ref))
+        return dep, ind, ref, need
+
+
+class Fixed(AbstractPartitionPolicy):
+    """The initial partition throughout (TLISMNI fails where it becomes singular; the
+    reduced-ODE drivers stop with `RESULTS.singular_partition` where the block's
+    conditioning falls below `ratio` times its value at t0).
+
+    **Arguments:**
+
+    - `ratio`: in (0, 1); default 0.1.
+    """
+
+    ratio: float = eqx.field(default=0.1, static=True)
+
+    def __check_init__(self):
+        if not (0 < self.ratio < 1):
+            raise ValueError(f"Fixed needs 0 < ratio < 1; got {self.ratio!r}.")
+
+    def update(self, Cq, dep, ind, rcond_ref):
+        Cq = lax.stop_gradient(Cq)
+        degraded = dense.dependent_block_rcond(Cq[:, dep]) < self.ratio * rcond_ref
+        return dep, ind, rcond_ref, jnp.array(False), degraded
+
+    def at_step(self, model, state, h):
+        return state.dep, state.ind, state.rcond_ref, jnp.array(False)
+
+
+def at_step(policy: AbstractPartitionPolicy, model, state, h):
+    """Step 1: the partition for a step from `state` over `h` by `policy`:
+    `(dep, ind, rcond_ref, repartitioned)`. A model without constraints or with a constant
+    C_q keeps the partition of `init` (a cable pinned to the ground skips a full-pivoting
+    elimination per step, 0–6 % of its Newton step)."""
+    if is_fixed(model):
+        return state.dep, state.ind, state.rcond_ref, jnp.array(False)
+    return policy.at_step(model, state, h)
 
 
 def is_fixed(model) -> bool:

@@ -1,4 +1,4 @@
-"""The range-space method for eq. 5 (the sparse path, `TLISMNI(linear_solver="sparse")`).
+"""The range-space method for eq. 5 (the sparse path, `TLISMNI(linear_solver=RangeSpace())`).
 
     [[M, C_qᵀ], [C_q, 0]] [q̈; μ] = [r_q; r_c]
 

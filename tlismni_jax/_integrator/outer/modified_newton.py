@@ -1,0 +1,150 @@
+"""Modified Newton: Newton's method with the matrix kept across iterations and steps."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from ..._misc import rarely
+from ..._system import kinematics as kin
+from .. import newton as matrix
+from .base import AbstractOuterLoop, Carry, OuterProblem
+from .newton import check_jacobian, newton_update, run_structured, structured_matrix
+
+
+class ModifiedNewton(AbstractOuterLoop):
+    """As [`Newton`][], with the matrix (and its factorization) kept from iteration to
+    iteration and from step to step (section 5, item 1) while the iteration contracts
+    enough per correction and the step size stays near the one it was made for, refreshed
+    at the current iterate when not: linear convergence, much cheaper iterations (back
+    substitution; for a small mesh with affine constraints one matrix–vector product,
+    `newton.with_operator`). The correction is `newton.kept_correction`, whose contraction
+    is the matrix's relative staleness. Kept across steps by `simulate`,
+    `simulate_adaptive`, `sweep` and `simulate_to_disk` (`TLISMNI.prepare`); a bare `step`
+    on a state without `kept` makes the matrix at the step's start. Measured on the
+    8-element planar cable (`benchmarks/peers/interleaved.py`): at h ≤ 5e-4 it is the
+    fastest strategy (5–6 evaluations per step against Newton's 3, at a fraction of the
+    cost each), and at 1e-3 and 2e-3 faster than [`Newton`][] by 1.3× and 1.03–1.07× (two
+    runs). Stops on the residual, as [`Newton`][].
+
+    **Arguments:**
+
+    - `jacobian`: `"structured"` (default; see [`Newton`][]) or `"iteration"` (G_a from the
+      step's first iteration, kept within the step).
+    - `contraction`: the kept matrix is refreshed (at the current iterate) when a
+      correction reduced the residual by less than this factor. On the 8-element planar
+      cable at h = 2.5e-4, 0.25 let the matrix age over hundreds of steps (3 → 7
+      evaluations per step). µs per step, HHT / Newmark, one pinned CPU, this threshold for
+      every correction (before `first_contraction`): 0.02: 98 / 129 at h = 2e-3, 90 / 93
+      at 1e-3, 53 / 52 at 2.5e-4; 0.05 (default): 98 / 95 at 2e-3, 82 / 81 at 1e-3; 0.1:
+      95 / 102, 81 / 77, 65 / 60. [`Newton`][] takes 93–100 at every h (README, stop 24).
+    - `first_contraction`: the same test for a step's first correction, from the last
+      step's accelerations q̈_n: that one is limited by the nonlinearity over the step as
+      well (a fresh matrix reduces the residual only 58× at h = 2e-3 on the 8-element
+      cable, a kept one 6.5×), so refreshing after it pays only when it was far off.
+      Default 0.3; µs per step, HHT / Newmark, pinned, against 0.05 for it too: 97 / 94
+      against 102 / 104 at 2e-3, 72 / 69 against 85 / 84 at 1e-3, level (±3) at 5e-4 and
+      2.5e-4 (5.6–5.9 evaluations per step against 4.7–5.5 there).
+    - `ck_change`: the matrix from the last step is kept while c_K = (1+α)βh² changed by at
+      most this fraction (an adaptive step size); default 0.25. A relative change δ of c_K
+      contracts the stiff modes by only δ.
+    - `stall_factor`: see [`AbstractOuterLoop`][]; default 1e4.
+    """
+
+    jacobian: str = eqx.field(default="structured", static=True)
+    contraction: float = eqx.field(default=0.05, static=True)
+    first_contraction: float = eqx.field(default=0.3, static=True)
+    ck_change: float = eqx.field(default=0.25, static=True)
+    stall_factor: float = eqx.field(default=1e4, static=True)
+
+    def __check_init__(self):
+        check_jacobian("ModifiedNewton", self.jacobian)
+        for name in ("contraction", "first_contraction", "ck_change"):
+            if not (0 < getattr(self, name) < 1):
+                raise ValueError(f"ModifiedNewton needs 0 < {name} < 1; "
+                                 f"got {getattr(self, name)!r}.")  # fmt: skip
+
+    @property
+    def _keeps_matrix(self) -> bool:
+        return self.jacobian == "structured"
+
+    def run(self, problem: OuterProblem) -> Carry:
+        p = problem
+        if self.jacobian == "iteration":
+            n_ind = p.ind.shape[0]
+
+            def body(c):
+                def fresh():
+                    J, it = jax.jacfwd(p.G, has_aux=True)(c.a, c)
+                    return jnp.eye(c.a.shape[0], dtype=c.a.dtype) - J, it
+
+                def kept():
+                    return c.aux, p.G(c.a, c)[1]
+
+                # I − G_a from the step's first iteration, kept
+                jac, it = lax.cond(c.k == 0, fresh, kept)
+                a_next = newton_update(c.a, jac, it, p.ind)
+                return p.record(c, a_next, it, p.residual_error(it, c.a), jac)
+
+            return p.loop(body, p.initial(jnp.zeros((n_ind, n_ind), p.state.q.dtype)))
+
+        consts = matrix.constants(p.model, p.linear_solver, p.dep, p.ind)
+
+        def advance(c):
+            """The correction with the kept matrix unless the iteration has stopped
+            contracting (a stiff system amplifies the matrix's error by βh²ω²_max), then
+            refreshed at the current iterate. Its correction solves for Mρ − K̃_oρ, whose
+            contraction is the staleness alone."""
+            # (c.k == 2: the step's first correction, from q̈_n, has just been tested)
+            theta = jnp.where(c.k == 2, self.first_contraction, self.contraction)
+            slow = (c.k >= 2) & ~(c.err <= theta * c.err_prev)
+            nm = lax.cond(slow, lambda: structured_matrix(p, c, consts, operator=True),
+                          lambda: c.aux)  # fmt: skip
+            r = c.qdd[p.ind] - c.a
+            step = matrix.kept_correction(p.model, nm, p.t1, c.q, c.qd, c.lam, c.Cq, p.dep,
+                                          p.ind, r, p.c_k, p.c_d)  # fmt: skip
+            return c.a + step, nm
+
+        return run_structured(p, advance, self._first_matrix(p, consts))
+
+    def _first_matrix(self, p: OuterProblem, consts):
+        """The matrix the step starts with: kept from the last step (`State.kept`) unless it
+        was made for another step size (`ck_change`), else made at the converged state the
+        step starts from (t_n, q_n, q̇_n, λ_n): the first iterate's multipliers come from
+        the fixed-point map, which for a stiff system is far off, and the curvature of the
+        constraints weighs them."""
+        s = p.state
+
+        def fresh():
+            Cq = kin.constraint_jacobian(p.model, s.q, s.t)
+            nm = matrix.assemble(p.model, p.linear_solver, s.t, s.q, s.qd, s.lam, Cq, p.c_k,
+                                 p.c_d, consts)  # fmt: skip
+            return matrix.with_operator(p.model, nm, s.q, Cq, p.dep, p.ind, consts)
+
+        if not s.kept:
+            return fresh()
+        nm, c_k_kept = s.kept
+        stale = ~(jnp.abs(c_k_kept - p.c_k) <= self.ck_change * p.c_k)
+        return rarely(stale, fresh, nm)
+
+    def prepare(self, solver, model, state):
+        """Structured: `State.kept` starts as the factored mass matrix (c_K = 0, so the
+        first step makes the matrix for its step size)."""
+        if not self._keeps_matrix or state.kept:
+            return state
+        zero = jnp.zeros((), state.q.dtype)
+        Cq = kin.constraint_jacobian(model, state.q, state.t)
+        nm = matrix.assemble(model, solver.linear_solver_for(model), state.t, state.q,
+                             state.qd, state.lam, Cq, zero, zero)  # fmt: skip
+        nm = matrix.with_operator(model, nm, state.q, Cq, state.dep, state.ind)
+        return dataclasses.replace(state, kept=(lax.stop_gradient(nm), zero))
+
+    def kept(self, solver, c: Carry, state, h):
+        """Structured: the matrix the step ended with and the c_K it was made for."""
+        if not (state.kept and self._keeps_matrix):
+            return state.kept
+        return c.aux, lax.stop_gradient(solver.integrator.newton_coefficients(h)[0])
