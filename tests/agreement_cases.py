@@ -319,16 +319,18 @@ def scenes():
 
     cable = lambda element: lambda: tj.scenes.flexible_pendulum(n_elements=2, element=element)  # noqa: E731
     # h2_constant: about 3× the measured err/h² (rigid 10.9, four-bar 83, planar cable 47),
-    # h4_constant the same for Adams k = 4 (rigid 270-380; four-bar 0.7e6-1.7e6, pre-asymptotic);
+    # h4_constant the same for Adams k = 4 (rigid 270-380; four-bar 1.7e6-2.0e6 from h = 5e-4
+    # on, where the order is 3.87 (at 2e-3 and 1e-3 it is pre-asymptotic: 2.96, 3.70); planar
+    # cable 2.1e6-3.7e6, the smallest step near the reference's own error);
     # for the plane pendulum the trapezoidal rule's phase error predicts
     # d ω₀³ t h² / 12 = 7.4 h² (ω₀ = 6.06 rad/s, d = 0.2 m, t = 2 s), below the bound.
     rigid = dict(t1=2.0, n_save=100, metric=_cg, dts=(2e-3, 1e-3, 5e-4),
                  adams_dts=(4e-3, 2e-3, 1e-3), h2_constant=30.0, h4_constant=1e3)
     bar = dict(t1=0.2, n_save=100, metric=_crank_angle, reference=_four_bar_reference,
-               dts=(1e-3, 5e-4, 2.5e-4), adams_dts=(2e-3, 1e-3, 5e-4), h2_constant=250.0,
+               dts=(1e-3, 5e-4, 2.5e-4), adams_dts=(5e-4, 2.5e-4, 1.25e-4), h2_constant=250.0,
                h4_constant=5e6, unit="rad")
     rope = dict(t1=0.3, n_save=60, metric=_tip, reference=None, dts=(1e-3, 5e-4, 2.5e-4),
-                adams_dts=(2.5e-4, 1.25e-4, 6.25e-5), h2_constant=150.0, h4_constant=1e6)
+                adams_dts=(2.5e-4, 1.25e-4, 6.25e-5), h2_constant=150.0, h4_constant=1e7)
     return {s.name: s for s in (
         Scene("rigid_pendulum", tj.scenes.rigid_pendulum, reference=_rigid_reference(None),
               **rigid),
