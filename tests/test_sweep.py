@@ -246,7 +246,7 @@ def test_a_mesh_sweeps_on_the_sparse_path():
     model = sol.member_model(1)
     assert solver.linear_solver_for(model) == tj.RangeSpace()
     assert solver.for_batch(model).linear_solver == tj.RangeSpace()
-    assert tj.TLISMNI(linear_solver=tj.Dense()).for_batch(model).linear_solver == "dense"
+    assert tj.TLISMNI(linear_solver=tj.Dense()).for_batch(model).linear_solver == tj.Dense()
     single = tj.simulate(model, solver.for_batch(model), 0.0, 2e-3, 2.5e-4)
     np.testing.assert_allclose(sol.member(1).q, single.q, rtol=0, atol=1e-12)
     dense = tj.simulate(model, tj.TLISMNI(linear_solver=tj.Dense()), 0.0, 2e-3, 2.5e-4)

@@ -106,8 +106,16 @@ class ModelBuilder:
     def _array(self, x, what, finite=True):
         """`x` as an array of the model's dtype: numbers only (a string such as "0.4" is
         refused, not parsed), and (`finite`) finite when concrete."""
+        numeric = lambda d: jnp.issubdtype(d, jnp.integer) or jnp.issubdtype(d, jnp.floating)  # noqa: E731
+        parts = list(x) if isinstance(x, (list, tuple)) else [x]
         if isinstance(x, (jax.Array, jax.core.Tracer)):
-            ok = jnp.issubdtype(x.dtype, jnp.integer) or jnp.issubdtype(x.dtype, jnp.floating)
+            ok = numeric(x.dtype)
+        elif any(isinstance(p, (jax.Array, jax.core.Tracer)) for p in parts):
+            # a sequence holding traced values (a scene built under jax.vmap): each entry a
+            # number or a numeric array
+            ok = all(numeric(p.dtype) if isinstance(p, (jax.Array, jax.core.Tracer)) else
+                     isinstance(p, (int, float, np.number)) and not isinstance(p, bool)
+                     for p in parts)  # fmt: skip
         else:
             try:
                 a = np.asarray(x)
