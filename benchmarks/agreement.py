@@ -4,9 +4,9 @@ two more tolerances, against an independent reference.
 Drivers (all `tj.simulate`, each solver at its defaults): `tlismni` (`TLISMNI()`, constant
 steps: the "tolerance" is the step h), `tlismni_pid` (`TLISMNI()` with
 `diffrax.PIDController(rtol, atol)`), `adams_pid` and `adams` (`Adams()`, error-controlled,
-and at constant steps at order 4), `tsit5_pid` (`ODE(diffrax.Tsit5())`). Scenes, references, error metric
-and pass rule: `tests/agreement_cases.py` (shared with `tests/test_agreement.py`). In short:
-a failure code passes; an adaptive success passes when err ≤ 100·tol; a fixed-step success
+and at constant steps at order 4), `tsit5_pid` (`ODE(diffrax.Tsit5())`). Scenes, references,
+error metric and pass rule: `tests/agreement_cases.py` (shared with
+`tests/test_agreement.py`). In short: a failure code passes; an adaptive success passes when err ≤ 100·tol; a fixed-step success
 passes when its error is below the scene's constant·hᵖ and the steps h, h/2, h/4 show the
 order p (2 for TLISMNI, 4 for Adams).
 

@@ -32,6 +32,9 @@ from ._baselines.diffrax_ode import DiffraxSolution as DiffraxSolution
 from ._baselines.diffrax_ode import simulate_diffrax as simulate_diffrax
 from ._disk import load_results as load_results
 from ._disk import simulate_to_disk as simulate_to_disk
+from ._driver import ODE as ODE
+from ._driver import Adams as Adams
+from ._driver import simulate as simulate
 from ._fit import FitResult as FitResult
 from ._fit import fit as fit
 from ._integrator.linear_solver import AbstractLinearSolver as AbstractLinearSolver
@@ -66,9 +69,6 @@ from ._model.redundancy import remove_redundant_constraints as remove_redundant_
 from ._results import RESULTS as RESULTS
 from ._saveat import SaveAt as SaveAt
 from ._simulate import SimulationError as SimulationError
-from ._driver import ODE as ODE
-from ._driver import Adams as Adams
-from ._driver import simulate as simulate
 from ._solution import Solution as Solution
 from ._sweep import SweepError as SweepError
 from ._sweep import SweepSolution as SweepSolution

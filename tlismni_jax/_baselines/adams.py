@@ -104,8 +104,13 @@ from .._integrator import partition
 from .._integrator.tlismni import TLISMNI, default_solver
 from .._misc import is_concrete
 from .._results import RESULTS
-from .._simulate import (check_init_result, check_model_and_solver, check_values,
-                         initial_state, raise_if_failed)
+from .._simulate import (
+    check_init_result,
+    check_model_and_solver,
+    check_values,
+    initial_state,
+    raise_if_failed,
+)
 from .._system import kinematics as kin
 from .diffrax_ode import _check_times, _complete
 
@@ -263,8 +268,8 @@ def _repartition(model, tl, c, t, t1, q, qd, G, Cq):
     at q): the partition policy (`AbstractPartitionPolicy.update`). Where the partition
     changes, y and the history F become slices of the complete state and of G (the Adams
     formulas are linear in f, so a coordinate's history is its slice of the full one); for
-    `Fixed` a degraded block stops the run. Returns the carry's (y, F, dep, ind, rcond_ref, num_repartitions,
-    result)."""
+    `Fixed` a degraded block stops the run. Returns the carry's (y, F, dep, ind, rcond_ref,
+    num_repartitions, result)."""
     n = q.shape[0]
     dep, ind, ref, changed, degraded = tl.repartition.update(Cq, c.dep, c.ind, c.rcond_ref)
     changed = changed & (t < t1)
@@ -290,7 +295,6 @@ def _solve_fixed(model, tl, state0, h, n_steps: int, k: int, ts, save_index):
     S = ts.shape[0]
     nan = jnp.full((S, n), jnp.nan, dtype)
     buf_q, buf_qd = _store(nan, nan, save_index == 0, q0, qd0)
-    evaluate = lambda t, y, q, qd: _evaluate(model, tl, t, y, q, qd, dep, ind)  # noqa: E731
     i32 = lambda x: jnp.array(x, jnp.int32)  # noqa: E731
     fixed = partition.is_fixed(model)
 

@@ -47,8 +47,13 @@ from .._integrator.tlismni import TLISMNI, default_solver
 from .._linalg import dense
 from .._misc import is_concrete
 from .._results import RESULTS
-from .._simulate import (check_init_result, check_model_and_solver, check_values,
-                         initial_state, raise_if_failed)
+from .._simulate import (
+    check_init_result,
+    check_model_and_solver,
+    check_values,
+    initial_state,
+    raise_if_failed,
+)
 from .._system import kinematics as kin
 
 
@@ -170,7 +175,8 @@ def _solve(model, tl, state0, solver, t0, t1, dt0, ts, stepsize_controller, adjo
     event = _degraded_event(treedef, static, tl) if watch else None
     sol = diffrax.diffeqsolve(
         term, solver, t0, t1, dt0, (state0.q, state0.qd), args,
-        saveat=diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)]), stepsize_controller=stepsize_controller,
+        saveat=diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)]),
+        stepsize_controller=stepsize_controller,
         adjoint=adjoint, max_steps=max_steps, throw=False, event=event,
         progress_meter=progress_meter,
     )  # fmt: skip
