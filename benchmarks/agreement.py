@@ -6,9 +6,9 @@ steps: the "tolerance" is the step h), `tlismni_pid` (`TLISMNI()` with
 `diffrax.PIDController(rtol, atol)`), `adams_pid` and `adams` (`Adams()`, error-controlled,
 and at constant steps at order 4), `tsit5_pid` (`ODE(diffrax.Tsit5())`). Scenes, references,
 error metric and pass rule: `tests/agreement_cases.py` (shared with
-`tests/test_agreement.py`). In short: a failure code passes; an adaptive success passes when err ≤ 100·tol; a fixed-step success
-passes when its error is below the scene's constant·hᵖ and the steps h, h/2, h/4 show the
-order p (2 for TLISMNI, 4 for Adams).
+`tests/test_agreement.py`). In short: a failure code passes; an adaptive success passes
+when err ≤ 100·tol; a fixed-step success passes when its error is below the scene's
+constant·hᵖ and the steps h, h/2, h/4 show the order p (2 for TLISMNI, 4 for Adams).
 
 Tolerances are JAX arrays, so one compiled program serves all three of an adaptive driver;
 each fixed step is its own program (the number of steps is static). Compile time is the
