@@ -48,7 +48,9 @@ def _controller(kind):
 
 
 @pytest.mark.parametrize("kind", ["constant", "pid"])
-@pytest.mark.parametrize("name", list(SOLVERS))
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=pytest.mark.slow) if n == "tlismni_newton" else n
+             for n in SOLVERS])  # Newton's outer loop runs on the cable in CI
 def test_every_solver_on_the_rigid_pendulum(rigid, name, kind):
     """The CG height against the exact plane swing (Jacobi elliptic functions), within the
     bound of `RIGID`; the result, `succeeded` and `stats` read the same for every solver."""
@@ -111,15 +113,17 @@ def test_every_solver_on_the_cable_pendulum(cable, cable_reference, name, kind, 
 def test_saving_options(rigid):
     """`SaveAt` on a constant step grid: every k-th step, arbitrary grid times, without t1;
     times off the grid are refused with the fix."""
-    solver = SOLVERS["tlismni_newton"]
+    solver = SOLVERS["tlismni_fixed_point"]
     every = tj.simulate(rigid, solver, 0.0, 0.1, 1e-2, saveat=tj.SaveAt(steps=5))
     np.testing.assert_allclose(np.asarray(every.ts), [0.0, 0.05, 0.1], atol=1e-12)
     picked = tj.simulate(rigid, solver, 0.0, 0.1, 1e-2, saveat=tj.SaveAt(ts=[0.03, 0.07]))
     np.testing.assert_allclose(np.asarray(picked.ts), [0.0, 0.03, 0.07, 0.1], atol=1e-12)
     full = tj.simulate(rigid, solver, 0.0, 0.1, 1e-2)
     np.testing.assert_array_equal(np.asarray(picked.q)[[1, 2]], np.asarray(full.q)[[3, 7]])
-    no_t1 = tj.simulate(rigid, solver, 0.0, 0.1, 3e-2, saveat=tj.SaveAt(t1=False))
-    np.testing.assert_allclose(np.asarray(no_t1.ts), [0.0, 0.03, 0.06, 0.09], atol=1e-12)
+    no_t1 = tj.simulate(rigid, solver, 0.0, 0.1, 1e-2, saveat=tj.SaveAt(steps=5, t1=False))
+    np.testing.assert_allclose(np.asarray(no_t1.ts), [0.0, 0.05], atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(no_t1.q), np.asarray(every.q)[:2])
+    assert int(every.stats["num_steps"]) == 10 and int(every.stats["num_rejected_steps"]) == 0
     with pytest.raises(ValueError, match="step grid"):
         tj.simulate(rigid, solver, 0.0, 0.1, 1e-2, saveat=tj.SaveAt(ts=[0.035]))
     with pytest.raises(ValueError, match="constant step grid"):

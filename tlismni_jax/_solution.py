@@ -56,11 +56,13 @@ class Solution(eqx.Module):
 
     @property
     def stats(self) -> dict:
-        """The run's counts, the same keys as every solver's where they apply: steps taken,
-        rejections (none at constant steps), outer and inner iterations, force evaluations
-        (one per outer iteration: eq. 5), changes of the partition."""
+        """The run's counts, the same keys as every solver's where they apply: steps taken
+        (up to the first failed one), rejections (none at constant steps), outer and inner
+        iterations, force evaluations (one per outer iteration: eq. 5), changes of the
+        partition."""
         outer = jnp.sum(self.outer_iterations, axis=-1)
-        return dict(num_steps=jnp.sum(self.outer_iterations > 0, axis=-1),
+        n = self.outer_iterations.shape[-1]
+        return dict(num_steps=jnp.where(self.failed_step >= 0, self.failed_step, n),
                     num_rejected_steps=jnp.zeros_like(outer), num_outer_iterations=outer,
                     num_inner_iterations=jnp.sum(self.inner_iterations, axis=-1),
                     num_force_evaluations=outer,
