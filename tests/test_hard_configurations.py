@@ -109,8 +109,8 @@ def test_independent_rows_ignore_rounding_in_ties():
     """Full pivoting takes, among entries tied with the largest to 1e-10, the one of the
     row listed first, so rounding in the last bits of C_q (another compiler's, as in the
     four-bar below under `jax_disable_most_optimizations`) keeps the same rows: rows 0 and 1
-    equal, perturbed by ±4 ulp at random, keep rows 0 and 2 in every draw (plain argmax,
-    the rule before stop 18, kept rows 1 and 2 in 17 of these 20 draws)."""
+    equal, perturbed by ±4 ulp at random, keep rows 0 and 2 in every draw (a plain argmax
+    keeps rows 1 and 2 in 17 of these 20 draws)."""
     A = np.array([[1.0, 2.0, 0.0], [1.0, 2.0, 0.0], [0.0, 0.0, 3.0]])
     rng = np.random.default_rng(0)
     for _ in range(20):

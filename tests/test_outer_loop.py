@@ -34,7 +34,7 @@ def run(model, outer, dt, **kw):
 def test_newton_solves_the_same_steps_in_fewer_iterations(cable):
     """Every strategy solves the same eq. 8: trajectories agree to the outer tolerance. The
     structured matrix takes 2 iterations per step, tested on the residual G(a) − a (3 on the
-    increments of the outputs, before stop 21; measured), against 5–7 for the fixed point;
+    increments of the outputs; measured), against 5–7 for the fixed point;
     Anderson 5.7 against 5.8."""
     fixed = run(cable, tj.FixedPoint(), 2.5e-4)
     assert fixed.result == tj.RESULTS.successful

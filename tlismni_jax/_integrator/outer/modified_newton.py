@@ -36,19 +36,15 @@ class ModifiedNewton(AbstractOuterLoop):
     - `jacobian`: `"structured"` (default; see [`Newton`][]) or `"iteration"` (G_a from the
       step's first iteration, kept within the step).
     - `contraction`: the kept matrix is refreshed (at the current iterate) when a
-      correction reduced the residual by less than this factor. On the 8-element planar
-      cable at h = 2.5e-4, 0.25 let the matrix age over hundreds of steps (3 → 7
-      evaluations per step). µs per step, HHT / Newmark, one pinned CPU, this threshold for
-      every correction (before `first_contraction`): 0.02: 98 / 129 at h = 2e-3, 90 / 93
-      at 1e-3, 53 / 52 at 2.5e-4; 0.05 (default): 98 / 95 at 2e-3, 82 / 81 at 1e-3; 0.1:
-      95 / 102, 81 / 77, 65 / 60. [`Newton`][] takes 93–100 at every h (README, stop 24).
+      correction reduced the residual by less than this factor. Default 0.05: the
+      cheapest per step on the 8-element planar cable from h = 2.5e-4 to 2e-3 among 0.02,
+      0.05 and 0.1; 0.25 lets the matrix age over hundreds of steps (3 → 7 evaluations per
+      step).
     - `first_contraction`: the same test for a step's first correction, from the last
       step's accelerations q̈_n: that one is limited by the nonlinearity over the step as
       well (a fresh matrix reduces the residual only 58× at h = 2e-3 on the 8-element
       cable, a kept one 6.5×), so refreshing after it pays only when it was far off.
-      Default 0.3; µs per step, HHT / Newmark, pinned, against 0.05 for it too: 97 / 94
-      against 102 / 104 at 2e-3, 72 / 69 against 85 / 84 at 1e-3, level (±3) at 5e-4 and
-      2.5e-4 (5.6–5.9 evaluations per step against 4.7–5.5 there).
+      Default 0.3: 5–15 % cheaper per step than 0.05 at h = 1e-3 and 2e-3, level below.
     - `ck_change`: the matrix from the last step is kept while c_K = (1+α)βh² changed by at
       most this fraction (an adaptive step size); default 0.25. A relative change δ of c_K
       contracts the stiff modes by only δ.
