@@ -76,7 +76,7 @@ def _release_compiled_programs():
     (measured: ~600 memory maps per compiled `simulate`, ~4000 per gradient program), and Linux
     caps a process at vm.max_map_count = 65530 maps. An xdist worker that ran many modules
     reached it: XLA then aborted while compiling (SIGABRT) or segfaulted while loading
-    an executable. `jax.clear_caches()` returns the maps (3294 → 847 after three compilations).
+    an executable. `jax.clear_caches()` returns the maps.
     Releasing only past `MAP_BUDGET` keeps programs (and the small ones compiled for eager
     operations) shared between modules until then."""
     yield

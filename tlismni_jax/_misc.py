@@ -90,9 +90,9 @@ def take_rows(x, index):
 
     A gather of constant indices stays a gather in XLA, and its gradient and Jacobian a
     scatter-add, which XLA:CPU runs element by element; under `vmap` (a sweep's members)
-    it is repeated per member. Slices and their transposes (pads) vectorize: on the
-    8-element cable swept at B = 256 the joints' gathers as slices took the batch from
-    64 000 to 89 000 member-steps/s (single runs unchanged). Other patterns gather."""
+    it is repeated per member. Slices and their transposes (pads) vectorize across the
+    batch, so a sweep runs faster with them (single runs are unchanged). Other patterns
+    gather."""
     plan = _slices(index)
     if plan is None:
         return x[np.asarray(index)]

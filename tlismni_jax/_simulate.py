@@ -219,9 +219,9 @@ def _step(model, solver, t0, dt, last_dt, n_steps, carry: _Carry):
     # and their results are discarded: the frozen state is kept and their statistics are
     # zero. A `lax.cond` skipping them would be cheaper for a failed run, but a conditional
     # around the step keeps XLA from hoisting the step's loop-invariant work (what it
-    # computes from the model's parameters) out of the time loop: on the 8-element cable,
-    # HHT Newton at h = 2e-3, 149 against 136 µs per step (one pinned CPU). Under vmap
-    # (tlismni_jax.sweep) a cond would become a select that runs the step anyway.
+    # computes from the model's parameters) out of the time loop, which would slow every
+    # successful step. Under vmap (tlismni_jax.sweep) a cond would become a select that
+    # runs the step anyway.
     new_state, stats = solver.step(model, carry.state, jnp.where(ok, h, jnp.zeros_like(h)))
     zero = jnp.zeros_like  # the statistics of a discarded step
     stats = StepStats(

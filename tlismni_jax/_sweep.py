@@ -234,9 +234,8 @@ def _member(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, p, q0, qd0):
 
 CPU_CHUNK_SIZE = 64
 """Members vmapped together on a CPU (`sweep(chunk_size=None)`): larger batches run as a
-`lax.map` over chunks of this many. Measured on the 2-core CPU (rigid pendulum, 200 steps,
-B = 256): one vmap of all 256 members gives 32 000 member-steps/s, chunks of 64 give 60 000
-and chunks of 32 give 51 000 — a chunk's state stays in cache through its time loop."""
+`lax.map` over chunks of this many, so that a chunk's state stays in cache through its
+time loop; smaller chunks give up more of the batch's vectorization than they gain."""
 
 
 @eqx.filter_jit
@@ -342,9 +341,9 @@ def sweep(
       `np.asarray` or `sol.member(i)`.
     - `chunk_size`: how many members run vmapped together; a larger batch (per device) runs
       as a `lax.map` over chunks of this size (the results are the same). `None`
-      (default): `CPU_CHUNK_SIZE` = 64 on CPU devices, where a cache-sized chunk runs
-      faster (1.85× the throughput of one vmap of 256 rigid pendulums), and the whole
-      batch on accelerators.
+      (default): `CPU_CHUNK_SIZE` = 64 on CPU devices, where a chunk whose working set fits
+      the caches runs faster than one vmap of a large batch, and the whole batch on
+      accelerators.
     - `workers`: `None` (default): one process. An integer N ≥ 2: the batch is split into N
       contiguous slices, each swept in its own worker process, and joined back in order
       (the same results as one process, to round-off). On a CPU this is how a sweep uses

@@ -51,8 +51,7 @@ def _settings() -> tuple[tuple[str, object], ...]:
 def _initialize(settings, counter, workers):
     """A worker's start: the caller's JAX settings, and — where there are at least as many
     cores as workers — its own core (worker k on the k-th core this process may use), so
-    that its threads stay on one core's caches (measured: 8-element cable, B = 256, two
-    workers, 94 000–124 000 member-steps/s pinned against 79 000–103 000 unpinned)."""
+    that its threads stay on one core's caches rather than migrate between cores."""
     for k, v in settings:
         jax.config.update(k, v)
     with counter.get_lock():

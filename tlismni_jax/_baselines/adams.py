@@ -75,9 +75,8 @@ Shampine–Gordon's DE/STEP, inside one `lax.while_loop` (rejected steps are ret
   to land on t1 exactly.
 - Each iteration of the loop makes exactly one evaluation, for the predictor, the
   corrector or the completion of a save time the last step passed (`stage`). XLA compiles
-  every call site of the model's functions apart, and one site instead of three halves the
-  compile time (measured: 10.0 → 4.7 CPU-s on the 3-D pendulum, 20 → 14 on the 8-element
-  beam); the results are the same.
+  every call site of the model's functions apart, and one site instead of three about
+  halves the compile time; the results are the same.
 
 Measured on the seed's rigid pendulum (0.3 s, `tests/test_adams.py`): the fixed mode's
 observed orders are 1.03, 2.10, 4.12 for k = 1, 2, 4; the adaptive mode's error at t1 falls

@@ -145,8 +145,7 @@ def _vector_field(treedef, static, tl):
         return jnp.where(ok, qd, nan), jnp.where(ok, qdd, nan)
 
     # Jitted: diffrax traces the vector field several times (step-size selection, the stages,
-    # the adjoint's vjp); a jitted function reuses one jaxpr and its cached derivatives
-    # (tracing BacksolveAdjoint's gradient: 17 CPU-s without, 6 with).
+    # the adjoint's vjp); a jitted function reuses one jaxpr and its cached derivatives.
     return jax.jit(f)
 
 

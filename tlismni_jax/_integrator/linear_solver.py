@@ -89,14 +89,9 @@ class Auto(AbstractLinearSolver):
     """[`RangeSpace`][] for every model, alone or in a batch ([`sweep`][]): rigid bodies'
     blocks in closed form, mesh blocks by back substitution with the banded factor computed
     once at `init`, and the m × m Schur complement written out up to 4 × 4
-    (`_linalg/small.py`), against one LU of the (n + m) augmented matrix. Measured (2-core
-    CPU, interleaved, best of 7; one eq.-5 evaluation of the independent-coordinate ODE,
-    `simulate_diffrax`'s vector field, in a compiled loop): planar pendulum (n = 3) 3.9
-    against 6–10 µs, 3-D pendulum (n = 7) 11–17 against 30–37 µs, planar four-bar (n = 9)
-    and 3-D four-bar (n = 21) level within the noise. TLISMNI steps (`simulate`, 1000
-    steps): planar pendulum 21 900 against 10 100 steps/s; 3-D pendulum and four-bar level
-    within the noise (3 000–3 700 steps/s); every mesh faster sparse (1 planar cable
-    element, n = 8: level; 8 elements, n = 36: 11 600 against 6 500 steps/s). Under
+    (`_linalg/small.py`), against one LU of the (n + m) augmented matrix: never slower on
+    the rigid models, faster on the small ones, where the LU's call overhead dominates, and
+    on meshes, where the banded factor keeps the cost linear in the mesh size. Under
     `jax.vmap` the dense path's LU is one LAPACK call per member, while the sparse path is
     array operations across the batch. Initialization of a model without a mesh keeps the
     dense KKT projection, which converges from far off the constraint manifold."""

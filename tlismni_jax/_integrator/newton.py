@@ -22,8 +22,8 @@ K̃ρ is one forward-mode product (exact, every coupling included), except that 
 block is dense, undamped and in physical coordinates (`_block_applied`) applies its element
 stiffness as the matrix the assembly formed (K̃ = c_K K there, kept in `NewtonMatrix.stiffness`)
 and the product runs over the other forces only: the same K̃ρ to round-off, for one matrix
-product instead of a forward-mode pass through the element forces (8-element cable: ~8 µs
-per correction). The matrix M + K̃ is assembled where the solve needs it:
+product instead of a forward-mode pass through the element forces. The matrix M + K̃ is
+assembled where the solve needs it:
 
 - dense path: by `jax.jacfwd` (n directions), factored by LU — exact;
 - sparse path: block diagonal in the blocks of `Model.mass_solve` — each mesh's element
@@ -137,7 +137,7 @@ def constants(model, linear_solver, dep=None, ind=None) -> dict:
     `_operator_applies`, the dense M and, given the partition, B and M B): computed once
     outside the outer loop, and passed in, so that a matrix refreshed inside a conditional
     branch does not recompute it (XLA moves loop invariants out of loops, not out of
-    conditionals). Measured on the 8-element planar cable: ~25 µs less per refresh."""
+    conditionals)."""
     if isinstance(linear_solver, Dense):
         return {}
     meshes = []
@@ -296,7 +296,7 @@ def with_operator(model, nm: NewtonMatrix, q, Cq, dep, ind, consts=None) -> Newt
     (else `nm` as it is): the correction is then one matrix–vector product. Made once per
     kept matrix as matrix operations: M B for B = ρ(I) (n × (n − m); from `consts` when
     given, C_q being constant), the solves with n − m + m right-hand sides, the m × m Schur
-    complement. On the 8-element planar cable (n = 36): ~6 µs per correction saved."""
+    complement."""
     if not _operator_applies(model):
         return nm
     n_ind, m = ind.shape[0], Cq.shape[0]

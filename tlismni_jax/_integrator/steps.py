@@ -59,8 +59,8 @@ def newmark_update(integrator, predict_dependent, state, h, dep, qdd_k, q_prev, 
     """Independent coordinates and velocities from eqs. 6–7 at q̈_k. The same formulas
     predict the dependent ones for the first inner loop of the step (section 5, item 5);
     later outer iterations start from the latest dependent coordinates `q_prev`, which are
-    closer once the outer loop settles (measured: 2.6 vs 3.4 inner iterations per step at
-    h = 1e-3, `benchmarks/predictor.py`). **Returns:** (the inner loop's start, q̇)."""
+    closer once the outer loop settles, so the inner loop needs fewer iterations
+    (`benchmarks/predictor.py`). **Returns:** (the inner loop's start, q̇)."""
     q_pred, qd_pred = integrator(h, state.q, state.qd, state.qdd, qdd_k)
     dep_mask = jnp.zeros(state.q.shape, bool).at[dep].set(True, unique_indices=True)
     use_latest = dep_mask & ((k > 0) | (not predict_dependent))

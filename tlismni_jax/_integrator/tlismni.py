@@ -205,8 +205,7 @@ class TLISMNI(eqx.Module):
 
         Called outside a transformation (concrete model and states), it runs compiled
         (`tlismni_jax._simulate.initial_state`, shared with `simulate`): executed op by op,
-        the projection's loops cost seconds — 19 s against 2.6 s compiled for a 3-element
-        cable on the sparse path.
+        the projection's loops cost far more than compiling them once.
         """
         if is_concrete(model, q0, qd0, t0):
             from .._simulate import initial_state

@@ -22,11 +22,9 @@ from jax import lax
 
 UNROLL, UNROLL_ALL_MAX = 8, 24
 """The substitutions' scans run `UNROLL` rows per trip, and all rows in one trip (no loop)
-for meshes of up to `UNROLL_ALL_MAX` scalar unknowns per coordinate direction. The 8-element
-planar cable (18 rows) swept at B = 128: 10.4 µs per member-step at 8 rows per trip, 9.6 with
-no loop, its single run 68 → 64 µs per step, compile 8.3 → 8.7 s (A/B in one process). The
-8-element beam (36 rows) unrolled whole compiled in 21 s against 14, hence the limit.
-Unrolling by 8 took the cable's sweep from 42 100 to 50 900 member-steps/s at B = 256."""
+for meshes of up to `UNROLL_ALL_MAX` scalar unknowns per coordinate direction: each trip of a
+loop is a few XLA:CPU thunks, whose overhead dominates a small mesh's substitution, while
+unrolling a larger mesh whole costs more compile time than it saves."""
 
 
 DENSE_MAX = 64

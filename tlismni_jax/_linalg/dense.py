@@ -41,8 +41,6 @@ def full_pivot_partition(Cq):
     # unit entries) and decide the partition. Under `jax.vmap` (every step of every member
     # of a sweep: `repartition=EveryStep()`) swaps are scatters and gathers at traced
     # indices, which XLA:CPU runs member by member; masks and selects run across the batch.
-    # The seed's 3-D pendulum swept at B = 128 (one process, A/B in turn): 4.30 µs per
-    # member-step with swaps, 3.70 with masks, 3.39 with no partitioning at all.
     cols = np.arange(n)
     dtype = Cq.dtype
 

@@ -7,16 +7,9 @@ A LAPACK call for each costs about a microsecond of overhead — and under `jax.
 sweep) it stays one call per member, while these written-out forms are elementwise
 operations on scalars that XLA fuses into one loop across the batch.
 
-Measured (2-core CPU, float64, a compiled loop of 200 solves with a changing matrix;
-`jnp.linalg.solve` against `solve`):
-
-| n | single: LAPACK / here | batch of 256, per member: LAPACK / here |
-|---|---|---|
-| 2 | 0.75 / 0.06 µs | 0.19 / 0.006 µs |
-| 4 | 0.87 / 0.32 µs | 0.29 / 0.06 µs |
-| 7 | 1.20 / 2.5 µs | 0.62 / 0.52 µs (and 1.6 s of compile against 0.3 s) |
-
-so `solve` writes out the elimination up to `UNROLL_MAX` unknowns and calls LAPACK above.
+`solve` writes out the elimination up to `UNROLL_MAX` unknowns, where that beats the LAPACK
+call alone and batched, and calls LAPACK above, where the written-out elimination's O(n³)
+scalar operations outweigh the call's overhead and take far longer to compile.
 `matmul` is the product of tiny matrices as elementwise operations, for the same reason.
 """
 

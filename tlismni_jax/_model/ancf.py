@@ -579,8 +579,8 @@ class ANCFMesh(eqx.Module):
         form in u̇. The n_u × n_u Hessians (n_u = 4 for the planar cable, against its 8
         element coordinates) come by forward-over-forward mode at every point; B_g by forward
         mode through the linear map. Equal to `jax.hessian` of the element energy (tested to
-        round-off), at a fraction of its XLA:CPU kernels: on the 8-element planar cable,
-        13 against 25 µs per mesh (one pinned CPU)."""
+        round-off), at a fraction of its XLA:CPU kernels, whose overhead dominates a small
+        mesh's cost."""
         K, D = 0.0, None if self.damping is None else 0.0
         if consts is None:
             consts = self._hessian_constants(e0_el, l)
@@ -630,8 +630,8 @@ class ANCFMesh(eqx.Module):
         u, linear in q (`_point_coordinates`), so for a small mesh u at all its points is
         one product, u = u₀ + G (q − q_ref) (`_mapped`), and the elastic and damping forces
         (by autodiff of the energy, as ever) are then a product, the point densities'
-        gradients, and the transposed product. On the 8-element planar cable: 12 XLA:CPU
-        kernels against 25 element by element, 2.5 against 5.4 µs (one pinned CPU). G
+        gradients, and the transposed product: about half the XLA:CPU kernels of the
+        element-by-element evaluation, whose per-kernel overhead dominates a small mesh. G
         depends on the reference geometry, so it is computed from the model's parameters
         (differentiably) once per compiled run, outside the time loop:
         `tlismni_jax.simulate` and the other drivers call `Model.precompute` on the model
@@ -689,7 +689,7 @@ class ANCFMesh(eqx.Module):
                 H = H + (c_d * self.damping) * _rate_hessians(self._point_strain, W, u, u0)
             # Element by element: a point's row of G is nonzero on its element's coordinates
             # only, and the dense product Gᵀ H G would cost (n / element size)² as many flops
-            # (8-element planar cable: 12.7 against 4.7 µs with the scatter below).
+            # as the scatter below.
             Ke = Ke + jax.vmap(_sandwich)(B, (c[:, None, None] * H).reshape(B.shape[0], -1,
                                                                            *H.shape[1:]))
         n = self.n_coordinates

@@ -742,8 +742,8 @@ class ModelBuilder:
 
 # ---- the builder's arithmetic, compiled -------------------------------------------------------
 # A model is built from concrete values (or traced ones, under jax.vmap). Executed op by op,
-# every operation on a new shape is compiled on its own (~30 ms each on the 2-core test
-# machine: a 3-D pendulum's build made ~75 such compilations); as one function, it is one.
+# every operation on a new shape is compiled on its own (dozens for a 3-D pendulum's
+# build); as one function, it is one compilation.
 
 
 @jax.jit

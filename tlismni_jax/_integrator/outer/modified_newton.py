@@ -25,26 +25,24 @@ class ModifiedNewton(AbstractOuterLoop):
     `newton.with_operator`). The correction is `newton.kept_correction`, whose contraction
     is the matrix's relative staleness. Kept across steps by `simulate`,
     `simulate_adaptive`, `sweep` and `simulate_to_disk` (`TLISMNI.prepare`); a bare `step`
-    on a state without `kept` makes the matrix at the step's start. Measured on the
-    8-element planar cable (`benchmarks/peers/interleaved.py`): at h ≤ 5e-4 it is the
-    fastest strategy (5–6 evaluations per step against Newton's 3, at a fraction of the
-    cost each), and at 1e-3 and 2e-3 faster than [`Newton`][] by 1.3× and 1.03–1.07× (two
-    runs). Stops on the residual, as [`Newton`][].
+    on a state without `kept` makes the matrix at the step's start. It needs more
+    evaluations per step than [`Newton`][], each at a fraction of the cost, so it pays most
+    at small steps, where a kept matrix stays accurate (`benchmarks/peers/interleaved.py`).
+    Stops on the residual, as [`Newton`][].
 
     **Arguments:**
 
     - `jacobian`: `"structured"` (default; see [`Newton`][]) or `"iteration"` (G_a from the
       step's first iteration, kept within the step).
     - `contraction`: the kept matrix is refreshed (at the current iterate) when a
-      correction reduced the residual by less than this factor. Default 0.05: the
-      cheapest per step on the 8-element planar cable from h = 2.5e-4 to 2e-3 among 0.02,
-      0.05 and 0.1; 0.25 lets the matrix age over hundreds of steps (3 → 7 evaluations per
-      step).
+      correction reduced the residual by less than this factor. Default 0.05: a tighter
+      one refreshes too often, a much looser one (0.25) lets the matrix age over hundreds
+      of steps and more than doubles the evaluations per step.
     - `first_contraction`: the same test for a step's first correction, from the last
       step's accelerations q̈_n: that one is limited by the nonlinearity over the step as
       well (a fresh matrix reduces the residual only 58× at h = 2e-3 on the 8-element
       cable, a kept one 6.5×), so refreshing after it pays only when it was far off.
-      Default 0.3: 5–15 % cheaper per step than 0.05 at h = 1e-3 and 2e-3, level below.
+      Default 0.3, looser than `contraction` for that reason.
     - `ck_change`: the matrix from the last step is kept while c_K = (1+α)βh² changed by at
       most this fraction (an adaptive step size); default 0.25. A relative change δ of c_K
       contracts the stiff modes by only δ.

@@ -43,9 +43,8 @@ def run_structured(problem: OuterProblem, advance, aux0) -> Carry:
     the next point and the matrix kept), then the next evaluation. The first evaluation
     comes before the loop, so the loop ends right after a passing test: no correction (nor
     matrix) is computed after the last evaluation, and the body has no conditional, whose
-    branches XLA cannot move loop invariants out of (the element Hessians' constant parts,
-    recomputed at every correction inside one: 30 against 20 µs per matrix on the 8-element
-    cable)."""
+    branches XLA cannot move loop invariants out of (the element Hessians' constant parts
+    would be recomputed at every correction inside one)."""
 
     def body(c):
         a_next, aux = advance(c)
