@@ -40,6 +40,12 @@ def choose(Cq):
     return dep, ind, dense.dependent_block_rcond(Cq[:, dep])
 
 
+def _degraded(ratio, Cq, dep, rcond_ref):
+    """Whether the block C_qd of partition `dep` has lost more than `ratio` of its
+    conditioning `rcond_ref` at the choice."""
+    return dense.dependent_block_rcond(Cq[:, dep]) < ratio * rcond_ref
+
+
 def _changed(new_dep, dep, n):
     return jnp.any(dense.column_mask(new_dep, n) != dense.column_mask(dep, n))
 
@@ -106,15 +112,14 @@ class OnIllConditioning(AbstractPartitionPolicy):
 
     def update(self, Cq, dep, ind, rcond_ref):
         Cq = lax.stop_gradient(Cq)
-        degraded = dense.dependent_block_rcond(Cq[:, dep]) < self.ratio * rcond_ref
+        degraded = _degraded(self.ratio, Cq, dep, rcond_ref)
         new_dep, new_ind, new_ref = lax.cond(degraded, lambda: choose(Cq),
                                              lambda: (dep, ind, rcond_ref))  # fmt: skip
         return new_dep, new_ind, new_ref, _changed(new_dep, dep, Cq.shape[1]), jnp.array(False)
 
     def at_step(self, model, state, h):
         Cq = lax.stop_gradient(kin.constraint_jacobian(model, state.q, state.t))
-        rcond = dense.dependent_block_rcond(Cq[:, state.dep])
-        need = rcond < self.ratio * state.rcond_ref
+        need = _degraded(self.ratio, Cq, state.dep, state.rcond_ref)
         dep, ind, ref = rarely(need, lambda: choose(Cq), (state.dep, state.ind, state.rcond_ref))
         return dep, ind, ref, need
 
@@ -136,8 +141,7 @@ class Fixed(AbstractPartitionPolicy):
             raise ValueError(f"Fixed needs 0 < ratio < 1; got {self.ratio!r}.")
 
     def update(self, Cq, dep, ind, rcond_ref):
-        Cq = lax.stop_gradient(Cq)
-        degraded = dense.dependent_block_rcond(Cq[:, dep]) < self.ratio * rcond_ref
+        degraded = _degraded(self.ratio, lax.stop_gradient(Cq), dep, rcond_ref)
         return dep, ind, rcond_ref, jnp.array(False), degraded
 
     def at_step(self, model, state, h):
