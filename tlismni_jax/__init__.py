@@ -14,8 +14,6 @@ if _os.environ.get("TLISMNI_JAX_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)
 
 from . import scenes as scenes
-from ._adaptive import AdaptiveSolution as AdaptiveSolution
-from ._adaptive import simulate_adaptive as simulate_adaptive
 from ._analysis import area_ratio as area_ratio
 from ._analysis import beam_position as beam_position
 from ._analysis import constraint_residuals as constraint_residuals
@@ -26,10 +24,6 @@ from ._analysis import natural_frequencies as natural_frequencies
 from ._analysis import static_equilibrium as static_equilibrium
 from ._analysis import system_nonzeros as system_nonzeros
 from ._analysis import zero_crossings as zero_crossings
-from ._baselines.adams import AdamsSolution as AdamsSolution
-from ._baselines.adams import simulate_adams as simulate_adams
-from ._baselines.diffrax_ode import DiffraxSolution as DiffraxSolution
-from ._baselines.diffrax_ode import simulate_diffrax as simulate_diffrax
 from ._disk import load_results as load_results
 from ._disk import simulate_to_disk as simulate_to_disk
 from ._driver import ODE as ODE

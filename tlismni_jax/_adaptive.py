@@ -1,4 +1,5 @@
-"""Error check and step-size selection for TLISMNI (section 5, item 4): `simulate_adaptive`.
+"""Error check and step-size selection for TLISMNI (section 5, item 4): `run_adaptive`, what
+`simulate` runs for TLISMNI with a `PIDController`.
 
 Local error estimate (Zienkiewicz and Xie, Earthquake Eng. Struct. Dyn. 20, 1991). Newmark's
 position update is exact through the h² term; its local error is the h³ term,
@@ -34,11 +35,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Bool, Float, Int
 
-from ._integrator.tlismni import TLISMNI, State, default_solver
+from ._integrator.state import State
+from ._integrator.tlismni import TLISMNI, default_solver
 from ._misc import is_concrete
 from ._results import RESULTS
+from ._solution import Solution
 from ._simulate import (
     check_init_result,
     check_model_and_solver,
@@ -47,49 +49,6 @@ from ._simulate import (
     initial_state,
     raise_if_failed,
 )
-
-
-class AdaptiveSolution(eqx.Module):
-    """The result of `simulate_adaptive`.
-
-    **Fields:** `ts`, `q`, `qd`, `qdd`, `lam` at the save times (as in [`Solution`][], so
-    `tj.energies` and `tj.constraint_residuals` take it); `num_accepted_steps`,
-    `num_rejected_steps` (error too large or loops failed), `num_failed_attempts` (the part
-    of the rejections whose loops failed); `outer_iterations`: summed over all attempts (each
-    is one evaluation of eq. 5, i.e. of the forces); `step_sizes_min`/`max` over accepted
-    steps; `result` (`succeeded`: whether it is `RESULTS.successful`); `t_fail` (the time
-    the integration stopped at, NaN on success); `final_state`.
-    """
-
-    ts: Float[Array, " S"]
-    q: Float[Array, "S n"]
-    qd: Float[Array, "S n"]
-    qdd: Float[Array, "S n"]
-    lam: Float[Array, "S m"]
-    num_accepted_steps: Int[Array, ""]
-    num_rejected_steps: Int[Array, ""]
-    num_failed_attempts: Int[Array, ""]
-    outer_iterations: Int[Array, ""]
-    step_sizes_min: Float[Array, ""]
-    step_sizes_max: Float[Array, ""]
-    result: RESULTS
-    t_fail: Float[Array, ""]
-    final_state: State
-
-    @property
-    def succeeded(self) -> Bool[Array, "*B"]:
-        """Whether the run reached t1 without a failure (`result == RESULTS.successful`)."""
-        return self.result == RESULTS.successful
-
-    @property
-    def stats(self) -> dict:
-        """The run's counts (`Solution.stats`' keys where they apply): accepted and rejected
-        steps, outer iterations and force evaluations (one per outer iteration) over all
-        attempts."""
-        return dict(num_steps=self.num_accepted_steps,
-                    num_rejected_steps=self.num_rejected_steps,
-                    num_outer_iterations=self.outer_iterations,
-                    num_force_evaluations=self.outer_iterations)  # fmt: skip
 
 
 def _error_norm(beta, h, old: State, new: State, rtol, atol, span):
@@ -120,7 +79,7 @@ def _integrate_adaptive(model, solver, state0, ts, rtol, atol, dt0, dt_min, max_
                         out0, (state0.q, state0.qd, state0.qdd, state0.lam))  # fmt: skip
     zero, inf = jnp.array(0), jnp.array(jnp.inf, dtype)
     init = dict(state=state0, h=jnp.asarray(dt0, dtype), i=i0, out=out0, acc=zero, rej=zero,
-                fail=zero, outer=zero, hmin=inf, hmax=-inf, result=RESULTS.successful,
+                fail=zero, outer=zero, inner=zero, rep=zero, hmin=inf, hmax=-inf, result=RESULTS.successful,
                 cap=inf)
 
     def cond(c):
@@ -153,6 +112,8 @@ def _integrate_adaptive(model, solver, state0, ts, rtol, atol, dt0, dt_min, max_
         return dict(state=state, h=h_next, i=c["i"] + saved.astype(int), out=out,
                     acc=c["acc"] + accept, rej=c["rej"] + (~accept), fail=c["fail"] + (~ok),
                     outer=c["outer"] + stats.outer_iterations,
+                    inner=c["inner"] + stats.inner_iterations,
+                    rep=c["rep"] + (accept & stats.repartitioned),
                     hmin=jnp.where(accept, jnp.minimum(c["hmin"], h_try), c["hmin"]),
                     hmax=jnp.where(accept, jnp.maximum(c["hmax"], h_try), c["hmax"]),
                     result=result, cap=cap)  # fmt: skip
@@ -160,16 +121,18 @@ def _integrate_adaptive(model, solver, state0, ts, rtol, atol, dt0, dt_min, max_
     c = lax.while_loop(cond, body, init)
     result = RESULTS.where((c["i"] < S) & (c["result"] == RESULTS.successful),
                            RESULTS.max_steps_reached, c["result"])  # fmt: skip
-    t_fail = jnp.where(result == RESULTS.successful, jnp.nan, c["state"].t)
     q, qd, qdd, lam = c["out"]
-    return AdaptiveSolution(ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, num_accepted_steps=c["acc"],
-                            num_rejected_steps=c["rej"], num_failed_attempts=c["fail"],
-                            outer_iterations=c["outer"], step_sizes_min=c["hmin"],
-                            step_sizes_max=c["hmax"], result=result, t_fail=t_fail,
-                            final_state=c["state"])  # fmt: skip
+    # Outer iterations are summed over all attempts; each is one evaluation of eq. 5.
+    stats = dict(num_steps=c["acc"], num_rejected_steps=c["rej"],
+                 num_outer_iterations=c["outer"], num_inner_iterations=c["inner"],
+                 num_force_evaluations=c["outer"], num_repartitions=c["rep"],
+                 num_failed_attempts=c["fail"], step_size_min=c["hmin"],
+                 step_size_max=c["hmax"])  # fmt: skip
+    return Solution(ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, result=result,
+                    t_final=c["state"].t, stats=stats, final_state=c["state"])
 
 
-def simulate_adaptive(
+def run_adaptive(
     model,
     solver: TLISMNI | None = None,
     t0=0.0,
@@ -184,7 +147,7 @@ def simulate_adaptive(
     q0=None,
     qd0=None,
     throw: bool = True,
-) -> AdaptiveSolution:
+) -> Solution:
     """Integrate with TLISMNI steps whose size a local error estimate controls (the module
     docstring gives the estimator and the controller).
 
@@ -202,9 +165,9 @@ def simulate_adaptive(
     - `max_steps`: cap on attempted steps (accepted + rejected).
     - `q0`, `qd0`, `throw`: as in `simulate`.
 
-    **Returns:** an [`AdaptiveSolution`][].
+    **Returns:** a [`Solution`][].
     """
-    check_model_and_solver("simulate_adaptive(model, solver, t0, t1, rtol=, atol=)", model,
+    check_model_and_solver("simulate(model, TLISMNI(), t0, t1, dt0, stepsize_controller=PIDController(...))", model,
                            solver)  # fmt: skip
     solver = default_solver() if solver is None else solver
     for name, v in (("t0", t0), ("t1", t1), ("rtol", rtol), ("atol", atol)):
@@ -215,7 +178,7 @@ def simulate_adaptive(
     if t1 <= t0:
         raise ValueError(f"t1 must be > t0; got t0={t0}, t1={t1}.")
     if rtol < 0 or atol < 0 or rtol + atol == 0:
-        raise ValueError("simulate_adaptive needs rtol >= 0, atol >= 0, not both zero.")
+        raise ValueError("PIDController needs rtol >= 0, atol >= 0, not both zero.")
     if abs(solver.integrator.beta - 1.0 / 6.0) < 1e-12:
         raise ValueError("The error estimate (β − 1/6)h²Δq̈ vanishes for β = 1/6 (the linear "
                          "acceleration method); use β = 1/4 (trapezoidal) or HHT.")
@@ -242,5 +205,4 @@ def simulate_adaptive(
     rtol, atol, dt0, dt_min = (jnp.asarray(v, model.dtype) for v in (rtol, atol, dt0, dt_min))
     sol = _integrate_adaptive(model, solver, state0, jnp.asarray(ts, model.dtype), rtol, atol,
                               dt0, dt_min, max_steps)  # fmt: skip
-    steps = sol.num_accepted_steps + sol.num_rejected_steps
-    return raise_if_failed(sol, steps, sol.t_fail) if throw else sol
+    return raise_if_failed(sol, sol.failed_step, sol.t_final) if throw else sol

@@ -50,7 +50,7 @@ from ._simulate import (
     prepared_state,
     raise_if_failed,
 )
-from ._solution import Solution
+from ._solution import Solution, per_step_stats
 
 FORMAT = "tlismni_jax.simulate_to_disk"
 VERSION = 1
@@ -162,7 +162,7 @@ def _settings(model, solver, t0, t1, dt, n_steps, saveat, chunk_steps, q0, qd0) 
     fp = lambda x: None if x is None else _fingerprint(jnp.asarray(x))  # noqa: E731
     return {
         "t0": t0, "t1": float(t1), "dt": dt, "n_steps": n_steps, "chunk_steps": chunk_steps,
-        "saveat": {"t0": saveat.t0, "every": saveat.every, "t1_only": saveat.t1_only},
+        "saveat": {"t0": saveat.t0, "every": saveat.interval, "t1_only": saveat.ends_only},
         "n_coordinates": model.n_coordinates, "n_constraints": model.n_constraints,
         "dtype": str(model.dtype), "model": _fingerprint(model), "solver": _fingerprint(solver),
         "q0": fp(q0), "qd0": fp(qd0),
@@ -381,7 +381,7 @@ def simulate_to_disk(
     - `directory`: where the chunks (`chunk_000000.npz`, ...) and `manifest.json` go
       (created if needed).
     - `chunk_steps`: steps per chunk — one compiled time loop, one file. A multiple of
-      `saveat.every`, so the saved rows are those of an unchunked run.
+      `saveat.interval`, so the saved rows are those of an unchunked run.
     - `resume`: `True` (default): if `directory` holds a run, continue it (a complete run is
       read back, not recomputed). Its settings — the model's and solver's values and
       structure, t0, t1, dt, `saveat`, `chunk_steps`, `q0`, `qd0` — must be this call's, or
@@ -406,9 +406,9 @@ def simulate_to_disk(
         raise ValueError(f"saveat must be a tlismni_jax.SaveAt; got {type(saveat).__name__}.")
     if not (isinstance(chunk_steps, int) and chunk_steps >= 1):
         raise ValueError(f"chunk_steps must be an integer >= 1; got {chunk_steps!r}.")
-    if not saveat.t1_only and chunk_steps % saveat.every:
-        raise ValueError(f"chunk_steps ({chunk_steps}) must be a multiple of saveat.every "
-                         f"({saveat.every}), so that chunks save the rows an unchunked run "
+    if not saveat.ends_only and chunk_steps % saveat.interval:
+        raise ValueError(f"chunk_steps ({chunk_steps}) must be a multiple of saveat.interval "
+                         f"({saveat.interval}), so that chunks save the rows an unchunked run "
                          "saves.")  # fmt: skip
     if not is_concrete(model, q0, qd0):
         raise ValueError("simulate_to_disk writes files as it goes: call it outside "
@@ -473,7 +473,7 @@ def simulate_to_disk(
     manifest["metadata"] = metadata  # written with the next chunk's manifest
     from tqdm.auto import tqdm
 
-    every = n_steps if saveat.t1_only else saveat.every
+    every = n_steps if saveat.ends_only else saveat.interval
     # Ready for the chunks (modified Newton's kept matrix): every chunk's program then takes
     # a state of one structure, the one each chunk hands to the next.
     state = prepared_state(model, solver, state)
@@ -484,9 +484,9 @@ def simulate_to_disk(
             first = i * chunk_steps
             n = min(chunk_steps, n_steps - first)
             final = first + n == n_steps
-            at = SaveAt(t0=False, every=n if saveat.t1_only else min(every, n))
+            at = SaveAt(t0=False, steps=n if saveat.ends_only else min(every, n))
             piece = _integrate(model, solver, state, dt, last_dt if final else dt, n, at)
-            if saveat.t1_only and not final:
+            if saveat.ends_only and not final:
                 piece = _keep_saved(piece, 0)
             arrays = {k: np.asarray(getattr(piece, k)) for k in _SAVED + _PER_STEP}
             if i == 0 and saveat.t0:
@@ -495,7 +495,8 @@ def simulate_to_disk(
             failed = bool(piece.result != RESULTS.successful)
             step = int(piece.failed_step) + first if failed else -1
             arrays.update(result=np.asarray(piece.result._value), failed_step=np.asarray(step),
-                          t_fail=np.asarray(piece.t_fail), first_step=np.asarray(first))
+                          t_fail=np.asarray(np.where(failed, piece.t_final, np.nan)),
+                          first_step=np.asarray(first))  # fmt: skip
             end = {k: np.asarray(getattr(piece.final_state, k)) for k in _state_fields()}
             arrays.update({f"state.{k}": v for k, v in end.items()})
             data = _npz_bytes(arrays)
@@ -508,7 +509,7 @@ def simulate_to_disk(
                 r = getattr(piece, "failure_residual", None)
                 manifest.update(result=int(piece.result._value),
                                 result_message=RESULTS[piece.result], failed_step=step,
-                                t_fail=float(piece.t_fail),
+                                t_fail=float(piece.t_final),
                                 failure_residual=None if r is None else float(r))  # fmt: skip
             _write_manifest(directory, manifest)
             state = piece.final_state
@@ -517,20 +518,19 @@ def simulate_to_disk(
     if manifest["state"] is not None:
         state = _state_with(state0, {k: _decode(v) for k, v in manifest["state"].items()})
     data = _assemble(manifest, _verified_chunks(directory, manifest, strict=True)[0])
-    fields = {f.name: f for f in dataclasses.fields(Solution)}
-    extra = {}
-    if "failure_residual" in fields:  # the failed step's residual, where Solution records it
-        r = manifest.get("failure_residual")
-        extra["failure_residual"] = jnp.asarray(np.nan if r is None else r, data["t_fail"].dtype)
+    r = manifest.get("failure_residual")
+    residual = jnp.asarray(np.nan if r is None else r, data["ts"].dtype)
+    per_step = tuple(jnp.asarray(data[k]) for k in _PER_STEP)
     sol = Solution(
-        **{k: jnp.asarray(data[k]) for k in _SAVED + _PER_STEP},
+        **{k: jnp.asarray(data[k]) for k in _SAVED},
         result=_result_item(manifest["result"]),
-        failed_step=jnp.asarray(manifest["failed_step"]),
-        t_fail=jnp.asarray(data["t_fail"]),
+        t_final=state.t,
+        stats=per_step_stats(*per_step, jnp.asarray(manifest["failed_step"])),
         final_state=state,
-        **extra,
+        **dict(zip(_PER_STEP, per_step)),
+        failure_residual=residual,
     )
     if throw and manifest["result"] != 0:
-        raise_if_failed(sol, manifest["failed_step"], manifest["t_fail"], *extra.values())
+        raise_if_failed(sol, manifest["failed_step"], manifest["t_fail"], residual)
     return sol
 

@@ -20,14 +20,14 @@ import diffrax
 import equinox as eqx
 import numpy as np
 
-from ._adaptive import simulate_adaptive
-from ._baselines.adams import simulate_adams
-from ._baselines.diffrax_ode import simulate_diffrax
+from ._adaptive import run_adaptive
+from ._baselines.adams import run_adams
+from ._baselines.diffrax_ode import run_ode
 from ._integrator.newmark import AbstractNewmarkFamily
 from ._integrator.tlismni import TLISMNI, default_solver
 from ._misc import is_concrete
 from ._saveat import SaveAt
-from ._simulate import check_model_and_solver, check_real_scalar, simulate_fixed_step
+from ._simulate import check_model_and_solver, check_real_scalar, run_fixed_step
 
 CALL = "simulate(model, solver, t0, t1, dt0)"
 
@@ -152,9 +152,9 @@ def simulate(
     - `q0`, `qd0`: initial coordinates and velocities, overriding the model's; they are made
       consistent with the constraints at t0 first.
 
-    **Returns:** the solution: `ts`, `q`, `qd`, `qdd`, `lam` at the saved times, `result`,
-    `succeeded` and `stats` (steps, rejections, iterations, force evaluations,
-    repartitions), with the solver's own extras.
+    **Returns:** a [`Solution`][]: `ts`, `q`, `qd`, `qdd`, `lam` at the saved times,
+    `result` (`succeeded`), `t_final` and `stats` (steps, rejections, iterations, force
+    evaluations, repartitions), with the per-step records the run keeps.
     """
     check_model_and_solver(CALL, model, None if not isinstance(solver, TLISMNI) else solver)
     solver = default_solver() if solver is None else solver
@@ -183,7 +183,7 @@ def simulate(
 
     if isinstance(solver, ODE):
         ts = _save_times(saveat, t0, t1, constant=False) if is_concrete(t0, t1) else None
-        return simulate_diffrax(model, solver.solver, t0, t1, dt0, ts=ts,
+        return run_ode(model, solver.solver, t0, t1, dt0, ts=ts,
                                 stepsize_controller=controller, adjoint=adjoint,
                                 max_steps=steps_cap, tlismni=solver.tlismni,
                                 progress_meter=progress_meter, **init)  # fmt: skip
@@ -191,21 +191,21 @@ def simulate(
     if isinstance(solver, Adams):
         if constant:
             ts = _grid_times(saveat, t0, t1, dt0)
-            return simulate_adams(model, t0, t1, dt0, ts=ts, order=solver.order,
+            return run_adams(model, t0, t1, dt0, ts=ts, order=solver.order,
                                   max_steps=steps_cap, tlismni=solver.tlismni, **init)
         ts = _save_times(saveat, t0, t1, constant=False)
-        return simulate_adams(model, t0, t1, dt0, ts=ts, rtol=controller.rtol,
+        return run_adams(model, t0, t1, dt0, ts=ts, rtol=controller.rtol,
                               atol=controller.atol, max_order=solver.max_order,
                               max_steps=steps_cap, tlismni=solver.tlismni, **init)
     if constant:
         checkpoint = _checkpoint_every(adjoint, t0, t1, dt0)
         grid, rows = _fixed_step_rows(saveat, t0, t1, dt0)
-        sol = simulate_fixed_step(model, solver, t0, t1, dt0, saveat=grid, progress=progress,
+        sol = run_fixed_step(model, solver, t0, t1, dt0, saveat=grid, progress=progress,
                                   checkpoint=checkpoint, **init)  # fmt: skip
         return sol if rows is None else _rows(sol, rows)
     ts = _save_times(saveat, t0, t1, constant=False)
     keep = None if saveat.t1 or float(t1) in ts else np.arange(len(ts))  # it saves t1 too
-    sol = simulate_adaptive(model, solver, t0, t1, rtol=controller.rtol, atol=controller.atol,
+    sol = run_adaptive(model, solver, t0, t1, rtol=controller.rtol, atol=controller.atol,
                             ts=ts if keep is None else np.append(ts, float(t1)), dt0=dt0,
                             dt_min=controller.dtmin, max_steps=steps_cap, **init)  # fmt: skip
     return sol if keep is None else _rows(sol, keep)
@@ -231,8 +231,8 @@ def _fixed_step_rows(saveat: SaveAt, t0, t1, dt0):
     t0f, t1f, h = float(t0), float(t1), float(dt0)
     n = max(1, math.ceil((t1f - t0f) / h - 1e-9))
     if saveat.ts is None:
-        k = saveat.every
-        idx = ([0] if saveat.t0 else []) + ([] if saveat.t1_only else list(range(k, n, k)))
+        k = saveat.interval
+        idx = ([0] if saveat.t0 else []) + ([] if saveat.ends_only else list(range(k, n, k)))
     else:
         ts = _save_times(saveat, t0, t1, constant=True)
         grid = np.append(t0f + h * np.arange(n), t1f)
@@ -281,8 +281,8 @@ def _grid_times(saveat: SaveAt, t0, t1, dt0):
     if saveat.ts is not None:
         return _save_times(saveat, t0, t1, constant=True)
     n = max(1, round((float(t1) - float(t0)) / float(dt0)))
-    every = saveat.every
-    idx = [] if saveat.t1_only else list(range(every, n + 1, every))
+    every = saveat.interval
+    idx = [] if saveat.ends_only else list(range(every, n + 1, every))
     if saveat.t0:
         idx.insert(0, 0)
     if saveat.t1 and (not idx or idx[-1] != n):

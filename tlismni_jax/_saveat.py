@@ -24,15 +24,6 @@ class SaveAt(eqx.Module):
     ts: np.ndarray | None = eqx.field(default=None, static=False)
     steps: bool | int | None = eqx.field(default=None, static=True)
 
-    def __init__(self, t0=True, t1=True, ts=None, steps=None, *, every=None, t1_only=None):
-        # `every=` and `t1_only=` are the earlier spellings of `steps=`, accepted while callers
-        # move over.
-        if every is not None:
-            steps = every
-        if t1_only:
-            steps = False
-        self.t0, self.t1, self.ts, self.steps = t0, t1, ts, steps
-
     def __check_init__(self):
         s = self.steps
         if not (s is None or isinstance(s, bool) or (isinstance(s, (int, np.integer))
@@ -46,11 +37,11 @@ class SaveAt(eqx.Module):
                              f"{np.shape(self.ts)}.")  # fmt: skip
 
     @property
-    def every(self) -> int:
+    def interval(self) -> int:
         """The constant-step grid's save interval in steps (1 when saving every step)."""
         return 1 if self.steps in (None, True, False) else int(self.steps)
 
     @property
-    def t1_only(self) -> bool:
+    def ends_only(self) -> bool:
         """No intermediate steps saved: t0 (if asked) and t1 only."""
         return self.steps is False

@@ -1,6 +1,6 @@
 """`simulate`: the driver, in the spirit of diffrax's `diffeqsolve`.
 
-The time loop is a `lax.scan` (nested: chunks of `SaveAt.every` steps) inside one
+The time loop is a `lax.scan` (nested: chunks of `SaveAt.interval` steps) inside one
 `eqx.filter_jit`; each step is `solver.step`, whose loops are `lax.while_loop`s. Failure of a
 step freezes the state, is recorded with its step index and time, and at the top becomes one
 clear error (`throw=True`) or is returned with the partial solution (`throw=False`).
@@ -20,7 +20,7 @@ from ._integrator.tlismni import TLISMNI, State, StepStats, default_solver
 from ._misc import is_concrete
 from ._results import RESULTS
 from ._saveat import SaveAt
-from ._solution import Solution
+from ._solution import Solution, per_step_stats
 
 
 class SimulationError(RuntimeError):
@@ -63,6 +63,31 @@ def check_real_scalar(name, v):
             return
     raise ValueError(f"{name} must be a real number (e.g. {name}=1e-3, not a string); got "
                      f"{v!r} of type {type(v).__name__}.")  # fmt: skip
+
+
+def check_save_times(t0, t1, ts):
+    """Save times `ts` in [t0, t1], non-decreasing (default `[t1]`), as NumPy while concrete
+    (the jitted solves trace NumPy arrays too: no eager dispatch)."""
+    if is_concrete(t0, t1):
+        for name, v in (("t0", t0), ("t1", t1)):
+            if np.ndim(v) != 0 or not np.isfinite(float(v)):
+                raise ValueError(f"{name} must be a finite scalar; got {v!r}.")
+        if float(t1) <= float(t0):
+            raise ValueError(f"t1 must be > t0; got t0={float(t0)}, t1={float(t1)}.")
+    xp = np if is_concrete(t1, ts) else jnp
+    ts = xp.reshape(xp.asarray(t1), (1,)) if ts is None else xp.asarray(ts)
+    if ts.ndim != 1 or ts.shape[0] == 0:
+        raise ValueError(f"ts must be a non-empty 1-D array of times; got shape {ts.shape}.")
+    if is_concrete(t0, t1, ts):
+        a = np.asarray(ts, dtype=float)
+        if not np.all(np.isfinite(a)):
+            raise ValueError("ts must be finite.")
+        if np.any(np.diff(a) < 0):
+            raise ValueError("ts must be non-decreasing (sort the save times).")
+        if a[0] < float(t0) or a[-1] > float(t1):
+            raise ValueError(f"ts must lie in [t0, t1] = [{float(t0)}, {float(t1)}]; got "
+                             f"[{a[0]}, {a[-1]}]. Widen [t0, t1] or drop those times.")  # fmt: skip
+    return ts
 
 
 def check_model_and_solver(call, model, solver=None, *, scene=False):
@@ -205,7 +230,6 @@ class _Carry(eqx.Module):
     state: State
     result: RESULTS
     failed_step: jax.Array
-    t_fail: jax.Array
     residual: jax.Array
     i: jax.Array
 
@@ -243,7 +267,6 @@ def _step(model, solver, t0, dt, last_dt, n_steps, carry: _Carry):
         state=state,
         result=result,
         failed_step=jnp.where(failed_now, carry.i, carry.failed_step),
-        t_fail=jnp.where(failed_now, carry.state.t, carry.t_fail),
         residual=jnp.where(failed_now, _failure_residual(stats), carry.residual),
         i=carry.i + 1,
     )
@@ -286,11 +309,11 @@ def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
     nan = jnp.array(jnp.nan, dtype)
     model = model.precompute()  # outside the time loop (`Model.precompute`)
     state0 = solver.prepare(model, state0)
-    carry = _Carry(state0, RESULTS.successful, jnp.array(-1), nan, nan, jnp.array(0))
+    carry = _Carry(state0, RESULTS.successful, jnp.array(-1), nan, jnp.array(0))
     dt, last_dt = jnp.asarray(dt, dtype), jnp.asarray(last_dt, dtype)
     step = lambda c, _: _step(model, solver, state0.t, dt, last_dt, n_steps, c)  # noqa: E731
 
-    k = n_steps if saveat.t1_only else min(saveat.every, n_steps)
+    k = n_steps if saveat.ends_only else min(saveat.interval, n_steps)
     n_chunks, rem = divmod(n_steps, k)
     # Checkpoint segments: inside a save chunk when chunks are long, else whole chunks.
     inner = checkpoint if checkpoint is not None and checkpoint < k else None
@@ -310,10 +333,11 @@ def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
     if saveat.t0:
         parts.insert(0, jax.tree.map(lambda x: x[None], _snapshot(state0)))
     ts, q, qd, qdd, lam = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
-    return Solution(ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, outer_iterations=stats[0],
-                    inner_iterations=stats[1], repartitioned=stats[2], result=carry.result,
-                    failed_step=carry.failed_step, t_fail=carry.t_fail,
-                    final_state=carry.state, failure_residual=carry.residual)  # fmt: skip
+    return Solution(ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, result=carry.result,
+                    t_final=carry.state.t, stats=per_step_stats(*stats, carry.failed_step),
+                    final_state=carry.state, outer_iterations=stats[0],
+                    inner_iterations=stats[1], repartitioned=stats[2],
+                    failure_residual=carry.residual)  # fmt: skip
 
 
 def initial_state(model, solver, t0, q0, qd0):
@@ -341,7 +365,7 @@ def prepared_state(model, solver, state):
 # ---- public entry point -----------------------------------------------------------------------
 
 
-def simulate_fixed_step(
+def run_fixed_step(
     model,
     solver: TLISMNI | None = None,
     t0=0.0,
@@ -367,7 +391,7 @@ def simulate_fixed_step(
     - `q0`, `qd0`: initial coordinates and velocities, overriding the model's; they are made
       consistent with the constraints at t0 first.
     - `throw`: raise [`SimulationError`][] if a step fails; with `False`, return the partial
-      solution with `sol.result`, `sol.failed_step` and `sol.t_fail` set.
+      solution with `sol.result`, `sol.failed_step` and `sol.t_final` set.
     - `progress`: show a progress bar (tqdm). The run is then split into about 20 compiled
       chunks of equal length (one compilation, two with a shorter last chunk); the result is
       identical to an unsplit run. Needs concrete inputs (not under jit/vmap).
@@ -400,7 +424,7 @@ def simulate_fixed_step(
     else:
         sol = _integrate(model, solver, state0, dt, last_dt, n_steps, saveat, checkpoint)
     if throw:
-        return raise_if_failed(sol, sol.failed_step, sol.t_fail, sol.failure_residual)
+        return raise_if_failed(sol, sol.failed_step, sol.t_final, sol.failure_residual)
     return sol
 
 
@@ -421,18 +445,16 @@ def _integrate_with_progress(model, solver, state0, dt, last_dt, n_steps, saveat
     """The same time loop in chunks, with a progress bar between them."""
     from tqdm.auto import tqdm
 
-    every = n_steps if saveat.t1_only else min(saveat.every, n_steps)
+    every = n_steps if saveat.ends_only else min(saveat.interval, n_steps)
     chunk = every * math.ceil(math.ceil(n_steps / n_chunks) / every)
     pieces, state, done = [], state0, 0
     with tqdm(total=n_steps, unit="step", desc="simulate") as bar:
         while done < n_steps:
             n = min(chunk, n_steps - done)
             final = done + n == n_steps
-            at = SaveAt(t0=False, every=n if saveat.t1_only else min(every, n))
+            at = SaveAt(t0=False, steps=n if saveat.ends_only else min(every, n))
             piece = _integrate(model, solver, state, dt, last_dt if final else dt, n, at)
-            offset = jnp.where(piece.failed_step >= 0, piece.failed_step + done, -1)
-            piece = eqx.tree_at(lambda s: s.failed_step, piece, offset)
-            if saveat.t1_only and not final:
+            if saveat.ends_only and not final:
                 piece = _keep_saved(piece, 0)  # t1_only: nothing saved mid-run
             pieces.append(piece)
             state, done = piece.final_state, done + n
@@ -456,14 +478,16 @@ def _keep_saved(sol, k):
 
 
 def _concatenate(pieces):
+    """One solution from consecutive chunks (a run stops at its first failed chunk)."""
     cat = lambda name: jnp.concatenate([getattr(p, name) for p in pieces])  # noqa: E731
     last = pieces[-1]
-    failed = [p for p in pieces if p.result != RESULTS.successful]
-    first = failed[0] if failed else last
+    done = sum(p.outer_iterations.shape[-1] for p in pieces[:-1])
+    failed_step = jnp.where(last.succeeded, -1, done + last.failed_step)
+    per_step = cat("outer_iterations"), cat("inner_iterations"), cat("repartitioned")
     return Solution(
         ts=cat("ts"), q=cat("q"), qd=cat("qd"), qdd=cat("qdd"), lam=cat("lam"),
-        outer_iterations=cat("outer_iterations"), inner_iterations=cat("inner_iterations"),
-        repartitioned=cat("repartitioned"), result=first.result,
-        failed_step=first.failed_step, t_fail=first.t_fail, final_state=last.final_state,
-        failure_residual=first.failure_residual,
+        result=last.result, t_final=last.t_final,
+        stats=per_step_stats(*per_step, failed_step), final_state=last.final_state,
+        outer_iterations=per_step[0], inner_iterations=per_step[1],
+        repartitioned=per_step[2], failure_residual=last.failure_residual,
     )  # fmt: skip

@@ -48,13 +48,13 @@ class SweepSolution(eqx.Module):
     leading batch axis of size B (`q` is `(B, S, n)`, `result` holds B codes, ...).
 
     **Fields:** `solution`: one batched `Solution`, whose fields `ts`, `q`, `qd`, `qdd`,
-    `lam`, `outer_iterations`, `inner_iterations`, `repartitioned`, `result`,
-    `failed_step`, `t_fail`, `final_state` are also attributes of the sweep solution;
+    `lam`, `outer_iterations`, `inner_iterations`, `repartitioned`, `result`, `t_final`,
+    `stats`, `failed_step`, `final_state` are also attributes of the sweep solution;
     `models`: the members' models, one batched `Model` (for post-processing under
     `jax.vmap`, e.g. `jax.vmap(tj.midpoint_deflection)(sol.models, sol.q)`); `params`: the
     swept parameters, `{name: (B, ...)}` (empty when only `q0`/`qd0` varied). A member
     whose initialization failed (`RESULTS.inconsistent_initial_state` or `rank_deficient`)
-    has `failed_step = -1`, `t_fail = t0` and NaN trajectories.
+    has `failed_step = 0`, `t_final = t0` and NaN trajectories.
 
     **Methods:** `member(i)` (one member's `Solution`), `member_model(i)` (its `Model`),
     `succeeded` (a `(B,)` mask), `failures()`, `summary()`, `raise_if_failed()`.
@@ -74,7 +74,8 @@ class SweepSolution(eqx.Module):
     repartitioned = property(lambda self: self.solution.repartitioned)
     result = property(lambda self: self.solution.result)
     failed_step = property(lambda self: self.solution.failed_step)
-    t_fail = property(lambda self: self.solution.t_fail)
+    t_final = property(lambda self: self.solution.t_final)
+    stats = property(lambda self: self.solution.stats)
     final_state = property(lambda self: self.solution.final_state)
 
     @property
@@ -83,10 +84,6 @@ class SweepSolution(eqx.Module):
 
     def __len__(self) -> int:
         return self.batch_size
-
-    @property
-    def n_steps(self) -> int:
-        return int(self.outer_iterations.shape[-1])
 
     @property
     def succeeded(self) -> Bool[Array, " B"]:
@@ -109,10 +106,11 @@ class SweepSolution(eqx.Module):
         return jax.tree.map(lambda x: x[i], self.models)
 
     def failures(self) -> list[tuple[int, RESULTS, int, float]]:
-        """`(index, result, failed_step, t_fail)` of every failed member (concrete only)."""
+        """`(index, result, failed_step, t_final)` of every failed member (concrete only):
+        the failed step's index and start time (0 and t0 for a failed initialization)."""
         codes = np.asarray(self.result._value)
         ok = codes == np.asarray(RESULTS.successful._value)
-        steps, ts = np.asarray(self.failed_step), np.asarray(self.t_fail)
+        steps, ts = np.asarray(self.failed_step), np.asarray(self.t_final)
         return [(int(i), jax.tree.map(lambda x: x[i], self.result), int(steps[i]), float(ts[i]))
                 for i in np.nonzero(~ok)[0]]  # fmt: skip
 
@@ -132,7 +130,8 @@ class SweepSolution(eqx.Module):
         lines = [f"sweep of {B} member{'s' * (B != 1)}: {B - len(failed)} succeeded, "
                  f"{len(failed)} failed"]  # fmt: skip
         for i, result, step, t in failed[:max_listed]:
-            where = "at initialization" if step < 0 else f"step {step}, from t = {t:.6g} s"
+            where = ("at initialization" if result in _INIT_FAILURES
+                     else f"step {step}, from t = {t:.6g} s")  # fmt: skip
             lines.append(f"  {self._label(i)}: {RESULTS[result]} ({where})")
         if len(failed) > max_listed:
             lines.append(f"  ... and {len(failed) - max_listed} more (sol.failures() lists all)")
@@ -144,6 +143,8 @@ class SweepSolution(eqx.Module):
             raise SweepError(self)
         return self
 
+
+_INIT_FAILURES = (RESULTS.inconsistent_initial_state, RESULTS.rank_deficient)
 
 # ---- input handling ---------------------------------------------------------------------------
 
@@ -222,13 +223,13 @@ def _member(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, p, q0, qd0):
     sol = _integrate(model, solver, state0, dt, last_dt, n_steps, saveat)
     init_ok = init_result == RESULTS.successful
     nan = lambda x: jnp.where(init_ok, x, jnp.nan)  # noqa: E731
+    stats = dict(sol.stats, num_steps=jnp.where(init_ok, sol.stats["num_steps"], 0))
     return model, eqx.tree_at(
-        lambda s: (s.ts, s.q, s.qd, s.qdd, s.lam, s.result, s.failed_step, s.t_fail),
+        lambda s: (s.ts, s.q, s.qd, s.qdd, s.lam, s.result, s.t_final, s.stats),
         sol,
         (nan(sol.ts), nan(sol.q), nan(sol.qd), nan(sol.qdd), nan(sol.lam),
          RESULTS.where(init_ok, sol.result, init_result),
-         jnp.where(init_ok, sol.failed_step, -1),
-         jnp.where(init_ok, sol.t_fail, jnp.asarray(t0, sol.t_fail.dtype))),
+         jnp.where(init_ok, sol.t_final, jnp.asarray(t0, sol.t_final.dtype)), stats),
     )  # fmt: skip
 
 

@@ -5,7 +5,7 @@ partitioning (section 4, step 1) reduces eqs. 1–2 to the ODE of the independen
 
     y = [q_i, q̇_i],   y' = f(t, y) = [q̇_i, q̈_i(t, q_i, q̇_i)],
 
-and every evaluation of f is one call of `diffrax_ode._complete`: the inner Newton loop (eq. 9,
+and every evaluation of f is one call of `reduced.complete`: the inner Newton loop (eq. 9,
 `steps.inner_loop`) for q_d, the velocity solve (eq. 10) for q̇_d, and eq. 5 for q̈ and λ —
 one force evaluation each. The dependent parts are never integrated: the full q, q̇ of the
 latest evaluation are only the Newton starting guess of the next. At the saved times the state
@@ -103,70 +103,21 @@ from .._integrator import partition
 from .._integrator.tlismni import TLISMNI, default_solver
 from .._misc import is_concrete
 from .._results import RESULTS
+from .._solution import Solution
 from .._simulate import (
     check_init_result,
     check_model_and_solver,
+    check_save_times,
     check_values,
     initial_state,
     raise_if_failed,
 )
 from .._system import kinematics as kin
-from .diffrax_ode import _check_times, _complete
+from .reduced import complete
 
 _MAX_ORDER = 12
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)  # exact for the degree ≤ 13 integrands
 _GL_X, _GL_W = 0.5 * (_GL_X + 1.0), 0.5 * _GL_W  # on [0, 1]
-
-
-class AdamsSolution(eqx.Module):
-    """A trajectory from `simulate_adams`.
-
-    **Fields:**
-
-    - `ts`: saved times, `(S,)`.
-    - `q`, `qd`, `qdd`: coordinates, velocities and accelerations at `ts`, `(S, n)`, with the
-      dependent parts solved from the constraints (eqs. 9, 10 and 5). NaN at the times a
-      failed run did not reach.
-    - `lam`: Lagrange multipliers at `ts`, `(S, m)`.
-    - `num_steps`: accepted steps (fixed mode: all steps, the start-up block included).
-    - `num_rejected_steps`: rejected step attempts (always 0 in fixed mode).
-    - `num_force_evaluations`: evaluations of f (each one eq.-9 Newton solve, eq. 10 and
-      eq. 5), the initial one at t0 included, the completions at `ts` not. Fixed mode:
-      1 + k(k−1) + 2 (n_steps − k + 1), the count of a run that completes.
-    - `order`: the order in use at the end (fixed mode: `order`).
-    - `num_repartitions`: changes of the partition (the `repartition` policy of `tlismni`).
-    - `t_final`: the time the integration reached (t1 unless it stopped early).
-    - `result`: a [`RESULTS`][] code (`successful`, `inner_max_iterations`, `nonfinite`,
-      `max_steps_reached`, or `singular_partition` where a fixed partition degrades).
-
-    The fields `ts`, `q`, `qd`, `qdd` are those of a [`Solution`][], so `tj.beam_position`,
-    `tj.energies` and `tj.constraint_residuals` take an `AdamsSolution` too.
-    """
-
-    ts: Float[Array, " S"]
-    q: Float[Array, "S n"]
-    qd: Float[Array, "S n"]
-    qdd: Float[Array, "S n"]
-    lam: Float[Array, "S m"]
-    num_steps: Int[Array, ""]
-    num_rejected_steps: Int[Array, ""]
-    num_force_evaluations: Int[Array, ""]
-    order: Int[Array, ""]
-    t_final: Float[Array, ""]
-    result: RESULTS
-    num_repartitions: Int[Array, ""]
-
-    @property
-    def succeeded(self) -> Bool[Array, ""]:
-        """Whether the run reached t1 without a failure (`result == RESULTS.successful`)."""
-        return self.result == RESULTS.successful
-
-    @property
-    def stats(self) -> dict:
-        """The run's counts (`Solution.stats`' keys where they apply)."""
-        return dict(num_steps=self.num_steps, num_rejected_steps=self.num_rejected_steps,
-                    num_force_evaluations=self.num_force_evaluations,
-                    num_repartitions=self.num_repartitions)  # fmt: skip
 
 
 # ---- the quadrature coefficients -------------------------------------------------------------
@@ -196,7 +147,7 @@ def _evaluate_full(model, tl, t, y, q, qd, dep, ind):
     ni = ind.shape[0]
     q = q.at[ind].set(y[:ni], unique_indices=True)
     qd = qd.at[ind].set(y[ni:], unique_indices=True)
-    q, qd, qdd, lam, Cq, ok = _complete(model, tl, t, q, qd, dep, ind)
+    q, qd, qdd, lam, Cq, ok = complete(model, tl, t, q, qd, dep, ind)
     f = jnp.concatenate([qd[ind], qdd[ind]])
     finite = jnp.all(jnp.isfinite(f)) & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
     code = RESULTS.where(ok, RESULTS.successful, RESULTS.inner_max_iterations)
@@ -219,12 +170,12 @@ def _finish(model, tl, ts, buf_q, buf_qd, dep, ind):
     configuration is already complete), NaN where nothing was saved. Each in the partition
     full pivoting gives there: the one at t0 may be singular at a later saved time."""
 
-    def complete(t, q, qd):
+    def complete_at(t, q, qd):
         d, i = (dep, ind) if partition.is_fixed(model) else partition.choose(
             kin.constraint_jacobian(model, q, t))[:2]
-        return _complete(model, tl, t, q, qd, d, i)
+        return complete(model, tl, t, q, qd, d, i)
 
-    q, qd, qdd, lam, _, _ = jax.vmap(complete)(ts, buf_q, buf_qd)
+    q, qd, qdd, lam, _, _ = jax.vmap(complete_at)(ts, buf_q, buf_qd)
     saved = jnp.all(jnp.isfinite(buf_q), axis=1)[:, None]
     nan = jnp.array(jnp.nan, q.dtype)
     return (jnp.where(saved, q, nan), jnp.where(saved, qd, nan), jnp.where(saved, qdd, nan),
@@ -359,12 +310,12 @@ def _solve_fixed(model, tl, state0, h, n_steps: int, k: int, ts, save_index):
 
     carry, _ = lax.scan(step, carry, jnp.arange(k - 1, n_steps))
     q, qd, qdd, lam = _finish(model, tl, ts, carry.buf_q, carry.buf_qd, dep, ind)
-    return AdamsSolution(
-        ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, num_steps=carry.num_steps,
-        num_rejected_steps=i32(0), order=i32(k), t_final=carry.t_final, result=carry.result,
-        num_force_evaluations=i32(1 + k * (k - 1) + 2 * (n_steps - (k - 1))),
-        num_repartitions=carry.num_repartitions,
-    )  # fmt: skip
+    # A completed run's evaluations: the start-up block's k(k − 1), then two per step (PECE).
+    stats = dict(num_steps=carry.num_steps, num_rejected_steps=i32(0),
+                 num_force_evaluations=i32(1 + k * (k - 1) + 2 * (n_steps - (k - 1))),
+                 num_repartitions=carry.num_repartitions, order=i32(k))  # fmt: skip
+    return Solution(ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, result=carry.result,
+                    t_final=carry.t_final, stats=stats)
 
 
 # ---- variable step, variable order ------------------------------------------------------------
@@ -607,11 +558,10 @@ def _solve_adaptive(model, tl, state0, t1, h0, rtol, atol, K: int, max_steps: in
     c = lax.while_loop(cond, body, c0)
     result = RESULTS.where((c.t < t1) & (c.result == ok), RESULTS.max_steps_reached,
                            c.result)  # fmt: skip
-    return AdamsSolution(
-        ts=ts, q=c.buf_q, qd=c.buf_qd, qdd=c.buf_qdd, lam=c.buf_lam, num_steps=c.num_steps,
-        num_rejected_steps=c.num_rejected, num_force_evaluations=c.nfe, order=c.k,
-        t_final=c.t, result=result, num_repartitions=c.num_repartitions,
-    )  # fmt: skip
+    stats = dict(num_steps=c.num_steps, num_rejected_steps=c.num_rejected,
+                 num_force_evaluations=c.nfe, num_repartitions=c.num_repartitions, order=c.k)
+    return Solution(ts=ts, q=c.buf_q, qd=c.buf_qd, qdd=c.buf_qdd, lam=c.buf_lam,
+                    result=result, t_final=c.t, stats=stats)
 
 
 # ---- public entry point -----------------------------------------------------------------------
@@ -630,7 +580,7 @@ def _check_tolerance(name, v):
             raise ValueError(f"{name} must be a finite scalar >= 0; got {v!r}.")
 
 
-def simulate_adams(
+def run_adams(
     model,
     t0=0.0,
     t1=1.0,
@@ -646,7 +596,7 @@ def simulate_adams(
     qd0=None,
     throw: bool = True,
     tlismni: TLISMNI | None = None,
-) -> AdamsSolution:
+) -> Solution:
     """Integrate a multibody model with an explicit Adams predictor–corrector (PECE) on the
     independent coordinates (the module docstring gives the formulation).
 
@@ -674,9 +624,11 @@ def simulate_adams(
       module docstring: **Re-partitioning**), and whose inner loop (`inner_tol`,
       `max_inner_iterations`) solves eq. 9; default `TLISMNI()`.
 
-    **Returns:** an [`AdamsSolution`][].
+    **Returns:** a [`Solution`][]; `stats` counts the force evaluations (each one eq.-9
+    Newton solve, eq. 10 and eq. 5; the initial one included, the completions at `ts` not)
+    and holds `order`, the order in use at the end.
     """
-    check_model_and_solver("simulate_adams(model, t0, t1, dt, ...)", model)
+    check_model_and_solver("simulate(model, Adams(), t0, t1, dt0)", model)
     tl = default_solver() if tlismni is None else tlismni
     if not isinstance(tl, TLISMNI):
         raise ValueError(f"tlismni must be a tlismni_jax.TLISMNI; got {type(tl).__name__}.")
@@ -691,7 +643,7 @@ def simulate_adams(
     max_order = _check_order("max_order", max_order)
     if not (isinstance(max_steps, (int, np.integer)) and max_steps >= 1):
         raise ValueError(f"max_steps must be an integer >= 1; got {max_steps!r}.")
-    ts = _check_times(t0, t1, ts)
+    ts = check_save_times(t0, t1, ts)
     model = check_values(model, q0, qd0)
     dtype = model.dtype
 
@@ -746,4 +698,4 @@ def simulate_adams(
         sol = _solve_fixed(model, tl, state0, jnp.asarray(h, dtype), n_steps, order, ts_grid,
                            jnp.asarray(idx, jnp.int32))  # fmt: skip
 
-    return raise_if_failed(sol, sol.num_steps, sol.t_final) if throw else sol
+    return raise_if_failed(sol, sol.failed_step, sol.t_final) if throw else sol

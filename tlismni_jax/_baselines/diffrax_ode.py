@@ -28,7 +28,7 @@ right-hand side: by default the one full pivoting gives at y's configuration. On
 constraint manifold the vector field is the same in every partition, so a change needs no
 hand-over; the 3-D pendulum's Euler parameters need it twice per period. With
 `repartition=Fixed()` an event stops the run where the fixed block degrades
-(`RESULTS.singular_partition`). `DiffraxSolution.rcond` reports the conditioning of the
+(`RESULTS.singular_partition`). `Solution.rcond` reports the conditioning of the
 dependent block at the saved times.
 """
 
@@ -40,9 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Bool, Float, Int
 
-from .._integrator import partition, steps
+from .._integrator import partition
 from .._integrator.tlismni import TLISMNI, default_solver
 from .._linalg import dense
 from .._misc import is_concrete
@@ -50,67 +49,14 @@ from .._results import RESULTS
 from .._simulate import (
     check_init_result,
     check_model_and_solver,
+    check_save_times,
     check_values,
     initial_state,
     raise_if_failed,
 )
+from .._solution import Solution
 from .._system import kinematics as kin
-
-
-class DiffraxSolution(eqx.Module):
-    """A trajectory from `simulate_diffrax`.
-
-    **Fields:**
-
-    - `ts`: saved times, `(S,)`.
-    - `q`, `qd`, `qdd`: coordinates, velocities and accelerations at `ts`, `(S, n)`, with the
-      dependent parts solved from the constraints (eqs. 9, 10 and 5).
-    - `lam`: Lagrange multipliers at `ts`, `(S, m)`. NaN at the times a failed run did not
-      reach.
-    - `rcond`: conditioning indicator of the dependent block C_qd in use at `ts`
-      (`dense.dependent_block_rcond`; ≈ 0 means the partition has become singular).
-    - `num_steps`, `num_accepted_steps`, `num_rejected_steps`: diffrax's step counts.
-    - `t_final`: the time the integration reached (t1 unless it stopped early).
-    - `result`: a [`RESULTS`][] code: diffrax's, or `singular_partition`.
-
-    The fields `ts`, `q`, `qd`, `qdd` are those of a [`Solution`][], so `tj.beam_position`,
-    `tj.energies` and `tj.constraint_residuals` take a `DiffraxSolution` too.
-    """
-
-    ts: Float[Array, " S"]
-    q: Float[Array, "S n"]
-    qd: Float[Array, "S n"]
-    qdd: Float[Array, "S n"]
-    lam: Float[Array, "S m"]
-    rcond: Float[Array, " S"]
-    num_steps: Int[Array, ""]
-    num_accepted_steps: Int[Array, ""]
-    num_rejected_steps: Int[Array, ""]
-    t_final: Float[Array, ""]
-    result: RESULTS
-
-    @property
-    def succeeded(self) -> Bool[Array, ""]:
-        """Whether the run reached t1 without a failure (`result == RESULTS.successful`)."""
-        return self.result == RESULTS.successful
-
-    @property
-    def stats(self) -> dict:
-        """The run's counts (`Solution.stats`' keys where they apply): diffrax's accepted and
-        rejected steps."""
-        return dict(num_steps=self.num_accepted_steps,
-                    num_rejected_steps=self.num_rejected_steps)  # fmt: skip
-
-
-def _complete(model, tl, t, q, qd, dep, ind):
-    """(q_i, q̇_i) from (q, q̇) → the full (q, q̇, q̈, λ) on the constraint manifold, and
-    whether the Newton solve of eq. 9 converged. q's dependent part is only the starting
-    guess of that solve (its derivative with respect to it is zero: `steps.inner_loop`)."""
-    q, Cq, _, ok = steps.inner_loop(tl, model, q, t, dep)
-    qd = steps.dependent_velocities(model, q, qd, t, Cq, dep, ind)
-    qdd, lam, _ = steps.solve_eq5(model, tl.linear_solver_for(model), 0.0, t, q, qd, Cq,
-                                  jnp.zeros_like(q))
-    return q, qd, qdd, lam, Cq, ok
+from .reduced import complete
 
 
 def _partition_at(model, tl, t, q, p0):
@@ -140,7 +86,7 @@ def _vector_field(treedef, static, tl):
         leaves, p0 = args
         model = eqx.combine(jax.tree_util.tree_unflatten(treedef, leaves), static)
         dep, ind = _partition_at(model, tl, t, y[0], p0)
-        q, qd, qdd, _, _, ok = _complete(model, tl, t, *y, dep, ind)
+        q, qd, qdd, _, _, ok = complete(model, tl, t, *y, dep, ind)
         nan = jnp.array(jnp.nan, q.dtype)
         return jnp.where(ok, qd, nan), jnp.where(ok, qdd, nan)
 
@@ -187,18 +133,17 @@ def _solve(model, tl, state0, solver, t0, t1, dt0, ts, stepsize_controller, adjo
 
     # The projected configuration at the saved times (the state there is only approximate
     # in its dependent part), each in the partition the policy gives there.
-    def complete(t, q, qd):
+    def complete_at(t, q, qd):
         dep, ind = _partition_at(model, tl, t, q, p0)
-        q, qd, qdd, lam, Cq, _ = _complete(model, tl, t, q, qd, dep, ind)
+        q, qd, qdd, lam, Cq, _ = complete(model, tl, t, q, qd, dep, ind)
         return q, qd, qdd, lam, dense.dependent_block_rcond(lax.stop_gradient(Cq)[:, dep])
 
-    q, qd, qdd, lam, rcond = jax.vmap(complete)(jnp.where(reached, ts, t0), *ys)
+    q, qd, qdd, lam, rcond = jax.vmap(complete_at)(jnp.where(reached, ts, t0), *ys)
     nan = lambda x: jnp.where(reached.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.nan)  # noqa: E731
-    return DiffraxSolution(
-        ts=ts, q=nan(q), qd=nan(qd), qdd=nan(qdd), lam=nan(lam), rcond=nan(rcond),
-        num_steps=sol.stats["num_steps"], num_accepted_steps=sol.stats["num_accepted_steps"],
-        num_rejected_steps=sol.stats["num_rejected_steps"], t_final=t_final, result=result,
-    )  # fmt: skip
+    stats = dict(num_steps=sol.stats["num_accepted_steps"],
+                 num_rejected_steps=sol.stats["num_rejected_steps"])  # diffrax's counts
+    return Solution(ts=ts, q=nan(q), qd=nan(qd), qdd=nan(qdd), lam=nan(lam), result=result,
+                    t_final=t_final, stats=stats, rcond=nan(rcond))
 
 
 def _ours(result):
@@ -212,31 +157,7 @@ def _ours(result):
     return out
 
 
-def _check_times(t0, t1, ts):
-    if is_concrete(t0, t1):
-        for name, v in (("t0", t0), ("t1", t1)):
-            if np.ndim(v) != 0 or not np.isfinite(float(v)):
-                raise ValueError(f"{name} must be a finite scalar; got {v!r}.")
-        if float(t1) <= float(t0):
-            raise ValueError(f"t1 must be > t0; got t0={float(t0)}, t1={float(t1)}.")
-    # NumPy while concrete (the jitted solve traces NumPy arrays too): no eager dispatch
-    xp = np if is_concrete(t1, ts) else jnp
-    ts = xp.reshape(xp.asarray(t1), (1,)) if ts is None else xp.asarray(ts)
-    if ts.ndim != 1 or ts.shape[0] == 0:
-        raise ValueError(f"ts must be a non-empty 1-D array of times; got shape {ts.shape}.")
-    if is_concrete(t0, t1, ts):
-        a = np.asarray(ts, dtype=float)
-        if not np.all(np.isfinite(a)):
-            raise ValueError("ts must be finite.")
-        if np.any(np.diff(a) < 0):
-            raise ValueError("ts must be non-decreasing (sort the save times).")
-        if a[0] < float(t0) or a[-1] > float(t1):
-            raise ValueError(f"ts must lie in [t0, t1] = [{float(t0)}, {float(t1)}]; got "
-                             f"[{a[0]}, {a[-1]}]. Widen [t0, t1] or drop those times.")  # fmt: skip
-    return ts
-
-
-def simulate_diffrax(
+def run_ode(
     model,
     solver: diffrax.AbstractSolver | None = None,
     t0=0.0,
@@ -252,7 +173,7 @@ def simulate_diffrax(
     throw: bool = True,
     tlismni: TLISMNI | None = None,
     progress_meter: diffrax.AbstractProgressMeter | None = None,
-) -> DiffraxSolution:
+) -> Solution:
     """Integrate a multibody model with a diffrax ODE solver on the independent coordinates
     (the module docstring gives the formulation).
 
@@ -278,7 +199,7 @@ def simulate_diffrax(
       partition at t0, whose `repartition` policy applies at each right-hand side, and whose
       inner loop (`inner_tol`, `max_inner_iterations`) solves eq. 9; default `TLISMNI()`.
 
-    **Returns:** a [`DiffraxSolution`][].
+    **Returns:** a [`Solution`][] (with `rcond`).
 
     The model and the initial state are passed to diffrax as `args` and `y0`, so `jax.grad`
     with respect to model parameters, `q0` and `qd0` works with either adjoint. A model without
@@ -286,7 +207,7 @@ def simulate_diffrax(
     `diffrax.diffeqsolve`, Python floats in `stepsize_controller` are compile-time constants:
     pass `rtol`/`atol` as JAX arrays to reuse one compilation across tolerances.
     """
-    call = "simulate_diffrax(model, solver, t0, t1, dt0, ...)"
+    call = "simulate(model, ODE(diffrax solver), t0, t1, dt0)"
     if isinstance(model, diffrax.AbstractSolver):
         raise ValueError(f"model and solver are swapped: call {call}, the Model first, then "
                          "the diffrax solver (e.g. diffrax.Tsit5()).")  # fmt: skip
@@ -304,7 +225,7 @@ def simulate_diffrax(
     progress_meter = diffrax.NoProgressMeter() if progress_meter is None else progress_meter
     if not (isinstance(max_steps, int) and max_steps >= 1):
         raise ValueError(f"max_steps must be an integer >= 1; got {max_steps!r}.")
-    ts = _check_times(t0, t1, ts)
+    ts = check_save_times(t0, t1, ts)
 
     model = check_values(model, q0, qd0)
     dtype = model.dtype
@@ -316,4 +237,4 @@ def simulate_diffrax(
     dt0 = None if dt0 is None else xp.asarray(dt0, dtype)
     sol = _solve(model, tl, state0, solver, t0, t1, dt0, ts.astype(dtype), stepsize_controller,
                  adjoint, max_steps, progress_meter)  # fmt: skip
-    return raise_if_failed(sol, sol.num_steps, sol.t_final) if throw else sol
+    return raise_if_failed(sol, sol.failed_step, sol.t_final) if throw else sol

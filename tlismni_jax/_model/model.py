@@ -54,7 +54,7 @@ class Model(eqx.Module):
     def precompute(self) -> Model:
         """This model with what its force evaluations take from the parameters alone computed
         once (`ANCFMesh.precompute`: the dense point maps of small meshes). The drivers
-        (`simulate`, `simulate_adaptive`, `sweep`, `simulate_to_disk`, the baselines) call it
+        (`simulate`, `sweep`, `simulate_to_disk`) call it
         inside their compiled programs, outside the time loop, where XLA would not hoist it
         (a loop invariant larger than its inputs). Differentiable: the cached arrays are
         functions of the parameters. The maps are remade on every call (a model edited after

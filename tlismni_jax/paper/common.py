@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 from typing import Any, NamedTuple
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -35,19 +36,25 @@ def timed_simulate(model, solver, t0, t1, dt, **kwargs):
 
 
 def timed_adams(model, t0, t1, ts, tol):
-    """The adaptive explicit Adams baseline (`simulate_adams`, rtol = atol = `tol`) saved at
-    `ts`, timed without a second full run: a first call over [t0, t0 + 1e-6 (t1 − t0)] with as
-    many save times compiles the same program (times and tolerances are traced; a few steps),
-    then the run. Returns (solution, compile_time_s, run_time_s)."""
-    ts = np.asarray(ts, dtype=float)
-    kwargs = dict(rtol=jnp.asarray(tol), atol=jnp.asarray(tol))
+    """The adaptive explicit Adams baseline (`tj.Adams()` with a `PIDController`, rtol = atol
+    = `tol`) saved at the distinct times of `ts`, timed without a second full run: a first
+    call over [t0, t0 + 1e-6 (t1 − t0)] with as many save times compiles the same program
+    (times and tolerances are traced; a few steps), then the run. Returns (solution,
+    compile_time_s, run_time_s)."""
+    ts = np.unique(np.asarray(ts, dtype=float))
+    tol = jnp.asarray(tol)
+    controller = diffrax.PIDController(rtol=tol, atol=tol)
+
+    def run(t_end, save):
+        return tj.simulate(model, tj.Adams(), t0, t_end, saveat=tj.SaveAt(t0=False, t1=False,
+                           ts=save), stepsize_controller=controller)  # fmt: skip
+
     short = t0 + 1e-6 * (t1 - t0)
     start = time.perf_counter()
-    jax.block_until_ready(tj.simulate_adams(model, t0, short, ts=np.full_like(ts, short),
-                                            **kwargs).q)  # fmt: skip
+    jax.block_until_ready(run(short, np.linspace(t0, short, ts.size)).q)
     t_compile = time.perf_counter() - start
     start = time.perf_counter()
-    sol = tj.simulate_adams(model, t0, t1, ts=ts, **kwargs)
+    sol = run(t1, ts)
     jax.block_until_ready(sol.q)
     return sol, t_compile, time.perf_counter() - start
 

@@ -92,7 +92,7 @@ def example_flexible_pendulum(cfg: PaperConfig) -> dict:
     (E = 2e7 N/m², ν = 0.3), meshed with 6 and 8 fully parameterized ANCF beam elements, on a
     spherical joint at node 0, released from the horizontal. Runs 6 and 8 elements with
     Newmark, 8 with HHT α = −0.1, and 8 with the paper's second method, the explicit Adams
-    predictor–corrector (`simulate_adams`, adaptive, rtol = atol = `cfg.adams_tol`; the
+    predictor–corrector (`tj.Adams`, adaptive, rtol = atol = `cfg.adams_tol`; the
     joint's constraint is linear, so the partition chosen at t0 holds). Writes
     fig4_area_ratio.png, fig5_area_ratio_methods.png, fig6_midpoint_measure.png,
     fig7_midpoint_deflection.png and fig_flex_energy_balance.png; returns this example's
@@ -161,7 +161,7 @@ def example_flexible_pendulum(cfg: PaperConfig) -> dict:
         outer, inner = np.asarray(sol.outer_iterations), np.asarray(sol.inner_iterations)
         k_max = int(np.argmax(np.abs(delta)))
         m.update(
-            steps_accepted=sol.n_steps,
+            steps_accepted=int(sol.stats["num_steps"]),
             steps_rejected=0,
             force_evaluations=int(np.sum(outer)),
             energy_error_max_J=dE,
@@ -174,12 +174,12 @@ def example_flexible_pendulum(cfg: PaperConfig) -> dict:
             inner_iterations_mean=np.mean(inner),
             inner_iterations_max=np.max(inner),
             repartitions=int(np.sum(np.asarray(sol.repartitioned))),
-            n_steps=sol.n_steps,
+            n_steps=int(sol.stats["num_steps"]),
             n_saved=len(ts),
             save_every_steps=every,
             compile_time_s=t_compile,
             run_time_s=t_run,
-            run_time_per_step_ms=1e3 * t_run / sol.n_steps,
+            run_time_per_step_ms=1e3 * t_run / int(sol.stats["num_steps"]),
             midpoint_deflection_max_abs_m=np.abs(delta[k_max]),
             midpoint_deflection_max_abs_t_s=ts[k_max],
             midpoint_deflection_t1_m=delta[-1],
@@ -203,7 +203,7 @@ def example_flexible_pendulum(cfg: PaperConfig) -> dict:
         "to ground at the origin, released from rest in the horizontal under gravity (-z). "
         "TLISMNI with trapezoidal Newmark (6 and 8 elements) and HHT alpha = -0.1 (8), and the "
         "paper's comparison method, the explicit Adams predictor-corrector (8 elements, "
-        "tlismni_jax.simulate_adams, adaptive step and order, rtol = atol = adams_tol, saved "
+        "tlismni_jax.Adams, adaptive step and order, rtol = atol = adams_tol, saved "
         "at the TLISMNI runs' times). There is no exact reference: beam8_adams records its "
         "differences from beam8_newmark.",
         "adams_tol": cfg.adams_tol,
@@ -234,7 +234,7 @@ def _flexible_adams(cfg, model, mesh_info, every, mgl2, runs, curves):
     its curves, with its differences from the 8-element Newmark run when that ran."""
     label = f"8 elements, explicit Adams PECE (adaptive, tol {cfg.adams_tol:g})"
     m = {"label": label, "n_elements": 8, "method": "adams", "tolerance": cfg.adams_tol,
-         "integrator": f"simulate_adams(rtol=atol={cfg.adams_tol:g})", **mesh_info}  # fmt: skip
+         "integrator": f"Adams(), PIDController(rtol=atol={cfg.adams_tol:g})", **mesh_info}  # fmt: skip
     runs["beam8_adams"] = m
     n_steps = max(1, round((cfg.flex_t1 - cfg.t0) / cfg.flex_dt))
     ref = curves.get("beam8_newmark")
@@ -257,12 +257,12 @@ def _flexible_adams(cfg, model, mesh_info, every, mgl2, runs, curves):
         energy_final_minus_initial_J=E["total"][-1] - E["total"][0],
         strain_energy_max_J=np.max(E["strain"]),
         constraint_residual_max={k: np.max(v) for k, v in R.items()},
-        steps_accepted=int(sol.num_steps),
-        steps_rejected=int(sol.num_rejected_steps),
-        force_evaluations=int(sol.num_force_evaluations),
-        order_final=int(sol.order),
-        n_steps=int(sol.num_steps),
-        mean_step_s=(ts[-1] - ts[0]) / int(sol.num_steps),
+        steps_accepted=int(sol.stats["num_steps"]),
+        steps_rejected=int(sol.stats["num_rejected_steps"]),
+        force_evaluations=int(sol.stats["num_force_evaluations"]),
+        order_final=int(sol.stats["order"]),
+        n_steps=int(sol.stats["num_steps"]),
+        mean_step_s=(ts[-1] - ts[0]) / int(sol.stats["num_steps"]),
         n_saved=len(ts),
         compile_time_s=t_compile,
         run_time_s=t_run,

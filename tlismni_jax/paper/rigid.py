@@ -65,7 +65,7 @@ def _rigid_metrics(model, ts, q, qd, sol, T_exact, mgl2, ix, iz, z_ref):
 
 def example_rigid_pendulum(cfg: PaperConfig) -> dict:
     """Section 6, first example (Figs. 2–3): the rigid bar on a spherical joint, released from
-    the horizontal, with both integrators and the explicit Adams baseline (`simulate_adams`,
+    the horizontal, with both integrators and the explicit Adams baseline (`tj.Adams`,
     adaptive, rtol = atol = `cfg.adams_tol`, the partition chosen afresh every step: the Euler
     parameters' initial partition degrades at the bottom of the swing). Writes
     fig2_cg_vertical.png (TLISMNI and Adams) and fig3_energy_balance.png (TLISMNI); returns
@@ -102,7 +102,7 @@ def example_rigid_pendulum(cfg: PaperConfig) -> dict:
         outer = np.asarray(sol.outer_iterations)
         m.update(
             **metrics,
-            steps_accepted=sol.n_steps,
+            steps_accepted=int(sol.stats["num_steps"]),
             steps_rejected=0,
             force_evaluations=int(np.sum(outer)),
             outer_iterations_mean=np.mean(outer),
@@ -110,14 +110,14 @@ def example_rigid_pendulum(cfg: PaperConfig) -> dict:
             inner_iterations_mean_without_predictor=np.mean(np.asarray(sol_np.inner_iterations)),
             outer_iterations_mean_without_predictor=np.mean(np.asarray(sol_np.outer_iterations)),
             repartitions=int(np.sum(np.asarray(sol.repartitioned))),
-            n_steps=sol.n_steps,
+            n_steps=int(sol.stats["num_steps"]),
             compile_time_s=t_compile,
             run_time_s=t_run,
         )
         curves[key] = dict(label=label, ts=ts, z=q[:, iz], z_ref=z_ref, E=E)
 
     label = f"explicit Adams PECE, tol {cfg.adams_tol:g}"
-    m = {"label": label, "integrator": f"simulate_adams(rtol=atol={cfg.adams_tol:g})",
+    m = {"label": label, "integrator": f"Adams(), PIDController(rtol=atol={cfg.adams_tol:g})",
          "tolerance": cfg.adams_tol}  # fmt: skip
     methods["adams"] = m
     try:
@@ -131,12 +131,12 @@ def example_rigid_pendulum(cfg: PaperConfig) -> dict:
         metrics, E = _rigid_metrics(model, ts, q, qd, sol, T_exact, mgl2, ix, iz, z_ref)
         m.update(
             **metrics,
-            steps_accepted=int(sol.num_steps),
-            steps_rejected=int(sol.num_rejected_steps),
-            force_evaluations=int(sol.num_force_evaluations),
-            order_final=int(sol.order),
-            repartitions=int(sol.num_repartitions),
-            n_steps=int(sol.num_steps),
+            steps_accepted=int(sol.stats["num_steps"]),
+            steps_rejected=int(sol.stats["num_rejected_steps"]),
+            force_evaluations=int(sol.stats["num_force_evaluations"]),
+            order_final=int(sol.stats["order"]),
+            repartitions=int(sol.stats["num_repartitions"]),
+            n_steps=int(sol.stats["num_steps"]),
             compile_time_s=t_compile,
             run_time_s=t_run,
         )
@@ -156,7 +156,7 @@ def example_rigid_pendulum(cfg: PaperConfig) -> dict:
         "reference": "CG height from the plane 1-DOF ODE I_O th'' = m g (L/2) cos th, "
         "scipy DOP853 at rtol 1e-12",
         "adams": "section 6's comparison method: explicit Adams predictor-corrector (PECE) on "
-        "the independent coordinates (tlismni_jax.simulate_adams), variable step and order "
+        "the independent coordinates (tlismni_jax.Adams), variable step and order "
         "(Shampine-Gordon), rtol = atol = adams_tol, the coordinate partition chosen afresh "
         "after every step (the one chosen at t0 degrades at the bottom of the swing), saved "
         "at the TLISMNI runs' times",

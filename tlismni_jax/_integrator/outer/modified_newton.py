@@ -24,7 +24,7 @@ class ModifiedNewton(AbstractOuterLoop):
     substitution; for a small mesh with affine constraints one matrix–vector product,
     `newton.with_operator`). The correction is `newton.kept_correction`, whose contraction
     is the matrix's relative staleness. Kept across steps by `simulate`,
-    `simulate_adaptive`, `sweep` and `simulate_to_disk` (`TLISMNI.prepare`); a bare `step`
+    `simulate` with a `PIDController`, `sweep` and `simulate_to_disk` (`TLISMNI.prepare`); a bare `step`
     on a state without `kept` makes the matrix at the step's start. It needs more
     evaluations per step than [`Newton`][], each at a fraction of the cost, so it pays most
     at small steps, where a kept matrix stays accurate (`benchmarks/peers/interleaved.py`).
