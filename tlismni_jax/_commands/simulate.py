@@ -98,7 +98,7 @@ def run(args, parser, solver, out) -> int:
     dE = float(np.max(np.abs(arrays["total"] - arrays["total"][0])))
     res = max(float(np.max(arrays[f"residual_{k}"])) for k in
               ("position", "velocity", "acceleration"))  # fmt: skip
-    print(f"{args.scene}: {int(sol.stats["num_steps"])} steps, {len(arrays['ts'])} saved, "
+    print(f"{args.scene}: {int(sol.stats['num_steps'])} steps, {len(arrays['ts'])} saved, "
           f"mean outer/inner iterations {arrays['outer_iterations'].mean():.2f}/"
           f"{arrays['inner_iterations'].mean():.2f}, max |dE| {dE:.3e} J, "
           f"max constraint residual {res:.2e}")  # fmt: skip
