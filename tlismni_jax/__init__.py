@@ -68,5 +68,4 @@ from ._sweep import SweepError as SweepError
 from ._sweep import SweepSolution as SweepSolution
 from ._sweep import sweep as sweep
 from ._sweep_workers import close_workers as close_workers
-
-__version__ = "0.1.0"
+from ._version import __version__ as __version__

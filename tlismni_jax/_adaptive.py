@@ -40,7 +40,6 @@ from ._integrator.state import State
 from ._integrator.tlismni import TLISMNI, default_solver
 from ._misc import is_concrete
 from ._results import RESULTS
-from ._solution import Solution
 from ._simulate import (
     check_init_result,
     check_model_and_solver,
@@ -49,6 +48,7 @@ from ._simulate import (
     initial_state,
     raise_if_failed,
 )
+from ._solution import Solution
 
 
 def _error_norm(beta, h, old: State, new: State, rtol, atol, span):
@@ -79,8 +79,8 @@ def _integrate_adaptive(model, solver, state0, ts, rtol, atol, dt0, dt_min, max_
                         out0, (state0.q, state0.qd, state0.qdd, state0.lam))  # fmt: skip
     zero, inf = jnp.array(0), jnp.array(jnp.inf, dtype)
     init = dict(state=state0, h=jnp.asarray(dt0, dtype), i=i0, out=out0, acc=zero, rej=zero,
-                fail=zero, outer=zero, inner=zero, rep=zero, hmin=inf, hmax=-inf, result=RESULTS.successful,
-                cap=inf)
+                fail=zero, outer=zero, inner=zero, rep=zero, hmin=inf, hmax=-inf,
+                result=RESULTS.successful, cap=inf)
 
     def cond(c):
         running = (c["i"] < S) & (c["result"] == RESULTS.successful)
@@ -167,8 +167,8 @@ def run_adaptive(
 
     **Returns:** a [`Solution`][].
     """
-    check_model_and_solver("simulate(model, TLISMNI(), t0, t1, dt0, stepsize_controller=PIDController(...))", model,
-                           solver)  # fmt: skip
+    check_model_and_solver("simulate(model, TLISMNI(), t0, t1, dt0, stepsize_controller=...)",
+                           model, solver)  # fmt: skip
     solver = default_solver() if solver is None else solver
     for name, v in (("t0", t0), ("t1", t1), ("rtol", rtol), ("atol", atol)):
         check_real_scalar(name, v)

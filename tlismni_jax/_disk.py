@@ -39,18 +39,19 @@ from ._misc import is_concrete
 from ._results import RESULTS
 from ._saveat import SaveAt
 from ._simulate import (
-    _integrate,
-    _keep_saved,
-    _snapshot,
-    _time_grid,
     check_init_result,
     check_model_and_solver,
     check_values,
     initial_state,
+    integrate,
+    keep_saved,
     prepared_state,
     raise_if_failed,
+    snapshot,
+    time_grid,
 )
 from ._solution import Solution, per_step_stats
+from ._version import __version__
 
 FORMAT = "tlismni_jax.simulate_to_disk"
 VERSION = 1
@@ -229,9 +230,7 @@ REQUIRED = ("ts", "q")
 
 
 def _package_version() -> str:
-    import tlismni_jax
-
-    return tlismni_jax.__version__
+    return __version__
 
 
 def settings_array(settings: dict) -> np.ndarray:
@@ -419,7 +418,7 @@ def simulate_to_disk(
     except (TypeError, ValueError) as e:
         raise ValueError(f"metadata must be a JSON-serializable dict (numbers, strings, "
                          f"lists, dicts; no NaN); {e}.") from None  # fmt: skip
-    t0, dt, n_steps, last_dt = _time_grid(t0, t1, dt)
+    t0, dt, n_steps, last_dt = time_grid(t0, t1, dt)
     model = check_values(model, q0, qd0)
     directory = Path(directory)
     if directory.exists() and not directory.is_dir():
@@ -485,12 +484,12 @@ def simulate_to_disk(
             n = min(chunk_steps, n_steps - first)
             final = first + n == n_steps
             at = SaveAt(t0=False, steps=n if saveat.ends_only else min(every, n))
-            piece = _integrate(model, solver, state, dt, last_dt if final else dt, n, at)
+            piece = integrate(model, solver, state, dt, last_dt if final else dt, n, at)
             if saveat.ends_only and not final:
-                piece = _keep_saved(piece, 0)
+                piece = keep_saved(piece, 0)
             arrays = {k: np.asarray(getattr(piece, k)) for k in _SAVED + _PER_STEP}
             if i == 0 and saveat.t0:
-                for k, x in zip(_SAVED, _snapshot(state0)):
+                for k, x in zip(_SAVED, snapshot(state0)):
                     arrays[k] = np.concatenate([np.asarray(x)[None], arrays[k]])
             failed = bool(piece.result != RESULTS.successful)
             step = int(piece.failed_step) + first if failed else -1

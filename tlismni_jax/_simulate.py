@@ -16,8 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ._integrator.newmark import AbstractNewmarkFamily
 from ._integrator.tlismni import TLISMNI, State, StepStats, default_solver
 from ._misc import is_concrete
+from ._model.model import Model
 from ._results import RESULTS
 from ._saveat import SaveAt
 from ._solution import Solution, per_step_stats
@@ -95,8 +97,6 @@ def check_model_and_solver(call, model, solver=None, *, scene=False):
     function that builds one, as `sweep` takes) and `solver` a `TLISMNI` or None; swapped
     arguments are named as such. `call` is the entry point's signature, e.g.
     "simulate(model, solver, t0, t1, dt)", which every message quotes."""
-    from ._model.model import Model
-
     if isinstance(model, TLISMNI) or isinstance(solver, Model):
         raise ValueError(f"model and solver are swapped: call {call}, the "
                          f"{'scene' if scene else 'Model'} first, then the solver (e.g. "
@@ -108,15 +108,13 @@ def check_model_and_solver(call, model, solver=None, *, scene=False):
                          "tlismni_jax.Model (from ModelBuilder.build() or a scene such as "
                          f"tj.scenes.rigid_pendulum()); got {type(model).__name__}.")  # fmt: skip
     if solver is not None and not isinstance(solver, TLISMNI):
-        from ._integrator.newmark import AbstractNewmarkFamily
-
         hint = (f" Wrap the integrator: TLISMNI(integrator={type(solver).__name__}(...))."
                 if isinstance(solver, AbstractNewmarkFamily) else "")  # fmt: skip
         raise ValueError(f"{call}: solver must be a tlismni_jax.TLISMNI, or None for the "
                          f"default; got {type(solver).__name__}.{hint}")  # fmt: skip
 
 
-def _time_grid(t0, t1, dt):
+def time_grid(t0, t1, dt):
     for name, v in (("t0", t0), ("t1", t1), ("dt", dt)):
         check_real_scalar(name, v)
         if not is_concrete(v) or np.ndim(v) != 0:
@@ -158,8 +156,6 @@ def check_values(model, q0=None, qd0=None):
     """Wrong shapes of q0/q̇0 (`ValueError`); NaN/Inf in parameters or the initial state,
     and non-physical masses or materials: `ValueError` naming the leaf when the values are
     concrete; `eqx.error_if` checks when traced."""
-    from ._model.model import Model
-
     if not isinstance(model, Model):  # every entry point passes its model through here
         raise ValueError("model must be a tlismni_jax.Model (from ModelBuilder.build() or a "
                          "scene such as tj.scenes.rigid_pendulum()), passed first: e.g. "
@@ -280,7 +276,7 @@ def _failure_residual(stats):
     return jnp.where(inner, stats.constraint_residual, stats.outer_error)
 
 
-def _snapshot(state: State):
+def snapshot(state: State):
     return (state.t, state.q, state.qd, state.qdd, state.lam)
 
 
@@ -301,7 +297,7 @@ def _scan(f, carry, length, segment):
 
 
 @eqx.filter_jit
-def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
+def integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
                checkpoint: int | None = None):  # fmt: skip
     """`n_steps` steps from `state0` (the last of length `last_dt`), saving per `saveat`;
     with `checkpoint`, the time loop is checkpointed every `checkpoint` steps (`_scan`)."""
@@ -321,17 +317,17 @@ def _integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
 
     def chunk(c, _):
         c, stats = _scan(step, c, k, inner)
-        return c, (_snapshot(c.state), stats)
+        return c, (snapshot(c.state), stats)
 
     carry, (snaps, stats) = _scan(chunk, carry, n_chunks, outer)
     stats = jax.tree.map(lambda x: x.reshape(-1), stats)
     parts = [snaps]
     if rem:
         carry, rem_stats = _scan(step, carry, rem, inner)
-        parts.append(jax.tree.map(lambda x: x[None], _snapshot(carry.state)))
+        parts.append(jax.tree.map(lambda x: x[None], snapshot(carry.state)))
         stats = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), stats, rem_stats)
     if saveat.t0:
-        parts.insert(0, jax.tree.map(lambda x: x[None], _snapshot(state0)))
+        parts.insert(0, jax.tree.map(lambda x: x[None], snapshot(state0)))
     ts, q, qd, qdd, lam = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
     return Solution(ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, result=carry.result,
                     t_final=carry.state.t, stats=per_step_stats(*stats, carry.failed_step),
@@ -358,7 +354,7 @@ def _initial_state(model, solver, t0, q0, qd0):
 @eqx.filter_jit
 def prepared_state(model, solver, state):
     """`solver.prepare`, compiled (a chunked run prepares its state once, before the chunks),
-    with the model as `_integrate` sees it (`Model.precompute`)."""
+    with the model as `integrate` sees it (`Model.precompute`)."""
     return solver.prepare(model.precompute(), state)
 
 
@@ -415,14 +411,14 @@ def run_fixed_step(
         raise ValueError(f"saveat must be a tlismni_jax.SaveAt; got {type(saveat).__name__}.")
     if checkpoint is not None and not (isinstance(checkpoint, int) and checkpoint >= 1):
         raise ValueError(f"checkpoint must be None or an integer >= 1; got {checkpoint!r}.")
-    t0, dt, n_steps, last_dt = _time_grid(t0, t1, dt)
+    t0, dt, n_steps, last_dt = time_grid(t0, t1, dt)
     model = check_values(model, q0, qd0)
     state0, result = initial_state(model, solver, t0, q0, qd0)
     state0 = check_init_result(result, state0)
     if progress and is_concrete(model, state0):
         sol = _integrate_with_progress(model, solver, state0, dt, last_dt, n_steps, saveat)
     else:
-        sol = _integrate(model, solver, state0, dt, last_dt, n_steps, saveat, checkpoint)
+        sol = integrate(model, solver, state0, dt, last_dt, n_steps, saveat, checkpoint)
     if throw:
         return raise_if_failed(sol, sol.failed_step, sol.t_final, sol.failure_residual)
     return sol
@@ -453,9 +449,9 @@ def _integrate_with_progress(model, solver, state0, dt, last_dt, n_steps, saveat
             n = min(chunk, n_steps - done)
             final = done + n == n_steps
             at = SaveAt(t0=False, steps=n if saveat.ends_only else min(every, n))
-            piece = _integrate(model, solver, state, dt, last_dt if final else dt, n, at)
+            piece = integrate(model, solver, state, dt, last_dt if final else dt, n, at)
             if saveat.ends_only and not final:
-                piece = _keep_saved(piece, 0)  # t1_only: nothing saved mid-run
+                piece = keep_saved(piece, 0)  # t1_only: nothing saved mid-run
             pieces.append(piece)
             state, done = piece.final_state, done + n
             bar.update(n)
@@ -464,7 +460,7 @@ def _integrate_with_progress(model, solver, state0, dt, last_dt, n_steps, saveat
     sol = _concatenate(pieces)
     if saveat.t0:
         saved = tuple(jnp.concatenate([a[None], b]) for a, b in
-                      zip(_snapshot(state0), _saved(sol)))  # fmt: skip
+                      zip(snapshot(state0), _saved(sol)))  # fmt: skip
         sol = eqx.tree_at(_saved, sol, saved)
     return sol
 
@@ -473,7 +469,7 @@ def _saved(sol):
     return (sol.ts, sol.q, sol.qd, sol.qdd, sol.lam)
 
 
-def _keep_saved(sol, k):
+def keep_saved(sol, k):
     return eqx.tree_at(_saved, sol, tuple(x[:k] for x in _saved(sol)))
 
 

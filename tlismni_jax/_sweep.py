@@ -26,8 +26,9 @@ from ._misc import is_concrete
 from ._model.model import Model
 from ._results import RESULTS
 from ._saveat import SaveAt
-from ._simulate import _integrate, _time_grid, check_model_and_solver, check_values
+from ._simulate import check_model_and_solver, check_values, integrate, time_grid
 from ._solution import Solution
+from ._thresholds import CPU_CHUNK_SIZE
 
 _AXIS = "batch"
 
@@ -220,7 +221,7 @@ def _member(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, p, q0, qd0):
     model = check_values(model, q0, qd0)
     solver = solver.for_batch(model)
     state0, init_result = solver.init(model, t0, q0, qd0)
-    sol = _integrate(model, solver, state0, dt, last_dt, n_steps, saveat)
+    sol = integrate(model, solver, state0, dt, last_dt, n_steps, saveat)
     init_ok = init_result == RESULTS.successful
     nan = lambda x: jnp.where(init_ok, x, jnp.nan)  # noqa: E731
     stats = dict(sol.stats, num_steps=jnp.where(init_ok, sol.stats["num_steps"], 0))
@@ -233,10 +234,7 @@ def _member(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, p, q0, qd0):
     )  # fmt: skip
 
 
-CPU_CHUNK_SIZE = 64
-"""Members vmapped together on a CPU (`sweep(chunk_size=None)`): larger batches run as a
-`lax.map` over chunks of this many, so that a chunk's state stays in cache through its
-time loop; smaller chunks give up more of the batch's vectorization than they gain."""
+
 
 
 @eqx.filter_jit
@@ -399,7 +397,7 @@ def sweep(
     qd0 = None if qd0 is None else jnp.asarray(qd0)
     _check_finite([*((f"params[{k!r}]", v) for k, v in params.items()), ("q0", q0), ("qd0", qd0)])
     grid = (t0, t1, dt)
-    t0, dt, n_steps, last_dt = _time_grid(t0, t1, dt)
+    t0, dt, n_steps, last_dt = time_grid(t0, t1, dt)
 
     if workers is not None:
         if not (isinstance(workers, int) and not isinstance(workers, bool) and workers >= 1):
@@ -410,7 +408,7 @@ def sweep(
         raise ValueError(f"chunk_size must be a positive integer or None; got {chunk_size!r}.")
     if workers is not None and workers > 1 and B > 1:
         _sweep_workers.check_picklable(scene, solver)
-        out = _sweep_workers.run(workers, B, scene, params, solver, *grid, q0, qd0,
+        out = _sweep_workers.run(sweep, workers, B, scene, params, solver, *grid, q0, qd0,
                                  dict(saveat=saveat, fixed=fixed, chunk_size=chunk_size))
         out = SweepSolution(solution=out.solution, models=out.models, params=params)
         return out.raise_if_failed() if throw else out

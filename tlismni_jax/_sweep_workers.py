@@ -62,10 +62,9 @@ def _initialize(settings, counter, workers):
         os.sched_setaffinity(0, {cores[k % len(cores)]})
 
 
-def _run_slice(args, kwargs):
-    """In a worker: `sweep` of one slice, returned as NumPy arrays."""
-    from ._sweep import sweep
-
+def _run_slice(sweep, args, kwargs):
+    """In a worker: `sweep` of one slice, returned as NumPy arrays. `sweep` arrives pickled
+    by reference (its module and name), so this module needs no import of `_sweep`."""
     return jax.device_get(sweep(*args, **kwargs))
 
 
@@ -112,8 +111,8 @@ def check_picklable(scene, solver) -> None:
                 "level of a module (not a lambda or a closure), or workers=None.") from err
 
 
-def run(workers, B, scene, params, solver, t0, t1, dt, q0, qd0, kwargs):
-    """The sweep of the batch of `B` members from `workers` slices run concurrently, joined
+def run(sweep, workers, B, scene, params, solver, t0, t1, dt, q0, qd0, kwargs):
+    """`sweep` of the batch of `B` members from `workers` slices run concurrently, joined
     back in order (a `SweepSolution` of JAX arrays, as from one process)."""
     bounds = np.linspace(0, B, min(workers, B) + 1).round().astype(int)
     batched = lambda v: v is not None and np.ndim(v) == 2  # noqa: E731 -- q0/qd0 of (B, n)
@@ -125,7 +124,7 @@ def run(workers, B, scene, params, solver, t0, t1, dt, q0, qd0, kwargs):
         part = dict(kwargs, q0=q0[a:b] if batched(q0) else q0,
                     qd0=qd0[a:b] if batched(qd0) else qd0)  # fmt: skip
         args = (scene, {k: v[a:b] for k, v in params.items()}, solver, t0, t1, dt)
-        futures.append(pool.submit(_run_slice, args, part))
+        futures.append(pool.submit(_run_slice, sweep, args, part))
     try:
         parts = [f.result() for f in futures]
     except concurrent.futures.process.BrokenProcessPool as err:

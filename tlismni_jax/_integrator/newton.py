@@ -49,15 +49,8 @@ import jax.scipy.linalg as jsl
 
 from .._linalg import banded, range_space, small
 from .._system import kinematics as kin
+from .._thresholds import DENSE_BLOCK_MAX, OPERATOR_MAX
 from .linear_solver import Dense
-
-DENSE_BLOCK_MAX = 64
-"""Meshes of at most this many coordinates factor and solve their Newton block densely (one
-LAPACK Cholesky, two triangular solves) instead of with the band kernels. The band kernels'
-row loops cost a few XLA:CPU thunks per row (the 36-row band of the 8-element planar cable:
-~680 thunks per factorization, ~240 per solve), while a dense block this small is a handful
-of thunks and ~10⁴ flops. The cost stays linear in the number of meshes, and larger meshes keep
-the band (the block is a 64 × 64 matrix at most, never n × n)."""
 
 
 def _dense_block(mesh) -> bool:
@@ -279,9 +272,7 @@ def _other_stiffness(model, t, q, qd, lam, c_k, c_d, v):
     return -jax.jvp(F, (q, qd), (c_k * v, c_d * v))[1]
 
 
-OPERATOR_MAX = DENSE_BLOCK_MAX
-"""Modified Newton forms its correction as one dense matrix (`with_operator`) for models of
-at most this many coordinates."""
+
 
 
 def _operator_applies(model) -> bool:

@@ -20,22 +20,9 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jax import lax
 
-UNROLL, UNROLL_ALL_MAX = 8, 24
-"""The substitutions' scans run `UNROLL` rows per trip, and all rows in one trip (no loop)
-for meshes of up to `UNROLL_ALL_MAX` scalar unknowns per coordinate direction: each trip of a
-loop is a few XLA:CPU thunks, whose overhead dominates a small mesh's substitution, while
-unrolling a larger mesh whole costs more compile time than it saves."""
-
-
-DENSE_MAX = 64
-"""`factor` and `solve_factored` treat matrices of at most this many rows densely: the
-factor is the explicit inverse and a solve is one matrix product. A band substitution is a
-chain of dependent rows, a few XLA:CPU thunks each even unrolled (the 8-element planar
-cable's 18-row mass matrix: ~95 thunks per solve), while a product this small is one, and
-~10⁴ flops. The mass matrix is constant, so the inverse is computed once, and it loses
-nothing measurable against back substitution (the 8-element cable's, condition number
-3.2e5: the same solutions to 6e-16 relative; tests/test_banded.py). Above the limit the
-band kernels keep the cost linear in the number of rows."""
+from .._thresholds import BAND_DENSE_MAX as DENSE_MAX
+from .._thresholds import BAND_UNROLL as UNROLL
+from .._thresholds import BAND_UNROLL_ALL_MAX as UNROLL_ALL_MAX
 
 
 def factor(band):

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from .._thresholds import ASCENDING_BY_MASK_MAX
 from . import small
 
 
@@ -74,9 +75,7 @@ def full_pivot_partition(Cq):
     return dep, ascending(col_on, n - m), pivots
 
 
-ASCENDING_BY_MASK_MAX = 64
-"""`ascending` compares ranks elementwise (a (count, n) mask) up to this many entries and
-sorts above, where that mask would be an n × n array on the sparse path."""
+
 
 
 def ascending(mask, count):

@@ -17,8 +17,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-UNROLL_MAX = 4
-"""`solve` eliminates up to this many unknowns entry by entry, and calls LAPACK above."""
+from .._thresholds import SMALL_UNROLL_MAX as UNROLL_MAX
 
 
 def matmul(a, b):

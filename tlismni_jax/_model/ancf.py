@@ -61,11 +61,7 @@ from jaxtyping import Array, Float
 
 from .._linalg import banded, small
 from .._misc import Index, take_rows
-
-POINT_MAP_MAX = 64
-"""Meshes of at most this many coordinates evaluate their strains from one dense point map
-(`ANCFMesh.precompute`): a (points · n_u) × n matrix, so its size grows as n², and larger
-meshes go element by element."""
+from .._thresholds import POINT_MAP_MAX
 
 # ---- shape functions ---------------------------------------------------------------------------
 

@@ -234,7 +234,8 @@ def _flexible_adams(cfg, model, mesh_info, every, mgl2, runs, curves):
     its curves, with its differences from the 8-element Newmark run when that ran."""
     label = f"8 elements, explicit Adams PECE (adaptive, tol {cfg.adams_tol:g})"
     m = {"label": label, "n_elements": 8, "method": "adams", "tolerance": cfg.adams_tol,
-         "integrator": f"Adams(), PIDController(rtol=atol={cfg.adams_tol:g})", **mesh_info}  # fmt: skip
+         "integrator": f"Adams(), PIDController(rtol=atol={cfg.adams_tol:g})",
+         **mesh_info}  # fmt: skip
     runs["beam8_adams"] = m
     n_steps = max(1, round((cfg.flex_t1 - cfg.t0) / cfg.flex_dt))
     ref = curves.get("beam8_newmark")

@@ -1,0 +1,148 @@
+"""The package's import graph: layers that only point down (issue 28's rule).
+
+model → system → integrator → driver → analysis, fit, sweep → applications, with the numerical
+kernels and shared constants below them all. No import cycles, no imports of package modules
+inside functions (except in the applications, where deferring them keeps `tlismni --help`
+fast and nothing imports the application back), and no private names imported across
+modules. The graph is read from the source with `ast`, so the test imports nothing.
+"""
+
+from __future__ import annotations
+
+import ast
+import pathlib
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1] / "tlismni_jax"
+
+#: Bottom to top; a module may import its own layer and those below it.
+LAYERS = [
+    ("foundation", ["_misc", "_results", "_thresholds", "_version"]),
+    ("numerical kernels", ["_linalg"]),
+    ("model", ["_model"]),
+    ("system", ["_system"]),
+    ("integrator", ["_integrator"]),
+    ("driver", ["_solution", "_saveat", "_simulate", "_adaptive", "_baselines", "_driver",
+                "_disk"]),
+    ("analysis, fit, sweep, scenes", ["_analysis", "_fit", "_sweep", "_sweep_workers",
+                                      "scenes"]),
+    ("applications and the package namespace", ["_records", "paper", "_commands", "cli", ""]),
+]  # fmt: skip
+
+APPLICATIONS = {"_records", "paper", "_commands", "cli", ""}
+
+
+def _modules():
+    out = {}
+    for path in ROOT.rglob("*.py"):
+        parts = list(path.relative_to(ROOT).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        out[".".join(parts)] = path
+    return out
+
+
+MODULES = _modules()
+
+
+def _layer(module: str) -> int:
+    top = module.split(".")[0]
+    for i, (_, members) in enumerate(LAYERS):
+        if top in members:
+            return i
+    raise AssertionError(f"module {module!r} has no layer: add it to LAYERS")
+
+
+def _imports():
+    """(importer, imported module, imported name or None, at module level?) for every
+    import of a package module."""
+    edges = []
+    for module, path in MODULES.items():
+        tree = ast.parse(path.read_text())
+        is_package = path.name == "__init__.py"
+        top_level = {id(node) for node in tree.body}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                if node.level == 0:
+                    if not (node.module or "").startswith("tlismni_jax"):
+                        continue
+                    base = node.module.removeprefix("tlismni_jax").lstrip(".")
+                else:
+                    here = module.split(".") if module else []
+                    keep = len(here) - (node.level - 1) - (0 if is_package else 1)
+                    base = ".".join(here[:keep] + ([node.module] if node.module else []))
+                for alias in node.names:
+                    full = f"{base}.{alias.name}".lstrip(".")
+                    target, name = (full, None) if full in MODULES else (base, alias.name)
+                    edges.append((module, target, name, id(node) in top_level))
+            elif isinstance(node, ast.Import):
+                for alias in node.names:
+                    if alias.name.startswith("tlismni_jax"):
+                        target = alias.name.removeprefix("tlismni_jax").lstrip(".")
+                        edges.append((module, target, None, id(node) in top_level))
+    return edges
+
+
+EDGES = _imports()
+
+
+def test_every_module_has_a_layer():
+    for module in MODULES:
+        _layer(module)
+
+
+def test_layers_point_down():
+    upward = [f"{a} (layer {LAYERS[_layer(a)][0]}) imports {b} (layer {LAYERS[_layer(b)][0]})"
+              for a, b, _, _ in EDGES if _layer(b) > _layer(a)]  # fmt: skip
+    assert not upward, "\n".join(upward)
+
+
+def test_no_import_cycles():
+    graph = {m: set() for m in MODULES}
+    for a, b, _, top in EDGES:
+        if top and a != b:
+            graph[a].add(b)
+    # A package's __init__ importing its submodules is not a cycle with them: Python runs it
+    # first. Submodules importing their package's __init__ would be.
+    for m in MODULES:
+        graph[m] = {b for b in graph[m] if not (b.startswith(m + ".") or m == "")}
+    state, stack, cycles = {}, [], []
+
+    def visit(m):
+        state[m] = "open"
+        stack.append(m)
+        for n in sorted(graph[m]):
+            if state.get(n) == "open":
+                cycles.append(" → ".join(stack[stack.index(n):] + [n]))
+            elif n not in state:
+                visit(n)
+        stack.pop()
+        state[m] = "done"
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m)
+    assert not cycles, "\n".join(cycles)
+
+
+def test_no_function_local_imports_below_the_applications():
+    local = [f"{a} imports {b} inside a function" for a, b, _, top in EDGES
+             if not top and a.split(".")[0] not in APPLICATIONS]  # fmt: skip
+    assert not local, "\n".join(local)
+
+
+def test_no_private_names_across_modules():
+    private = [f"{a} imports {name} from {b}" for a, b, name, _ in EDGES
+               if name and name.startswith("_") and not name.startswith("__") and a != b]
+    assert not private, "\n".join(private)
+
+
+@pytest.mark.parametrize("module", ["_model", "_system", "_linalg", "_integrator"])
+def test_the_lower_layers_do_not_import_the_drivers(module):
+    """The numerical core (model to integrator) runs without the driver layer: a user
+    writing a time loop of their own needs only `TLISMNI.init` and `TLISMNI.step`."""
+    driver = _layer("_simulate")
+    bad = [f"{a} imports {b}" for a, b, _, _ in EDGES
+           if a.split(".")[0] == module and _layer(b) >= driver]  # fmt: skip
+    assert not bad, "\n".join(bad)
