@@ -31,6 +31,7 @@ from ._driver import Adams as Adams
 from ._driver import simulate as simulate
 from ._fit import FitResult as FitResult
 from ._fit import fit as fit
+from ._integrator.consistent import make_consistent as make_consistent
 from ._integrator.linear_solver import AbstractLinearSolver as AbstractLinearSolver
 from ._integrator.linear_solver import Auto as Auto
 from ._integrator.linear_solver import Dense as Dense
@@ -54,7 +55,6 @@ from ._model.ancf import ELEMENTS as ELEMENTS
 from ._model.ancf import ANCFMesh as ANCFMesh
 from ._model.builder import MeshHandle as MeshHandle
 from ._model.builder import ModelBuilder as ModelBuilder
-from ._model.builder import make_consistent as make_consistent
 from ._model.model import Model as Model
 from ._model.redundancy import ConstraintRedundancy as ConstraintRedundancy
 from ._model.redundancy import RedundantConstraintsWarning as RedundantConstraintsWarning

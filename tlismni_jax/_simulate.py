@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ._integrator.initial import check_init_result
+from ._integrator.initial import init_compiled as initial_state
 from ._integrator.newmark import AbstractNewmarkFamily
 from ._integrator.tlismni import TLISMNI, State, StepStats, default_solver
 from ._misc import is_concrete
@@ -210,15 +212,6 @@ def check_values(model, q0=None, qd0=None):
     return model
 
 
-def check_init_result(result, state):
-    """Turn an initialization failure into `ValueError` (concrete) or a runtime check."""
-    if is_concrete(result._value):
-        if int(np.asarray(result._value)) != int(np.asarray(RESULTS.successful._value)):
-            raise ValueError(RESULTS[result])
-        return state
-    return result.error_if(state, result != RESULTS.successful)
-
-
 # ---- the compiled time loop -------------------------------------------------------------------
 
 
@@ -334,21 +327,6 @@ def integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
                     final_state=carry.state, outer_iterations=stats[0],
                     inner_iterations=stats[1], repartitioned=stats[2],
                     failure_residual=carry.residual)  # fmt: skip
-
-
-def initial_state(model, solver, t0, q0, qd0):
-    """`solver.init`, compiled: a consistent initial state and its result code.
-
-    Compiled for `solver.for_init()`, the solver with the fields `init` does not read reset
-    to their defaults: solvers that differ only in their outer loop or tolerances (the
-    scene builder's default, a tight one for a reference, HHT in state-space form) share
-    one compilation per model structure (2–5 s each, 18 s for a model with many joints)."""
-    return _initial_state(model, solver.for_init(), t0, q0, qd0)
-
-
-@eqx.filter_jit
-def _initial_state(model, solver, t0, q0, qd0):
-    return solver.init(model, t0, q0, qd0)
 
 
 @eqx.filter_jit

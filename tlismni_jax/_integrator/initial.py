@@ -2,7 +2,8 @@
 C(q, t0) = 0, q̇0 onto C_q q̇ + C_t = 0, q̈0 and λ0 from eq. 5, and the first partition.
 
 The projection differentiates by the implicit function theorem (`_project_positions_jvp`;
-see `implicit.py`).
+see `implicit.py`). `init_compiled` is `TLISMNI.init` as one compiled program, shared by
+`simulate`, the other drivers and `make_consistent` (`consistent.py`).
 """
 
 from __future__ import annotations
@@ -10,9 +11,11 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from .._linalg import dense
+from .._misc import is_concrete
 from .._results import RESULTS
 from .._system import kinematics as kin
 from . import implicit, partition
@@ -58,6 +61,30 @@ def initial_state(solver, model, t0, q0=None, qd0=None) -> tuple[State, RESULTS]
         result = RESULTS.where(holds, result, RESULTS.redundant_constraints_violated)
     result = RESULTS.where(rank_ok, result, RESULTS.rank_deficient)
     return State(t0, q, qd, qdd, lam, residual, dep, ind, rcond, factors), result
+
+
+def init_compiled(model, solver, t0, q0, qd0) -> tuple[State, RESULTS]:
+    """`solver.init`, compiled: a consistent initial state and its result code.
+
+    Compiled for `solver.for_init()`, the solver with the fields `init` does not read reset
+    to their defaults: solvers that differ only in their outer loop or tolerances (the
+    scene builder's default, a tight one for a reference, HHT in state-space form) share
+    one compilation per model structure."""
+    return _init_compiled(model, solver.for_init(), t0, q0, qd0)
+
+
+@eqx.filter_jit
+def _init_compiled(model, solver, t0, q0, qd0):
+    return solver.init(model, t0, q0, qd0)
+
+
+def check_init_result(result, state):
+    """Turn an initialization failure into `ValueError` (concrete) or a runtime check."""
+    if is_concrete(result._value):
+        if int(np.asarray(result._value)) != int(np.asarray(RESULTS.successful._value)):
+            raise ValueError(RESULTS[result])
+        return state
+    return result.error_if(state, result != RESULTS.successful)
 
 
 def _dropped_rows_hold(model, q, t, tol):

@@ -2,13 +2,34 @@
 
     b = ModelBuilder(dim=3, gravity=(0, 0, -9.81))
     bar = b.add_box("bar", size=(0.4, 0.02, 0.02), density=7800, position=(0.2, 0, 0))
-    b.add_spherical(b.ground, bar, point=(0, 0, 0))
+    b.add_spherical(b.ground, bar, point=(0, 0, 0))  # or point_i=(0, 0, 0), point_j=(-0.2, 0, 0)
     model = b.build()          # q0, q̇0 projected onto the constraints
 
-Joint and force geometry is given in *global* coordinates at the initial configuration (a
-point, an axis) and converted to body-fixed data here. Numbers may be JAX arrays (so a whole
-scene can be built inside `jax.vmap` or `jax.grad`); checks on values run when they are
-concrete. Topology is checked always.
+Joint and force geometry comes in one of two forms, and is stored as body-fixed data:
+
+- global: `point=`, `axis=` in global coordinates at the initial configuration, shared by
+  the two bodies, so the joint holds as built;
+- body-local: `point_i=` and `point_j=`, `axis_i=` and `axis_j=`, each in its own body's
+  frame (the ground's frame is the global one), as Chrono, Exudyn and MuJoCo take them. The
+  joint need not hold as built: `build()` moves the initial coordinates to the nearest
+  configuration that meets every constraint (`make_consistent`), and constraints that no
+  configuration meets are a `ValueError` naming them. Place the bodies near their
+  assembled configuration: "nearest" is measured in the coordinates q.
+
+Exactly one form per quantity (a point, an axis); both or neither is a `ValueError`. The
+rotation about a body-local axis is referred to the initial configuration, as in the global
+form (`_local_axis_frames`). Three elements had per-body global arguments before the local
+forms existed and keep them: the points of `add_distance` and `add_spring_damper` and the
+cross axes of `add_universal` are global unless `local=True` (`add_force` and
+`add_node_spherical` take `local=True` for their point too).
+
+Numbers may be JAX arrays (so a whole scene can be built inside `jax.vmap` or `jax.grad`);
+checks on values run when they are concrete. Topology is checked always.
+
+`build()` projects with `make_consistent`, which needs the integrator (`TLISMNI.init`), a
+layer above this one: the integrator hands it down when it is imported
+(`_integrator/consistent.py` calls `use_projection`; `import tlismni_jax` does that), so
+that the model layer imports nothing above it.
 """
 
 from __future__ import annotations
@@ -34,6 +55,17 @@ GROUND = -1
 
 #: Default strategy against Poisson locking of the fully parameterized elements.
 DEFAULT_POISSON_REMEDY = "centerline"
+
+#: What `ModelBuilder.build` projects the initial state with: `make_consistent`, set by the
+#: integrator layer (`use_projection`).
+_projection: Callable | None = None
+
+
+def use_projection(fn: Callable) -> None:
+    """Make `fn(model, redundant=...)` the projection of `ModelBuilder.build(project=True)`.
+    `tlismni_jax._integrator.consistent` sets `make_consistent` when it is imported."""
+    global _projection
+    _projection = fn
 
 
 class BodyHandle(int):
@@ -81,7 +113,9 @@ class ModelBuilder:
     **Arguments:**
 
     - `dim`: 3 for spatial scenes (Euler-parameter bodies), 2 for planar scenes (x, y, φ).
-    - `gravity`: the gravity vector (length `dim`).
+    - `gravity`: the gravity vector (length `dim`). Default (None): standard gravity along
+      −z in 3-D, (0, 0, −9.81), and along −y in the plane, (0, −9.81) — SI units, as the
+      rest of the model should then be. `gravity=0` (or a zero vector): none.
     - `dtype`: floating dtype of the model (default float64 when x64 is enabled).
     """
 
@@ -93,8 +127,14 @@ class ModelBuilder:
         self.dim = dim
         self.frame = FRAMES[dim]
         self.dtype = dtype or default_float()
+        standard = (0.0, 0.0, -9.81) if dim == 3 else (0.0, -9.81)
         if gravity is None:
-            gravity = (0.0, 0.0, -9.81) if dim == 3 else (0.0, -9.81)
+            gravity = standard
+        elif isinstance(gravity, (int, float, np.number)) and not isinstance(gravity, bool):
+            if gravity != 0:
+                raise ValueError(f"gravity is a {dim}-vector, e.g. gravity={standard}; a "
+                                 f"number only as gravity=0 (none); got {gravity!r}.")  # fmt: skip
+            gravity = (0.0,) * dim
         self.gravity = self._vec(gravity, "gravity")
         self._bodies: list[dict] = []
         self._meshes: list[dict] = []
@@ -180,6 +220,50 @@ class ModelBuilder:
     def _local_frame(self, body, Fglobal):
         return _to_body(self._pose(body)[1], Fglobal)
 
+    def _global_point(self, body, s, what):
+        """The global position, at the initial configuration, of `body`'s point `s`."""
+        R, A = self._pose(body)
+        return _point_to_global(A, R, self._vec(s, what))
+
+    def _form(self, kind, what, shared, at_i, at_j, required=True):
+        """Which form the caller gave `what` (a point or an axis) in: "global" (`what=`) or
+        "local" (`what_i=` and `what_j=`, in the frames of body i and body j); None for
+        neither when not `required`. Both forms, or half the local one, is an error."""
+        local = at_i is not None or at_j is not None
+        if shared is not None and local:
+            raise ValueError(f"{_a(kind)}: give its {what} in one form, either {what}= "
+                             f"(global) or {what}_i= and {what}_j= (in the frames of body_i "
+                             "and body_j), not both.")  # fmt: skip
+        if local and (at_i is None or at_j is None):
+            missing = f"{what}_j" if at_j is None else f"{what}_i"
+            raise ValueError(f"{_a(kind)}: {what}_i= and {what}_j= go together (the {what} in "
+                             f"body i's frame and in body j's); {missing} is missing.")  # fmt: skip
+        if shared is None and not local:
+            if not required:
+                return None
+            raise ValueError(f"{_a(kind)} needs {_a(what).lower()}: {what}= (global, at the "
+                             f"initial configuration) or {what}_i= and {what}_j= (in the "
+                             "frames of body_i and body_j).")  # fmt: skip
+        return "local" if local else "global"
+
+    def _joint_points(self, kind, body_i, body_j, point, point_i, point_j):
+        """s_i, s_j: the joint point in the frames of body i and body j, from the global
+        `point` or the body-local `point_i`, `point_j`."""
+        self._check_body(body_i, "body_i")
+        self._check_body(body_j, "body_j")
+        if self._form(kind, "point", point, point_i, point_j) == "local":
+            return self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
+        return self._local_point(body_i, point), self._local_point(body_j, point)
+
+    def _joint_frames(self, kind, body_i, body_j, axis, axis_i, axis_j):
+        """F_i, F_j: joint frames (u, v, w) in body axes, w along the joint axis, from the
+        global `axis` or the body-local `axis_i`, `axis_j` (3-D)."""
+        if self._form(kind, "axis", axis, axis_i, axis_j) == "global":
+            Fg = _perp_frame(self._axis(axis))
+            return self._local_frame(body_i, Fg), self._local_frame(body_j, Fg)
+        a_i, a_j = self._axis(axis_i, "axis_i"), self._axis(axis_j, "axis_j")
+        return _local_axis_frames(self._pose(body_i)[1], self._pose(body_j)[1], a_i, a_j)
+
     def _name(self, kind, name, joint=True):
         """The element's name (default: its kind and a serial number); a name already taken
         by another joint (or force) is refused: constraint and force names label results."""
@@ -247,9 +331,30 @@ class ModelBuilder:
                                  rotation=rot, q=q, qd=qd))  # fmt: skip
         return BodyHandle(len(self._bodies) - 1, name, self._token)
 
-    def add_box(self, name: str, *, size, density, position, orientation=None, **kw) -> int:
-        """A homogeneous box of edge lengths `size` (body axes) and `density`: mass and
-        inertia follow (m = ρabc, J = m/12 diag(b²+c², a²+c², a²+b²); planar: a, b)."""
+    def add_box(self, name: str, *, size, density, position, orientation=None, thickness=None,
+                **kw) -> int:  # fmt: skip
+        """A homogeneous box of edge lengths `size` (body axes) and `density`; mass and
+        inertia follow. Other keywords as `add_body`.
+
+        - 3-D: `size` = (a, b, c) and ρ = `density` per unit volume: m = ρabc,
+          J = m/12 diag(b² + c², a² + c², a² + b²).
+        - Planar: `size` = (a, b) in the plane and J = m(a² + b²)/12 about its normal. With
+          `thickness` t (the extent normal to the plane), ρ is per unit volume: m = ρabt.
+          Without it, ρ is the density per unit thickness (mass per unit area): m = ρab — a
+          3-D density (kg/m³) then makes a plate 1 m thick.
+        - `thickness`: planar boxes only (in 3-D `size` has the third edge).
+        """
+        if thickness is not None and self.dim == 3:
+            raise ValueError(f"box {name!r}: thickness is for planar boxes (dim=2); a 3-D "
+                             "box takes its third edge in size=(a, b, c).")  # fmt: skip
+        thickness = self._array(1.0 if thickness is None else thickness,
+                                f"box {name!r}: thickness", finite=False)  # fmt: skip
+        if thickness.shape != ():
+            raise ValueError(f"box {name!r}: thickness must be a scalar; got shape "
+                             f"{thickness.shape}.")  # fmt: skip
+        if is_concrete(thickness) and not (np.isfinite(thickness) and thickness > 0):
+            raise ValueError(f"box {name!r}: thickness must be positive and finite; got "
+                             f"{thickness}.")  # fmt: skip
         size = self._array(size, f"box {name!r}: size", finite=False)
         if size.shape != (self.dim,):
             raise ValueError(f"size must have shape ({self.dim},); got {size.shape}.")
@@ -262,7 +367,7 @@ class ModelBuilder:
         if density.shape != ():
             raise ValueError(f"box {name!r}: density must be a scalar; got shape "
                              f"{density.shape}.")  # fmt: skip
-        mass, inertia = _box_mass_properties(size, density)
+        mass, inertia = _box_mass_properties(size, density, thickness)
         return self.add_body(name, mass=mass, inertia=inertia, position=position,
                              orientation=orientation, **kw)  # fmt: skip
 
@@ -279,92 +384,157 @@ class ModelBuilder:
                              "twice (use builder.ground for the fixed frame).")  # fmt: skip
         self._joints.append((cls, self._name(kind, name), dict(i=i, j=j, **params)))
 
-    def add_spherical(self, body_i, body_j, point, name=None):
-        """Spherical joint (3-D): the bodies share the global `point`."""
+    def add_spherical(self, body_i, body_j, point=None, name=None, *, point_i=None,
+                      point_j=None):  # fmt: skip
+        """Spherical joint (3-D): the bodies share a point, the global `point` or `point_i`
+        (in body i's frame) and `point_j` (in body j's)."""
         if self.dim != 3:
             raise ValueError("add_spherical is 3-D; use add_revolute in a planar scene.")
-        s_i, s_j = self._local_point(body_i, point), self._local_point(body_j, point)
+        s_i, s_j = self._joint_points("spherical joint", body_i, body_j, point, point_i, point_j)
         self._add_joint(J.Spherical, "spherical", name, body_i, body_j, s_i=s_i, s_j=s_j)
 
-    def add_revolute(self, body_i, body_j, point, axis=None, name=None):
-        """Revolute joint at global `point`: about `axis` in 3-D; a pin joint in the plane."""
+    def add_revolute(self, body_i, body_j, point=None, axis=None, name=None, *, point_i=None,
+                     point_j=None, axis_i=None, axis_j=None):  # fmt: skip
+        """Revolute joint: in 3-D the bodies share a point and turn about a common axis; in
+        the plane, a pin at a point.
+
+        The point: the global `point`, or `point_i` and `point_j` in the frames of body i and
+        body j. The axis (3-D only): the global `axis`, or `axis_i` and `axis_j` in the
+        bodies' frames."""
+        s_i, s_j = self._joint_points("revolute joint", body_i, body_j, point, point_i, point_j)
         if self.dim == 2:
-            s_i, s_j = self._local_point(body_i, point), self._local_point(body_j, point)
+            if axis_i is not None or axis_j is not None:
+                raise ValueError("A planar revolute joint (a pin) turns about the normal of "
+                                 "the plane: it takes no axis_i/axis_j.")  # fmt: skip
             self._add_joint(J.Spherical, "revolute", name, body_i, body_j, s_i=s_i, s_j=s_j)
             return
-        self._framed(J.Revolute, "revolute", name, body_i, body_j, point, axis)
+        F_i, F_j = self._joint_frames("revolute joint", body_i, body_j, axis, axis_i, axis_j)
+        self._add_joint(J.Revolute, "revolute", name, body_i, body_j, s_i=s_i, s_j=s_j,
+                        F_i=F_i, F_j=F_j)  # fmt: skip
 
     def _require_3d(self, kind):
         if self.dim != 3:
             raise ValueError(f"A {kind} joint is not defined for dim={self.dim} (3-D only).")
 
-    def _framed(self, cls, kind, name, body_i, body_j, point, axis, frame=None):
+    def _axial(self, cls, kind, name, body_i, body_j, point, axis, point_i, point_j, axis_i,
+               axis_j):  # fmt: skip
+        """A 3-D joint on a point and an axis, each in the global or the body-local form."""
         self._require_3d(kind)
-        if axis is None and frame is None:
-            raise ValueError(f"A 3-D {kind} joint needs an axis.")
-        Fg = _perp_frame(self._axis(axis)) if frame is None else frame
-        self._add_joint(
-            cls, kind, name, body_i, body_j,
-            s_i=self._local_point(body_i, point), s_j=self._local_point(body_j, point),
-            F_i=self._local_frame(body_i, Fg), F_j=self._local_frame(body_j, Fg),
-        )  # fmt: skip
+        s_i, s_j = self._joint_points(f"{kind} joint", body_i, body_j, point, point_i, point_j)
+        F_i, F_j = self._joint_frames(f"{kind} joint", body_i, body_j, axis, axis_i, axis_j)
+        self._add_joint(cls, kind, name, body_i, body_j, s_i=s_i, s_j=s_j, F_i=F_i, F_j=F_j)
 
-    def add_prismatic(self, body_i, body_j, point, axis, name=None):
-        """Prismatic (translational) joint sliding along global `axis` through `point`."""
+    def add_prismatic(self, body_i, body_j, point=None, axis=None, name=None, *, point_i=None,
+                      point_j=None, axis_i=None, axis_j=None):  # fmt: skip
+        """Prismatic (translational) joint: body j slides relative to body i along an axis
+        through a point, without relative rotation.
+
+        The point: the global `point`, or `point_i` and `point_j` in the frames of body i and
+        body j. The axis: the global `axis`, or `axis_i` and `axis_j` in the bodies' frames.
+        The relative rotation is locked at its initial value (with body-local axes: at the
+        initial one once the axes are made parallel)."""
         if self.dim == 2:
-            s_i, s_j = self._local_point(body_i, point), self._local_point(body_j, point)
-            a = self._axis(axis)
-            normal = jnp.stack([-a[1], a[0]]) / jnp.linalg.norm(a)
-            n_j = self._pose(body_j)[1].T @ normal
-            theta0 = self._angle(body_i) - self._angle(body_j)
+            s_i, s_j = self._joint_points("prismatic joint", body_i, body_j, point, point_i,
+                                          point_j)  # fmt: skip
+            rel = self._angle(body_i) - self._angle(body_j)
+            if self._form("prismatic joint", "axis", axis, axis_i, axis_j) == "global":
+                a = self._axis(axis)
+                normal = jnp.stack([-a[1], a[0]]) / jnp.linalg.norm(a)
+                n_j, theta0 = self._pose(body_j)[1].T @ normal, rel
+            else:
+                a_i, a_j = self._axis(axis_i, "axis_i"), self._axis(axis_j, "axis_j")
+                n_j, theta0 = _planar_local_slide(a_i, a_j, rel)
             self._add_joint(J.PlanarPrismatic, "prismatic", name, body_i, body_j,
                             s_i=s_i, s_j=s_j, n_j=n_j, theta0=theta0)  # fmt: skip
             return
-        self._framed(J.Prismatic, "prismatic", name, body_i, body_j, point, axis)
+        self._axial(J.Prismatic, "prismatic", name, body_i, body_j, point, axis, point_i,
+                    point_j, axis_i, axis_j)  # fmt: skip
 
-    def add_cylindrical(self, body_i, body_j, point, axis, name=None):
-        """Cylindrical joint (3-D): rotation about and sliding along `axis`."""
-        self._framed(J.Cylindrical, "cylindrical", name, body_i, body_j, point, axis)
+    def add_cylindrical(self, body_i, body_j, point=None, axis=None, name=None, *,
+                        point_i=None, point_j=None, axis_i=None, axis_j=None):  # fmt: skip
+        """Cylindrical joint (3-D): rotation about and sliding along a common axis through a
+        point. The point: the global `point`, or `point_i` and `point_j` in the frames of
+        body i and body j; the axis: the global `axis`, or `axis_i` and `axis_j`."""
+        self._axial(J.Cylindrical, "cylindrical", name, body_i, body_j, point, axis, point_i,
+                    point_j, axis_i, axis_j)  # fmt: skip
 
-    def add_universal(self, body_i, body_j, point, axis_i, axis_j, name=None):
-        """Universal joint (3-D) at `point`; the cross axes `axis_i` (on body i) and `axis_j`
-        (on body j) must be perpendicular."""
+    def add_universal(self, body_i, body_j, point=None, axis_i=None, axis_j=None, name=None, *,
+                      point_i=None, point_j=None, local=False):  # fmt: skip
+        """Universal joint (3-D) at a point, the global `point` or `point_i` and `point_j` in
+        the frames of body i and body j. The cross axes `axis_i` (on body i) and `axis_j` (on
+        body j) must be perpendicular: global by default (checked as built); with
+        `local=True`, each in its body's frame (made perpendicular by `build()`)."""
         self._require_3d("universal")
+        s_i, s_j = self._joint_points("universal joint", body_i, body_j, point, point_i, point_j)
+        if axis_i is None or axis_j is None:
+            raise ValueError("A universal joint needs its two cross axes, axis_i= and "
+                             "axis_j=.")  # fmt: skip
         ai, aj = self._axis(axis_i, "axis_i"), self._axis(axis_j, "axis_j")
-        if is_concrete(ai, aj) and abs(float(ai @ aj)) > 1e-9 * float(
+        i, j = self._check_body(body_i), self._check_body(body_j)
+        if local:
+            ai, aj = self._pose(i)[1] @ ai, self._pose(j)[1] @ aj  # global, as built
+        elif is_concrete(ai, aj) and abs(float(ai @ aj)) > 1e-9 * float(
             jnp.linalg.norm(ai) * jnp.linalg.norm(aj)
         ):
             raise ValueError("A universal joint's cross axes must be perpendicular.")
-        i, j = self._check_body(body_i), self._check_body(body_j)
         Fi, Fj = _perp_frame(ai), _perp_frame(aj)
         self._add_joint(
-            J.Universal, "universal", name, i, j,
-            s_i=self._local_point(i, point), s_j=self._local_point(j, point),
+            J.Universal, "universal", name, i, j, s_i=s_i, s_j=s_j,
             F_i=self._local_frame(i, Fi), F_j=self._local_frame(j, Fj),
         )  # fmt: skip
 
-    def add_fixed(self, body_i, body_j, point=None, name=None):
-        """Fixed joint (3-D): no relative motion (a weld at `point`, default body i's CG)."""
+    def add_fixed(self, body_i, body_j, point=None, name=None, *, point_i=None, point_j=None):
+        """Fixed joint (3-D): no relative motion, a weld at a point — the global `point`, or
+        `point_i` and `point_j` in the frames of body i and body j; default body i's centre
+        of mass. The relative orientation is locked at the initial one."""
         self._require_3d("fixed")
-        i = self._check_body(body_i)
-        point = self._pose(i)[0] if point is None else point
-        self._framed(J.Fixed, "fixed", name, body_i, body_j, point, None,
-                     frame=jnp.eye(3, dtype=self.dtype))  # fmt: skip
+        i = self._check_body(body_i, "body_i")
+        if point is None and point_i is None and point_j is None:
+            point = self._pose(i)[0]
+        s_i, s_j = self._joint_points("fixed joint", body_i, body_j, point, point_i, point_j)
+        Fg = jnp.eye(3, dtype=self.dtype)
+        F_i, F_j = self._local_frame(body_i, Fg), self._local_frame(body_j, Fg)
+        self._add_joint(J.Fixed, "fixed", name, body_i, body_j, s_i=s_i, s_j=s_j, F_i=F_i,
+                        F_j=F_j)  # fmt: skip
 
-    def add_distance(self, body_i, body_j, point_i, point_j, length=None, name=None):
-        """Distance constraint between two global points (default length: their distance)."""
-        pi, pj = self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
+    def add_distance(self, body_i, body_j, point_i, point_j, length=None, name=None, *,
+                     local=False):  # fmt: skip
+        """Distance constraint between a point of body i and a point of body j: global
+        `point_i`, `point_j` by default; with `local=True`, each in its body's frame.
+        `length` defaults to their initial distance."""
+        i, j = self._check_body(body_i, "body_i"), self._check_body(body_j, "body_j")
+        if local:
+            s_i, s_j = self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
+            pi, pj = self._global_point(i, s_i, "point_i"), self._global_point(j, s_j, "point_j")
+        else:
+            pi, pj = self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
+            s_i, s_j = self._local_point(i, pi), self._local_point(j, pj)
         length = jnp.linalg.norm(pi - pj) if length is None else self._array(length, "length")
         if is_concrete(length) and not float(length) > 0:
             raise ValueError(f"A distance constraint needs length > 0; got {float(length)}.")
-        self._add_joint(J.Distance, "distance", name, body_i, body_j,
-                        s_i=self._local_point(body_i, pi), s_j=self._local_point(body_j, pj),
+        self._add_joint(J.Distance, "distance", name, body_i, body_j, s_i=s_i, s_j=s_j,
                         length=length)  # fmt: skip
 
     def add_drive(self, body, coordinate, fn: Callable, params=(), relative_to=GROUND,
                   name=None):  # fmt: skip
-        """Driving constraint q_body[c] − q_rel[c] = fn(t, params) on one coordinate, named by
-        index or by name ('x', 'y', 'z', 'phi', ...); `fn` is a pure JAX function of t."""
+        """Driving constraint q_body[c] − q_rel[c] − fn(t, params) = 0 on one coordinate c of
+        `body`, relative to body `relative_to` (default: the ground).
+
+        **Arguments:**
+
+        - `coordinate`: an index, or a name of `frame.coordinate_names` ('x', 'y', 'z',
+          'e0'…'e3' in 3-D; 'x', 'y', 'phi' in the plane).
+        - `fn`: `fn(t, params) -> value`, a pure JAX function of the time `t` (a scalar
+          array) and the `params` array, returning the coordinate's prescribed value (a
+          scalar). A drive depends on time only; the loads' `fn(t, q, qd, params)` may
+          depend on the state. Its time derivatives, ḟ in the velocity equation
+          C_q q̇ = −C_t and f̈ in the acceleration equation C_q q̈ = Q_d, are taken by
+          forward-mode autodiff (`jax.jvp` in t), so `fn` must be twice differentiable in t
+          (a kink in ḟ is a jump in q̈ and λ). `build()` moves the initial coordinates onto
+          fn(t0, params).
+        - `params`: the array passed to `fn` (default empty): a leaf of the model, which
+          `jax.grad`, `jax.vmap` and `fit` reach.
+        """
         names = self.frame.coordinate_names
         c = coordinate
         if isinstance(coordinate, str) and coordinate in names:
@@ -378,17 +548,30 @@ class ModelBuilder:
         self._add_joint(J.DriveCoordinate, "drive", name, body, relative_to,
                         coordinate=c, fn=fn, params=params)  # fmt: skip
 
-    def add_angle_drive(self, body_i, body_j, axis, fn: Callable, params=(), name=None):
-        """Driving constraint (3-D) on the rotation of body j relative to body i about the
-        global `axis`: θ(q) = fn(t, params)."""
+    def add_angle_drive(self, body_i, body_j, axis=None, fn: Callable = None, params=(),
+                        name=None, *, axis_i=None, axis_j=None):  # fmt: skip
+        """Driving constraint (3-D) on the rotation θ of body j relative to body i about an
+        axis: θ(q) = fn(t, params), θ measured from the initial configuration (so fn(t0)
+        should be 0). Combine it with a revolute joint on the same axis.
+
+        **Arguments:**
+
+        - `axis`: the global axis; or `axis_i` and `axis_j`, in the frames of body i and
+          body j.
+        - `fn`: `fn(t, params) -> angle`, a pure JAX function of the time `t` (a scalar
+          array) and the `params` array, returning the prescribed angle in radians (a
+          scalar). Its time derivatives (the velocity and acceleration equations) are taken
+          by forward-mode autodiff in t (`jax.jvp`), so `fn` must be twice differentiable
+          in t; it depends on time only.
+        - `params`: the array passed to `fn` (default empty), a leaf of the model.
+        """
         self._require_3d("angle drive")
-        Fg = _perp_frame(self._axis(axis))
+        F_i, F_j = self._joint_frames("angle drive", body_i, body_j, axis, axis_i, axis_j)
         params = self._array(params, "params")
         _check_fn(fn, "add_angle_drive", "fn(t, params) -> a scalar (the prescribed angle in "
                   "radians; a drive depends on time only)", (self._spec(()), self._spec(params)),
                   ())  # fmt: skip
-        self._add_joint(J.DriveAngle, "angle_drive", name, body_i, body_j,
-                        F_i=self._local_frame(body_i, Fg), F_j=self._local_frame(body_j, Fg),
+        self._add_joint(J.DriveAngle, "angle_drive", name, body_i, body_j, F_i=F_i, F_j=F_j,
                         fn=fn, params=params)  # fmt: skip
 
     def _spec(self, like):
@@ -406,48 +589,60 @@ class ModelBuilder:
         self._forces.append((cls, self._name(kind, name, joint=False), params))
 
     def add_spring_damper(self, body_i, body_j, point_i, point_j, stiffness, damping=0.0,
-                          rest_length=None, name=None):  # fmt: skip
-        """Linear spring-damper between two global points (rest length default: their
-        initial distance)."""
+                          rest_length=None, name=None, *, local=False):  # fmt: skip
+        """Linear spring-damper between a point of body i and a point of body j: global
+        `point_i`, `point_j` by default; with `local=True`, each in its body's frame. The
+        rest length defaults to their initial distance."""
         i, j = self._check_body(body_i, "body_i"), self._check_body(body_j, "body_j")
-        pi, pj = self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
+        if local:
+            s_i, s_j = self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
+            pi, pj = self._global_point(i, s_i, "point_i"), self._global_point(j, s_j, "point_j")
+        else:
+            pi, pj = self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
+            s_i, s_j = self._local_point(i, pi), self._local_point(j, pj)
         if is_concrete(pi, pj) and not float(np.linalg.norm(np.asarray(pi - pj))) > 0:
             raise ValueError("A spring-damper needs two distinct points: its line of action "
                              "is undefined at zero length (for a torsion spring use "
                              "add_rotational_spring_damper).")  # fmt: skip
         rest = jnp.linalg.norm(pi - pj) if rest_length is None else rest_length
         _check_nonnegative(stiffness=stiffness, damping=damping)
-        self._add_force(F.SpringDamper, "spring", name, i=i, j=j,
-                        s_i=self._local_point(i, pi), s_j=self._local_point(j, pj),
+        self._add_force(F.SpringDamper, "spring", name, i=i, j=j, s_i=s_i, s_j=s_j,
                         stiffness=stiffness, damping=damping, rest=rest)  # fmt: skip
 
     def add_rotational_spring_damper(self, body_i, body_j, stiffness, damping=0.0, axis=None,
-                                     rest_angle=0.0, name=None):  # fmt: skip
-        """Rotational spring-damper on the rotation of body j relative to body i (about the
-        global `axis` in 3-D, measured from the initial configuration + `rest_angle`)."""
+                                     rest_angle=0.0, name=None, *, axis_i=None,
+                                     axis_j=None):  # fmt: skip
+        """Rotational spring-damper on the rotation of body j relative to body i, measured
+        from the initial configuration + `rest_angle`: in 3-D about the global `axis` or
+        about `axis_i`, `axis_j` in the frames of body i and body j; in the plane about its
+        normal (no axis)."""
         i, j = self._check_body(body_i, "body_i"), self._check_body(body_j, "body_j")
         _check_nonnegative(stiffness=stiffness, damping=damping)
         if self.dim == 3:
-            if axis is None:
-                raise ValueError("A 3-D rotational spring-damper needs an axis.")
-            Fg = _perp_frame(self._axis(axis))
+            F_i, F_j = self._joint_frames("rotational spring-damper", i, j, axis, axis_i, axis_j)
         else:
-            Fg = jnp.eye(3, dtype=self.dtype)
+            if axis_i is not None or axis_j is not None:
+                raise ValueError("A planar rotational spring-damper acts about the normal of "
+                                 "the plane: it takes no axis_i/axis_j.")  # fmt: skip
+            F_i = F_j = jnp.eye(3, dtype=self.dtype)
             rest_angle = rest_angle + self._angle(j) - self._angle(i)
         self._add_force(F.RotationalSpringDamper, "rotational_spring", name, i=i, j=j,
-                        F_i=self._local_frame(i, Fg) if self.dim == 3 else Fg,
-                        F_j=self._local_frame(j, Fg) if self.dim == 3 else Fg,
-                        stiffness=stiffness, damping=damping, rest=rest_angle)  # fmt: skip
+                        F_i=F_i, F_j=F_j, stiffness=stiffness, damping=damping,
+                        rest=rest_angle)  # fmt: skip
 
-    def add_force(self, body, fn: Callable, point=None, params=(), name=None):
-        """Applied force fn(t, q, q̇, params) (global components) at the global `point`
-        (default: the centre of mass) of `body`."""
+    def add_force(self, body, fn: Callable, point=None, params=(), name=None, *, local=False):
+        """Applied force fn(t, q, q̇, params) (global components) at a point of `body`: the
+        global `point` (default: the centre of mass); with `local=True`, `point` is in the
+        body's frame."""
         b = self._check_body(body)
         if b == GROUND:
             raise ValueError("A force on the ground does nothing; pick a moving body.")
         _check_callable(fn, "fn")
-        point = self._pose(b)[0] if point is None else point
-        self._add_force(F.AppliedForce, "force", name, i=b, s=self._local_point(b, point), fn=fn,
+        if point is None:
+            s = jnp.zeros(self.dim, self.dtype)
+        else:
+            s = self._vec(point, "point") if local else self._local_point(b, point)
+        self._add_force(F.AppliedForce, "force", name, i=b, s=s, fn=fn,
                         params=self._array(params, "params"))  # fmt: skip
 
     def add_torque(self, body, fn: Callable, params=(), name=None):
@@ -574,16 +769,19 @@ class ModelBuilder:
         m = self._meshes[mesh]
         return m["e0"][node]  # (slots, d)
 
-    def add_node_spherical(self, mesh, node, body=GROUND, point=None, name=None):
+    def add_node_spherical(self, mesh, node, body=GROUND, point=None, name=None, *,
+                           local=False):  # fmt: skip
         """Hold an ANCF node's position at a point of `body` (default: the ground): a
-        spherical joint in 3-D, a pin in the plane. `point` (global) defaults to the node's
-        initial position."""
+        spherical joint in 3-D, a pin in the plane. `point` is global (default: the node's
+        initial position); with `local=True`, in the body's frame."""
         k, node = self._check_node(mesh, node)
         b = self._check_body(body)
-        point = self._node_q0(k, node)[0] if point is None else point
+        if point is not None and local:
+            s_j = self._vec(point, "point")
+        else:
+            s_j = self._local_point(b, self._node_q0(k, node)[0] if point is None else point)
         self._joints.append((J.NodeSpherical, self._name("node_spherical", name),
-                             dict(i=("node", k, node), j=b,
-                                  s_j=self._local_point(b, point))))  # fmt: skip
+                             dict(i=("node", k, node), j=b, s_j=s_j)))  # fmt: skip
 
     def add_node_rigid(self, mesh, node, body=GROUND, name=None):
         """Connect an ANCF node rigidly to `body` (its position and gradients follow the
@@ -690,7 +888,13 @@ class ModelBuilder:
         )  # fmt: skip
         if any(m.cholesky for m in meshes):
             model = eqx.tree_at(lambda m: (m.q0, m.qd0), model, _stored_initial_state(model))
-        return make_consistent(model, redundant=redundant) if project else model
+        if not project:
+            return model
+        if _projection is None:
+            raise RuntimeError("ModelBuilder.build projects the initial state with "
+                               "tlismni_jax.make_consistent, which `import tlismni_jax` "
+                               "installs; or build(project=False).")  # fmt: skip
+        return _projection(model, redundant=redundant)
 
     def _check_force_functions(self):
         """The applied loads' `fn(t, q, q̇, params)`, traced once on stand-ins (q has every
@@ -759,6 +963,54 @@ def _point_to_body(A, R, x):
 
 
 @jax.jit
+def _point_to_global(A, R, s):
+    """R + As: a body point's global position."""
+    return R + A @ s
+
+
+@jax.jit
+def _local_axis_frames(A_i, A_j, a_i, a_j):
+    """Joint frames (u, v, w) in body axes, w along the body-local axes a_i and a_j.
+
+    A frame about an axis leaves the rotation about it (u, v) to be chosen, and prismatic
+    joints (their locked twist), angle drives and rotational springs (their zero angle)
+    depend on it. It is referred to the initial configuration, as in the global form: body
+    j's frame is `_perp_frame` of its axis as built, A_j a_j, and body i's is that frame
+    turned by the smallest rotation taking A_j a_j to A_i a_i. Axes that agree as built
+    give the global form's frames, and a zero relative rotation there."""
+    g_i, g_j = A_i @ a_i, A_j @ a_j
+    g_i, g_j = g_i / jnp.linalg.norm(g_i), g_j / jnp.linalg.norm(g_j)
+    F_j = _perp_frame(g_j)
+    u = F_j[:, 0]
+    c = g_j @ g_i
+    # Rodrigues' rotation from g_j to g_i; for (nearly) opposite axes, whose smallest
+    # rotation is a half turn about any normal, the half turn about u.
+    turn = c > -1 + 1e-6
+    x, y, z = jnp.cross(g_j, g_i)
+    o = jnp.zeros_like(x)
+    K = jnp.stack([jnp.stack([o, -z, y]), jnp.stack([z, o, -x]), jnp.stack([-y, x, o])])
+    eye = jnp.eye(3, dtype=g_i.dtype)
+    R = jnp.where(turn, eye + K + K @ K / jnp.where(turn, 1 + c, 1.0),
+                  2 * jnp.outer(u, u) - eye)  # fmt: skip
+    u_i = R @ u
+    u_i = u_i - (u_i @ g_i) * g_i  # normal to g_i to round-off (and for the half turn)
+    u_i = u_i / jnp.linalg.norm(u_i)
+    F_i = jnp.stack([u_i, jnp.cross(g_i, u_i), g_i], axis=1)
+    return A_i.T @ F_i, A_j.T @ F_j
+
+
+@jax.jit
+def _planar_local_slide(a_i, a_j, rel):
+    """A planar prismatic joint's n_j (the normal of body j's axis, body axes) and θ₀ from
+    body-local axes: the axes are parallel (as lines) where φ_i − φ_j = α_j − α_i mod π, α
+    the axes' angles in their bodies; θ₀ is the solution nearest the initial φ_i − φ_j
+    (`rel`), which it equals when the axes agree as built."""
+    n_j = jnp.stack([-a_j[1], a_j[0]]) / jnp.linalg.norm(a_j)
+    delta = jnp.arctan2(a_j[1], a_j[0]) - jnp.arctan2(a_i[1], a_i[0])
+    return n_j, delta + jnp.pi * jnp.round((rel - delta) / jnp.pi)
+
+
+@jax.jit
 def _spatial_body_coordinates(position, rotation, omega):
     """q = (r, p) and ṗ = ½Eᵀω of a 3-D body (ω = 2Eṗ and EEᵀ = I)."""
     p = euler_from_rotation(rotation)
@@ -766,14 +1018,15 @@ def _spatial_body_coordinates(position, rotation, omega):
 
 
 @jax.jit
-def _box_mass_properties(size, density):
-    """m = ρabc, J = m/12 diag(b² + c², a² + c², a² + b²); planar: m = ρab, J = m(a² + b²)/12."""
+def _box_mass_properties(size, density, thickness):
+    """m = ρabc, J = m/12 diag(b² + c², a² + c², a² + b²); planar: m = ρab·thickness,
+    J = m(a² + b²)/12 (`thickness` 1: ρ per unit thickness)."""
     if size.shape[0] == 3:
         a, b, c = size[0], size[1], size[2]
         mass = density * a * b * c
         return mass, mass / 12 * jnp.diag(jnp.stack([b**2 + c**2, a**2 + c**2, a**2 + b**2]))
     a, b = size[0], size[1]
-    mass = density * a * b  # per unit thickness
+    mass = density * a * b * thickness
     return mass, mass / 12 * (a**2 + b**2)
 
 
@@ -835,6 +1088,11 @@ def _groups(items):
     return out
 
 
+def _a(words):
+    """'A spherical joint', 'An angle drive', 'An axis': the phrase with its article."""
+    return ("An " if words[0] in "aeiou" else "A ") + words
+
+
 def _check_callable(fn, what):
     if not callable(fn):
         raise ValueError(f"{what} must be a callable pure JAX function; got {type(fn).__name__}.")
@@ -887,34 +1145,3 @@ def _check_mass_properties(name, mass, inertia):
             f"body {name!r}: principal moments {ev} violate the triangle inequality "
             "I1 + I2 >= I3; no physical body has this inertia."
         )
-
-
-def make_consistent(model, t0=0.0, solver=None, redundant="remove"):
-    """Return `model` with q0, q̇0 projected onto the position and velocity constraints at t0.
-
-    With concrete values, a failed projection is analysed (`redundant_constraints`):
-    constraints that cannot be met raise `ValueError` naming the conflicting equations;
-    redundant equations are removed with a `RedundantConstraintsWarning`
-    (`redundant="remove"`) or raise `ValueError` (`"error"`). Traced values (a scene built
-    under `jax.vmap`) allow no such static decision: a failure is then a runtime error."""
-    from .._integrator.tlismni import default_solver
-    from .._results import RESULTS
-    from .._simulate import check_init_result, initial_state
-    from .redundancy import redundant_constraints, remove_redundant_constraints
-
-    solver = default_solver() if solver is None else solver
-    concrete = is_concrete(model)
-    if concrete and model.n_constraints > model.n_coordinates:
-        result = RESULTS.rank_deficient  # more equations than coordinates: redundant
-    else:
-        state, result = initial_state(model, solver, t0, None, None)
-    if concrete and result != RESULTS.successful:
-        report = redundant_constraints(model, None, t0, solver.rank_tol)
-        if report.redundant and not report.conflicting and redundant == "error":
-            raise ValueError(f"{RESULTS[RESULTS.rank_deficient]}\nRedundant: "
-                             f"{', '.join(report.redundant)}.\n{report.describe()}")  # fmt: skip
-        if report.conflicting or report.redundant:
-            model = remove_redundant_constraints(model, None, t0, solver.rank_tol, stacklevel=4)
-            state, result = initial_state(model, solver, t0, None, None)
-    state = check_init_result(result, state)
-    return eqx.tree_at(lambda m: (m.q0, m.qd0), model, (state.q, state.qd))

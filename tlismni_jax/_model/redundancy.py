@@ -39,12 +39,18 @@ import dataclasses
 import warnings
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .._linalg import dense
 from .._misc import Index
-from .._system import kinematics as kin
+from .._results import RESULTS
+
+#: The default relative pivot below which C_q counts as rank deficient: `TLISMNI().rank_tol`,
+#: the test `TLISMNI.init` applies (the model layer imports nothing above it; a test checks
+#: that the two agree).
+RANK_TOL = 1e-9
 
 
 class RedundantConstraintsWarning(UserWarning):
@@ -114,7 +120,9 @@ def _full(model):
 
 @eqx.filter_jit
 def _C_and_Cq(model, q, t):
-    return kin.constraints_and_jacobian(model, q, t)
+    """C and the dense C_q, by forward mode: the analysis is host-side, and runs once."""
+    Cq, C = jax.jacfwd(lambda x: (model.constraints(x, t),) * 2, has_aux=True)(q)
+    return C, Cq
 
 
 def _evaluate(model, q, t):
@@ -156,13 +164,11 @@ def redundant_constraints(model, q0=None, t0=0.0, rank_tol=None) -> ConstraintRe
     - `q0`: the approximate initial configuration (default `model.q0`); concrete values.
     - `t0`: the initial time.
     - `rank_tol`: relative pivot below which C_q counts as rank deficient (default
-      `TLISMNI().rank_tol`, the test `TLISMNI.init` applies).
+      `RANK_TOL`, which is `TLISMNI().rank_tol`, the test `TLISMNI.init` applies).
 
     **Returns:** a [`ConstraintRedundancy`][]. Host-side NumPy; not for use under jit.
     """
-    from .._integrator.tlismni import TLISMNI
-
-    rank_tol = TLISMNI().rank_tol if rank_tol is None else float(rank_tol)
+    rank_tol = RANK_TOL if rank_tol is None else float(rank_tol)
     full = _full(model)
     names = tuple(full.all_constraint_names())
     q0 = np.asarray(full.q0 if q0 is None else q0, float)
@@ -238,8 +244,6 @@ def remove_redundant_constraints(model, q0=None, t0=0.0, rank_tol=None, warn=Tru
     and for a singular initial configuration (the rank drops at that point only, so no
     equation may be dropped for the motion).
     """
-    from .._results import RESULTS
-
     rep = redundant_constraints(model, q0, t0, rank_tol)
     if rep.conflicting:
         raise ValueError(f"{RESULTS[RESULTS.inconsistent_initial_state]}\n{rep.describe()}")
