@@ -1,6 +1,7 @@
 """The package's import graph: layers that only point down (issue 28's rule).
 
-model → system → integrator → driver → analysis, fit, sweep → applications, with the numerical
+model → system → integrator → model construction (the builder, which projects with the
+integrator's init) → driver → analysis, fit, sweep → applications, with the numerical
 kernels and shared constants below them all. No import cycles, no imports of package modules
 inside functions (except in the applications, where deferring them keeps `tlismni --help`
 fast and nothing imports the application back), and no private names imported across
@@ -23,6 +24,7 @@ LAYERS = [
     ("model", ["_model"]),
     ("system", ["_system"]),
     ("integrator", ["_integrator"]),
+    ("model construction", ["_model.builder"]),
     ("driver", ["_solution", "_saveat", "_simulate", "_adaptive", "_baselines", "_driver",
                 "_disk"]),
     ("analysis, fit, sweep, scenes", ["_analysis", "_fit", "_sweep", "_sweep_workers",
@@ -47,11 +49,16 @@ MODULES = _modules()
 
 
 def _layer(module: str) -> int:
-    top = module.split(".")[0]
+    """The layer of the longest entry of LAYERS that is `module` or a package above it."""
+    best = None
     for i, (_, members) in enumerate(LAYERS):
-        if top in members:
-            return i
-    raise AssertionError(f"module {module!r} has no layer: add it to LAYERS")
+        for entry in members:
+            if entry == "" or module == entry or module.startswith(entry + "."):
+                if best is None or len(entry) > len(best[1]):
+                    best = (i, entry)
+    if best is None:
+        raise AssertionError(f"module {module!r} has no layer: add it to LAYERS")
+    return best[0]
 
 
 def _imports():

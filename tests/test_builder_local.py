@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import tlismni_jax as tj
-from tlismni_jax._model import builder, redundancy
+from tlismni_jax._model import redundancy
 from tlismni_jax._model.builder import _local_axis_frames, _perp_frame
 from tlismni_jax._system import kinematics as kin
 
@@ -303,9 +303,3 @@ def test_make_consistent_returns_accelerations_and_multipliers(pendulums):
 
 def test_rank_tolerance_default_is_the_solvers():
     assert redundancy.RANK_TOL == tj.TLISMNI().rank_tol
-
-
-def test_build_projects_with_make_consistent():
-    """The integrator hands `make_consistent` down to the builder (the model layer imports
-    nothing above it; tests/test_architecture.py checks the imports)."""
-    assert builder._projection is tj.make_consistent

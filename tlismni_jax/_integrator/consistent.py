@@ -3,9 +3,8 @@
 Where the model layer meets the integrator: the projection is `TLISMNI.init`'s
 (`initial.py`), and a failed projection is analysed by the model layer's redundancy
 analysis (`_model/redundancy.py`), which decides which equations to drop.
-`ModelBuilder.build` projects with it: the model layer cannot import the integrator, so this
-module hands it down on import (`builder.use_projection`). Call it directly after editing a
-model's q0 or q̇0, or for q̈0 and λ0 (`return_state=True`).
+`ModelBuilder.build` projects with it. Call it directly after editing a model's q0 or q̇0, or
+for q̈0 and λ0 (`return_state=True`).
 """
 
 from __future__ import annotations
@@ -13,7 +12,6 @@ from __future__ import annotations
 import equinox as eqx
 
 from .._misc import is_concrete
-from .._model import builder
 from .._model.redundancy import redundant_constraints, remove_redundant_constraints
 from .._results import RESULTS
 from .initial import check_init_result, init_compiled
@@ -66,5 +64,3 @@ def make_consistent(model, t0=0.0, solver=None, redundant="remove", *, return_st
     model = eqx.tree_at(lambda m: (m.q0, m.qd0), model, (state.q, state.qd))
     return (model, state) if return_state else model
 
-
-builder.use_projection(make_consistent)

@@ -204,13 +204,11 @@ class TLISMNI(eqx.Module):
         they follow from the kept ones only near the configuration they were decided at.
 
         Called outside a transformation (concrete model and states), it runs compiled
-        (`tlismni_jax._simulate.initial_state`, shared with `simulate`): executed op by op,
+        (`initial.init_compiled`, shared with `simulate`): executed op by op,
         the projection's loops cost far more than compiling them once.
         """
         if is_concrete(model, q0, qd0, t0):
-            from .._simulate import initial_state
-
-            return initial_state(model, self, t0, q0, qd0)
+            return initial.init_compiled(model, self, t0, q0, qd0)
         return initial.initial_state(self, model, t0, q0, qd0)
 
 

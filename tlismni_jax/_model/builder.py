@@ -26,10 +26,9 @@ cross axes of `add_universal` are global unless `local=True` (`add_force` and
 Numbers may be JAX arrays (so a whole scene can be built inside `jax.vmap` or `jax.grad`);
 checks on values run when they are concrete. Topology is checked always.
 
-`build()` projects with `make_consistent`, which needs the integrator (`TLISMNI.init`), a
-layer above this one: the integrator hands it down when it is imported
-(`_integrator/consistent.py` calls `use_projection`; `import tlismni_jax` does that), so
-that the model layer imports nothing above it.
+`build()` projects with `make_consistent` (the integrator's `TLISMNI.init`): the builder is
+the one module of `_model` that sits above the integrator, a front end that assembles the
+model's data (the rest of `_model`) and hands back a consistent model.
 """
 
 from __future__ import annotations
@@ -43,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._integrator.consistent import make_consistent
 from .._misc import Index, default_float, is_concrete
 from . import forces as F
 from . import joints as J
@@ -55,18 +55,6 @@ GROUND = -1
 
 #: Default strategy against Poisson locking of the fully parameterized elements.
 DEFAULT_POISSON_REMEDY = "centerline"
-
-#: What `ModelBuilder.build` projects the initial state with: `make_consistent`, set by the
-#: integrator layer (`use_projection`).
-_projection: Callable | None = None
-
-
-def use_projection(fn: Callable) -> None:
-    """Make `fn(model, redundant=...)` the projection of `ModelBuilder.build(project=True)`.
-    `tlismni_jax._integrator.consistent` sets `make_consistent` when it is imported."""
-    global _projection
-    _projection = fn
-
 
 class BodyHandle(int):
     """What `add_body` and `add_box` return: the body's index (an int, usable wherever one
@@ -890,11 +878,7 @@ class ModelBuilder:
             model = eqx.tree_at(lambda m: (m.q0, m.qd0), model, _stored_initial_state(model))
         if not project:
             return model
-        if _projection is None:
-            raise RuntimeError("ModelBuilder.build projects the initial state with "
-                               "tlismni_jax.make_consistent, which `import tlismni_jax` "
-                               "installs; or build(project=False).")  # fmt: skip
-        return _projection(model, redundant=redundant)
+        return make_consistent(model, redundant=redundant)
 
     def _check_force_functions(self):
         """The applied loads' `fn(t, q, q̇, params)`, traced once on stand-ins (q has every

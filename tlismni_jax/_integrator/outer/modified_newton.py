@@ -23,8 +23,8 @@ class ModifiedNewton(AbstractOuterLoop):
     at the current iterate when not: linear convergence, much cheaper iterations (back
     substitution; for a small mesh with affine constraints one matrix–vector product,
     `newton.with_operator`). The correction is `newton.kept_correction`, whose contraction
-    is the matrix's relative staleness. Kept across steps by `simulate`,
-    `simulate` with a `PIDController`, `sweep` and `simulate_to_disk` (`TLISMNI.prepare`); a bare `step`
+    is the matrix's relative staleness. Kept across steps by `simulate` (constant and
+    error-controlled steps), `sweep` and `simulate_to_disk` (`TLISMNI.prepare`); a bare `step`
     on a state without `kept` makes the matrix at the step's start. It needs more
     evaluations per step than [`Newton`][], each at a fraction of the cost, so it pays most
     at small steps, where a kept matrix stays accurate (`benchmarks/peers/interleaved.py`).
