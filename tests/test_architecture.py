@@ -153,3 +153,24 @@ def test_the_lower_layers_do_not_import_the_drivers(module):
     bad = [f"{a} imports {b}" for a, b, _, _ in EDGES
            if a.split(".")[0] == module and _layer(b) >= driver]  # fmt: skip
     assert not bad, "\n".join(bad)
+
+
+def test_the_package_namespace_loads_lazily():
+    """`import tlismni_jax` imports no JAX (the `tlismni` command line starts in a fraction
+    of a second); the first public name used loads its module, with float64 on."""
+    import subprocess
+    import sys
+
+    code = ("import sys, tlismni_jax as tj; assert 'jax' not in sys.modules, 'jax imported'; "
+            "tj.SaveAt; import jax; assert jax.config.read('jax_enable_x64')")  # fmt: skip
+    env = {k: v for k, v in __import__("os").environ.items() if k != "JAX_ENABLE_X64"}
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)
+
+
+def test_every_public_name_resolves():
+    import tlismni_jax as tj
+
+    for name in tj.__all__:
+        assert getattr(tj, name) is not None, name
+    with pytest.raises(AttributeError, match="tj.Adams"):
+        tj.simulate_adams  # noqa: B018 -- a removed name says what replaces it

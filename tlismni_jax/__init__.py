@@ -4,68 +4,167 @@ numerical integration (TLISMNI) method for constrained multibody systems.
 The solver runs in float64 by default: importing this package enables JAX's x64 mode (set
 the environment variable ``TLISMNI_JAX_X64=0`` before importing to leave JAX's setting as it
 is). A model built with ``dtype=jnp.float32`` runs in float32.
+
+The public names load on first use (PEP 562), so that ``import tlismni_jax`` and the
+``tlismni`` command line start without importing JAX; x64 mode is then switched on through
+``JAX_ENABLE_X64`` for a JAX not yet imported (and its child processes), or directly.
 """
 
+import importlib as _importlib
 import os as _os
+import sys as _sys
+from typing import TYPE_CHECKING
 
-import jax as _jax
+from ._version import __version__ as __version__
 
 if _os.environ.get("TLISMNI_JAX_X64", "1") != "0":
-    _jax.config.update("jax_enable_x64", True)
+    if "jax" in _sys.modules:
+        _sys.modules["jax"].config.update("jax_enable_x64", True)
+    else:
+        _os.environ["JAX_ENABLE_X64"] = "1"
 
-from . import scenes as scenes
-from ._analysis import area_ratio as area_ratio
-from ._analysis import beam_position as beam_position
-from ._analysis import constraint_residuals as constraint_residuals
-from ._analysis import deformation_gradient as deformation_gradient
-from ._analysis import energies as energies
-from ._analysis import midpoint_deflection as midpoint_deflection
-from ._analysis import natural_frequencies as natural_frequencies
-from ._analysis import static_equilibrium as static_equilibrium
-from ._analysis import system_nonzeros as system_nonzeros
-from ._analysis import zero_crossings as zero_crossings
-from ._disk import load_results as load_results
-from ._disk import simulate_to_disk as simulate_to_disk
-from ._driver import ODE as ODE
-from ._driver import Adams as Adams
-from ._driver import simulate as simulate
-from ._fit import FitResult as FitResult
-from ._fit import fit as fit
-from ._integrator.consistent import make_consistent as make_consistent
-from ._integrator.linear_solver import AbstractLinearSolver as AbstractLinearSolver
-from ._integrator.linear_solver import Auto as Auto
-from ._integrator.linear_solver import Dense as Dense
-from ._integrator.linear_solver import RangeSpace as RangeSpace
-from ._integrator.newmark import HHT as HHT
-from ._integrator.newmark import AbstractNewmarkFamily as AbstractNewmarkFamily
-from ._integrator.newmark import Newmark as Newmark
-from ._integrator.outer import AbstractOuterLoop as AbstractOuterLoop
-from ._integrator.outer import Anderson as Anderson
-from ._integrator.outer import FixedPoint as FixedPoint
-from ._integrator.outer import ModifiedNewton as ModifiedNewton
-from ._integrator.outer import Newton as Newton
-from ._integrator.partition import AbstractPartitionPolicy as AbstractPartitionPolicy
-from ._integrator.partition import EveryStep as EveryStep
-from ._integrator.partition import Fixed as Fixed
-from ._integrator.partition import OnIllConditioning as OnIllConditioning
-from ._integrator.tlismni import TLISMNI as TLISMNI
-from ._integrator.tlismni import State as State
-from ._integrator.tlismni import StepStats as StepStats
-from ._model.ancf import ELEMENTS as ELEMENTS
-from ._model.ancf import ANCFMesh as ANCFMesh
-from ._model.builder import MeshHandle as MeshHandle
-from ._model.builder import ModelBuilder as ModelBuilder
-from ._model.model import Model as Model
-from ._model.redundancy import ConstraintRedundancy as ConstraintRedundancy
-from ._model.redundancy import RedundantConstraintsWarning as RedundantConstraintsWarning
-from ._model.redundancy import redundant_constraints as redundant_constraints
-from ._model.redundancy import remove_redundant_constraints as remove_redundant_constraints
-from ._results import RESULTS as RESULTS
-from ._saveat import SaveAt as SaveAt
-from ._simulate import SimulationError as SimulationError
-from ._solution import Solution as Solution
-from ._sweep import SweepError as SweepError
-from ._sweep import SweepSolution as SweepSolution
-from ._sweep import sweep as sweep
-from ._sweep_workers import close_workers as close_workers
-from ._version import __version__ as __version__
+#: Each public name and the module that defines it.
+_EXPORTS = {
+    "scenes": ".scenes",
+    "area_ratio": "._analysis",
+    "beam_position": "._analysis",
+    "constraint_residuals": "._analysis",
+    "deformation_gradient": "._analysis",
+    "energies": "._analysis",
+    "midpoint_deflection": "._analysis",
+    "natural_frequencies": "._analysis",
+    "static_equilibrium": "._analysis",
+    "system_nonzeros": "._analysis",
+    "zero_crossings": "._analysis",
+    "load_results": "._disk",
+    "simulate_to_disk": "._disk",
+    "ODE": "._driver",
+    "Adams": "._driver",
+    "simulate": "._driver",
+    "FitResult": "._fit",
+    "fit": "._fit",
+    "make_consistent": "._integrator.consistent",
+    "AbstractLinearSolver": "._integrator.linear_solver",
+    "Auto": "._integrator.linear_solver",
+    "Dense": "._integrator.linear_solver",
+    "RangeSpace": "._integrator.linear_solver",
+    "HHT": "._integrator.newmark",
+    "AbstractNewmarkFamily": "._integrator.newmark",
+    "Newmark": "._integrator.newmark",
+    "AbstractOuterLoop": "._integrator.outer",
+    "Anderson": "._integrator.outer",
+    "FixedPoint": "._integrator.outer",
+    "ModifiedNewton": "._integrator.outer",
+    "Newton": "._integrator.outer",
+    "AbstractPartitionPolicy": "._integrator.partition",
+    "EveryStep": "._integrator.partition",
+    "Fixed": "._integrator.partition",
+    "OnIllConditioning": "._integrator.partition",
+    "TLISMNI": "._integrator.tlismni",
+    "State": "._integrator.tlismni",
+    "StepStats": "._integrator.tlismni",
+    "ELEMENTS": "._model.ancf",
+    "ANCFMesh": "._model.ancf",
+    "MeshHandle": "._model.builder",
+    "ModelBuilder": "._model.builder",
+    "Model": "._model.model",
+    "ConstraintRedundancy": "._model.redundancy",
+    "RedundantConstraintsWarning": "._model.redundancy",
+    "redundant_constraints": "._model.redundancy",
+    "remove_redundant_constraints": "._model.redundancy",
+    "RESULTS": "._results",
+    "SaveAt": "._saveat",
+    "SimulationError": "._simulate",
+    "Solution": "._solution",
+    "SweepError": "._sweep",
+    "SweepSolution": "._sweep",
+    "sweep": "._sweep",
+    "close_workers": "._sweep_workers",
+}
+
+__all__ = sorted([*_EXPORTS, "__version__"])
+
+#: Names of earlier versions, and what replaces them.
+_REPLACED = {
+    "simulate_adaptive": "tj.simulate(model, tj.TLISMNI(), t0, t1, dt0, "
+                         "stepsize_controller=diffrax.PIDController(rtol=, atol=))",
+    "simulate_adams": "tj.simulate(model, tj.Adams(), t0, t1, dt0)",
+    "simulate_diffrax": "tj.simulate(model, tj.ODE(diffrax.Tsit5()), t0, t1, dt0)",
+    "AdaptiveSolution": "tj.Solution",
+    "AdamsSolution": "tj.Solution",
+    "DiffraxSolution": "tj.Solution",
+}  # fmt: skip
+
+
+def __getattr__(name):
+    module = _EXPORTS.get(name)
+    if module is None:
+        hint = f"; use {_REPLACED[name]}" if name in _REPLACED else ""
+        raise AttributeError(f"module 'tlismni_jax' has no attribute {name!r}{hint}")
+    value = _importlib.import_module(module, __name__)
+    if module != f".{name}":  # a name defined in the module, not the module itself
+        value = getattr(value, name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__
+
+
+if TYPE_CHECKING:
+    from . import scenes as scenes
+    from ._analysis import area_ratio as area_ratio
+    from ._analysis import beam_position as beam_position
+    from ._analysis import constraint_residuals as constraint_residuals
+    from ._analysis import deformation_gradient as deformation_gradient
+    from ._analysis import energies as energies
+    from ._analysis import midpoint_deflection as midpoint_deflection
+    from ._analysis import natural_frequencies as natural_frequencies
+    from ._analysis import static_equilibrium as static_equilibrium
+    from ._analysis import system_nonzeros as system_nonzeros
+    from ._analysis import zero_crossings as zero_crossings
+    from ._disk import load_results as load_results
+    from ._disk import simulate_to_disk as simulate_to_disk
+    from ._driver import ODE as ODE
+    from ._driver import Adams as Adams
+    from ._driver import simulate as simulate
+    from ._fit import FitResult as FitResult
+    from ._fit import fit as fit
+    from ._integrator.consistent import make_consistent as make_consistent
+    from ._integrator.linear_solver import AbstractLinearSolver as AbstractLinearSolver
+    from ._integrator.linear_solver import Auto as Auto
+    from ._integrator.linear_solver import Dense as Dense
+    from ._integrator.linear_solver import RangeSpace as RangeSpace
+    from ._integrator.newmark import HHT as HHT
+    from ._integrator.newmark import AbstractNewmarkFamily as AbstractNewmarkFamily
+    from ._integrator.newmark import Newmark as Newmark
+    from ._integrator.outer import AbstractOuterLoop as AbstractOuterLoop
+    from ._integrator.outer import Anderson as Anderson
+    from ._integrator.outer import FixedPoint as FixedPoint
+    from ._integrator.outer import ModifiedNewton as ModifiedNewton
+    from ._integrator.outer import Newton as Newton
+    from ._integrator.partition import AbstractPartitionPolicy as AbstractPartitionPolicy
+    from ._integrator.partition import EveryStep as EveryStep
+    from ._integrator.partition import Fixed as Fixed
+    from ._integrator.partition import OnIllConditioning as OnIllConditioning
+    from ._integrator.tlismni import TLISMNI as TLISMNI
+    from ._integrator.tlismni import State as State
+    from ._integrator.tlismni import StepStats as StepStats
+    from ._model.ancf import ELEMENTS as ELEMENTS
+    from ._model.ancf import ANCFMesh as ANCFMesh
+    from ._model.builder import MeshHandle as MeshHandle
+    from ._model.builder import ModelBuilder as ModelBuilder
+    from ._model.model import Model as Model
+    from ._model.redundancy import ConstraintRedundancy as ConstraintRedundancy
+    from ._model.redundancy import RedundantConstraintsWarning as RedundantConstraintsWarning
+    from ._model.redundancy import redundant_constraints as redundant_constraints
+    from ._model.redundancy import remove_redundant_constraints as remove_redundant_constraints
+    from ._results import RESULTS as RESULTS
+    from ._saveat import SaveAt as SaveAt
+    from ._simulate import SimulationError as SimulationError
+    from ._solution import Solution as Solution
+    from ._sweep import SweepError as SweepError
+    from ._sweep import SweepSolution as SweepSolution
+    from ._sweep import sweep as sweep
+    from ._sweep_workers import close_workers as close_workers
