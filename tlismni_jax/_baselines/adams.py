@@ -97,13 +97,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array
 
 from .._integrator import partition
 from .._integrator.tlismni import TLISMNI, default_solver
 from .._misc import is_concrete
 from .._results import RESULTS
-from .._solution import Solution
 from .._simulate import (
     check_init_result,
     check_model_and_solver,
@@ -112,6 +111,7 @@ from .._simulate import (
     initial_state,
     raise_if_failed,
 )
+from .._solution import Solution
 from .._system import kinematics as kin
 from .reduced import complete
 
