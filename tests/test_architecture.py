@@ -174,3 +174,25 @@ def test_every_public_name_resolves():
         assert getattr(tj, name) is not None, name
     with pytest.raises(AttributeError, match="tj.Adams"):
         tj.simulate_adams  # noqa: B018 -- a removed name says what replaces it
+
+
+@pytest.mark.parametrize("setting", ["default", "off", "own"])
+def test_the_persistent_compilation_cache(setting, tmp_path):
+    """On by default in the user's cache directory; `TLISMNI_JAX_CACHE=0` turns it off; a
+    `JAX_COMPILATION_CACHE_DIR` of the user's own is kept."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("JAX_COMPILATION_CACHE_DIR", "TLISMNI_JAX_CACHE")}  # fmt: skip
+    env["XDG_CACHE_HOME"] = str(tmp_path)
+    expected = str(tmp_path / "tlismni_jax" / "xla")
+    if setting == "off":
+        env["TLISMNI_JAX_CACHE"], expected = "0", "None"
+    elif setting == "own":
+        env["JAX_COMPILATION_CACHE_DIR"] = expected = str(tmp_path / "mine")
+    code = "import tlismni_jax, jax; print(jax.config.jax_compilation_cache_dir)"
+    out = subprocess.run([sys.executable, "-c", code], env=env, check=True,
+                         capture_output=True, text=True).stdout.strip()  # fmt: skip
+    assert out == expected

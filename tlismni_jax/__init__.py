@@ -5,9 +5,13 @@ The solver runs in float64 by default: importing this package enables JAX's x64 
 the environment variable ``TLISMNI_JAX_X64=0`` before importing to leave JAX's setting as it
 is). A model built with ``dtype=jnp.float32`` runs in float32.
 
+Compiled programs are kept in JAX's persistent compilation cache, by default in
+``~/.cache/tlismni_jax/xla`` (``$XDG_CACHE_HOME`` where set), so a new process loads what an
+earlier one compiled; ``TLISMNI_JAX_CACHE=0`` turns that off, ``TLISMNI_JAX_CACHE=DIR``
+chooses the directory, and a ``JAX_COMPILATION_CACHE_DIR`` of your own is kept.
+
 The public names load on first use (PEP 562), so that ``import tlismni_jax`` and the
-``tlismni`` command line start without importing JAX; x64 mode is then switched on through
-``JAX_ENABLE_X64`` for a JAX not yet imported (and its child processes), or directly.
+``tlismni`` command line start without importing JAX.
 """
 
 import importlib as _importlib
@@ -17,11 +21,35 @@ from typing import TYPE_CHECKING
 
 from ._version import __version__ as __version__
 
-if _os.environ.get("TLISMNI_JAX_X64", "1") != "0":
-    if "jax" in _sys.modules:
-        _sys.modules["jax"].config.update("jax_enable_x64", True)
-    else:
-        _os.environ["JAX_ENABLE_X64"] = "1"
+
+def _configure_jax():
+    """float64, and JAX's persistent compilation cache in the user's cache directory, so that
+    a program compiled once (a scene's time loop: seconds) is loaded from disk by the next
+    process. Through the environment for a JAX not yet imported (it reads these variables on
+    import; child processes inherit them), else through `jax.config`. A cache directory the
+    user chose (`JAX_COMPILATION_CACHE_DIR` or `jax.config`) is kept; `TLISMNI_JAX_CACHE=0`
+    leaves the cache off, `TLISMNI_JAX_CACHE=DIR` puts it in DIR."""
+    env = _os.environ
+    jax = _sys.modules.get("jax")
+    settings = {}
+    if env.get("TLISMNI_JAX_X64", "1") != "0":
+        settings["jax_enable_x64"] = True
+    cache = env.get("TLISMNI_JAX_CACHE", "1")
+    chosen = env.get("JAX_COMPILATION_CACHE_DIR") or (
+        jax is not None and jax.config.jax_compilation_cache_dir)
+    if cache != "0" and not chosen:
+        if cache == "1":
+            base = env.get("XDG_CACHE_HOME") or _os.path.join(_os.path.expanduser("~"), ".cache")
+            cache = _os.path.join(base, "tlismni_jax", "xla")
+        settings["jax_compilation_cache_dir"] = cache
+    for name, value in settings.items():
+        if jax is not None:
+            jax.config.update(name, value)
+        else:
+            env[name.upper()] = "1" if value is True else value
+
+
+_configure_jax()
 
 #: Each public name and the module that defines it.
 _EXPORTS = {
