@@ -45,12 +45,13 @@ def run(element, n, t1, quadrature=None):
     tip = np.asarray(tj.beam_position(model, sol, 1.0))
     E = tj.energies(model, sol)
     total = np.asarray(E["total"])
-    print(f"  ran N = {n}, rule {quadrature}: {sol.n_steps} steps, compile ≈ {first - run_s:.1f} s,"
+    n_steps = int(sol.stats["num_steps"])
+    print(f"  ran N = {n}, rule {quadrature}: {n_steps} steps, compile ≈ {first - run_s:.1f} s,"
           f" run {run_s:.1f} s", flush=True)
     return dict(
         n=n, quadrature=quadrature, dt=dt, n_coordinates=model.n_coordinates,
         ts=np.asarray(sol.ts).tolist(),
-        tip=tip.tolist(), compile_s=first - run_s, run_s=run_s, n_steps=sol.n_steps,
+        tip=tip.tolist(), compile_s=first - run_s, run_s=run_s, n_steps=n_steps,
         outer_mean=float(np.mean(sol.outer_iterations)),
         energy_error_J=float(np.max(np.abs(total - total[0]))),
         midpoint_max_m=float(np.max(np.abs(np.asarray(tj.midpoint_deflection(model, sol))))),

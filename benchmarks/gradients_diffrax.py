@@ -9,7 +9,7 @@ solved by the reference solver). Gradients dL/dE at E0 by
 
 - TLISMNI (default tolerances, trapezoidal Newmark): `jax.grad` through `simulate` for dt in
   5e-4 … 6.25e-5 — the derivative of the discrete solution, O(dt²) from the ODE's;
-- the diffrax baseline (`simulate_diffrax`, the ODE of the independent coordinates), Tsit5
+- the diffrax baseline (`tj.ODE`, the ODE of the independent coordinates), Tsit5
   with rtol = atol in 1e-6 … 1e-10, differentiated by `RecursiveCheckpointAdjoint`
   (through the solver's steps) and by `BacksolveAdjoint` (the continuous adjoint ODE);
 - reference: Dopri8 + RecursiveCheckpointAdjoint at rtol = atol = 1e-12 (`--quick`: Tsit5 at
@@ -66,23 +66,26 @@ class Problem:
         def f(young, data):
             model = self.model(young)
             sol = tj.simulate(model, None, 0.0, self.t1, dt, saveat=tj.SaveAt(t0=False,
-                                                                             every=every))
+                                                                             steps=every))
             tip = tj.beam_position(model, sol, 1.0)
             return jnp.mean(jnp.sum((tip - data) ** 2, -1))
 
         return f
 
     def diffrax(self, solver, adjoint):
-        """(E, data, rtol) ↦ (loss, steps, tip trajectory) through `simulate_diffrax`."""
+        """(E, data, rtol) ↦ (loss, steps, tip trajectory) through `tj.ODE(solver)`; steps:
+        accepted + rejected."""
 
         def f(young, data, rtol):
             model = self.model(young)
-            sol = tj.simulate_diffrax(
-                model, solver, 0.0, self.t1, ts=self.ts, adjoint=adjoint,
+            sol = tj.simulate(
+                model, tj.ODE(solver), 0.0, self.t1, None, adjoint=adjoint,
+                saveat=tj.SaveAt(t0=False, t1=False, ts=self.ts),
                 stepsize_controller=diffrax.PIDController(rtol=rtol, atol=rtol),
             )  # fmt: skip
             tip = tj.beam_position(model, sol, 1.0)
-            return jnp.mean(jnp.sum((tip - data) ** 2, -1)), sol.num_steps, tip
+            steps = sol.stats["num_steps"] + sol.stats["num_rejected_steps"]
+            return jnp.mean(jnp.sum((tip - data) ** 2, -1)), steps, tip
 
         return f
 

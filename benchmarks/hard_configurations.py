@@ -34,7 +34,7 @@ import numpy as np
 
 import tlismni_jax as tj
 from tlismni_jax._model.redundancy import _evaluate
-from tlismni_jax._simulate import _integrate, check_init_result, initial_state
+from tlismni_jax._simulate import check_init_result, initial_state, integrate
 
 POLICIES = {"never": tj.Fixed(), "on_ill_conditioning": tj.OnIllConditioning(),
             "every_step": tj.EveryStep()}  # fmt: skip
@@ -52,7 +52,7 @@ def run(model, solver, dt, n, every=1):
     times = []
     for _ in range(2):  # the first call compiles, the second is run time only
         t = time.perf_counter()
-        sol = _integrate(model, solver, state, h, h, n, tj.SaveAt(every=every))
+        sol = integrate(model, solver, state, h, h, n, tj.SaveAt(steps=every))
         jax.block_until_ready(sol.q)
         times.append(time.perf_counter() - t)
     return sol, times[0] - times[1], times[1]
@@ -95,11 +95,12 @@ def singular_positions():
         for policy, rule in POLICIES.items():
             sol, tc, tr = run(model, tj.TLISMNI(repartition=rule, **kw), dt, n, every=5)
             E = np.asarray(tj.energies(model, sol)["total"])
-            ok = np.asarray(sol.ts) <= (float(sol.t_fail) if sol.failed_step >= 0 else np.inf)
+            failed = not bool(sol.succeeded)
+            ok = np.asarray(sol.ts) <= float(sol.t_final)  # the states before a failure
             E0 = E[0] if abs(E[0]) > 1e-12 else 1.0
             pos, vel = residuals(model, sol)
             rows.append(dict(case=name, policy=policy, result=code(sol.result),
-                             t_fail=float(sol.t_fail),
+                             t_fail=float(sol.t_final) if failed else np.nan,
                              switches=int(np.sum(sol.repartitioned)),
                              dE=np.max(np.abs(E[ok] - E[0])) / abs(E0), pos=pos, vel=vel,
                              compile=tc, run=tr))  # fmt: skip

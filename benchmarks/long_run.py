@@ -29,10 +29,10 @@ OUT = Path(__file__).resolve().parent / "results"
 def run(model, integrator, t1, dt, every):
     solver = tj.TLISMNI(integrator=integrator)
     t = time.perf_counter()
-    tj.simulate(model, solver, 0.0, 10 * dt * every, dt, saveat=tj.SaveAt(every=every))
+    tj.simulate(model, solver, 0.0, 10 * dt * every, dt, saveat=tj.SaveAt(steps=every))
     compile_s = time.perf_counter() - t  # includes a short run
     t = time.perf_counter()
-    sol = tj.simulate(model, solver, 0.0, t1, dt, saveat=tj.SaveAt(every=every))
+    sol = tj.simulate(model, solver, 0.0, t1, dt, saveat=tj.SaveAt(steps=every))
     sol.q.block_until_ready()
     return sol, compile_s, time.perf_counter() - t
 
@@ -61,13 +61,14 @@ def main():
         windows = np.array_split(np.arange(ts.size), 10)
         table = [dict(t_end=float(ts[w[-1]]), energy_error=float(dE[w].max()),
                       **{k: float(R[k][w].max()) for k in R}) for w in windows]  # fmt: skip
-        out["runs"][name] = dict(steps=int(sol.stats["num_steps"]), compile_s=c_s, run_s=r_s,
-                                 us_per_step=1e6 * r_s / int(sol.stats["num_steps"]), windows=table,
+        steps = int(sol.stats["num_steps"])
+        out["runs"][name] = dict(steps=steps, compile_s=c_s, run_s=r_s,
+                                 us_per_step=1e6 * r_s / steps, windows=table,
                                  outer_iterations_mean=float(np.mean(sol.outer_iterations)),
                                  energy_final=float(dE[-1]))  # fmt: skip
         fig_data[name] = (ts / T, dE, R)
-        print(f"\n{name}: {int(sol.stats["num_steps"])} steps, compile {c_s:.1f} s, run {r_s:.1f} s "
-              f"({1e6 * r_s / int(sol.stats["num_steps"]):.1f} µs/step), mean outer iterations "
+        print(f"\n{name}: {steps} steps, compile {c_s:.1f} s, run {r_s:.1f} s "
+              f"({1e6 * r_s / steps:.1f} µs/step), mean outer iterations "
               f"{np.mean(sol.outer_iterations):.2f}")
         print(f"{'until t (s)':>12s} {'|dE|/mgL2':>11s} {'pos':>9s} {'vel':>9s} {'acc':>9s}")
         for row in table:

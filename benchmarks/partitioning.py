@@ -31,7 +31,7 @@ def run(policy, dt, periods):
     times = []
     for _ in range(2):  # first call compiles, second is run time only
         t = time.perf_counter()
-        sol = tj.simulate(model, solver, 0.0, periods * T, dt, saveat=tj.SaveAt(every=5))
+        sol = tj.simulate(model, solver, 0.0, periods * T, dt, saveat=tj.SaveAt(steps=5))
         jax.block_until_ready(sol.q)
         times.append(time.perf_counter() - t)
     E = np.asarray(tj.energies(model, sol)["total"])

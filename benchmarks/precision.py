@@ -42,11 +42,11 @@ def scenes():
 
 def timed(model, solver, t1, dt):
     t = time.perf_counter()
-    sol = tj.simulate(model, solver, 0.0, t1, dt, saveat=tj.SaveAt(every=20), throw=False)
+    sol = tj.simulate(model, solver, 0.0, t1, dt, saveat=tj.SaveAt(steps=20), throw=False)
     sol.q.block_until_ready()
     first = time.perf_counter() - t
     t = time.perf_counter()
-    sol = tj.simulate(model, solver, 0.0, t1, dt, saveat=tj.SaveAt(every=20), throw=False)
+    sol = tj.simulate(model, solver, 0.0, t1, dt, saveat=tj.SaveAt(steps=20), throw=False)
     sol.q.block_until_ready()
     run = time.perf_counter() - t
     return sol, first - run, run

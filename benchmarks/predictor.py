@@ -63,7 +63,7 @@ def run_config(model, integrator_name, predict, dt, t1, repeat):
         integrator=integrator_name,
         predict_dependent=predict,
         dt=dt,
-        steps=int(sol.n_steps),
+        steps=int(outer.size),
         result=str(tj.RESULTS[sol.result]) if sol.result != tj.RESULTS.successful else "ok",
         inner_per_step=float(inner.mean()),
         inner_per_outer=float(inner.sum() / outer.sum()),
@@ -73,7 +73,7 @@ def run_config(model, integrator_name, predict, dt, t1, repeat):
         repartitions=int(np.asarray(sol.repartitioned).sum()),
         compile_s=first - run,
         run_s=run,
-        run_per_step_us=1e6 * run / sol.n_steps,
+        run_per_step_us=1e6 * run / outer.size,
         energy_error_J=float(np.max(np.abs(np.asarray(E - E[0])))),
         q_final=np.asarray(sol.q[-1]).tolist(),
     )

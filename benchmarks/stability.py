@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import tlismni_jax as tj
-from tlismni_jax._simulate import _integrate, initial_state
+from tlismni_jax._simulate import initial_state, integrate
 
 OUT = Path(__file__).resolve().parent / "results"
 YOUNG = [2e5, 2e6, 2e7, 2e8, 2e9, 2e10, 2e11]
@@ -44,7 +44,7 @@ def cell(model, solver, dt, steps):
     state0, res = initial_state(model, solver, 0.0, None, None)
     assert res == tj.RESULTS.successful
     h = jnp.asarray(dt, model.dtype)
-    sol = _integrate(model, solver, state0, h, h, steps, tj.SaveAt(every=1))
+    sol = integrate(model, solver, state0, h, h, steps, tj.SaveAt(steps=1))
     ok = bool(sol.result == tj.RESULTS.successful)
     n_ok = steps if ok else int(sol.failed_step)
     iters = float(np.mean(np.asarray(sol.outer_iterations)[: max(n_ok, 1)]))

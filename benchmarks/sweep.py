@@ -119,7 +119,7 @@ def timed(fn, *args, **kwargs):
 def single_run(cfg, steps, linear_solver):
     """The compiled single run: one member's work (build, initialize, integrate)."""
     scene, fixed, dt = cfg["scene"], cfg["fixed"], cfg["dt"]
-    saveat = tj.SaveAt(t1_only=True)
+    saveat = tj.SaveAt(steps=False)
     solver = tj.TLISMNI(linear_solver=linear_solver)
 
     @eqx.filter_jit
@@ -147,7 +147,7 @@ def measure_sweep(cfg, steps, B, workers=1):
     params = {"initial_angle": jnp.linspace(*ANGLES, B)}
     devices = "all" if HOST_DEVICES > 1 else None
     call = lambda: tj.sweep(cfg["scene"], params, None, 0.0, steps * dt, dt,  # noqa: E731
-                            fixed=cfg["fixed"], saveat=tj.SaveAt(t1_only=True),
+                            fixed=cfg["fixed"], saveat=tj.SaveAt(steps=False),
                             devices=devices, workers=workers if workers > 1 else None)  # fmt: skip
     sol, compile_s, first, _ = timed(call)
     runs, cpus = [], []

@@ -15,11 +15,11 @@ Dopri8 in tests/test_adams.py) or diffrax Dopri8 at rtol = atol = 1e-11 (cable).
 
 Methods: TLISMNI with Newmark (trapezoidal) and HHT (α = −0.1) over a range of fixed dt, with
 the fixed-point and the Newton outer loop (on the cable, Newmark also with modified Newton and
-with the dense eq. 5 / Newton matrix), and adaptive (`simulate_adaptive`) over a range of
-tolerances; the explicit Adams method adaptive (`simulate_adams`, variable step and order)
-and fixed (order 4); diffrax's Tsit5, Dopri8 (explicit) and Kvaerno5 (implicit) on the same
-independent-coordinate ODE (`simulate_diffrax`); on the rigid pendulum also Tsit5 and Dopri8
-as a jitted call (`eqx.filter_jit` around `simulate_diffrax`: the initialization and checks
+with the dense eq. 5 / Newton matrix), and adaptive (`diffrax.PIDController`) over a range
+of tolerances; the explicit Adams method (`tj.Adams`) adaptive (variable step and order) and
+fixed (order 4); diffrax's Tsit5, Dopri8 (explicit) and Kvaerno5 (implicit) on the same
+independent-coordinate ODE (`tj.ODE`); on the rigid pendulum also Tsit5 and Dopri8
+as a jitted call (`eqx.filter_jit` around `tj.simulate`: the initialization and checks
 inside the one program, as in a user's jitted loss or sweep). Each run is timed after
 compilation (second call; compile = first call − second call). Force evaluations: one per
 eq.-5 solve (TLISMNI: outer iterations; Adams: its count; diffrax: steps × stages, rejected
@@ -109,7 +109,13 @@ def matched_accuracy(rows, scene, levels=LEVELS, reference="Adams adaptive"):
 
 
 def diffrax_evals(sol, stages):
-    return int(sol.num_steps) * stages
+    return int(sol.stats["num_steps"] + sol.stats["num_rejected_steps"]) * stages
+
+
+def pid(tol):
+    """Error-controlled steps at rtol = atol = `tol`, traced: one compilation serves every
+    tolerance."""
+    return diffrax.PIDController(rtol=jnp.asarray(tol), atol=jnp.asarray(tol))
 
 
 def methods(scene, quick):
@@ -117,7 +123,8 @@ def methods(scene, quick):
     build, t1, _ = SCENES[scene]
     model = build()
     ts = np.round(np.arange(0, t1 + 1e-12, SAVE_DT), 10)
-    ts_after = ts[1:]
+    at_ts = tj.SaveAt(t0=False, t1=False, ts=ts)
+    after_t0 = tj.SaveAt(t0=False, t1=False, ts=ts[1:])
     out = []
     if scene == "rigid":
         dts = [2e-3, 1e-3, 5e-4, 2.5e-4, 1.25e-4] if not quick else [2e-3, 1e-3]
@@ -133,7 +140,7 @@ def methods(scene, quick):
         assert abs(every * dt - SAVE_DT) < 1e-12, "dt must divide the save interval"
 
         def run():
-            s = tj.simulate(model, solver, 0.0, t1, dt, saveat=tj.SaveAt(every=every))
+            s = tj.simulate(model, solver, 0.0, t1, dt, saveat=tj.SaveAt(steps=every))
             return s, int(np.sum(s.outer_iterations))
 
         return run
@@ -159,23 +166,24 @@ def methods(scene, quick):
     outer = tj.Newton() if scene == "cable" else tj.FixedPoint()
     for tol in tols:
         def adaptive(tol=tol):
-            s = tj.simulate_adaptive(model, tj.TLISMNI(rtol=1e-11, atol=1e-11, outer=outer),
-                                     0.0, t1, rtol=tol, atol=tol, ts=ts_after)  # fmt: skip
-            return s, int(s.outer_iterations)
+            s = tj.simulate(model, tj.TLISMNI(rtol=1e-11, atol=1e-11, outer=outer), 0.0, t1,
+                            stepsize_controller=diffrax.PIDController(rtol=tol, atol=tol),
+                            saveat=after_t0)  # fmt: skip
+            return s, int(s.stats["num_outer_iterations"])
 
         out.append((f"TLISMNI adaptive ({outer})", "tlismni", tol, adaptive))
     for tol in ([1e-3] if not quick else []) + tols:  # 1e-3: the table's loosest level
         def adams(tol=tol):
-            s = tj.simulate_adams(model, 0.0, t1, ts=ts, rtol=jnp.asarray(tol),
-                                  atol=jnp.asarray(tol))  # fmt: skip
-            return s, int(s.num_force_evaluations)
+            s = tj.simulate(model, tj.Adams(), 0.0, t1, saveat=at_ts,
+                            stepsize_controller=pid(tol))  # fmt: skip
+            return s, int(s.stats["num_force_evaluations"])
 
         out.append(("Adams adaptive", "adams", tol, adams))
     if scene == "rigid":
         for dt in ([2e-3, 1e-3, 5e-4] if not quick else [1e-3]):
             def adams_fixed(dt=dt):
-                s = tj.simulate_adams(model, 0.0, t1, dt=dt, order=4, ts=ts)
-                return s, int(s.num_force_evaluations)
+                s = tj.simulate(model, tj.Adams(order=4), 0.0, t1, dt, saveat=at_ts)
+                return s, int(s.stats["num_force_evaluations"])
 
             out.append(("Adams order 4, fixed", "adams", dt, adams_fixed))
     for solver, stages, label in ((diffrax.Tsit5(), 6, "diffrax Tsit5"),
@@ -186,9 +194,8 @@ def methods(scene, quick):
                 continue  # its Newton solves dominate (72 s at 1e-6 on the cable): two points
 
             def dfx(solver=solver, tol=tol, stages=stages):
-                ctrl = diffrax.PIDController(rtol=jnp.asarray(tol), atol=jnp.asarray(tol))
-                s = tj.simulate_diffrax(model, solver, 0.0, t1, None, ts=ts,
-                                        stepsize_controller=ctrl, max_steps=2_000_000)  # fmt: skip
+                s = tj.simulate(model, tj.ODE(solver), 0.0, t1, saveat=at_ts,
+                                stepsize_controller=pid(tol), max_steps=2_000_000)  # fmt: skip
                 return s, diffrax_evals(s, stages)
 
             out.append((label, "diffrax", tol, dfx))
@@ -202,9 +209,9 @@ def methods(scene, quick):
             @eqx.filter_jit
             def whole(model, tol, solver=solver):
                 ctrl = diffrax.PIDController(rtol=tol, atol=tol)
-                return tj.simulate_diffrax(model, solver, 0.0, t1, None, ts=ts,
-                                           stepsize_controller=ctrl, max_steps=2_000_000,
-                                           throw=False)  # fmt: skip
+                return tj.simulate(model, tj.ODE(solver), 0.0, t1, saveat=at_ts,
+                                   stepsize_controller=ctrl, max_steps=2_000_000,
+                                   throw=False)  # fmt: skip
 
             # every decade: one compilation serves them all (tol is traced), and the
             # table's levels then lie on measured points rather than between them
@@ -212,7 +219,7 @@ def methods(scene, quick):
                         else tols):  # fmt: skip
                 def dfx_jit(whole=whole, tol=tol, stages=stages):
                     s = whole(model, jnp.asarray(tol))
-                    if not bool(s.result == diffrax.RESULTS.successful):
+                    if not bool(s.succeeded):
                         raise RuntimeError(f"diffrax failed: {s.result}")
                     return s, diffrax_evals(s, stages)
 
@@ -222,13 +229,13 @@ def methods(scene, quick):
 
 def reference(scene, model, ts):
     _, t1, observe = SCENES[scene]
+    at_ts = tj.SaveAt(t0=False, t1=False, ts=ts)
     if scene == "rigid":
-        s = tj.simulate_adams(model, 0.0, t1, ts=ts, rtol=jnp.asarray(1e-12),
-                              atol=jnp.asarray(1e-12))  # fmt: skip
+        s = tj.simulate(model, tj.Adams(), 0.0, t1, saveat=at_ts, stepsize_controller=pid(1e-12))
     else:
         ctrl = diffrax.PIDController(rtol=1e-11, atol=1e-11)
-        s = tj.simulate_diffrax(model, diffrax.Dopri8(), 0.0, t1, None, ts=ts,
-                                stepsize_controller=ctrl, max_steps=5_000_000)  # fmt: skip
+        s = tj.simulate(model, tj.ODE(diffrax.Dopri8()), 0.0, t1, saveat=at_ts,
+                        stepsize_controller=ctrl, max_steps=5_000_000)  # fmt: skip
     return observe(model, s)
 
 

@@ -58,7 +58,7 @@ OUT = Path(__file__).parent.parent / "results"
 def ours(model, integrator, dt, outer=tj.Newton()):
     solver = tj.TLISMNI(integrator, outer=outer)
     every = int(round(wp.SAVE_DT / dt))
-    return lambda: tj.simulate(model, solver, 0.0, 1.0, dt, saveat=tj.SaveAt(every=every))
+    return lambda: tj.simulate(model, solver, 0.0, 1.0, dt, saveat=tj.SaveAt(steps=every))
 
 
 def exudyn_reference():

@@ -16,7 +16,7 @@ against this one reference; the most accurate MuJoCo run agrees with it to ~6e-1
   2 constraints): TLISMNI Newmark/HHT at fixed dt, fixed-point outer loop; adaptive TLISMNI;
   explicit Adams adaptive (variable step and order) and fixed (order 4); diffrax Tsit5,
   Dopri8, Kvaerno5 on the independent-coordinate ODE; on the rigid pendulum also Tsit5 and
-  Dopri8 as one jitted call (`eqx.filter_jit` of `simulate_diffrax`); on the cable, also
+  Dopri8 as one jitted call (`eqx.filter_jit` of `tj.simulate`); on the cable, also
   TLISMNI's Newton outer loop (Kvaerno5 there only with --all: minutes per run, never the
   fastest).
 - MuJoCo (mujoco_pendulum.py): a box body on a ball joint (the seed's 3-D model, 3 DOF,
@@ -99,12 +99,11 @@ def err(y, ref):
 # ---- ours ------------------------------------------------------------------------------------
 
 
-def our_steps(sol, param, t1):
-    if hasattr(sol, "num_steps"):  # Adams, diffrax (attempts)
-        return int(sol.num_steps)
-    if hasattr(sol, "num_accepted_steps"):  # adaptive TLISMNI
-        return int(sol.num_accepted_steps + sol.num_rejected_steps + sol.num_failed_attempts)
-    return int(round(t1 / param))  # fixed dt
+def our_steps(sol):
+    """Step attempts: accepted and rejected steps, and adaptive TLISMNI's failed attempts
+    (at fixed dt: all steps)."""
+    s = sol.stats
+    return int(s["num_steps"] + s["num_rejected_steps"] + s.get("num_failed_attempts", 0))
 
 
 #: (scene, method) of work_precision.py left out unless --all: Kvaerno5 on the cable takes
@@ -120,7 +119,7 @@ def ours(scene, quick, everything=False):
         runs = [r for r in runs if (scene, r[0]) not in SKIP]
         for label in left:
             print(f"  ours {label}: left out on the {scene} (never the fastest; --all runs it)")
-    _, t1, observe = wp.SCENES[scene]
+    _, _, observe = wp.SCENES[scene]
     t = time.perf_counter()
     ref = wp.reference(scene, model, ts)
     print(f"{scene}: our reference in {time.perf_counter() - t:.1f} s", flush=True)
@@ -133,7 +132,7 @@ def ours(scene, quick, everything=False):
             print(f"  ours {label:30s} {param:9.2e} failed: {type(ex).__name__}: {ex}"[:160])
             continue
         rows.append(dict(scene=scene, code="ours", method=label, param=param, error=e,
-                         run_s=run_s, compile_s=compile_s, steps=our_steps(sol, param, t1),
+                         run_s=run_s, compile_s=compile_s, steps=our_steps(sol),
                          force_evaluations=evals))  # fmt: skip
         report(rows[-1])
     return rows, ref
@@ -383,13 +382,16 @@ def call_overhead(quick):
     ts = jnp.asarray(np.round(np.arange(0, 2.0 + 1e-12, wp.SAVE_DT), 10))
     tol = jnp.asarray(1e-5)
 
+    at_ts = tj.SaveAt(t0=False, t1=False, ts=ts)
+    ctrl = diffrax.PIDController(rtol=tol, atol=tol)
+
     def tsit5(m, throw=True):
-        ctrl = diffrax.PIDController(rtol=tol, atol=tol)
-        return tj.simulate_diffrax(m, diffrax.Tsit5(), 0.0, 2.0, None, ts=ts,
-                                   stepsize_controller=ctrl, throw=throw)  # fmt: skip
+        return tj.simulate(m, tj.ODE(diffrax.Tsit5()), 0.0, 2.0, saveat=at_ts,
+                           stepsize_controller=ctrl, throw=throw)  # fmt: skip
 
     def adams(m, throw=True):
-        return tj.simulate_adams(m, 0.0, 2.0, ts=ts, rtol=tol, atol=tol, throw=throw)
+        return tj.simulate(m, tj.Adams(), 0.0, 2.0, saveat=at_ts, stepsize_controller=ctrl,
+                           throw=throw)  # fmt: skip
 
     out = {}
     for name, f in (("diffrax Tsit5 tol 1e-5", tsit5), ("Adams adaptive tol 1e-5", adams)):
