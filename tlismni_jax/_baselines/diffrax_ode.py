@@ -118,17 +118,28 @@ def _solve(model, tl, state0, solver, t0, t1, dt0, ts, stepsize_controller, adjo
     term = diffrax.ODETerm(_vector_field(treedef, static, tl))
     watch = isinstance(tl.repartition, partition.Fixed) and not partition.is_fixed(model)
     event = _degraded_event(treedef, static, tl) if watch else None
+    # diffrax's BacksolveAdjoint takes one SaveAt, not `subs`: t1 then ends the saved times.
+    backsolve = isinstance(adjoint, diffrax.BacksolveAdjoint)
+    if backsolve:
+        saveat = diffrax.SaveAt(ts=jnp.append(ts, t1))
+    else:
+        saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)])
     sol = diffrax.diffeqsolve(
         term, solver, t0, t1, dt0, (state0.q, state0.qd), args,
-        saveat=diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)]),
+        saveat=saveat,
         stepsize_controller=stepsize_controller,
         adjoint=adjoint, max_steps=max_steps, throw=False, event=event,
         progress_meter=progress_meter,
     )  # fmt: skip
     stopped = jnp.array(False) if event is None else sol.event_mask
     result = RESULTS.where(stopped, RESULTS.singular_partition, _ours(sol.result))
-    t_final = sol.ts[1][-1]
-    ys = sol.ys[0]
+    if backsolve:  # the times reached, the rest +inf: the run stopped after the last one
+        t_final = jnp.where(sol.result == diffrax.RESULTS.successful, t1,
+                            jnp.max(jnp.where(jnp.isfinite(sol.ts), sol.ts, t0)))  # fmt: skip
+        ys = jax.tree.map(lambda y: y[:-1], sol.ys)
+    else:
+        t_final = sol.ts[1][-1]
+        ys = sol.ys[0]
     reached = ts <= t_final
 
     # The projected configuration at the saved times (the state there is only approximate
