@@ -92,3 +92,100 @@ def test_optax_optimizers_are_accepted(optimizer):
 def _fit_loss(c):
     """`loss_and_prediction` of `fit`: (loss, prediction) of u."""
     return lambda u: (jnp.sum((u["x"] - c) ** 2), u["x"])
+
+
+# ---- optimistix solvers (`_fit._optimistix`) -------------------------------------------------
+
+
+def _optx_run(solver, residual, x0, *, max_iterations=200, fails=None, calls=None):
+    """`_fit._optimistix` on u = {"x": (2,)} with fit's `fn`: the residual c·r(x) for a
+    least-squares solver, the loss c²·Σr² for a minimiser, infinite where `fails(x)`."""
+    import optimistix as optx
+
+    least_squares = isinstance(solver, optx.AbstractLeastSquaresSolver)
+
+    def fn(u, c):
+        x = u["x"]
+        if calls is not None:
+            jax.debug.callback(lambda v: calls.append(v.copy()), x)
+        r = residual(x)
+        ok = True if fails is None else jnp.logical_not(fails(x))
+        loss = jnp.where(ok, jnp.sum(r**2), jnp.inf)
+        return (jnp.where(ok, c * r, jnp.inf) if least_squares else c**2 * loss), (loss, x)
+
+    losses = []
+    out = _fit._optimistix(solver, fn, {"x": jnp.asarray(x0, float)}, max_iterations,
+                           losses.append, lambda it, u, value: losses.append(value))  # fmt: skip
+    u, value, pred, initial_pred, it, evaluations, converged, message, *_ = out
+    assert len(losses) == it + 1 and losses[-1] == value
+    assert jnp.array_equal(initial_pred, jnp.asarray(x0, float))
+    return u, value, it, evaluations, converged, message
+
+
+def rosenbrock_residual(x):
+    return jnp.stack([1 - x[0], 10 * (x[1] - x[0] ** 2)])
+
+
+@pytest.mark.parametrize("name, max_it", [("LevenbergMarquardt", 60), ("GaussNewton", 5),
+                                          ("BFGS", 80)])  # fmt: skip
+def test_optimistix_solvers_find_the_rosenbrock_minimum(name, max_it):
+    # Rosenbrock as the residual (1 − x₀, 10(x₁ − x₀²)): its Gauss–Newton model is exact in
+    # the first component and the second is linear in x₁, so Gauss–Newton lands on (1, 1) in
+    # two steps; Levenberg–Marquardt's damping follows the valley (~30 steps, 35 measured
+    # in optimistix's own loop, as here); BFGS on the sum of squares ~35 accepted steps.
+    import optimistix as optx
+
+    solver = getattr(optx, name)(rtol=1e-10, atol=1e-10)
+    u, value, it, evaluations, converged, message = _optx_run(solver, rosenbrock_residual,
+                                                              [-1.2, 1.0])  # fmt: skip
+    assert converged and name in message, message
+    assert jnp.allclose(u["x"], 1.0, atol=1e-6) and value < 1e-12
+    assert 1 <= it < max_it and evaluations >= it + 2
+
+
+def test_levenberg_marquardt_backs_off_from_a_failed_simulation():
+    # r = e^{3x} − e^{0.9} (root 0.3), "failing" (infinite residual) beyond 0.6. From −1
+    # the trust region grows along the flat side and a trial point lands beyond 0.6: it is
+    # rejected like any step that does not decrease the loss, and the solve goes on to 0.3.
+    import optimistix as optx
+
+    calls = []
+    u, value, _, _, converged, _ = _optx_run(
+        optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10), lambda x: jnp.exp(3 * x) - jnp.exp(0.9),
+        [-1.0, -1.0], fails=lambda x: jnp.any(x > 0.6), calls=calls)  # fmt: skip
+    assert any(c[0] > 0.6 for c in calls)
+    # |x − 0.3| <= 1e-9 and r' = 3e^0.9 ≈ 7.4 at the root: Σr² <= 2 (7.4e-9)² ≈ 1e-16
+    assert converged and jnp.allclose(u["x"], 0.3, atol=1e-9) and value < 1e-16
+
+
+def test_gauss_newton_stops_at_a_failed_simulation():
+    # Gauss–Newton accepts every step untested: at the failing point (x = 3.3 at its second
+    # step) its next linear solve sees the infinite residual and optimistix reports it; the
+    # fit keeps the last good point, with its finite loss.
+    import optimistix as optx
+
+    u, value, it, _, converged, message = _optx_run(
+        optx.GaussNewton(rtol=1e-10, atol=1e-10), lambda x: jnp.exp(3 * x) - jnp.exp(0.9),
+        [-1.0, -1.0], fails=lambda x: jnp.any(x > 0.6))  # fmt: skip
+    assert not converged and "GaussNewton failed" in message and "non-finite" in message
+    assert math.isfinite(value) and jnp.all(u["x"] <= 0.6)
+
+
+def test_optimistix_stops_at_max_iterations():
+    import optimistix as optx
+
+    *_, it, _, converged, message = _optx_run(optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10),
+                                              rosenbrock_residual, [-1.2, 1.0], max_iterations=3)
+    assert (it, converged) == (3, False) and "without converging" in message
+
+
+def test_fit_rejects_other_optimistix_solvers_and_strangers():
+    import optimistix as optx
+
+    with pytest.raises(ValueError, match="root finder or fixed-point solver"):
+        _fit._kind(optx.Newton(rtol=1e-8, atol=1e-8))
+    with pytest.raises(ValueError, match="optax GradientTransformation"):
+        _fit._kind("lbfgs")
+    assert _fit._kind(optax.adam(1e-3)) == "optax" and _fit._kind(None) == "lbfgs"
+    assert _fit._kind(optx.LevenbergMarquardt(1e-8, 1e-8)) == "least_squares"
+    assert _fit._kind(optx.BFGS(1e-8, 1e-8)) == "minimise"

@@ -1,9 +1,11 @@
-"""`fit`: identify scene parameters from measured motion, with gradients and optax.
+"""`fit`: identify scene parameters from measured motion, with derivatives and an optimizer.
 
 The loss is a relative least-squares misfit between measurements and the simulation's
-prediction of them; its gradient comes from reverse-mode differentiation of `simulate`
-(implicit differentiation of every converged step), and L-BFGS minimizes it (optax's
-direction, a backtracking line search; or any optax optimizer). Parameters are optimized in
+prediction of them, Σ r² with the residual r = (prediction − y)/‖y‖. Its derivatives come
+from differentiating `simulate` (implicit differentiation of every converged step, forward
+or reverse mode). The optimizer is an optimistix least-squares solver (Levenberg–Marquardt,
+Gauss–Newton: they use the residual's Jacobian), an optimistix minimiser, our L-BFGS (optax's
+direction, a backtracking line search) or any optax optimizer. Parameters are optimized in
 log space by default, θ = θ₀ exp(u): they stay positive, and every parameter has the same
 scale whatever its units (E ~ 10⁷ N/m² beside a damping time ~ 10⁻³ s).
 """
@@ -15,6 +17,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,7 +25,7 @@ import numpy as np
 from ._integrator.tlismni import TLISMNI, default_solver
 from ._results import RESULTS
 from ._saveat import SaveAt
-from ._simulate import simulate_fixed_step as simulate
+from ._simulate import run_fixed_step as simulate
 
 _TRANSFORMS = ("log", "linear")
 
@@ -34,8 +37,13 @@ class FitResult:
     - `params`: the fitted parameters; `initial`: the starting guesses.
     - `loss`: the final misfit Σ(prediction − y)² / Σy²; `losses`: per iteration (the
       starting loss first); `history`: each parameter's value per iteration.
-    - `iterations`: optimizer iterations; `converged`: the parameters stopped moving
-      (relative change ≤ `xtol`) before `max_iterations`; `message` says which.
+    - `iterations`: optimizer iterations (accepted steps); `evaluations`: simulations run
+      with their derivatives, the starting point's and rejected trial points' included.
+    - `converged`: the optimizer's stopping test passed before `max_iterations` (the
+      parameters stopped moving); `False` with the reason in `message` otherwise (out of
+      iterations, no decrease found, an optimistix solver's failure). `fit` returns
+      either way, with the last accepted point: the caller decides what a partial result
+      is worth (`tlismni fit` writes it and exits with status 1).
     - `compile_time`, `run_time`: seconds (run time excludes compilation).
     - `prediction`, `initial_prediction`: the observation predicted at `params` and at
       `initial`, shaped like the data.
@@ -53,6 +61,7 @@ class FitResult:
     run_time: float
     prediction: np.ndarray = field(repr=False)
     initial_prediction: np.ndarray = field(repr=False)
+    evaluations: int | None = None
 
 
 def _sampling(ts, dt):
@@ -158,7 +167,7 @@ def fit(
 
     def predict(u):
         model = scene(**fixed, **to_params(u))
-        sol = simulate(model, solver, t0, t1, dt, saveat=SaveAt(every=every), throw=False,
+        sol = simulate(model, solver, t0, t1, dt, saveat=SaveAt(steps=every), throw=False,
                        checkpoint=checkpoint)  # fmt: skip
         pred = jnp.asarray(observe(model, sol))
         if pred.shape != y.shape:
@@ -171,27 +180,14 @@ def fit(
         misfit = jnp.sum((pred - y) ** 2) / scale
         return jnp.where(ok, misfit, jnp.inf), pred
 
-    # The one compiled program of the fit: loss, prediction and gradient together. The
-    # optimizer's logic runs outside it (see `_lbfgs`), so the reverse-mode simulation is
-    # traced and compiled once, not once per call site of an in-graph line search.
-    value_and_grad = jax.jit(jax.value_and_grad(loss_and_prediction, has_aux=True))
-
-    def evaluate(u):
-        (value, pred), grad = value_and_grad(u)
-        grad = jax.tree.map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grad)
-        return float(value), pred, grad
-
     u = {n: jnp.zeros((), jnp.result_type(float)) for n in names}
-    start = time.perf_counter()
-    value, initial_prediction, grad = evaluate(u)
-    first = time.perf_counter()
-    if not math.isfinite(value):
-        raise ValueError(f"the simulation fails at the starting guess {theta0}: choose another "
-                         "start, or a smaller dt.")  # fmt: skip
-    initial_prediction = np.asarray(initial_prediction)
-    compile_time = _compile_part(value_and_grad, u, start, first)
+    losses, history = [], {n: [theta0[n]] for n in names}
 
-    losses, history = [value], {n: [theta0[n]] for n in names}
+    def started(value):
+        if not math.isfinite(value):
+            raise ValueError(f"the simulation fails at the starting guess {theta0}: choose "
+                             "another start, or a smaller dt.")  # fmt: skip
+        losses.append(value)
 
     def record(it, u, value):
         params = {n: float(v) for n, v in to_params(u).items()}
@@ -202,21 +198,82 @@ def fit(
             callback(it, value, params)
         return params
 
-    run_start = time.perf_counter()
-    if optimizer is None:
-        u, value, pred, it, converged, message = _lbfgs(
-            evaluate, u, value, initial_prediction, grad, max_iterations, xtol, record)
+    kind = _kind(optimizer)
+    if kind in ("least_squares", "minimise"):
+        norm = jnp.sqrt(scale)
+
+        def fn(u, c):
+            """optimistix's `fn(y, args) -> (out, aux)`: the residual c·r (least squares) or
+            the loss c²·Σr² (minimise), c a weight `_optimistix` sets; aux = (Σr², the
+            prediction). A failed simulation's residual is infinite, so a trust region or a
+            line search rejects the point and shrinks."""
+            pred, ok = predict(u)
+            r = (pred - y) / norm
+            loss = jnp.where(ok, jnp.sum(r**2), jnp.inf)
+            out = jnp.where(ok, c * r, jnp.inf) if kind == "least_squares" else c**2 * loss
+            return out, (loss, pred)
+
+        (u, value, pred, initial_prediction, it, evaluations, converged, message,
+         compile_time, run_time) = _optimistix(optimizer, fn, u, max_iterations, started,
+                                               record)  # fmt: skip
     else:
-        u, value, pred, it, converged, message = _optax(
-            optimizer, loss_and_prediction, evaluate, u, value, initial_prediction, grad,
-            max_iterations, xtol, record)  # fmt: skip
-    run_time = time.perf_counter() - run_start
+        # The one compiled program of these paths: loss, prediction and gradient together.
+        # The optimizer's logic runs outside it (see `_lbfgs`), so the reverse-mode
+        # simulation is traced and compiled once, not once per call site of an in-graph
+        # line search.
+        value_and_grad = jax.jit(jax.value_and_grad(loss_and_prediction, has_aux=True))
+        calls = []
+
+        def evaluate(u):
+            calls.append(None)
+            (value, pred), grad = value_and_grad(u)
+            grad = jax.tree.map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grad)
+            return float(value), pred, grad
+
+        start = time.perf_counter()
+        value, initial_prediction, grad = evaluate(u)
+        first = time.perf_counter()
+        started(value)
+        initial_prediction = np.asarray(initial_prediction)
+        compile_time = _compile_part(value_and_grad, u, start, first)
+        run_start = time.perf_counter()
+        if kind == "lbfgs":
+            u, value, pred, it, converged, message = _lbfgs(
+                evaluate, u, value, initial_prediction, grad, max_iterations, xtol, record)
+        else:
+            u, value, pred, it, converged, message = _optax(
+                optimizer, loss_and_prediction, evaluate, u, value, initial_prediction, grad,
+                max_iterations, xtol, record)  # fmt: skip
+        run_time = time.perf_counter() - run_start
+        evaluations = len(calls)
     return FitResult(
         params={n: float(v) for n, v in to_params(u).items()}, initial=theta0, loss=value,
         losses=np.asarray(losses), history={n: np.asarray(v) for n, v in history.items()},
         iterations=it, converged=converged, message=message, compile_time=compile_time,
-        run_time=run_time, prediction=np.asarray(pred), initial_prediction=initial_prediction,
+        run_time=run_time, prediction=np.asarray(pred),
+        initial_prediction=np.asarray(initial_prediction), evaluations=evaluations,
     )  # fmt: skip
+
+
+def _kind(optimizer):
+    """Which driver runs `optimizer`: "lbfgs" (None), "least_squares" or "minimise" (an
+    optimistix solver), "optax" (anything else: an optax GradientTransformation)."""
+    if optimizer is None:
+        return "lbfgs"
+    import optimistix as optx
+
+    if isinstance(optimizer, optx.AbstractLeastSquaresSolver):
+        return "least_squares"
+    if isinstance(optimizer, optx.AbstractMinimiser):
+        return "minimise"
+    if isinstance(optimizer, optx.AbstractIterativeSolver):
+        raise ValueError(f"optimizer {type(optimizer).__name__} is an optimistix root finder or "
+                         "fixed-point solver; fit needs a least-squares solver (e.g. "
+                         "optimistix.LevenbergMarquardt) or a minimiser (optimistix.BFGS).")
+    if not (hasattr(optimizer, "init") and hasattr(optimizer, "update")):
+        raise ValueError(f"optimizer must be None, an optimistix least-squares solver or "
+                         f"minimiser, or an optax GradientTransformation; got {optimizer!r}.")
+    return "optax"
 
 
 ARMIJO = 1e-4
@@ -322,6 +379,92 @@ def _optax(optimizer, loss_and_prediction, evaluate, u, value, pred, grad, max_i
             return (u, value, pred, it, True,
                     f"converged: parameters changed by <= {xtol:g} (relative) at iteration {it}")
     return u, value, pred, it, False, f"stopped after {it} iterations without converging"
+
+
+def _optimistix(solver, fn, u, max_iterations, started, record):
+    """An optimistix solver stepped from Python: its `init`, then one compiled program per
+    step (`solver.step` — one simulation with its derivatives at the trial point and the
+    accept/reject decision — and `solver.terminate`), compiled once ahead of time so the
+    compile time is measured apart. Stepping here rather than in `optimistix.least_squares`'s
+    compiled loop gives `fit` its per-iteration history and callback at no extra cost.
+
+    `fn(u, args) -> (residual or loss, (loss, prediction))`. A step returns the last
+    accepted point and the aux of its input point, so each accepted point's loss arrives one
+    step after it: the fit ends at the last point whose loss and prediction it has (after a
+    convergence test, the point before the final, smaller-than-tolerance move).
+
+    Returns (u, loss, prediction, initial prediction, iterations, evaluations, converged,
+    message, compile time, run time); `started(loss)` is called with the starting point's
+    loss, `record(iteration, u, loss)` at each accepted point."""
+    import optimistix as optx
+
+    options, tags, name = {}, frozenset(), type(solver).__name__
+    start = time.perf_counter()
+    c = jnp.ones((), jnp.result_type(float))
+    f_struct, aux_struct = eqx.filter_eval_shape(fn, u, c)
+
+    @eqx.filter_jit
+    def step(y, state, c):
+        y_new, state, aux = solver.step(fn, y, c, options, state, tags)
+        done, result = solver.terminate(fn, y_new, c, options, state, tags)
+        return y_new, state, aux, done, result
+
+    # `init` reads only fn's shapes (it traces fn, once: a simulation's trace takes seconds),
+    # so its state starts both runs below.
+    state0 = solver.init(fn, u, c, options, f_struct, aux_struct, tags)
+    step = step.lower(u, state0, c).compile()
+    compile_time = time.perf_counter() - start
+
+    # The solvers' first moves depend on the residual's scale (Levenberg–Marquardt's damping
+    # λ = 1 against JᵀJ, BFGS's first step −∇L), and the data's sensitivity to a parameter
+    # can be anything (~10⁻³ of the relative misfit per unit of log E for a cable): the
+    # solver sees the residual relative to the starting one, Σ(c r)² = 1 at the start.
+    *_, (value, pred), _, _ = step(u, state0, c)
+    value = float(value)
+    started(value)
+    initial = (u, value, pred)
+    if 0 < value < math.inf:
+        c = jnp.asarray(1 / math.sqrt(value), c.dtype)
+    state = state0
+
+    start = time.perf_counter()
+    best, it, evaluations, stalled = initial, 0, 1, 0
+    pending, converged = False, False
+    message = f"stopped after {max_iterations} iterations without converging"
+    while True:
+        u_new, state, (value, pred), done, result = step(u, state, c)
+        value = float(value)  # the loss at u
+        evaluations += 1
+        if pending and not math.isfinite(value):  # accepted without a test (Gauss–Newton)
+            message = (f"the simulation fails at a point {name} accepted; a solver that tests "
+                       "its steps (LevenbergMarquardt) backs off from such points")
+            break
+        if pending:  # u was accepted at the previous step
+            it += 1
+            record(it, u, value)
+            best = (u, value, pred)
+        moved = any(bool(np.any(np.asarray(a) != np.asarray(b)))
+                    for a, b in zip(jax.tree.leaves(u_new), jax.tree.leaves(u)))  # fmt: skip
+        pending, stalled, u = moved, (0 if moved else stalled + 1), u_new
+        if result != optx.RESULTS.successful:
+            message = f"{name} failed: {optx.RESULTS[result]}"
+            break
+        if bool(done):
+            converged = True
+            message = f"converged: {name}'s rtol/atol test passed at iteration {it}"
+            break
+        if not all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree.leaves(u)):
+            message = f"{name} stepped to non-finite parameters"
+            break
+        if it >= max_iterations:
+            break
+        if stalled > MAX_BACKTRACKS:
+            message = f"{name} found no decrease in {MAX_BACKTRACKS} trial points"
+            break
+    run_time = time.perf_counter() - start
+    u, value, pred = best
+    return (u, value, pred, initial[2], it, evaluations, converged, message, compile_time,
+            run_time)  # fmt: skip
 
 
 def _compile_part(fn, u, start, first):
