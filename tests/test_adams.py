@@ -1,9 +1,9 @@
-"""The explicit Adams baseline (`simulate_adams`, section 6's comparison method) on the seed's
-3-D rigid pendulum (`tj.scenes.rigid_pendulum()`, released horizontal, 0.3 s: about a quarter
-period, over which the partition chosen at t0 stays nonsingular).
+"""The explicit Adams baseline (`tj.simulate` with `tj.Adams()`, section 6's comparison method)
+on the seed's 3-D rigid pendulum (`tj.scenes.rigid_pendulum()`, released horizontal, 0.3 s:
+about a quarter period, over which the partition chosen at t0 stays nonsingular).
 
 Reference: the adaptive mode at rtol = atol = 1e-13. Measured outside the suite against
-`tj.simulate_diffrax` with Dopri8 at rtol = atol = 1e-12 (an independent integrator of the same
+`tj.ODE(diffrax.Dopri8())` at rtol = atol = 1e-12 (an independent integrator of the same
 ODE): within 6.7e-13 in q and 5.3e-12 in q̇ at t1, far below every error tested here. It is the
 same compiled program as the adaptive runs (traced tolerances), which saves the 9 s that
 compiling Dopri8 takes; that the fixed mode converges to it at exactly its order is itself a
@@ -40,9 +40,14 @@ def error(sol, ref):
                np.max(np.abs(np.asarray(sol.qd[-1]) - ref[1])))  # fmt: skip
 
 
+def pid(tol):
+    """The adaptive mode's controller; JAX-array tolerances share one compiled program."""
+    return diffrax.PIDController(rtol=jnp.asarray(tol), atol=jnp.asarray(tol))
+
+
 def adaptive(tol):
-    return tj.simulate_adams(pendulum(), t1=T, ts=TS, rtol=jnp.asarray(tol),
-                             atol=jnp.asarray(tol))  # fmt: skip
+    return tj.simulate(pendulum(), tj.Adams(), 0.0, T, saveat=tj.SaveAt(ts=TS),
+                       stepsize_controller=pid(tol))  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +64,8 @@ def reference(adaptive_runs):
 def fixed_runs(k):
     """Order k at the two steps of N (each run is one compiled program: the number of steps
     is static)."""
-    return {(k, n): tj.simulate_adams(pendulum(), t1=T, dt=T / n, order=k, ts=TS) for n in N}
+    return {(k, n): tj.simulate(pendulum(), tj.Adams(order=k), 0.0, T, T / n,
+                                saveat=tj.SaveAt(ts=TS)) for n in N}  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -83,8 +89,9 @@ def test_fixed_step_mode_converges_at_its_order(reference, fixed4, k):
     for n in N:
         sol = runs[k, n]
         assert sol.result == tj.RESULTS.successful
-        assert int(sol.num_steps) == n and int(sol.num_rejected_steps) == 0
-        assert int(sol.num_force_evaluations) == 1 + k * (k - 1) + 2 * (n - (k - 1))
+        assert int(sol.stats["num_steps"]) == n and int(sol.stats["num_rejected_steps"]) == 0
+        assert int(sol.stats["num_force_evaluations"]) == 1 + k * (k - 1) + 2 * (n - (k - 1))
+        assert int(sol.stats["order"]) == k
 
 
 @pytest.mark.parametrize("mode", ["fixed", "adaptive"])
@@ -112,13 +119,13 @@ def test_adaptive_mode_meets_tighter_tolerances_with_more_steps(adaptive_runs, r
     e_loose, e_tight = error(loose, reference), error(tight, reference)
     assert e_tight < 0.1 * e_loose, (e_loose, e_tight)
     assert e_loose < 1e-4 and e_tight < 1e-6, (e_loose, e_tight)
-    assert int(tight.num_steps) > int(loose.num_steps)
-    assert int(loose.num_rejected_steps) + int(tight.num_rejected_steps) > 0
+    assert int(tight.stats["num_steps"]) > int(loose.stats["num_steps"])
+    assert int(loose.stats["num_rejected_steps"]) + int(tight.stats["num_rejected_steps"]) > 0
     for sol in (loose, tight):
         assert sol.result == tj.RESULTS.successful and float(sol.t_final) == T
-        acc, rej = int(sol.num_steps), int(sol.num_rejected_steps)
-        assert int(sol.num_force_evaluations) == 1 + 2 * acc + rej
-        assert 1 <= int(sol.order) <= 12
+        acc, rej = int(sol.stats["num_steps"]), int(sol.stats["num_rejected_steps"])
+        assert int(sol.stats["num_force_evaluations"]) == 1 + 2 * acc + rej
+        assert 1 <= int(sol.stats["order"]) <= 12
 
 
 def plane_swing_cg_height(ts):
@@ -143,22 +150,24 @@ def test_repartitioning_carries_the_3d_pendulum_through_the_swing(adaptive_runs)
     accepted step + 1 per rejection: a switch costs none). The run reuses `adaptive_runs`'
     program (traced t1 and tolerances)."""
     del adaptive_runs  # only so that its program is compiled first
-    t1, tol = 1.0, jnp.asarray(1e-10)
+    t1 = 1.0
     ts = np.linspace(0.0, t1, 5)  # the shape of TS: the same compiled programs
     z_ref = plane_swing_cg_height(ts)
     iz = pendulum().coordinate_names().index("bar.z")
-    switching = tj.simulate_adams(pendulum(), t1=t1, ts=ts, rtol=tol, atol=tol)
+    switching = tj.simulate(pendulum(), tj.Adams(), 0.0, t1, saveat=tj.SaveAt(ts=ts),
+                            stepsize_controller=pid(1e-10))  # fmt: skip
     e_switch = np.max(np.abs(np.asarray(switching.q)[:, iz] - z_ref))
     assert e_switch < 1e-8, e_switch
-    assert int(switching.num_repartitions) == 2
+    assert int(switching.stats["num_repartitions"]) == 2
     for level, r in tj.constraint_residuals(pendulum(), switching).items():
         assert float(np.max(r)) <= 1e-11, (level, np.max(r))
-    acc, rej = int(switching.num_steps), int(switching.num_rejected_steps)
-    assert int(switching.num_force_evaluations) == 1 + 2 * acc + rej
+    acc, rej = int(switching.stats["num_steps"]), int(switching.stats["num_rejected_steps"])
+    assert int(switching.stats["num_force_evaluations"]) == 1 + 2 * acc + rej
     assert switching.result == tj.RESULTS.successful and float(switching.t_final) == t1
 
 
 PERIOD = tj.scenes.rigid_pendulum_period()  # the plane swing's, exact: 1.23 s
+ENDS = tj.SaveAt(t0=False, steps=False)  # t1 only
 
 
 @pytest.mark.parametrize("mode", ["fixed", pytest.param("adaptive", marks=pytest.mark.slow)])
@@ -170,26 +179,28 @@ def test_fixed_partition_stops_where_its_block_degrades(mode):
     conditioning falls below `Fixed().ratio` (0.1) of its value at t0, between the
     bottom (PERIOD/4) and PERIOD/2, with the saved times it reached finite and the others
     NaN; `throw=True` raises it."""
-    step = dict(dt=1e-2, order=4) if mode == "fixed" else dict(rtol=1e-8, atol=1e-8)
-    kw = dict(t1=1.0, tlismni=tj.TLISMNI(repartition=tj.Fixed()), **step)
-    sol = tj.simulate_adams(pendulum(), ts=np.linspace(0.0, 1.0, 5), throw=False, **kw)
+    solver = tj.Adams(order=4, tlismni=tj.TLISMNI(repartition=tj.Fixed()))
+    pid8 = diffrax.PIDController(rtol=1e-8, atol=1e-8)
+    step = dict(dt0=1e-2) if mode == "fixed" else dict(dt0=None, stepsize_controller=pid8)
+    kw = dict(saveat=tj.SaveAt(ts=np.linspace(0.0, 1.0, 5)), **step)
+    sol = tj.simulate(pendulum(), solver, 0.0, 1.0, throw=False, **kw)
     assert sol.result == tj.RESULTS.singular_partition
     assert PERIOD / 4 < float(sol.t_final) < PERIOD / 2, float(sol.t_final)
     reached = np.asarray(sol.ts) <= float(sol.t_final)
     assert np.all(np.isfinite(np.asarray(sol.q)[reached]))
     assert np.all(np.isnan(np.asarray(sol.q)[~reached]))
     with pytest.raises(tj.SimulationError, match="degraded"):
-        tj.simulate_adams(pendulum(), **kw)
+        tj.simulate(pendulum(), solver, 0.0, 1.0, **kw)
 
 
 def test_running_out_of_steps_is_a_result_code():
     """The adaptive mode capped at 3 step attempts stops short of t1 with
     `RESULTS.max_steps_reached` (and `throw=True` raises it as one SimulationError)."""
-    kwargs = dict(t1=T, rtol=jnp.asarray(1e-8), atol=jnp.asarray(1e-8), max_steps=3)
-    sol = tj.simulate_adams(pendulum(), throw=False, **kwargs)
+    kwargs = dict(saveat=ENDS, stepsize_controller=pid(1e-8), max_steps=3)
+    sol = tj.simulate(pendulum(), tj.Adams(), 0.0, T, throw=False, **kwargs)
     assert sol.result == tj.RESULTS.max_steps_reached and float(sol.t_final) < T
     with pytest.raises(tj.SimulationError, match="max_steps"):
-        tj.simulate_adams(pendulum(), **kwargs)
+        tj.simulate(pendulum(), tj.Adams(), 0.0, T, **kwargs)
 
 
 def test_failed_newton_solve_is_a_result_code_and_one_error():
@@ -198,36 +209,43 @@ def test_failed_newton_solve_is_a_result_code_and_one_error():
     step of 0.1 s (reference: the result-code contract of `_results.py`). `throw=False`
     returns the code, with NaN at the save time t1 never reached; `throw=True` raises one
     `SimulationError` naming step 0 and t = 0."""
-    kwargs = dict(t1=T, dt=0.1, order=1, tlismni=tj.TLISMNI(max_inner_iterations=1))
-    sol = tj.simulate_adams(pendulum(), throw=False, **kwargs)
+    solver = tj.Adams(order=1, tlismni=tj.TLISMNI(max_inner_iterations=1))
+    sol = tj.simulate(pendulum(), solver, 0.0, T, 0.1, saveat=ENDS, throw=False)
     assert sol.result == tj.RESULTS.inner_max_iterations
-    assert int(sol.num_steps) == 0 and float(sol.t_final) == 0.0
+    assert int(sol.stats["num_steps"]) == 0 and float(sol.t_final) == 0.0
+    assert int(sol.failed_step) == 0
     assert np.all(np.isnan(np.asarray(sol.q)))
     with pytest.raises(tj.SimulationError, match=r"inner Newton loop.*step 0, from t = 0 s"):
-        tj.simulate_adams(pendulum(), **kwargs)
+        tj.simulate(pendulum(), solver, 0.0, T, 0.1, saveat=ENDS)
 
 
+def _pid(rtol=1e-6, atol=1e-6):
+    return dict(stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol))
+
+
+# (solver, dt0 and simulate's keywords, message). Unsorted `ts` cannot occur: the driver sorts
+# the `SaveAt` times.
 @pytest.mark.parametrize(
-    "kwargs, match",
+    "solver, kwargs, match",
     [
-        (dict(), "Pass dt"),
-        (dict(rtol=1e-6), "needs both rtol and atol"),
-        (dict(dt=0.01, order=0), "order must be an integer in 1..12"),
-        (dict(dt=0.01, order=13), "order must be an integer in 1..12"),
-        (dict(rtol=1e-6, atol=1e-6, max_order=0), "max_order must be an integer"),
-        (dict(dt=0.03), "dt must divide"),
-        (dict(dt=-0.01), "dt must be > 0"),
-        (dict(dt=0.05, order=6), "needs at least 5 steps"),
-        (dict(dt=0.01, ts=[0.015]), "step grid"),
-        (dict(dt=0.01, ts=[0.05, 0.02]), "non-decreasing"),
-        (dict(rtol=1e-6, atol=1e-6, ts=[0.2]), r"ts must lie in \[t0, t1\]"),
-        (dict(rtol=-1.0, atol=1e-6), "rtol must be a finite scalar >= 0"),
-        (dict(rtol=0.0, atol=0.0), "not both be zero"),
-        (dict(dt=0.01, max_steps=5), "exceed max_steps"),
-        (dict(dt=0.01, tlismni=diffrax.Tsit5()), "tlismni must be a tlismni_jax.TLISMNI"),
+        (tj.Adams(), dict(), "constant steps need dt0.*or pass stepsize_controller"),
+        (tj.Adams(order=0), dict(dt0=0.01), "order must be an integer in 1..12"),
+        (tj.Adams(order=13), dict(dt0=0.01), "order must be an integer in 1..12"),
+        (tj.Adams(max_order=0), _pid(), "max_order must be an integer"),
+        (tj.Adams(), dict(dt0=0.03), "dt must divide"),
+        (tj.Adams(), dict(dt0=-0.01), "dt must be > 0"),
+        (tj.Adams(order=6), dict(dt0=0.05), "needs at least 5 steps"),
+        (tj.Adams(), dict(dt0=0.01, saveat=tj.SaveAt(ts=[0.015])), "step grid"),
+        (tj.Adams(), dict(saveat=tj.SaveAt(ts=[0.2]), **_pid()), r"ts must lie in \[t0, t1\]"),
+        (tj.Adams(), _pid(rtol=-1.0), "rtol must be a finite scalar >= 0"),
+        (tj.Adams(), _pid(rtol=0.0, atol=0.0), "not both be zero"),
+        (tj.Adams(), dict(dt0=0.01, max_steps=5), "exceed max_steps"),
+        (tj.Adams(tlismni=diffrax.Tsit5()), dict(dt0=0.01), "tlismni must be a tlismni_jax"),
     ],
 )
-def test_bad_input(kwargs, match):
+def test_bad_input(solver, kwargs, match):
     """Misuse fails before anything is compiled, with a message naming the fix."""
+    kwargs = dict(kwargs)
+    dt0 = kwargs.pop("dt0", None)
     with pytest.raises(ValueError, match=match):
-        tj.simulate_adams(pendulum(), t1=0.1, **kwargs)
+        tj.simulate(pendulum(), solver, 0.0, 0.1, dt0, **kwargs)

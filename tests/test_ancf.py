@@ -581,7 +581,7 @@ PEND_DAMPING = 2e-5
 
 def _pendulum_run(t1=PEND_T1, **kw):
     model = tj.scenes.flexible_pendulum(n_elements=PEND_N, **kw)
-    sol = tj.simulate(model, PEND_SOLVER, 0.0, t1, PEND_DT, saveat=tj.SaveAt(every=10))
+    sol = tj.simulate(model, PEND_SOLVER, 0.0, t1, PEND_DT, saveat=tj.SaveAt(steps=10))
     return model, sol, jax.tree.map(np.asarray, tj.energies(model, sol))
 
 
@@ -900,7 +900,7 @@ CONV_T1 = 0.1
 
 def _tip_history(kind, n, dt, t1, every, dtype=None):
     model = tj.scenes.flexible_pendulum(n_elements=n, element=kind, dtype=dtype)
-    sol = tj.simulate(model, tj.TLISMNI(), 0.0, t1, dt, saveat=tj.SaveAt(every=every))
+    sol = tj.simulate(model, tj.TLISMNI(), 0.0, t1, dt, saveat=tj.SaveAt(steps=every))
     idx = model.meshes[0].index.array[-1, : _dim(kind)]
     return np.asarray(sol.ts), np.asarray(jax.vmap(model.physical)(sol.q))[:, idx]
 

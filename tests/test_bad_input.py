@@ -93,17 +93,15 @@ def test_success_reads_as_such_and_failures_still_raise():
         jax.block_until_ready(check(1.0))
 
 
-def test_adaptive_solution_succeeded(pendulum):
-    z = jnp.zeros(())
-    sol = tj.AdaptiveSolution(ts=z[None], q=pendulum.q0[None], qd=pendulum.qd0[None],
-                              qdd=pendulum.q0[None], lam=jnp.zeros((1, 4)),
-                              num_accepted_steps=0, num_rejected_steps=0,
-                              num_failed_attempts=0, outer_iterations=0, step_sizes_min=z,
-                              step_sizes_max=z, result=tj.RESULTS.successful, t_fail=z,
-                              final_state=None)  # fmt: skip
-    assert bool(sol.succeeded)
+def test_solution_succeeded(pendulum):
+    z, zero = jnp.zeros(()), jnp.array(0)
+    sol = tj.Solution(ts=z[None], q=pendulum.q0[None], qd=pendulum.qd0[None],
+                      qdd=pendulum.q0[None], lam=jnp.zeros((1, 4)),
+                      result=tj.RESULTS.successful, t_final=z,
+                      stats=dict(num_steps=zero, num_rejected_steps=zero))  # fmt: skip
+    assert bool(sol.succeeded) and int(sol.failed_step) == -1
     failed = eqx.tree_at(lambda s: s.result, sol, tj.RESULTS.max_steps_reached)
-    assert not bool(failed.succeeded)
+    assert not bool(failed.succeeded) and int(failed.failed_step) == 0
 
 
 def test_defaults_and_init_views_are_built_once():
@@ -225,7 +223,7 @@ def test_failed_step_is_reported_not_nan(pendulum):
     sol = tj.simulate(pendulum, solver, 0.0, 0.01, 1e-3, throw=False)
     assert sol.result == tj.RESULTS.outer_max_iterations and not bool(sol.succeeded)
     assert bool(eqx.tree_at(lambda s: s.result, sol, tj.RESULTS.successful).succeeded)
-    assert int(sol.failed_step) == 0 and float(sol.t_fail) == 0.0
+    assert int(sol.failed_step) == 0 and float(sol.t_final) == 0.0
     assert np.all(np.isfinite(np.asarray(sol.q)))
     np.testing.assert_array_equal(sol.q[-1], sol.q[0])
 
@@ -297,6 +295,8 @@ def _foreign_manifest(ctx):
 def _sim(ctx, *args, **kw):
     return tj.simulate(ctx.model, tj.TLISMNI(), *args, **kw)
 
+
+_PID = diffrax.PIDController(rtol=1e-6, atol=1e-6)
 
 _ramp = lambda t, p: t  # noqa: E731
 _zero3 = lambda t, q, qd, p: jnp.zeros(3)  # noqa: E731
@@ -400,25 +400,30 @@ CATALOGUE = [
     ("velocities of the wrong shape", ValueError, lambda c: _sim(c, 0.0, 0.01, 1e-3,
                                                                    qd0=np.zeros(3)),
      r"qd0 must have shape \(7,\)"),
-    ("simulate_adaptive swapped", ValueError, lambda c: tj.simulate_adaptive(tj.TLISMNI(), c.model),
-     r"swapped: call simulate_adaptive\(model, solver"),
-    ("adaptive rtol a string", ValueError, lambda c: tj.simulate_adaptive(c.model, rtol="1e-6"),
+    ("adaptive simulate(solver, model)", ValueError, lambda c: tj.simulate(
+        tj.TLISMNI(), c.model, stepsize_controller=_PID), r"swapped: call simulate\(model, solver"),
+    ("adaptive rtol a string", ValueError, lambda c: _sim(
+        c, stepsize_controller=diffrax.PIDController(rtol="1e-6", atol=1e-6)),
      "rtol must be a real number"),
-    ("adaptive max_steps 0", ValueError, lambda c: tj.simulate_adaptive(c.model, max_steps=0),
+    ("adaptive max_steps 0", ValueError, lambda c: _sim(c, stepsize_controller=_PID, max_steps=0),
      "max_steps must be an integer >= 1"),
-    ("adaptive ts not ending at t1", ValueError, lambda c: tj.simulate_adaptive(
-        c.model, t1=1.0, ts=[0.5, 0.9]), "end at t1"),
-    ("simulate_adams(None)", ValueError, lambda c: tj.simulate_adams(None, dt=1e-3),
-     r"simulate_adams\(model, .*model must be a tlismni_jax.Model"),
-    ("simulate_adams swapped", ValueError, lambda c: tj.simulate_adams(tj.TLISMNI(), dt=1e-3),
-     r"swapped: call simulate_adams\(model"),
-    ("simulate_diffrax(None)", ValueError, lambda c: tj.simulate_diffrax(None),
-     r"simulate_diffrax\(model, .*model must be a tlismni_jax.Model"),
-    ("simulate_diffrax swapped", ValueError, lambda c: tj.simulate_diffrax(diffrax.Tsit5(),
-                                                                            c.model),
-     r"swapped: call simulate_diffrax\(model, solver"),
-    ("simulate_diffrax with a TLISMNI solver", ValueError, lambda c: tj.simulate_diffrax(
-        c.model, tj.TLISMNI()), "solver must be a diffrax solver"),
+    ("Adams simulate(None)", ValueError, lambda c: tj.simulate(None, tj.Adams(), 0.0, 1.0, 1e-3),
+     r"simulate\(model, solver.*model must be a tlismni_jax.Model"),
+    ("Adams simulate(solver, model)", ValueError, lambda c: tj.simulate(
+        tj.Adams(), c.model, 0.0, 1.0, 1e-3),
+     r"swapped: call simulate\(model, solver"),
+    ("ODE simulate(None)", ValueError, lambda c: tj.simulate(None, tj.ODE()),
+     r"simulate\(model, solver.*model must be a tlismni_jax.Model"),
+    ("ODE simulate(solver, model)", ValueError, lambda c: tj.simulate(
+        tj.ODE(diffrax.Tsit5()), c.model),
+     r"swapped: call simulate\(model, solver"),
+    ("diffrax solver simulate(solver, model)", ValueError, lambda c: tj.simulate(
+        diffrax.Tsit5(), c.model),
+     r"swapped: call simulate\(model, solver"),
+    ("a bare diffrax solver", ValueError, lambda c: tj.simulate(c.model, diffrax.Tsit5()),
+     r"Wrap a diffrax solver: tj.ODE\(diffrax.Tsit5\(\)\)"),
+    ("ODE of a TLISMNI solver", ValueError, lambda c: tj.ODE(tj.TLISMNI()),
+     r"ODE\(solver\) takes a diffrax solver"),
     ("simulate_to_disk swapped", ValueError, lambda c: tj.simulate_to_disk(
         tj.TLISMNI(), c.model, directory=c.tmp, chunk_steps=5),
      r"swapped: call simulate_to_disk\(model, solver"),

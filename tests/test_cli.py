@@ -4,8 +4,9 @@ The `paper` run is short and is made once per module: the rigid pendulum to t1 =
 h = 4 ms (350 steps; both zero crossings of the CG x coordinate, at T/4 ≈ 0.306 s and
 3T/4 ≈ 0.917 s, are inside), the flexible pendulum to 20 ms with h = 1e-4 s (200 steps, saved
 every 1 ms; about a third of the first bending period 2π/28 rad/s ≈ 0.22 s). Each example
-also runs the explicit Adams baseline (`simulate_adams`, adaptive, rtol = atol = 3e-7): on the
-rigid pendulum with the partition chosen afresh every step, on the 8-element beam.
+also runs the explicit Adams baseline (`tj.Adams()` under a `diffrax.PIDController`, rtol =
+atol = 3e-7): on the rigid pendulum with the partition chosen afresh every step, on the
+8-element beam.
 """
 
 import contextlib

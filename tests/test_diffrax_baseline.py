@@ -1,5 +1,6 @@
-"""The diffrax baseline (`simulate_diffrax`: the reduced ODE of the independent coordinates)
-against TLISMNI, on the planar cable pendulum (2 elements, released horizontal, 0.05 s).
+"""The diffrax baseline (`tj.simulate` with `tj.ODE(diffrax solver)`: the reduced ODE of the
+independent coordinates) against TLISMNI, on the planar cable pendulum (2 elements, released
+horizontal, 0.05 s).
 
 Trajectory (saved every 0.01 s). Tsit5 at rtol = atol = 1e-10 is exact for this comparison:
 it differs from rtol 1e-12 by 1.3e-12 in q (2.5e-14 m on the tip). TLISMNI's trapezoidal rule
@@ -43,13 +44,14 @@ def pendulum(young=E0):
 
 
 def tlismni_run(dt, young=E0, saveat=None):
-    saveat = tj.SaveAt(t0=False, every=round(TS[0] / dt)) if saveat is None else saveat
+    saveat = tj.SaveAt(t0=False, steps=round(TS[0] / dt)) if saveat is None else saveat
     return tj.simulate(pendulum(young), TIGHT, 0.0, T, dt, saveat=saveat)
 
 
 def diffrax_run(young=E0, ts=TS, adjoint=None):
-    return tj.simulate_diffrax(pendulum(young), t1=T, ts=ts, stepsize_controller=ODE,
-                               adjoint=adjoint)  # fmt: skip
+    return tj.simulate(pendulum(young), tj.ODE(diffrax.Tsit5()), 0.0, T,
+                       saveat=tj.SaveAt(t0=False, ts=ts), stepsize_controller=ODE,
+                       adjoint=adjoint)  # fmt: skip
 
 
 def final_tip_loss(run):
@@ -62,7 +64,7 @@ def gradient(run):
 
 
 def tlismni_gradient(dt):
-    return gradient(lambda E: tlismni_run(dt, E, tj.SaveAt(t0=False, t1_only=True)))
+    return gradient(lambda E: tlismni_run(dt, E, tj.SaveAt(t0=False, steps=False)))
 
 
 def diffrax_gradient(adjoint):
@@ -92,7 +94,8 @@ def test_trajectory_matches_tlismni_within_discretization_error(ode_solution):
 
 def test_diffrax_solution_satisfies_the_constraints(ode_solution):
     sol = ode_solution
-    assert sol.result == tj.RESULTS.successful and int(sol.num_steps) < 1000
+    steps = int(sol.stats["num_steps"]) + int(sol.stats["num_rejected_steps"])  # diffrax's
+    assert sol.result == tj.RESULTS.successful and steps < 1000
     for level, r in tj.constraint_residuals(pendulum(), sol).items():
         assert float(np.max(r)) <= 1e-13, level  # round-off (the pin's C is linear: 0)
     assert float(np.min(sol.rcond)) > 0.5  # the pivot node's block stays the identity
@@ -137,32 +140,37 @@ def test_unconstrained_model_falls_freely():
     b.add_beam("cable", n_elements=1, length=0.4, width=0.02, height=0.02, density=7800.0,
                young=2e7, element="planar_cable")  # fmt: skip
     model = b.build()
-    sol = tj.simulate_diffrax(model, t1=0.1, ts=[0.0, 0.1])
+    sol = tj.simulate(model, tj.ODE(), 0.0, 0.1, saveat=tj.SaveAt(ts=[0.0, 0.1]))
     tip = np.asarray(tj.beam_position(model, sol, 1.0))
     np.testing.assert_allclose(tip, [[0.4, 0.0], [0.4, -0.5 * 9.81 * 0.1**2]], atol=1e-13)
     assert sol.lam.shape == (2, 0)
 
 
+# (ODE's keywords, simulate's keywords, message). Unsorted `ts` cannot occur: the driver sorts
+# the `SaveAt` times.
 @pytest.mark.parametrize(
-    "kwargs, match",
+    "ode, kwargs, match",
     [
-        (dict(ts=[0.0, 0.2]), r"ts must lie in \[t0, t1\]"),
-        (dict(ts=[-0.1, 0.05]), r"ts must lie in \[t0, t1\]"),
-        (dict(ts=[0.05, 0.02]), "non-decreasing"),
-        (dict(ts=[[0.05]]), "1-D"),
-        (dict(ts=[]), "non-empty"),
-        (dict(t1=0.0), "t1 must be > t0"),
-        (dict(solver=tj.TLISMNI()), "must be a diffrax solver"),
-        (dict(q0=np.zeros(3)), r"q0 must have shape \(12,\)"),
-        (dict(max_steps=0), "max_steps"),
-        (dict(tlismni=diffrax.Tsit5()), "tlismni must be a tlismni_jax.TLISMNI"),
+        (dict(), dict(saveat=tj.SaveAt(ts=[0.0, 0.2])), r"ts must lie in \[t0, t1\]"),
+        (dict(), dict(saveat=tj.SaveAt(ts=[-0.1, 0.05])), r"ts must lie in \[t0, t1\]"),
+        (dict(), dict(saveat=tj.SaveAt(t0=False, t1=False, ts=[])), "non-empty"),
+        (dict(), dict(t1=0.0), "t1 must be > t0"),
+        (dict(solver=tj.TLISMNI()), dict(), "takes a diffrax solver"),
+        (dict(), dict(q0=np.zeros(3)), r"q0 must have shape \(12,\)"),
+        (dict(), dict(max_steps=0), "max_steps"),
+        (dict(tlismni=diffrax.Tsit5()), dict(), "tlismni must be a tlismni_jax.TLISMNI"),
     ],
 )
-def test_bad_input(kwargs, match):
+def test_bad_input(ode, kwargs, match):
     """Misuse fails before anything is compiled, with a message naming the fix."""
     kwargs = {"t1": 0.1, **kwargs}
     with pytest.raises(ValueError, match=match):
-        tj.simulate_diffrax(pendulum(), **kwargs)
+        tj.simulate(pendulum(), tj.ODE(**ode), 0.0, **kwargs)
+
+
+def test_save_times_must_be_1d():
+    with pytest.raises(ValueError, match="1-D"):
+        tj.SaveAt(ts=[[0.05]])
 
 
 def test_fixed_partition_stops_at_an_event_where_its_block_degrades():
@@ -174,13 +182,14 @@ def test_fixed_partition_stops_at_an_event_where_its_block_degrades():
     swing: `singular_partition`, the time reached, NaN at the save times beyond it."""
     period = tj.scenes.rigid_pendulum_period()
     model = tj.scenes.rigid_pendulum()
-    kw = dict(t1=1.0, ts=np.linspace(0.0, 1.0, 5), tlismni=tj.TLISMNI(repartition=tj.Fixed()),
-              stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-6))
-    sol = tj.simulate_diffrax(model, throw=False, **kw)
+    solver = tj.ODE(diffrax.Tsit5(), tlismni=tj.TLISMNI(repartition=tj.Fixed()))
+    kw = dict(saveat=tj.SaveAt(ts=np.linspace(0.0, 1.0, 5)),
+              stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-6))  # fmt: skip
+    sol = tj.simulate(model, solver, 0.0, 1.0, throw=False, **kw)
     assert sol.result == tj.RESULTS.singular_partition
     assert period / 4 < float(sol.t_final) < period / 2, float(sol.t_final)
     reached = np.asarray(sol.ts) <= float(sol.t_final)
     assert np.all(np.isfinite(np.asarray(sol.q)[reached]))
     assert np.all(np.isnan(np.asarray(sol.q)[~reached]))
     with pytest.raises(tj.SimulationError, match="degraded"):
-        tj.simulate_diffrax(model, **kw)
+        tj.simulate(model, solver, 0.0, 1.0, **kw)

@@ -136,8 +136,8 @@ def test_new_parameter_values_compile_nothing(monkeypatch):
     """A second `simulate` of a model rebuilt with other parameter values (density, initial
     angle: the same structure) and another initial velocity reuses the compiled time loop:
     it is traced once (`eqx.debug.assert_max_traces`)."""
-    loop = eqx.debug.assert_max_traces(_simulate._integrate.__wrapped__, max_traces=1)
-    monkeypatch.setattr(_simulate, "_integrate", eqx.filter_jit(loop))
+    loop = eqx.debug.assert_max_traces(_simulate.integrate.__wrapped__, max_traces=1)
+    monkeypatch.setattr(_simulate, "integrate", eqx.filter_jit(loop))
     solver = tj.TLISMNI()
     a = tj.scenes.rigid_pendulum()
     b = tj.scenes.rigid_pendulum(density=7000.0, initial_angle=0.3)

@@ -27,7 +27,7 @@ def pendulum():
 def _long(model, integrator, periods, every=25):
     T = float(tj.scenes.rigid_pendulum_period())
     sol = tj.simulate(model, tj.TLISMNI(integrator=integrator), 0.0, periods * T, DT,
-                      saveat=tj.SaveAt(every=every))  # fmt: skip
+                      saveat=tj.SaveAt(steps=every))  # fmt: skip
     mass = float(np.sum(np.asarray(model.bodies.mass)))
     E = np.asarray(tj.energies(model, sol)["total"])
     R = {k: np.asarray(v) for k, v in tj.constraint_residuals(model, sol).items()}
@@ -88,7 +88,7 @@ def test_float32_flexible_pendulum_agrees_with_float64():
     tips = {}
     for dtype in (jnp.float32, jnp.float64):
         model = tj.scenes.flexible_pendulum(n_elements=4, element="planar_cable", dtype=dtype)
-        sol = tj.simulate(model, tj.TLISMNI(), 0.0, 0.03, 1e-4, saveat=tj.SaveAt(every=20))
+        sol = tj.simulate(model, tj.TLISMNI(), 0.0, 0.03, 1e-4, saveat=tj.SaveAt(steps=20))
         assert sol.result == tj.RESULTS.successful
         assert sol.q.dtype == dtype
         idx = model.meshes[0].index.array[-1, :2]

@@ -114,7 +114,7 @@ def test_hht_checkpointed_gradient_matches_finite_difference():
 
 
 def flexible_loss(model, t1=0.05, dt=2.5e-4, solver=TIGHT):
-    sol = tj.simulate(model, solver, 0.0, t1, dt, saveat=tj.SaveAt(every=20))
+    sol = tj.simulate(model, solver, 0.0, t1, dt, saveat=tj.SaveAt(steps=20))
     tip = tj.beam_position(model, sol, xi=1.0)
     return jnp.sum(tip**2) + 1e-4 * jnp.sum(sol.lam**2)
 

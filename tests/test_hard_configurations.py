@@ -19,7 +19,7 @@ import scipy.optimize
 import tlismni_jax as tj
 from tlismni_jax._linalg.dense import independent_rows
 from tlismni_jax._model.redundancy import _evaluate
-from tlismni_jax._simulate import _integrate, check_init_result, initial_state
+from tlismni_jax._simulate import check_init_result, initial_state, integrate
 
 N_PLANAR = 400  # steps of every planar four-bar run (0.4 s at dt = 1e-3)
 CRANK_ROCKER = dict(crank=0.1, coupler=0.3, rocker=0.25, ground=0.3)
@@ -35,7 +35,7 @@ def run(model, solver, dt, n, every=10):
     state, result = initial_state(model, solver, 0.0, None, None)
     state = check_init_result(result, state)
     h = jnp.asarray(dt, model.dtype)
-    return _integrate(model, solver, state, h, h, n, tj.SaveAt(every=every))
+    return integrate(model, solver, state, h, h, n, tj.SaveAt(steps=every))
 
 
 def crank_angle(model, q):
@@ -375,7 +375,7 @@ def test_spinning_pendulum_needs_repartitioning(pendulum, pendulum_default):
     ~1e-4 J at h = 2e-3 (4e-5 of m g L/2), bounded."""
     never = run(pendulum, HHT_NEVER, 2e-3, N_PENDULUM, every=1)
     assert any(never.result == c for c in LOOP_FAILURES)
-    assert 0.4 < float(never.t_fail) < 0.55
+    assert 0.4 < float(never.t_final) < 0.55
     assert 3 not in np.asarray(never.final_state.ind)  # e0 (coordinate 3) was dependent
     assert abs(float(never.final_state.q[3])) < 0.05
     assert np.all(np.isfinite(np.asarray(never.q)))
@@ -593,7 +593,7 @@ def test_hht_third_damps_the_flexible_pendulum_faster():
     loss = {}
     for alpha in (-1 / 3, -0.1):
         sol = tj.simulate(model, tj.TLISMNI(integrator=tj.HHT(alpha=alpha)), 0.0, 0.2, 2.5e-4,
-                          saveat=tj.SaveAt(every=20))  # fmt: skip
+                          saveat=tj.SaveAt(steps=20))  # fmt: skip
         E = energy(model, sol)
         loss[alpha] = E[0] - E[-1]
         assert np.all(E[1:] <= E[0] + 1e-9 * np.max(np.abs(E))), alpha

@@ -186,7 +186,7 @@ def _post(model, sol, summary: bool):
 
 
 def _run(model, summary=False):
-    sol = tj.simulate(model, tj.TLISMNI(), 0.0, T1, DT, saveat=tj.SaveAt(every=1))
+    sol = tj.simulate(model, tj.TLISMNI(), 0.0, T1, DT, saveat=tj.SaveAt(steps=1))
     post = jax.tree.map(np.asarray, _post(model, sol, summary))
     return sol, post
 
@@ -1297,7 +1297,7 @@ def test_angle_drive_3d_turns_a_crank_many_times():
     b.add_revolute(b.ground, bar, (0, 0, 0), (0, 1, 0))
     b.add_angle_drive(b.ground, bar, (0, 1, 0), _ramp, params=(2.5,))
     model = b.build()
-    sol = tj.simulate(model, tj.TLISMNI(), 0.0, 4.0, 1e-2, saveat=tj.SaveAt(t1_only=True))
+    sol = tj.simulate(model, tj.TLISMNI(), 0.0, 4.0, 1e-2, saveat=tj.SaveAt(steps=False))
     # rotation about +y by θ maps x to (cos θ, 0, −sin θ); Euler parameters (c, 0, s, 0) up to
     # the double cover's sign
     p = np.asarray(sol.q[-1, 3:])

@@ -46,7 +46,7 @@ cli.main([*args, "--out", ref])
 model, solver = tj.scenes.rigid_pendulum(), tj.TLISMNI(rtol=1e-8, atol=1e-8)  # the CLI's
 errors = {}
 for name, kw in {"dt": dict(dt=2e-3), "solver": dict(solver=tj.TLISMNI(rtol=1e-6, atol=1e-6)),
-                 "every": dict(saveat=tj.SaveAt(every=2)), "chunks": dict(chunk_steps=4)}.items():
+                 "every": dict(saveat=tj.SaveAt(steps=2)), "chunks": dict(chunk_steps=4)}.items():
     kw = {"solver": solver, "dt": 1e-3, "chunk_steps": 5, **kw}
     try:
         tj.simulate_to_disk(model, kw.pop("solver"), 0.0, 0.3, kw.pop("dt"), directory=ref, **kw)
@@ -147,7 +147,7 @@ def test_settings_mismatch_names_the_difference(runs):
     assert "different run (dt: 0.001 in the directory, 0.002 now; n_steps: 300" in e["dt"]
     assert "solver:" in e["solver"] and "resume=False" in e["solver"]
     assert "chunk_steps: 5 in the directory, 4 now" in e["chunks"]
-    assert "multiple of saveat.every" in e["every"]
+    assert "multiple of saveat.interval" in e["every"]
 
 
 def test_failed_run_is_recorded(runs):

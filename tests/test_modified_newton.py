@@ -151,7 +151,7 @@ def test_gradient_through_the_kept_matrix_matches_finite_differences():
 
     def tip_y(s):
         model = tj.scenes.flexible_pendulum(n_elements=3, element="planar_cable", young=2e7 * s)
-        sol = tj.simulate(model, solver, 0.0, 80 * DT, DT, saveat=tj.SaveAt(every=80))
+        sol = tj.simulate(model, solver, 0.0, 80 * DT, DT, saveat=tj.SaveAt(steps=80))
         return tj.beam_position(model, sol, xi=1.0)[-1, 1]
 
     g = float(jax.jit(jax.grad(tip_y))(1.0))

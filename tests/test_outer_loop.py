@@ -96,7 +96,7 @@ def test_failure_names_the_loop_its_residual_step_and_time(cable):
     dt = 4e-3
     sol = run(cable, tj.FixedPoint(), dt)
     assert sol.result == tj.RESULTS.outer_diverged
-    assert int(sol.failed_step) == 0 and float(sol.t_fail) == 0.0
+    assert int(sol.failed_step) == 0 and float(sol.t_final) == 0.0
     assert float(sol.failure_residual) > 1
     np.testing.assert_array_equal(sol.q[-1], sol.q[0])
     message = r"diverged.*outer loop: last increment .*\(step 0,"

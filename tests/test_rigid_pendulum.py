@@ -47,7 +47,7 @@ def test_period_converges_second_order(model):
 @pytest.fixture(scope="module")
 def long_run(model):
     """Ten periods at h = 1e-3 with trapezoidal Newmark, saving every 5th step."""
-    return tj.simulate(model, tj.TLISMNI(), 0.0, 10 * T_EXACT, 1e-3, saveat=tj.SaveAt(every=5))
+    return tj.simulate(model, tj.TLISMNI(), 0.0, 10 * T_EXACT, 1e-3, saveat=tj.SaveAt(steps=5))
 
 
 def test_energy_conserved_over_ten_periods(model, long_run):

@@ -23,7 +23,7 @@ def model():
 def stepped(model):
     """One step of h = 1e-2 from a moving state (t = 0.3 s, bar swinging)."""
     solver = tj.TLISMNI(rtol=1e-12, atol=1e-12)
-    sol = tj.simulate(model, solver, 0.0, 0.3, 1e-2, saveat=tj.SaveAt(t1_only=True))
+    sol = tj.simulate(model, solver, 0.0, 0.3, 1e-2, saveat=tj.SaveAt(steps=False))
     state = sol.final_state
     step = jax.jit(lambda s: solver.step(model, s, 1e-2))
     return solver, state, step
@@ -64,7 +64,7 @@ def test_without_repartitioning_the_pendulum_fails_at_the_far_horizontal(model):
     as e0 → 0 at the far turning point (t = T/2): the step fails, reported, not NaN."""
     sol = tj.simulate(model, tj.TLISMNI(repartition=tj.Fixed()), 0.0, 0.7, 1e-3, throw=False)
     assert sol.result != tj.RESULTS.successful
-    assert abs(float(sol.t_fail) - T_EXACT / 2) < 0.05
+    assert abs(float(sol.t_final) - T_EXACT / 2) < 0.05
     assert np.all(np.isfinite(np.asarray(sol.q)))
 
 
@@ -93,7 +93,7 @@ def test_literal_eq11_gains_energy_where_state_space_hht_dissipates(model):
     E = {}
     for form in ("eq11", "state_space"):
         solver = tj.TLISMNI(integrator=tj.HHT(alpha=-0.1, form=form))
-        sol = tj.simulate(model, solver, 0.0, T_EXACT, 1e-3, saveat=tj.SaveAt(t1_only=True))
+        sol = tj.simulate(model, solver, 0.0, T_EXACT, 1e-3, saveat=tj.SaveAt(steps=False))
         E[form] = float(tj.energies(model, sol)["total"][-1])
     assert E["eq11"] > 1e-3 * MGD
     assert abs(E["state_space"]) < 1e-6 * MGD

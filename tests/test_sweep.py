@@ -86,7 +86,7 @@ def test_failed_member_reported_alone(swept):
     ok = np.asarray(swept.succeeded)
     assert ok.tolist() == [i != FAILING for i in range(4)]
     assert np.asarray(swept.failed_step).tolist() == [-1 if i != FAILING else 0 for i in range(4)]
-    assert np.isnan(np.asarray(swept.t_fail)[ok]).all() and swept.t_fail[FAILING] == 0.0
+    assert (np.asarray(swept.t_final)[ok] == T1).all() and swept.t_final[FAILING] == 0.0
     [(index, result, step, t)] = swept.failures()
     assert (index, step, t) == (FAILING, 0, 0.0) and result != tj.RESULTS.successful
     text = swept.summary()

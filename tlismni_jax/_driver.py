@@ -26,6 +26,7 @@ from ._baselines.diffrax_ode import run_ode
 from ._integrator.newmark import AbstractNewmarkFamily
 from ._integrator.tlismni import TLISMNI, default_solver
 from ._misc import is_concrete
+from ._model.model import Model
 from ._saveat import SaveAt
 from ._simulate import check_model_and_solver, check_real_scalar, run_fixed_step
 
@@ -156,7 +157,8 @@ def simulate(
     `result` (`succeeded`), `t_final` and `stats` (steps, rejections, iterations, force
     evaluations, repartitions), with the per-step records the run keeps.
     """
-    check_model_and_solver(CALL, model, None if not isinstance(solver, TLISMNI) else solver)
+    # A Model in the solver's place is named as swapped, whichever solver came first.
+    check_model_and_solver(CALL, model, solver if isinstance(solver, (TLISMNI, Model)) else None)
     solver = default_solver() if solver is None else solver
     if not isinstance(solver, (TLISMNI, Adams, ODE)):
         hint = ""
@@ -184,30 +186,29 @@ def simulate(
     if isinstance(solver, ODE):
         ts = _save_times(saveat, t0, t1, constant=False) if is_concrete(t0, t1) else None
         return run_ode(model, solver.solver, t0, t1, dt0, ts=ts,
-                                stepsize_controller=controller, adjoint=adjoint,
-                                max_steps=steps_cap, tlismni=solver.tlismni,
-                                progress_meter=progress_meter, **init)  # fmt: skip
+                       stepsize_controller=controller, adjoint=adjoint, max_steps=steps_cap,
+                       tlismni=solver.tlismni, progress_meter=progress_meter, **init)
     _only_default(adjoint, progress, solver, constant)
     if isinstance(solver, Adams):
         if constant:
             ts = _grid_times(saveat, t0, t1, dt0)
             return run_adams(model, t0, t1, dt0, ts=ts, order=solver.order,
-                                  max_steps=steps_cap, tlismni=solver.tlismni, **init)
+                             max_steps=steps_cap, tlismni=solver.tlismni, **init)
         ts = _save_times(saveat, t0, t1, constant=False)
         return run_adams(model, t0, t1, dt0, ts=ts, rtol=controller.rtol,
-                              atol=controller.atol, max_order=solver.max_order,
-                              max_steps=steps_cap, tlismni=solver.tlismni, **init)
+                         atol=controller.atol, max_order=solver.max_order,
+                         max_steps=steps_cap, tlismni=solver.tlismni, **init)
     if constant:
         checkpoint = _checkpoint_every(adjoint, t0, t1, dt0)
         grid, rows = _fixed_step_rows(saveat, t0, t1, dt0)
         sol = run_fixed_step(model, solver, t0, t1, dt0, saveat=grid, progress=progress,
-                                  checkpoint=checkpoint, **init)  # fmt: skip
+                             checkpoint=checkpoint, **init)
         return sol if rows is None else _rows(sol, rows)
     ts = _save_times(saveat, t0, t1, constant=False)
     keep = None if saveat.t1 or float(t1) in ts else np.arange(len(ts))  # it saves t1 too
     sol = run_adaptive(model, solver, t0, t1, rtol=controller.rtol, atol=controller.atol,
-                            ts=ts if keep is None else np.append(ts, float(t1)), dt0=dt0,
-                            dt_min=controller.dtmin, max_steps=steps_cap, **init)  # fmt: skip
+                       ts=ts if keep is None else np.append(ts, float(t1)), dt0=dt0,
+                       dt_min=controller.dtmin, max_steps=steps_cap, **init)
     return sol if keep is None else _rows(sol, keep)
 
 
@@ -287,4 +288,6 @@ def _grid_times(saveat: SaveAt, t0, t1, dt0):
         idx.insert(0, 0)
     if saveat.t1 and (not idx or idx[-1] != n):
         idx.append(n)
-    return float(t0) + np.asarray(idx, float) * (float(t1) - float(t0)) / n
+    idx = np.asarray(idx, int)
+    ts = float(t0) + idx * ((float(t1) - float(t0)) / n)
+    return np.where(idx == n, float(t1), ts)  # t1 itself, not t1 + round-off
