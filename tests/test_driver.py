@@ -132,16 +132,38 @@ def test_saving_options(rigid):
         tj.simulate(rigid, solver, 0.0, 0.1)
 
 
-def test_new_parameter_values_compile_nothing(monkeypatch):
+def test_new_values_compile_nothing(monkeypatch):
     """A second `simulate` of a model rebuilt with other parameter values (density, initial
-    angle: the same structure) and another initial velocity reuses the compiled time loop:
-    it is traced once (`eqx.debug.assert_max_traces`)."""
-    loop = eqx.debug.assert_max_traces(_simulate.integrate.__wrapped__, max_traces=1)
-    monkeypatch.setattr(_simulate, "integrate", eqx.filter_jit(loop))
+    angle: the same structure), another initial velocity, and a new dt and t1 whose step
+    count falls in the same bucket (21 and 23 steps: both scans are 24 long,
+    `_simulate.step_bucket`) reuses the compiled time loop: it is traced once
+    (`eqx.debug.assert_max_traces`)."""
+    loop = eqx.debug.assert_max_traces(_simulate.integrate_program.__wrapped__, max_traces=1)
+    monkeypatch.setattr(_simulate, "integrate_program", eqx.filter_jit(loop))
     solver = tj.TLISMNI()
     a = tj.scenes.rigid_pendulum()
     b = tj.scenes.rigid_pendulum(density=7000.0, initial_angle=0.3)
-    za = tj.simulate(a, solver, 0.0, 0.02, 1e-3).q[-1, 2]
-    zb = tj.simulate(b, solver, 0.0, 0.02, 1e-3, qd0=jnp.zeros(7).at[4].set(0.1)).q[-1, 2]
+    sa = tj.simulate(a, solver, 0.0, 0.021, 1e-3)
+    sb = tj.simulate(b, solver, 0.0, 0.024, 1.05e-3, qd0=jnp.zeros(7).at[4].set(0.1))
     assert eqx.debug.get_num_traces(loop) == 1
-    assert float(za) != float(zb)
+    assert float(sa.q[-1, 2]) != float(sb.q[-1, 2])
+    assert sa.q.shape[0] == 22 and sb.q.shape[0] == 24  # t0 and every step, no padding
+    assert (int(sa.stats["num_steps"]), int(sb.stats["num_steps"])) == (21, 23)
+    assert sa.outer_iterations.shape == (21,) and float(sa.t_final) == 0.021
+    np.testing.assert_allclose(np.asarray(sb.ts)[-2:], [22 * 1.05e-3, 0.024], rtol=0, atol=1e-15)
+
+
+def test_padded_steps_change_nothing():
+    """Steps past the run's end pad the scan to its bucket (`_simulate.step_bucket`): a run
+    of 21 steps saving every 5th (5 chunks of 5 steps: 4 of them padding) has the same saved
+    states, bit for bit, as the run saving every step, and ends at t1 exactly."""
+    model = tj.scenes.rigid_pendulum()
+    every = tj.simulate(model, None, 0.0, 0.021, 1e-3)
+    fifth = tj.simulate(model, None, 0.0, 0.021, 1e-3, saveat=tj.SaveAt(steps=5))
+    np.testing.assert_allclose(np.asarray(fifth.ts), [0, 0.005, 0.01, 0.015, 0.02, 0.021],
+                               rtol=0, atol=1e-15)  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(fifth.q), np.asarray(every.q)[[0, 5, 10, 15, 20, 21]])
+    np.testing.assert_array_equal(np.asarray(fifth.outer_iterations),
+                                  np.asarray(every.outer_iterations))  # fmt: skip
+    assert [_simulate.step_bucket(n) for n in (16, 17, 21, 33, 1000, 1025)] == \
+        [16, 20, 24, 40, 1024, 1280]  # fmt: skip

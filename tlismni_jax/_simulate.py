@@ -25,6 +25,7 @@ from ._model.model import Model
 from ._results import RESULTS
 from ._saveat import SaveAt
 from ._solution import Solution, per_step_stats
+from ._thresholds import STEP_BUCKETS_PER_OCTAVE
 
 
 class SimulationError(RuntimeError):
@@ -226,7 +227,9 @@ class _Carry(eqx.Module):
 def _step(model, solver, t0, dt, last_dt, n_steps, carry: _Carry):
     last = carry.i == n_steps - 1
     h = jnp.where(last, last_dt, dt)
-    ok = carry.result == RESULTS.successful
+    # The steps past n_steps pad the scan to its bucket's length (`step_bucket`): they run
+    # as the steps after a failure do.
+    ok = (carry.result == RESULTS.successful) & (carry.i < n_steps)
 
     # After a failure the steps still run, with h = 0 (their loops then converge at once),
     # and their results are discarded: the frozen state is kept and their statistics are
@@ -289,21 +292,63 @@ def _scan(f, carry, length, segment):
     return carry, ys
 
 
-@eqx.filter_jit
+def step_bucket(n: int) -> int:
+    """The scan length that serves `n` steps (`_thresholds.STEP_BUCKETS_PER_OCTAVE`)."""
+    if n <= 16:
+        return n
+    unit = 2 ** (n.bit_length() - 1) // STEP_BUCKETS_PER_OCTAVE
+    return unit * -(-n // unit)
+
+
 def integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
-               checkpoint: int | None = None):  # fmt: skip
+              checkpoint: int | None = None):  # fmt: skip
     """`n_steps` steps from `state0` (the last of length `last_dt`), saving per `saveat`;
-    with `checkpoint`, the time loop is checkpointed every `checkpoint` steps (`_scan`)."""
+    with `checkpoint`, the time loop is checkpointed every `checkpoint` steps (`_scan`).
+
+    The compiled program (`integrate_program`) has a scan of a bucketed length, with `dt`,
+    `last_dt` and `n_steps` traced: runs whose step count falls in one bucket share it. Its
+    padded rows and records are dropped here."""
+    if saveat.ends_only or saveat.interval >= n_steps:
+        k, n_chunks, rows = step_bucket(n_steps), 1, 1
+    else:
+        k = saveat.interval
+        rows = -(-n_steps // k)
+        n_chunks = step_bucket(rows)
     dtype = state0.q.dtype
-    nan = jnp.array(jnp.nan, dtype)
+    sol = integrate_program(model, solver, state0, jnp.asarray(dt, dtype),
+                            jnp.asarray(last_dt, dtype), jnp.asarray(n_steps), k, n_chunks,
+                            saveat.t0, checkpoint)  # fmt: skip
+    rows += 1 if saveat.t0 else 0
+    if rows == sol.ts.shape[0] and n_steps == sol.outer_iterations.shape[0]:
+        return sol
+    cut = _cut_host if is_concrete(sol) else (lambda x, m: x[:m])
+    return eqx.tree_at(
+        lambda s: (*_saved(s), s.outer_iterations, s.inner_iterations, s.repartitioned), sol,
+        (*(cut(x, rows) for x in _saved(sol)),
+         *(cut(x, n_steps) for x in (sol.outer_iterations, sol.inner_iterations,
+                                     sol.repartitioned))),
+    )  # fmt: skip
+
+
+def _cut_host(x, m):
+    """`x[:m]` of a concrete array, in NumPy on the CPU: an eager JAX slice compiles a
+    program for each new length."""
+    if all(d.platform == "cpu" for d in x.devices()):
+        return jnp.asarray(np.asarray(x)[:m])
+    return x[:m]
+
+
+@eqx.filter_jit
+def integrate_program(model, solver, state0, dt, last_dt, n_steps, k: int, n_chunks: int,
+                      save_t0: bool, checkpoint: int | None):  # fmt: skip
+    """`n_chunks` chunks of `k` steps, a snapshot after each; the steps from `n_steps` on
+    are padding (`_step`)."""
+    nan = jnp.array(jnp.nan, state0.q.dtype)
     model = model.precompute()  # outside the time loop (`Model.precompute`)
     state0 = solver.prepare(model, state0)
     carry = _Carry(state0, RESULTS.successful, jnp.array(-1), nan, jnp.array(0))
-    dt, last_dt = jnp.asarray(dt, dtype), jnp.asarray(last_dt, dtype)
     step = lambda c, _: _step(model, solver, state0.t, dt, last_dt, n_steps, c)  # noqa: E731
 
-    k = n_steps if saveat.ends_only else min(saveat.interval, n_steps)
-    n_chunks, rem = divmod(n_steps, k)
     # Checkpoint segments: inside a save chunk when chunks are long, else whole chunks.
     inner = checkpoint if checkpoint is not None and checkpoint < k else None
     outer = None if checkpoint is None or inner is not None else max(1, checkpoint // k)
@@ -315,15 +360,12 @@ def integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
     carry, (snaps, stats) = _scan(chunk, carry, n_chunks, outer)
     stats = jax.tree.map(lambda x: x.reshape(-1), stats)
     parts = [snaps]
-    if rem:
-        carry, rem_stats = _scan(step, carry, rem, inner)
-        parts.append(jax.tree.map(lambda x: x[None], snapshot(carry.state)))
-        stats = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), stats, rem_stats)
-    if saveat.t0:
+    if save_t0:
         parts.insert(0, jax.tree.map(lambda x: x[None], snapshot(state0)))
     ts, q, qd, qdd, lam = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
     return Solution(ts=ts, q=q, qd=qd, qdd=qdd, lam=lam, result=carry.result,
-                    t_final=carry.state.t, stats=per_step_stats(*stats, carry.failed_step),
+                    t_final=carry.state.t,
+                    stats=per_step_stats(*stats, carry.failed_step, n_steps),
                     final_state=carry.state, outer_iterations=stats[0],
                     inner_iterations=stats[1], repartitioned=stats[2],
                     failure_residual=carry.residual)  # fmt: skip

@@ -69,11 +69,13 @@ class Solution(eqx.Module):
         return jnp.where(self.succeeded, -1, self.stats["num_steps"])
 
 
-def per_step_stats(outer_iterations, inner_iterations, repartitioned, failed_step) -> dict:
+def per_step_stats(outer_iterations, inner_iterations, repartitioned, failed_step,
+                   n_steps=None) -> dict:  # fmt: skip
     """`Solution.stats` of a constant-step TLISMNI run from its per-step records: the steps
-    after a failure are not counted (their records are zero)."""
+    after a failure, and the padding past `n_steps` (default: every record), are not
+    counted (their records are zero)."""
     outer = jnp.sum(outer_iterations, axis=-1)
-    n = outer_iterations.shape[-1]
+    n = outer_iterations.shape[-1] if n_steps is None else n_steps
     return dict(num_steps=jnp.where(failed_step >= 0, failed_step, n),
                 num_rejected_steps=jnp.zeros_like(outer), num_outer_iterations=outer,
                 num_inner_iterations=jnp.sum(inner_iterations, axis=-1),

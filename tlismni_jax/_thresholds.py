@@ -47,3 +47,9 @@ CPU_CHUNK_SIZE = 64
 """Members vmapped together on a CPU (`sweep(chunk_size=None)`): larger batches run as a
 `lax.map` over chunks of this many, so that a chunk's state stays in cache through its time
 loop; smaller chunks give up more of the batch's vectorization than they gain."""
+
+STEP_BUCKETS_PER_OCTAVE = 4
+"""A constant-step run's scan is `step_bucket(n)` steps long: n rounded up to one of this many
+lengths per power of two, the steps past n run with h = 0 (a step that converges at once)
+and are dropped. A new `dt` or `t1` then recompiles only when n leaves its bucket, for at most
+2^(1/4) − 1 ≈ 19 % more (cheap) steps; exact lengths up to 16 steps."""
