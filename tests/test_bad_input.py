@@ -426,11 +426,12 @@ CATALOGUE = [
      r"ODE\(solver\) takes a diffrax solver"),
     ("simulate_to_disk swapped", ValueError, lambda c: tj.simulate_to_disk(
         tj.TLISMNI(), c.model, directory=c.tmp, chunk_steps=5),
-     r"swapped: call simulate_to_disk\(model, solver"),
+     r"swapped: call simulate_to_disk\(model, solver, t0, t1, dt0, directory="),
     ("simulate_to_disk into a file", ValueError, lambda c: tj.simulate_to_disk(
         c.model, directory=_npz(c, "f.npz", ts=np.zeros(1)), chunk_steps=5),
      "exists and is not a directory"),
-    ("sweep(solver)", ValueError, lambda c: tj.sweep(tj.TLISMNI()), r"swapped: call sweep\(scene"),
+    ("sweep(solver)", ValueError, lambda c: tj.sweep(tj.TLISMNI()),
+     r"swapped: call sweep\(scene, params, solver, t0, t1, dt0\)"),
     ("sweep params not a dict", ValueError, lambda c: tj.sweep(tj.scenes.rigid_pendulum,
                                                     tj.scenes.rigid_pendulum),
      "params must be a dict"),

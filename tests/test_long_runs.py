@@ -45,11 +45,11 @@ cli.main([*args, "--out", killed, "--resume"])
 cli.main([*args, "--out", ref])
 model, solver = tj.scenes.rigid_pendulum(), tj.TLISMNI(rtol=1e-8, atol=1e-8)  # the CLI's
 errors = {}
-for name, kw in {"dt": dict(dt=2e-3), "solver": dict(solver=tj.TLISMNI(rtol=1e-6, atol=1e-6)),
+for name, kw in {"dt": dict(dt0=2e-3), "solver": dict(solver=tj.TLISMNI(rtol=1e-6, atol=1e-6)),
                  "every": dict(saveat=tj.SaveAt(steps=2)), "chunks": dict(chunk_steps=4)}.items():
-    kw = {"solver": solver, "dt": 1e-3, "chunk_steps": 5, **kw}
+    kw = {"solver": solver, "dt0": 1e-3, "chunk_steps": 5, **kw}
     try:
-        tj.simulate_to_disk(model, kw.pop("solver"), 0.0, 0.3, kw.pop("dt"), directory=ref, **kw)
+        tj.simulate_to_disk(model, kw.pop("solver"), 0.0, 0.3, directory=ref, **kw)
     except ValueError as e:
         errors[name] = str(e)
 # a run that fails (g = 1e7: ω h ≈ 6, beyond the loops' reach): written up to the failure

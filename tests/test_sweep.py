@@ -206,20 +206,20 @@ def test_workers_equal_one_process(swept):
 )
 def test_bad_input(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        tj.sweep(tj.scenes.rigid_pendulum, t1=0.01, dt=1e-3, **kwargs)
+        tj.sweep(tj.scenes.rigid_pendulum, t1=0.01, dt0=1e-3, **kwargs)
 
 
 def test_workers_need_an_importable_scene():
     # pickle cannot send a lambda or a closure to a worker process: named at the call
     with pytest.raises(ValueError, match="top level of a module"):
         tj.sweep(lambda **kw: tj.scenes.rigid_pendulum(**kw), {"g": np.ones(2)}, t1=0.01,
-                 dt=1e-3, workers=2)  # fmt: skip
+                 dt0=1e-3, workers=2)  # fmt: skip
 
 
 def test_model_scene_takes_no_params(swept):
     model = swept.member_model(0)
     with pytest.raises(ValueError, match="no keywords to sweep"):
-        tj.sweep(model, {"g": np.ones(2)}, t1=0.01, dt=1e-3)
+        tj.sweep(model, {"g": np.ones(2)}, t1=0.01, dt0=1e-3)
 
 
 @pytest.mark.slow
@@ -227,7 +227,7 @@ def test_batch_of_initial_states_equals_single_runs():
     """A Model and a (B, n) batch of q0: the initial angle set through q0 instead."""
     model = tj.scenes.rigid_pendulum()
     q0 = np.stack([np.asarray(tj.scenes.rigid_pendulum(initial_angle=a).q0) for a in ANGLES])
-    sol = tj.sweep(model, q0=q0, t1=0.2, dt=DT).raise_if_failed()
+    sol = tj.sweep(model, q0=q0, t1=0.2, dt0=DT).raise_if_failed()
     for i in range(len(ANGLES)):
         single = tj.simulate(model, None, 0.0, 0.2, DT, q0=q0[i])
         np.testing.assert_allclose(sol.q[i], single.q, rtol=0, atol=1e-12)

@@ -359,7 +359,7 @@ def simulate_to_disk(
     solver: TLISMNI | None = None,
     t0=0.0,
     t1=1.0,
-    dt=1e-3,
+    dt0=1e-3,
     *,
     directory,
     chunk_steps: int,
@@ -374,7 +374,7 @@ def simulate_to_disk(
     """[`simulate`][], written to `directory` chunk by chunk so that a long run loses
     nothing when it is killed: run it again and it continues from its last complete chunk.
 
-    **Arguments:** as `simulate` (`model`, `solver`, `t0`, `t1`, `dt`, `saveat`, `q0`,
+    **Arguments:** as `simulate` (`model`, `solver`, `t0`, `t1`, `dt0`, `saveat`, `q0`,
     `qd0`, `throw`), and
 
     - `directory`: where the chunks (`chunk_000000.npz`, ...) and `manifest.json` go
@@ -383,7 +383,7 @@ def simulate_to_disk(
       `saveat.interval`, so the saved rows are those of an unchunked run.
     - `resume`: `True` (default): if `directory` holds a run, continue it (a complete run is
       read back, not recomputed). Its settings — the model's and solver's values and
-      structure, t0, t1, dt, `saveat`, `chunk_steps`, `q0`, `qd0` — must be this call's, or
+      structure, t0, t1, dt0, `saveat`, `chunk_steps`, `q0`, `qd0` — must be this call's, or
       it is a `ValueError` naming what differs. A chunk that is missing or damaged is
       recomputed from the chunk before it. `False`: start over, replacing the directory's
       run.
@@ -398,7 +398,7 @@ def simulate_to_disk(
     counts its times from its own start.) Read a directory later with
     [`load_results`][].
     """
-    check_model_and_solver("simulate_to_disk(model, solver, t0, t1, dt, directory=, "
+    check_model_and_solver("simulate_to_disk(model, solver, t0, t1, dt0, directory=, "
                            "chunk_steps=)", model, solver)  # fmt: skip
     solver = default_solver() if solver is None else solver
     if not isinstance(saveat, SaveAt):
@@ -418,7 +418,7 @@ def simulate_to_disk(
     except (TypeError, ValueError) as e:
         raise ValueError(f"metadata must be a JSON-serializable dict (numbers, strings, "
                          f"lists, dicts; no NaN); {e}.") from None  # fmt: skip
-    t0, dt, n_steps, last_dt = time_grid(t0, t1, dt)
+    t0, dt, n_steps, last_dt = time_grid(t0, t1, dt0)
     model = check_values(model, q0, qd0)
     directory = Path(directory)
     if directory.exists() and not directory.is_dir():

@@ -287,7 +287,7 @@ def sweep(
     solver: TLISMNI | None = None,
     t0=0.0,
     t1=1.0,
-    dt=1e-3,
+    dt0=1e-3,
     *,
     saveat: SaveAt = SaveAt(),
     q0=None,
@@ -315,7 +315,7 @@ def sweep(
       (`TLISMNI.for_batch`): it vectorizes across the batch, where the dense path's LU is
       one LAPACK call per member. A member then equals
       `simulate(model, solver.for_batch(model), ...)` to round-off.
-    - `t0`, `t1`, `dt`, `saveat`: as in `simulate` (the same time grid for every member).
+    - `t0`, `t1`, `dt0`, `saveat`: as in `simulate` (the same time grid for every member).
     - `q0`, `qd0`: initial coordinates/velocities overriding the models': shape `(n,)`
       (shared) or `(B, n)` (one per member); made consistent per member.
     - `fixed`: other keywords of `scene`, the same for all members. Integers and strings
@@ -367,7 +367,7 @@ def sweep(
     member that needs many iterations sets the pace of all; once a member has failed, its
     later steps are of zero length (and discarded) and cost next to nothing.
     """
-    check_model_and_solver("sweep(scene, params, solver, t0, t1, dt)", scene, solver,
+    check_model_and_solver("sweep(scene, params, solver, t0, t1, dt0)", scene, solver,
                            scene=True)  # fmt: skip
     solver = default_solver() if solver is None else solver
     if not isinstance(saveat, SaveAt):
@@ -396,8 +396,8 @@ def sweep(
     q0 = None if q0 is None else jnp.asarray(q0)
     qd0 = None if qd0 is None else jnp.asarray(qd0)
     _check_finite([*((f"params[{k!r}]", v) for k, v in params.items()), ("q0", q0), ("qd0", qd0)])
-    grid = (t0, t1, dt)
-    t0, dt, n_steps, last_dt = time_grid(t0, t1, dt)
+    grid = (t0, t1, dt0)
+    t0, dt, n_steps, last_dt = time_grid(t0, t1, dt0)
 
     if workers is not None:
         if not (isinstance(workers, int) and not isinstance(workers, bool) and workers >= 1):
