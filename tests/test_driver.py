@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import diffrax
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -167,3 +168,36 @@ def test_padded_steps_change_nothing():
                                   np.asarray(every.outer_iterations))  # fmt: skip
     assert [_simulate.step_bucket(n) for n in (16, 17, 21, 33, 1000, 1025)] == \
         [16, 20, 24, 40, 1024, 1280]  # fmt: skip
+
+
+def _pushed(fn, params=()):
+    b = tj.ModelBuilder()
+    bar = b.add_body("bar", mass=1.0, inertia=np.diag([0.1, 0.1, 0.01]), position=(0, 0, -0.5))
+    b.add_spherical(b.ground, bar, point=(0, 0, 0))
+    b.add_force(bar, fn, params=params)
+    return b.build(project=False)
+
+
+def _push(t, q, qd, p):
+    return jnp.stack([p[0], 0.0, 0.0])
+
+
+def test_a_fresh_function_with_known_code_warns_once():
+    """Functions are static structure, compared by identity: a model rebuilt with a fresh
+    lambda compiles again, and says so (`RecompileWarning`, once per code object); one
+    function given again, its values in `params=`, is the same structure."""
+    import warnings
+
+    def build(k):
+        return _pushed(lambda t, q, qd, p: jnp.array([k, 0.0, 0.0]))
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", tj.RecompileWarning)
+        build(1.0)
+        a, b = _pushed(_push, jnp.array([1.0])), _pushed(_push, jnp.array([2.0]))
+    with pytest.warns(tj.RecompileWarning, match="compiles again.*params="):
+        build(2.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", tj.RecompileWarning)
+        build(3.0)  # warned once for this code
+    assert jax.tree.structure(a) == jax.tree.structure(b)

@@ -98,6 +98,7 @@ _EXPORTS = {
     "Model": "._model.model",
     "ConstraintRedundancy": "._model.redundancy",
     "RedundantConstraintsWarning": "._model.redundancy",
+    "RecompileWarning": "._model.builder",
     "redundant_constraints": "._model.redundancy",
     "remove_redundant_constraints": "._model.redundancy",
     "RESULTS": "._results",
@@ -183,6 +184,7 @@ if TYPE_CHECKING:
     from ._model.ancf import ANCFMesh as ANCFMesh
     from ._model.builder import MeshHandle as MeshHandle
     from ._model.builder import ModelBuilder as ModelBuilder
+    from ._model.builder import RecompileWarning as RecompileWarning
     from ._model.model import Model as Model
     from ._model.redundancy import ConstraintRedundancy as ConstraintRedundancy
     from ._model.redundancy import RedundantConstraintsWarning as RedundantConstraintsWarning

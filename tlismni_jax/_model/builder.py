@@ -34,6 +34,7 @@ model's data (the rest of `_model`) and hands back a consistent model.
 from __future__ import annotations
 
 import functools
+import warnings
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -1077,9 +1078,42 @@ def _a(words):
     return ("An " if words[0] in "aeiou" else "A ") + words
 
 
+class RecompileWarning(UserWarning):
+    """A model's force or drive function is a new function object with the code of one given
+    to an earlier model (a lambda or closure defined anew, e.g. in a re-run notebook cell).
+
+    Functions are static structure, compared by identity: a model holding a fresh one is a
+    new structure, and its first `simulate` compiles again. Define the function once (at
+    module level) and pass what changes through `params=`, which is traced."""
+
+
+#: code object → the last function given with that code (one per code object, held so that a
+#: rebuild after the first model is gone is still seen; `_note_function`).
+_SEEN_CODE: dict = {}
+_WARNED_CODE: set = set()
+
+
+def _note_function(fn, what):
+    """Warn once per code object when `fn` is a fresh function with known code."""
+    code = getattr(fn, "__code__", None)
+    if code is None:
+        return
+    previous = _SEEN_CODE.get(code)
+    _SEEN_CODE[code] = fn
+    if previous is not None and previous is not fn and code not in _WARNED_CODE:
+        _WARNED_CODE.add(code)
+        warnings.warn(
+            f"{what} is a new function object with the code of one given to an earlier model "
+            f"({code.co_name}, {code.co_filename}:{code.co_firstlineno}): functions are "
+            "compared by identity, so this model's first simulate compiles again. Define "
+            "the function once and pass the values that change through params= (traced).",
+            RecompileWarning, stacklevel=4)  # fmt: skip
+
+
 def _check_callable(fn, what):
     if not callable(fn):
         raise ValueError(f"{what} must be a callable pure JAX function; got {type(fn).__name__}.")
+    _note_function(fn, what)
 
 
 def _check_fn(fn, where, signature, args, shape):
