@@ -29,14 +29,14 @@ checks on values run when they are concrete. Topology is checked always.
 `build()` projects with `make_consistent` (the integrator's `TLISMNI.init`): the builder is
 the one module of `_model` that sits above the integrator, a front end that assembles the
 model's data (the rest of `_model`) and hands back a consistent model.
+
+The flexible bodies' methods (`add_beam`, `add_node_*`) are in `mesh_builder`, the argument
+checks in `builder_checks`; `ModelBuilder` inherits both.
 """
 
 from __future__ import annotations
 
-import functools
-import warnings
 from collections.abc import Callable
-from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -47,42 +47,20 @@ from .._integrator.consistent import make_consistent
 from .._misc import Index, default_float, is_concrete
 from . import forces as F
 from . import joints as J
-from .ancf import ELEMENTS, ANCFMesh
 from .bodies import RigidBodies
+from .builder_checks import (
+    GROUND,
+    BodyHandle,
+    BuilderChecks,
+    check_callable,
+    check_fn,
+    check_nonnegative,
+)
+from .builder_checks import MeshHandle as MeshHandle
+from .builder_checks import RecompileWarning as RecompileWarning
 from .frames import FRAMES, euler_E, euler_from_rotation
+from .mesh_builder import MeshBuilder
 from .model import Model
-
-GROUND = -1
-
-#: Default strategy against Poisson locking of the fully parameterized elements.
-DEFAULT_POISSON_REMEDY = "centerline"
-
-class BodyHandle(int):
-    """What `add_body` and `add_box` return: the body's index (an int, usable wherever one
-    is), which also remembers the body's name and the builder that made it, so that a
-    handle passed to another builder is refused instead of naming that builder's body of the
-    same index."""
-
-    def __new__(cls, index: int, name: str, owner: object):
-        handle = super().__new__(cls, index)
-        handle.name, handle._owner = name, owner
-        return handle
-
-    def __reduce__(self):
-        return BodyHandle, (int(self), self.name, self._owner)
-
-    def __repr__(self):
-        return f"BodyHandle({int(self)}, {self.name!r})"
-
-    __str__ = int.__repr__  # str() and f-strings give the index, as for a plain int
-
-
-class MeshHandle(NamedTuple):
-    """What `add_beam` returns: refers to a flexible mesh in node joints and loads."""
-
-    index: int
-    name: str
-    n_nodes: int
 
 
 def _perp_frame(axis):
@@ -95,7 +73,7 @@ def _perp_frame(axis):
     return jnp.stack([u, v, w], axis=1)
 
 
-class ModelBuilder:
+class ModelBuilder(MeshBuilder, BuilderChecks):
     """Collects bodies, joints and forces; `build()` returns a [`Model`][] with a consistent
     initial state.
 
@@ -131,119 +109,7 @@ class ModelBuilder:
         self._forces: list[tuple[type, str, dict]] = []
         self._token = object()  # the owner of this builder's body handles
 
-    # ---- helpers -----------------------------------------------------------------------------
-    def _array(self, x, what, finite=True):
-        """`x` as an array of the model's dtype: numbers only (a string such as "0.4" is
-        refused, not parsed), and (`finite`) finite when concrete."""
-        numeric = lambda d: jnp.issubdtype(d, jnp.integer) or jnp.issubdtype(d, jnp.floating)  # noqa: E731
-        parts = list(x) if isinstance(x, (list, tuple)) else [x]
-        if isinstance(x, (jax.Array, jax.core.Tracer)):
-            ok = numeric(x.dtype)
-        elif any(isinstance(p, (jax.Array, jax.core.Tracer)) for p in parts):
-            # a sequence holding traced values (a scene built under jax.vmap): each entry a
-            # number or a numeric array
-            ok = all(numeric(p.dtype) if isinstance(p, (jax.Array, jax.core.Tracer)) else
-                     isinstance(p, (int, float, np.number)) and not isinstance(p, bool)
-                     for p in parts)  # fmt: skip
-        else:
-            try:
-                a = np.asarray(x)
-            except (TypeError, ValueError) as e:  # ragged nested lists
-                raise ValueError(f"{what} must be a number or an array of numbers; got {x!r} "
-                                 f"({e}).") from None  # fmt: skip
-            ok = a.dtype.kind in "iuf"
-        if not ok:
-            raise ValueError(f"{what} must be a number or an array of numbers (not a string, "
-                             f"a bool or None); got {x!r}.")  # fmt: skip
-        x = jnp.asarray(x, dtype=self.dtype)
-        if finite and is_concrete(x) and not np.all(np.isfinite(np.asarray(x))):
-            raise ValueError(f"{what} must be finite; got {np.asarray(x)}.")
-        return x
-
-    def _vec(self, x, what, n=None):
-        x = self._array(x, what)
-        n = self.dim if n is None else n
-        if x.shape != (n,):
-            raise ValueError(f"{what} must have shape ({n},) (a {n}-vector in a {self.dim}-D "
-                             f"builder); got {x.shape}.")  # fmt: skip
-        return x
-
-    def _axis(self, x, what="axis"):
-        """A direction: a nonzero vector (its length is irrelevant)."""
-        x = self._vec(x, what)
-        if is_concrete(x) and not float(np.linalg.norm(np.asarray(x))) > 0:
-            raise ValueError(f"{what} must be a nonzero vector (it gives a direction, e.g. "
-                             f"{what}=(0, 0, 1)[:dim]); got {np.asarray(x).tolist()}.")  # fmt: skip
-        return x
-
-    def _check_body(self, body, what="body") -> int:
-        if isinstance(body, MeshHandle):
-            raise ValueError(f"{what} is the mesh handle of {body.name!r}, not a rigid body: "
-                             "join a mesh node with add_node_spherical, add_node_rigid or "
-                             "add_node_clamp.")  # fmt: skip
-        if not isinstance(body, (int, np.integer)) or isinstance(body, bool):
-            raise ValueError(f"{what} must be a body handle returned by add_body (an int), or "
-                             f"builder.ground; got {body!r}.")  # fmt: skip
-        if isinstance(body, BodyHandle) and body._owner is not self._token:
-            raise ValueError(f"{what}: body {body.name!r} belongs to another ModelBuilder; use "
-                             "the handle this builder's add_body/add_box returned (body handles "
-                             "are per builder).")  # fmt: skip
-        if body != GROUND and not (0 <= body < len(self._bodies)):
-            raise ValueError(
-                f"{what}={body} refers to a body that is not in the model (it has "
-                f"{len(self._bodies)} bodies; use builder.ground for the ground)."
-            )
-        return int(body)
-
-    def _pose(self, body):
-        body = self._check_body(body)
-        if body == GROUND:  # NumPy constants: nothing to compile
-            return np.zeros(self.dim, self.dtype), np.eye(self.dim, dtype=self.dtype)
-        b = self._bodies[body]
-        return b["position"], b["rotation"]
-
-    def _local_point(self, body, point):
-        R, A = self._pose(body)
-        return _point_to_body(A, R, self._vec(point, "point"))
-
-    def _local_frame(self, body, Fglobal):
-        return _to_body(self._pose(body)[1], Fglobal)
-
-    def _global_point(self, body, s, what):
-        """The global position, at the initial configuration, of `body`'s point `s`."""
-        R, A = self._pose(body)
-        return _point_to_global(A, R, self._vec(s, what))
-
-    def _form(self, kind, what, shared, at_i, at_j, required=True):
-        """Which form the caller gave `what` (a point or an axis) in: "global" (`what=`) or
-        "local" (`what_i=` and `what_j=`, in the frames of body i and body j); None for
-        neither when not `required`. Both forms, or half the local one, is an error."""
-        local = at_i is not None or at_j is not None
-        if shared is not None and local:
-            raise ValueError(f"{_a(kind)}: give its {what} in one form, either {what}= "
-                             f"(global) or {what}_i= and {what}_j= (in the frames of body_i "
-                             "and body_j), not both.")  # fmt: skip
-        if local and (at_i is None or at_j is None):
-            missing = f"{what}_j" if at_j is None else f"{what}_i"
-            raise ValueError(f"{_a(kind)}: {what}_i= and {what}_j= go together (the {what} in "
-                             f"body i's frame and in body j's); {missing} is missing.")  # fmt: skip
-        if shared is None and not local:
-            if not required:
-                return None
-            raise ValueError(f"{_a(kind)} needs {_a(what).lower()}: {what}= (global, at the "
-                             f"initial configuration) or {what}_i= and {what}_j= (in the "
-                             "frames of body_i and body_j).")  # fmt: skip
-        return "local" if local else "global"
-
-    def _joint_points(self, kind, body_i, body_j, point, point_i, point_j):
-        """s_i, s_j: the joint point in the frames of body i and body j, from the global
-        `point` or the body-local `point_i`, `point_j`."""
-        self._check_body(body_i, "body_i")
-        self._check_body(body_j, "body_j")
-        if self._form(kind, "point", point, point_i, point_j) == "local":
-            return self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
-        return self._local_point(body_i, point), self._local_point(body_j, point)
-
+    # ---- joint axes ----------------------------------------------------------------------------
     def _joint_frames(self, kind, body_i, body_j, axis, axis_i, axis_j):
         """F_i, F_j: joint frames (u, v, w) in body axes, w along the joint axis, from the
         global `axis` or the body-local `axis_i`, `axis_j` (3-D)."""
@@ -252,18 +118,6 @@ class ModelBuilder:
             return self._local_frame(body_i, Fg), self._local_frame(body_j, Fg)
         a_i, a_j = self._axis(axis_i, "axis_i"), self._axis(axis_j, "axis_j")
         return _local_axis_frames(self._pose(body_i)[1], self._pose(body_j)[1], a_i, a_j)
-
-    def _name(self, kind, name, joint=True):
-        """The element's name (default: its kind and a serial number); a name already taken
-        by another joint (or force) is refused: constraint and force names label results."""
-        if name is not None and not isinstance(name, str):
-            raise ValueError(f"name must be a string; got {name!r}.")
-        if name:
-            items = self._joints if joint else self._forces
-            if any(other == name for _, other, _ in items):
-                raise ValueError(f"A {'joint' if joint else 'force'} named {name!r} already "
-                                 "exists; give each one its own name.")  # fmt: skip
-        return name or f"{kind}{len(self._joints) + len(self._forces)}"
 
     # ---- bodies ------------------------------------------------------------------------------
     def add_body(self, name: str, *, mass, inertia, position, orientation=None, velocity=None,
@@ -280,24 +134,8 @@ class ModelBuilder:
         - `velocity`, `angular_velocity`: initial velocity of the centre of mass and global
           angular velocity (zero by default).
         """
-        if not isinstance(name, str) or not name:
-            raise ValueError(f"A body's name must be a non-empty string; got {name!r}.")
-        if any(b["name"] == name for b in self._bodies) or any(
-            m["name"] == name for m in self._meshes
-        ):
-            raise ValueError(f"A body or mesh named {name!r} already exists; give each body "
-                             "its own name.")  # fmt: skip
+        mass, inertia = self._mass_properties(name, mass, inertia)
         d = self.dim
-        mass = self._array(mass, f"body {name!r}: mass", finite=False)
-        if mass.shape != ():
-            raise ValueError(f"body {name!r}: mass must be a scalar; got shape {mass.shape}.")
-        inertia = self._array(inertia, f"body {name!r}: inertia", finite=False)
-        if d == 3 and inertia.shape != (3, 3):
-            raise ValueError(f"inertia of a 3-D body must be 3×3; got shape {inertia.shape}.")
-        if d == 2 and inertia.shape != ():
-            raise ValueError(f"inertia of a planar body is a scalar; got shape {inertia.shape}.")
-        if is_concrete(mass, inertia):
-            _check_mass_properties(name, np.asarray(mass), np.asarray(inertia))
         position = self._vec(position, "position")
         if d == 3:
             rot = jnp.eye(3, dtype=self.dtype) if orientation is None else orientation
@@ -333,29 +171,7 @@ class ModelBuilder:
           3-D density (kg/m³) then makes a plate 1 m thick.
         - `thickness`: planar boxes only (in 3-D `size` has the third edge).
         """
-        if thickness is not None and self.dim == 3:
-            raise ValueError(f"box {name!r}: thickness is for planar boxes (dim=2); a 3-D "
-                             "box takes its third edge in size=(a, b, c).")  # fmt: skip
-        thickness = self._array(1.0 if thickness is None else thickness,
-                                f"box {name!r}: thickness", finite=False)  # fmt: skip
-        if thickness.shape != ():
-            raise ValueError(f"box {name!r}: thickness must be a scalar; got shape "
-                             f"{thickness.shape}.")  # fmt: skip
-        if is_concrete(thickness) and not (np.isfinite(thickness) and thickness > 0):
-            raise ValueError(f"box {name!r}: thickness must be positive and finite; got "
-                             f"{thickness}.")  # fmt: skip
-        size = self._array(size, f"box {name!r}: size", finite=False)
-        if size.shape != (self.dim,):
-            raise ValueError(f"size must have shape ({self.dim},); got {size.shape}.")
-        density = self._array(density, f"box {name!r}: density", finite=False)
-        if is_concrete(size, density):
-            if np.any(np.asarray(size) <= 0) or not np.all(np.isfinite(np.asarray(size))):
-                raise ValueError(f"box {name!r}: size must be positive and finite; got {size}.")
-            if not (np.all(np.isfinite(density)) and np.all(np.asarray(density) > 0)):
-                raise ValueError(f"box {name!r}: density must be positive; got {density}.")
-        if density.shape != ():
-            raise ValueError(f"box {name!r}: density must be a scalar; got shape "
-                             f"{density.shape}.")  # fmt: skip
+        size, density, thickness = self._box_arguments(name, size, density, thickness)
         mass, inertia = _box_mass_properties(size, density, thickness)
         return self.add_body(name, mass=mass, inertia=inertia, position=position,
                              orientation=orientation, **kw)  # fmt: skip
@@ -400,10 +216,6 @@ class ModelBuilder:
         F_i, F_j = self._joint_frames("revolute joint", body_i, body_j, axis, axis_i, axis_j)
         self._add_joint(J.Revolute, "revolute", name, body_i, body_j, s_i=s_i, s_j=s_j,
                         F_i=F_i, F_j=F_j)  # fmt: skip
-
-    def _require_3d(self, kind):
-        if self.dim != 3:
-            raise ValueError(f"A {kind} joint is not defined for dim={self.dim} (3-D only).")
 
     def _axial(self, cls, kind, name, body_i, body_j, point, axis, point_i, point_j, axis_i,
                axis_j):  # fmt: skip
@@ -492,12 +304,7 @@ class ModelBuilder:
         `point_i`, `point_j` by default; with `local=True`, each in its body's frame.
         `length` defaults to their initial distance."""
         i, j = self._check_body(body_i, "body_i"), self._check_body(body_j, "body_j")
-        if local:
-            s_i, s_j = self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
-            pi, pj = self._global_point(i, s_i, "point_i"), self._global_point(j, s_j, "point_j")
-        else:
-            pi, pj = self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
-            s_i, s_j = self._local_point(i, pi), self._local_point(j, pj)
+        s_i, s_j, pi, pj = self._point_pair(i, j, point_i, point_j, local)
         length = jnp.linalg.norm(pi - pj) if length is None else self._array(length, "length")
         if is_concrete(length) and not float(length) > 0:
             raise ValueError(f"A distance constraint needs length > 0; got {float(length)}.")
@@ -531,7 +338,7 @@ class ModelBuilder:
         if not isinstance(c, int) or not 0 <= c < len(names):
             raise ValueError(f"coordinate must be one of {names} or an index; got {coordinate!r}.")
         params = self._array(params, "params")
-        _check_fn(fn, "add_drive", "fn(t, params) -> a scalar (the coordinate's prescribed "
+        check_fn(fn, "add_drive", "fn(t, params) -> a scalar (the coordinate's prescribed "
                   "value; a drive depends on time only)", (self._spec(()), self._spec(params)),
                   ())  # fmt: skip
         self._add_joint(J.DriveCoordinate, "drive", name, body, relative_to,
@@ -557,21 +364,11 @@ class ModelBuilder:
         self._require_3d("angle drive")
         F_i, F_j = self._joint_frames("angle drive", body_i, body_j, axis, axis_i, axis_j)
         params = self._array(params, "params")
-        _check_fn(fn, "add_angle_drive", "fn(t, params) -> a scalar (the prescribed angle in "
+        check_fn(fn, "add_angle_drive", "fn(t, params) -> a scalar (the prescribed angle in "
                   "radians; a drive depends on time only)", (self._spec(()), self._spec(params)),
                   ())  # fmt: skip
         self._add_joint(J.DriveAngle, "angle_drive", name, body_i, body_j, F_i=F_i, F_j=F_j,
                         fn=fn, params=params)  # fmt: skip
-
-    def _spec(self, like):
-        """A stand-in for an argument of a user function, for `jax.eval_shape`: of shape
-        `like` (a tuple), or of `like`'s shape (an array)."""
-        shape = like if isinstance(like, tuple) else tuple(jnp.shape(like))
-        return jax.ShapeDtypeStruct(shape, self.dtype)
-
-    def _angle(self, body):
-        body = self._check_body(body)
-        return jnp.zeros((), self.dtype) if body == GROUND else self._bodies[body]["q"][2]
 
     # ---- forces ------------------------------------------------------------------------------
     def _add_force(self, cls, kind, name, **params):
@@ -583,18 +380,13 @@ class ModelBuilder:
         `point_i`, `point_j` by default; with `local=True`, each in its body's frame. The
         rest length defaults to their initial distance."""
         i, j = self._check_body(body_i, "body_i"), self._check_body(body_j, "body_j")
-        if local:
-            s_i, s_j = self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
-            pi, pj = self._global_point(i, s_i, "point_i"), self._global_point(j, s_j, "point_j")
-        else:
-            pi, pj = self._vec(point_i, "point_i"), self._vec(point_j, "point_j")
-            s_i, s_j = self._local_point(i, pi), self._local_point(j, pj)
+        s_i, s_j, pi, pj = self._point_pair(i, j, point_i, point_j, local)
         if is_concrete(pi, pj) and not float(np.linalg.norm(np.asarray(pi - pj))) > 0:
             raise ValueError("A spring-damper needs two distinct points: its line of action "
                              "is undefined at zero length (for a torsion spring use "
                              "add_rotational_spring_damper).")  # fmt: skip
         rest = jnp.linalg.norm(pi - pj) if rest_length is None else rest_length
-        _check_nonnegative(stiffness=stiffness, damping=damping)
+        check_nonnegative(stiffness=stiffness, damping=damping)
         self._add_force(F.SpringDamper, "spring", name, i=i, j=j, s_i=s_i, s_j=s_j,
                         stiffness=stiffness, damping=damping, rest=rest)  # fmt: skip
 
@@ -606,7 +398,7 @@ class ModelBuilder:
         about `axis_i`, `axis_j` in the frames of body i and body j; in the plane about its
         normal (no axis)."""
         i, j = self._check_body(body_i, "body_i"), self._check_body(body_j, "body_j")
-        _check_nonnegative(stiffness=stiffness, damping=damping)
+        check_nonnegative(stiffness=stiffness, damping=damping)
         if self.dim == 3:
             F_i, F_j = self._joint_frames("rotational spring-damper", i, j, axis, axis_i, axis_j)
         else:
@@ -626,7 +418,7 @@ class ModelBuilder:
         b = self._check_body(body)
         if b == GROUND:
             raise ValueError("A force on the ground does nothing; pick a moving body.")
-        _check_callable(fn, "fn")
+        check_callable(fn, "fn")
         if point is None:
             s = jnp.zeros(self.dim, self.dtype)
         else:
@@ -639,206 +431,11 @@ class ModelBuilder:
         b = self._check_body(body)
         if b == GROUND:
             raise ValueError("A torque on the ground does nothing; pick a moving body.")
-        _check_callable(fn, "fn")
+        check_callable(fn, "fn")
         self._add_force(F.AppliedTorque, "torque", name, i=b, fn=fn,
                         params=self._array(params, "params"))  # fmt: skip
 
-    # ---- flexible bodies (ANCF) ---------------------------------------------------------------
-    def add_beam(self, name: str, *, n_elements: int, length, width, height, density, young,
-                 poisson=0.3, element: str | None = None, start=None, direction=None,
-                 section_axis=None, damping=None, quadrature=None, poisson_remedy=None,
-                 cholesky: bool = False) -> MeshHandle:  # fmt: skip
-        """Add a straight flexible beam of `n_elements` equal ANCF elements sharing nodes.
-
-        **Arguments:**
-
-        - `length`, `width`, `height`: beam length and section sizes along the local y and z
-          axes (planar elements: `width` in the plane, `height` the thickness).
-        - `density`, `young`, `poisson`: ρ, E and ν of the Saint Venant–Kirchhoff material.
-        - `element`: `"beam"` (3-D fully parameterized, default in 3-D), `"cable"` (3-D
-          gradient deficient; square sections only), `"planar_beam"` (default in 2-D) or
-          `"planar_cable"`.
-        - `start`, `direction`: position of node 0 and the axis direction (default: origin,
-          +x). `section_axis`: the local y axis in 3-D (default: perpendicular to the axis,
-          in the horizontal plane z × x when possible).
-        - `damping`: Kelvin–Voigt time constant c in seconds (default None: no damping).
-        - `quadrature`: Gauss points (along, across y[, across z]) for the elastic energy;
-          default the element's (exact for Saint Venant–Kirchhoff on straight elements).
-        - `poisson_remedy`: `"centerline"` (default) or `"full"` (plain continuum mechanics,
-          which locks for ν ≠ 0); see `tlismni_jax._model.ancf`.
-        - `cholesky`: store the mesh in Cholesky coordinates (identity mass matrix).
-
-        **Returns:** a `MeshHandle` for `add_node_*`.
-        """
-        if any(m["name"] == name for m in self._meshes) or any(
-            b["name"] == name for b in self._bodies
-        ):
-            raise ValueError(f"A body or mesh named {name!r} already exists.")
-        element = element or ("beam" if self.dim == 3 else "planar_beam")
-        if element not in ELEMENTS:
-            raise ValueError(f"element must be one of {sorted(ELEMENTS)}; got {element!r}.")
-        kind = ELEMENTS[element]
-        if kind.dim != self.dim:
-            same = [k for k, v in ELEMENTS.items() if v.dim == self.dim]
-            raise ValueError(f"The {element!r} element is {kind.dim}-D but the builder is "
-                             f"{self.dim}-D; use one of {same}.")  # fmt: skip
-        if isinstance(n_elements, bool) or not isinstance(n_elements, (int, np.integer)) \
-                or n_elements < 1:  # fmt: skip
-            raise ValueError(f"n_elements must be an integer >= 1; got {n_elements!r}.")
-        vals = {k: jnp.asarray(v, self.dtype) for k, v in dict(
-            length=length, width=width, height=height, density=density, young=young,
-            poisson=poisson).items()}  # fmt: skip
-        for k, v in vals.items():
-            if v.shape != ():
-                raise ValueError(f"beam {name!r}: {k} must be a scalar; got shape {v.shape}.")
-        if is_concrete(*vals.values()):
-            c = {k: float(v) for k, v in vals.items()}
-            for k in ("length", "width", "height", "density", "young"):
-                if not (np.isfinite(c[k]) and c[k] > 0):
-                    label = {"young": "Young's modulus E"}.get(k, k)
-                    raise ValueError(f"beam {name!r}: {label} must be positive and finite; "
-                                     f"got {c[k]}.")  # fmt: skip
-            if not -1.0 < c["poisson"] < 0.5:
-                raise ValueError(f"beam {name!r}: Poisson's ratio must be in (-1, 0.5); got "
-                                 f"{c['poisson']}.")  # fmt: skip
-            if element == "cable" and not np.isclose(c["width"], c["height"], rtol=1e-12):
-                raise ValueError(f"beam {name!r}: the 3-D cable element has no section "
-                                 "orientation, so it needs a square section (width == height);"
-                                 " use element='beam' for other sections.")  # fmt: skip
-        if damping is not None:
-            _check_nonnegative(damping=damping)
-            damping = jnp.asarray(damping, self.dtype)
-        if quadrature is None:
-            quadrature = kind.default_quadrature
-        quadrature = tuple(int(n) for n in quadrature)
-        if len(quadrature) != kind.n_local or min(quadrature) < 1:
-            raise ValueError(f"quadrature for the {element!r} element is {kind.n_local} "
-                             "point counts >= 1 (along the axis, then across); got "
-                             f"{quadrature}.")  # fmt: skip
-        poisson_remedy = DEFAULT_POISSON_REMEDY if poisson_remedy is None else poisson_remedy
-        if poisson_remedy not in ("full", "centerline"):
-            raise ValueError(f"poisson_remedy must be 'full' or 'centerline'; got "
-                             f"{poisson_remedy!r}.")  # fmt: skip
-        frame = self._beam_frame(direction, section_axis)  # columns: local x, y[, z]
-        start = self._vec(start if start is not None else [0.0] * self.dim, "start")
-        n_nodes = int(n_elements) + 1
-        e0 = _straight_beam_nodes(start, frame, vals["length"], n_nodes, kind.slots)
-        self._meshes.append(dict(
-            name=name, kind=kind, e0=e0, n_elements=int(n_elements), damping=damping,
-            quadrature=quadrature, poisson_remedy=poisson_remedy, cholesky=bool(cholesky),
-            **{k: v for k, v in vals.items() if k != "length"},
-        ))  # fmt: skip
-        return MeshHandle(len(self._meshes) - 1, name, n_nodes)
-
-    def _beam_frame(self, direction, section_axis):
-        if self.dim == 2:
-            x = self._axis(direction if direction is not None else [1.0, 0.0], "direction")
-            return _planar_beam_frame(x)
-        x = self._axis(direction if direction is not None else [1.0, 0.0, 0.0], "direction")
-        y = None if section_axis is None else self._axis(section_axis, "section_axis")
-        if y is not None and is_concrete(x, y):
-            a, b = np.asarray(x), np.asarray(y)
-            if np.linalg.norm(np.cross(a, b)) <= 1e-9 * np.linalg.norm(a) * np.linalg.norm(b):
-                raise ValueError(f"section_axis {b.tolist()} is parallel to the beam's "
-                                 f"direction {a.tolist()}; give one across the beam.")  # fmt: skip
-        return _spatial_beam_frame(x, y)
-
-    def _check_node(self, mesh, node) -> tuple[int, int]:
-        if not isinstance(mesh, MeshHandle) or not 0 <= mesh.index < len(self._meshes) \
-                or self._meshes[mesh.index]["name"] != mesh.name:  # fmt: skip
-            raise ValueError("mesh must be a handle returned by this builder's add_beam.")
-        n = mesh.n_nodes
-        if isinstance(node, bool) or not isinstance(node, (int, np.integer)) \
-                or not -n <= node < n:  # fmt: skip
-            raise ValueError(f"node {node!r} does not exist: mesh {mesh.name!r} has nodes "
-                             f"0..{n - 1} (negative indices count from the end).")  # fmt: skip
-        return mesh.index, int(node) % n
-
-    def _node_q0(self, mesh, node):
-        m = self._meshes[mesh]
-        return m["e0"][node]  # (slots, d)
-
-    def add_node_spherical(self, mesh, node, body=GROUND, point=None, name=None, *,
-                           local=False):  # fmt: skip
-        """Hold an ANCF node's position at a point of `body` (default: the ground): a
-        spherical joint in 3-D, a pin in the plane. `point` is global (default: the node's
-        initial position); with `local=True`, in the body's frame."""
-        k, node = self._check_node(mesh, node)
-        b = self._check_body(body)
-        if point is not None and local:
-            s_j = self._vec(point, "point")
-        else:
-            s_j = self._local_point(b, self._node_q0(k, node)[0] if point is None else point)
-        self._joints.append((J.NodeSpherical, self._name("node_spherical", name),
-                             dict(i=("node", k, node), j=b, s_j=s_j)))  # fmt: skip
-
-    def add_node_rigid(self, mesh, node, body=GROUND, name=None):
-        """Connect an ANCF node rigidly to `body` (its position and gradients follow the
-        body); with the default `body=ground` this clamps the node."""
-        k, node = self._check_node(mesh, node)
-        b = self._check_body(body)
-        e = self._node_q0(k, node)
-        A = self._pose(b)[1]
-        kind = self._meshes[k]["kind"]
-        self._joints.append((J.NodeRigid, self._name("node_rigid", name), dict(
-            i=("node", k, node), j=b, node_size=kind.node_size,
-            s_j=self._local_point(b, e[0]), G_j=e[1:] @ A,
-        )))  # fmt: skip
-
-    def add_node_clamp(self, mesh, node, name=None):
-        """Clamp an ANCF node: position and gradients fixed at their initial values."""
-        self.add_node_rigid(mesh, node, GROUND, name=name or self._name("clamp", None))
-
-    def add_node_force(self, mesh, node, fn: Callable, params=(), name=None):
-        """Applied force fn(t, q, q̇, params) (global components) on an ANCF node's
-        position; q and q̇ are the physical coordinates."""
-        k, node = self._check_node(mesh, node)
-        _check_callable(fn, "fn")
-        self._add_force(F.NodeForce, "node_force", name, node=("node", k, node), fn=fn,
-                        params=self._array(params, "params"))  # fmt: skip
-
     # ---- build -------------------------------------------------------------------------------
-    def _mesh_offsets(self):
-        off = len(self._bodies) * self.frame.n_coordinates
-        out = []
-        for m in self._meshes:
-            out.append(off)
-            off += m["e0"].size
-        return out, off
-
-    def _n_total(self):
-        return self._mesh_offsets()[1]
-
-    def _coord_index(self, ref):
-        """Indices in the extended q of a rigid body, the ground, or a mesh node
-        (`("node", mesh, node)`; `slots` restricts to the node's first vectors)."""
-        if isinstance(ref, tuple):
-            _, k, node = ref
-            m = self._meshes[k]
-            size = m["kind"].node_size
-            start = self._mesh_offsets()[0][k] + node * size
-            return np.arange(start, start + size)
-        nc = self.frame.n_coordinates
-        start = self._n_total() if ref == GROUND else ref * nc
-        return np.arange(start, start + nc)
-
-    def _build_meshes(self):
-        offsets, _ = self._mesh_offsets()
-        out = []
-        for m, off in zip(self._meshes, offsets, strict=True):
-            kind, n_el = m["kind"], m["n_elements"]
-            n_nodes = n_el + 1
-            out.append(ANCFMesh(
-                e0=m["e0"].astype(self.dtype), width=m["width"], height=m["height"],
-                density=m["density"], young=m["young"], poisson=m["poisson"],
-                damping=m["damping"], element=kind, name=m["name"],
-                connectivity=Index(np.stack([np.arange(n_el), np.arange(1, n_el + 1)], 1)),
-                index=Index(off + np.arange(n_nodes * kind.node_size).reshape(n_nodes, -1)),
-                quadrature=m["quadrature"], poisson_remedy=m["poisson_remedy"],
-                cholesky=m["cholesky"],
-            ))  # fmt: skip
-        return tuple(out)
-
     def build(self, project: bool = True, redundant: str = "remove"):
         """Assemble the [`Model`][]. With `project=True` (default) the initial state is made
         consistent (positions and velocities projected onto the constraints, `make_consistent`);
@@ -881,24 +478,6 @@ class ModelBuilder:
             return model
         return make_consistent(model, redundant=redundant)
 
-    def _check_force_functions(self):
-        """The applied loads' `fn(t, q, q̇, params)`, traced once on stand-ins (q has every
-        coordinate, known only now): a wrong signature or output shape is a ValueError here,
-        not an error from inside JAX at the first step."""
-        n = self._n_total()
-        torque = "a 3-vector" if self.dim == 3 else "a scalar"
-        for cls, name, p in self._forces:
-            if cls is F.AppliedTorque:
-                what, shape = f"{torque} (the torque, global components)", \
-                    ((3,) if self.dim == 3 else ())  # fmt: skip
-            elif cls in (F.AppliedForce, F.NodeForce):
-                what, shape = f"a {self.dim}-vector (the force, global components)", (self.dim,)
-            else:
-                continue
-            args = (self._spec(()), self._spec((n,)), self._spec((n,)), self._spec(p["params"]))
-            _check_fn(p["fn"], f"force {name!r}", f"fn(t, q, qd, params) -> {what}, with q and "
-                      f"qd of shape ({n},)", args, shape)  # fmt: skip
-
     def _group(self, cls, items, joint):
         names = tuple(name for name, _ in items)
         first = items[0][1]
@@ -933,24 +512,6 @@ class ModelBuilder:
 # A model is built from concrete values (or traced ones, under jax.vmap). Executed op by op,
 # every operation on a new shape is compiled on its own (dozens for a 3-D pendulum's
 # build); as one function, it is one compilation.
-
-
-@jax.jit
-def _to_body(A, x):
-    """Aᵀx: global vectors or frames into body axes."""
-    return A.T @ x
-
-
-@jax.jit
-def _point_to_body(A, R, x):
-    """Aᵀ(x − R): a global point in the axes of a body at R with rotation A."""
-    return A.T @ (x - R)
-
-
-@jax.jit
-def _point_to_global(A, R, s):
-    """R + As: a body point's global position."""
-    return R + A @ s
 
 
 @jax.jit
@@ -1015,36 +576,6 @@ def _box_mass_properties(size, density, thickness):
     return mass, mass / 12 * (a**2 + b**2)
 
 
-@jax.jit
-def _planar_beam_frame(x):
-    x = x / jnp.linalg.norm(x)
-    return jnp.stack([x, jnp.stack([-x[1], x[0]])], axis=1)
-
-
-@jax.jit
-def _spatial_beam_frame(x, y=None):
-    """Columns x, y, z: the axis, the section axis y (made normal to x; default a
-    horizontal one), z = x × y."""
-    x = x / jnp.linalg.norm(x)
-    if y is None:
-        helper = jnp.where(jnp.abs(x[2]) < 0.9, jnp.array([0.0, 0, 1]), jnp.array([1.0, 0, 0]))
-        y = jnp.cross(helper, x)
-    else:
-        y = y - (y @ x) * x
-    y = y / jnp.linalg.norm(y)
-    return jnp.stack([x, y, jnp.cross(x, y)], axis=1)
-
-
-@functools.partial(jax.jit, static_argnums=(3, 4))
-def _straight_beam_nodes(start, frame, length, n_nodes, slots):
-    """Nodal coordinates (n_nodes, slots, d) of a straight, undeformed beam from `start`
-    along frame[:, 0]: positions, then the gradients (the frame's columns)."""
-    s = jnp.linspace(0.0, 1.0, n_nodes, dtype=start.dtype)[:, None] * length
-    positions = start[None, :] + s * frame[:, 0][None, :]
-    grads = jnp.broadcast_to(frame.T[: slots - 1], (n_nodes, slots - 1, start.shape[0]))
-    return jnp.concatenate([positions[:, None, :], grads], axis=1)
-
-
 @eqx.filter_jit
 def _stored_initial_state(model):
     """q0 and q̇0 mapped to the stored coordinates (Cholesky coordinates where used): one
@@ -1071,95 +602,3 @@ def _groups(items):
         else:
             out.append((cls, [(name, params)]))
     return out
-
-
-def _a(words):
-    """'A spherical joint', 'An angle drive', 'An axis': the phrase with its article."""
-    return ("An " if words[0] in "aeiou" else "A ") + words
-
-
-class RecompileWarning(UserWarning):
-    """A model's force or drive function is a new function object with the code of one given
-    to an earlier model (a lambda or closure defined anew, e.g. in a re-run notebook cell).
-
-    Functions are static structure, compared by identity: a model holding a fresh one is a
-    new structure, and its first `simulate` compiles again. Define the function once (at
-    module level) and pass what changes through `params=`, which is traced."""
-
-
-#: code object → the last function given with that code (one per code object, held so that a
-#: rebuild after the first model is gone is still seen; `_note_function`).
-_SEEN_CODE: dict = {}
-_WARNED_CODE: set = set()
-
-
-def _note_function(fn, what):
-    """Warn once per code object when `fn` is a fresh function with known code."""
-    code = getattr(fn, "__code__", None)
-    if code is None:
-        return
-    previous = _SEEN_CODE.get(code)
-    _SEEN_CODE[code] = fn
-    if previous is not None and previous is not fn and code not in _WARNED_CODE:
-        _WARNED_CODE.add(code)
-        warnings.warn(
-            f"{what} is a new function object with the code of one given to an earlier model "
-            f"({code.co_name}, {code.co_filename}:{code.co_firstlineno}): functions are "
-            "compared by identity, so this model's first simulate compiles again. Define "
-            "the function once and pass the values that change through params= (traced).",
-            RecompileWarning, stacklevel=4)  # fmt: skip
-
-
-def _check_callable(fn, what):
-    if not callable(fn):
-        raise ValueError(f"{what} must be a callable pure JAX function; got {type(fn).__name__}.")
-    _note_function(fn, what)
-
-
-def _check_fn(fn, where, signature, args, shape):
-    """Trace a user function once on stand-ins for its arguments (`jax.eval_shape`: no
-    compilation) and check that it returns one real array of `shape`."""
-    _check_callable(fn, f"{where}: fn")
-    try:
-        out = jax.eval_shape(fn, *args)
-    except Exception as e:  # any failure of the user's code, on arguments of the right kind
-        raise ValueError(f"{where}: fn must be {signature}; calling it so failed with "
-                         f"{type(e).__name__}: {e}") from e  # fmt: skip
-    real = lambda d: jnp.issubdtype(d, jnp.floating) or jnp.issubdtype(d, jnp.integer)  # noqa: E731
-    ok = isinstance(out, jax.ShapeDtypeStruct) and out.shape == shape and real(out.dtype)
-    if not ok:
-        got = (f"shape {out.shape} and dtype {out.dtype}" if isinstance(out, jax.ShapeDtypeStruct)
-               else f"a {type(out).__name__}")  # fmt: skip
-        raise ValueError(f"{where}: fn must be {signature}; it returned {got}, not shape "
-                         f"{shape}.")  # fmt: skip
-
-
-def _check_nonnegative(**values):
-    for k, v in values.items():
-        if is_concrete(v):
-            a = np.asarray(v, dtype=float)
-            if not np.all(np.isfinite(a)) or np.any(a < 0):
-                raise ValueError(f"{k} must be finite and >= 0; got {v}.")
-
-
-def _check_mass_properties(name, mass, inertia):
-    if not (np.isfinite(mass) and mass > 0):
-        raise ValueError(f"body {name!r}: mass must be positive and finite; got {mass}.")
-    if not np.all(np.isfinite(inertia)):
-        raise ValueError(f"body {name!r}: inertia must be finite; got {inertia}.")
-    if inertia.ndim == 0:
-        if not inertia > 0:
-            raise ValueError(f"body {name!r}: polar moment of inertia must be > 0; got {inertia}.")
-        return
-    if not np.allclose(inertia, inertia.T, rtol=1e-10, atol=1e-14 * np.abs(inertia).max()):
-        raise ValueError(f"body {name!r}: inertia tensor must be symmetric; got\n{inertia}.")
-    ev = np.linalg.eigvalsh(inertia)
-    if not np.all(ev > 0):
-        raise ValueError(
-            f"body {name!r}: inertia tensor must be positive definite; principal moments {ev}."
-        )
-    if ev[0] + ev[1] < ev[2] * (1 - 1e-12):
-        raise ValueError(
-            f"body {name!r}: principal moments {ev} violate the triangle inequality "
-            "I1 + I2 >= I3; no physical body has this inertia."
-        )
