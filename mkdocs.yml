@@ -2,6 +2,14 @@ site_name: tlismni_jax
 site_description: A differentiable JAX simulator of constrained rigid and flexible multibody systems (TLISMNI).
 docs_dir: docs
 strict: true
+validation:
+  anchors: warn
+  unrecognized_links: warn
+watch:
+  - tlismni_jax
+  - benchmarks/README.md
+  - notebooks
+  - scripts/docs_hooks.py
 
 theme:
   name: material
@@ -13,6 +21,15 @@ theme:
 nav:
   - Home: index.md
   - Getting started: getting-started.md
+  - User guide:
+      - Mechanisms: mechanisms.md
+      - Flexible bodies: flexible-bodies.md
+      - Solvers: solvers.md
+      - Gradients and identification: gradients.md
+      - Sweeps, devices and long runs: sweeps.md
+  - The method: method.md
+  - Validation: validation.md
+  - Benchmarks: benchmarks.md
   - API reference:
       - Models: api/models.md
       - Solvers: api/solvers.md

@@ -1,8 +1,10 @@
 """MkDocs hooks for the documentation site (mkdocs.yml `hooks:`).
 
-- Pages that include a file from outside `docs/` with `pymdownx.snippets` (the benchmarks
-  page includes `benchmarks/README.md`) keep that file's links relative to its own folder;
-  a link that leaves the repository's documentation (`../CHANGELOG.md`) becomes plain text.
+- The benchmarks page is the file `benchmarks/README.md`, named on the page in
+  `pymdownx.snippets`' syntax (`--8<-- "benchmarks/README.md"`). The hook inserts it before
+  MkDocs checks the page's links, and turns its links that leave the site
+  (`../CHANGELOG.md`, relative to `benchmarks/`) into plain text: MkDocs would report them as
+  broken, and the site does not include the change log.
 - Two docstrings write the block matrix of eq. 5 as `[[M, C_qᵀ], [C_q, 0]] [q̈; λ]`, which
   Markdown reads as a reference link to `q̈; λ` (resp. `q̈; μ`). The text renders as written;
   only autorefs' "could not find cross-reference target" warning for exactly these two
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import re
+from pathlib import Path
 
 # Identifiers of bracketed math that Markdown parses as reference links (not references).
 MATH_NOT_REFERENCES = ("q̈; λ", "q̈; μ")
@@ -35,9 +38,14 @@ def on_startup(command, dirty):
 
 
 _OUTSIDE_LINK = re.compile(r"\[([^\]]+)\]\((\.\./[^)\s]+)\)")
+_SNIPPET = re.compile(r'^--8<-- "(benchmarks/README\.md)"$', re.M)
 
 
 def on_page_markdown(markdown, page, config, files):
-    if page.file.src_uri == "benchmarks.md":
-        markdown = _OUTSIDE_LINK.sub(r"\1", markdown)
-    return markdown
+    root = Path(config.config_file_path).parent
+
+    def include(match):
+        text = (root / match.group(1)).read_text(encoding="utf-8")
+        return _OUTSIDE_LINK.sub(r"\1", text)
+
+    return _SNIPPET.sub(include, markdown)
