@@ -1,14 +1,16 @@
+// MathJax 3 for pymdownx.arithmatex (generic mode: \( \) and \[ \] in class "arithmatex")
+// and for the notebooks' Markdown cells ($ and $$ in class "jp-RenderedMarkdown").
 window.MathJax = {
   tex: {
-    inlineMath: [["\\(", "\\)"]],
-    displayMath: [["\\[", "\\]"]],
+    inlineMath: [["\\(", "\\)"], ["$", "$"]],
+    displayMath: [["\\[", "\\]"], ["$$", "$$"]],
     processEscapes: true,
     processEnvironments: true,
     tags: "ams"
   },
   options: {
     ignoreHtmlClass: ".*|",
-    processHtmlClass: "arithmatex"
+    processHtmlClass: "arithmatex|jp-RenderedMarkdown"
   }
 };
 
