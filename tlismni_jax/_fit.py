@@ -116,7 +116,9 @@ def fit(
       loss and its gradient). Or any optax `GradientTransformation`, updated once per
       iteration at the gradient; optimizers that take extra arguments (`optax.lbfgs()`'s
       line search) receive `value`, `grad` and `value_fn`, and compile the gradient again
-      inside their own loop.
+      inside their own loop. Or an optimistix least-squares solver
+      (`optimistix.LevenbergMarquardt(rtol, atol)`, `GaussNewton`: they use the residual's
+      forward-mode Jacobian) or minimiser (`optimistix.BFGS`), stepped from Python.
     - `transform`: `"log"` (θ = θ₀ eˣ, positive parameters; default) or `"linear"`
       (θ = θ₀ + |θ₀| x, or θ₀ + x when θ₀ = 0) — one for all, or `{name: transform}`.
     - `max_iterations`, `xtol`: stop after `max_iterations`, or when no parameter moved by

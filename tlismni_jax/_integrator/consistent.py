@@ -21,7 +21,7 @@ from .tlismni import default_solver
 def make_consistent(model, t0=0.0, solver=None, redundant="remove", *, return_state=False):
     """The consistent initial state of `model` at `t0`: q0 projected onto the nearest point
     of C(q, t0) = 0, q̇0 onto C_q q̇ + C_t = 0, and q̈0, λ0 from eq. 5,
-    [[M, C_qᵀ], [C_q, 0]] [q̈; λ] = [Q; Q_d] (the same `TLISMNI.init` that `simulate` runs).
+    `[[M, C_qᵀ], [C_q, 0]] [q̈; λ] = [Q; Q_d]` (the same `TLISMNI.init` that `simulate` runs).
 
     With concrete values, a failed projection is analysed (`redundant_constraints`):
     constraints that cannot be met raise `ValueError` naming the conflicting equations;

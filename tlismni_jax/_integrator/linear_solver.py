@@ -29,7 +29,7 @@ class AbstractLinearSolver(eqx.Module):
         (`initial._project_newton`) rather than the fixed point of the sparse path."""
 
     def solve_augmented(self, model, q, Cq, rhs, Qd, factors=None):
-        """[[M(q), C_qᵀ], [C_q, 0]] [q̈; μ] = [rhs; Q_d]. **Returns:** `(q̈, μ)`."""
+        """`[[M(q), C_qᵀ], [C_q, 0]] [q̈; μ] = [rhs; Q_d]`. **Returns:** `(q̈, μ)`."""
         return self.resolve(model).solve_augmented(model, q, Cq, rhs, Qd, factors)
 
     def mass_factors(self, model, reuse: bool):
