@@ -196,3 +196,32 @@ def test_the_persistent_compilation_cache(setting, tmp_path):
     out = subprocess.run([sys.executable, "-c", code], env=env, check=True,
                          capture_output=True, text=True).stdout.strip()  # fmt: skip
     assert out == expected
+
+
+@pytest.mark.parametrize("setting", ["default", "off", "started", "own"])
+def test_the_fast_compile_flag(setting):
+    """XLA:CPU's elemental fusion emitter is chosen (in `XLA_FLAGS`) when the package is
+    imported before JAX's backend starts, with a jaxlib known to take the flag; not with
+    `TLISMNI_JAX_FAST_COMPILE=0`, not once the backend runs (XLA would not read it), and a
+    user's own setting is kept."""
+    import os
+    import subprocess
+    import sys
+    from importlib.metadata import version
+
+    import tlismni_jax
+
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("XLA_FLAGS", "TLISMNI_JAX_FAST_COMPILE")}  # fmt: skip
+    known = version("jaxlib").startswith(tlismni_jax._FAST_COMPILE_JAXLIB)
+    expected = tlismni_jax._FAST_COMPILE_FLAG if known else ""
+    code = "import tlismni_jax, os; print(os.environ.get('XLA_FLAGS', ''))"
+    if setting == "off":
+        env["TLISMNI_JAX_FAST_COMPILE"], expected = "0", ""
+    elif setting == "started":
+        code, expected = "import jax; jax.numpy.zeros(1); " + code, ""
+    elif setting == "own":
+        env["XLA_FLAGS"] = expected = "--xla_cpu_use_fusion_emitters=true"
+    out = subprocess.run([sys.executable, "-c", code], env=env, check=True,
+                         capture_output=True, text=True).stdout.strip()  # fmt: skip
+    assert out == expected

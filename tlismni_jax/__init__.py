@@ -10,6 +10,10 @@ Compiled programs are kept in JAX's persistent compilation cache, by default in
 earlier one compiled; ``TLISMNI_JAX_CACHE=0`` turns that off, ``TLISMNI_JAX_CACHE=DIR``
 chooses the directory, and a ``JAX_COMPILATION_CACHE_DIR`` of your own is kept.
 
+XLA:CPU compiles with its elemental fusion emitter (``--xla_cpu_use_fusion_emitters=false``
+added to ``XLA_FLAGS`` when the package is imported before JAX's backend starts): about half
+the compile time, the same run time; ``TLISMNI_JAX_FAST_COMPILE=0`` leaves XLA's default.
+
 The public names load on first use (PEP 562), so that ``import tlismni_jax`` and the
 ``tlismni`` command line start without importing JAX.
 """
@@ -49,7 +53,42 @@ def _configure_jax():
             env[name.upper()] = "1" if value is True else value
 
 
+#: XLA:CPU emits fusions with its older elemental emitter instead of the MLIR fusion
+#: emitters: a `simulate` program compiles in about half the time, and runs as fast (the
+#: seed's pendulums, measured with `benchmarks/latency.py`). Applied only with the jaxlib
+#: releases known to take the flag (an unknown XLA flag aborts the process).
+_FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
+_FAST_COMPILE_JAXLIB = ("0.10.",)
+
+
+def _configure_xla():
+    """`_FAST_COMPILE_FLAG` in `XLA_FLAGS`, which XLA reads when its CPU backend starts: so
+    only before that (first computation), unless `XLA_FLAGS` already sets it or
+    `TLISMNI_JAX_FAST_COMPILE=0`."""
+    env = _os.environ
+    flags = env.get("XLA_FLAGS", "")
+    if env.get("TLISMNI_JAX_FAST_COMPILE", "1") == "0" or "xla_cpu_use_fusion_emitters" in flags:
+        return
+    if "jax" in _sys.modules:
+        try:
+            from jax._src import xla_bridge
+
+            if xla_bridge._backends:  # started: the flag would not be read now
+                return
+        except (ImportError, AttributeError):
+            return
+    try:
+        from importlib.metadata import version
+
+        if not version("jaxlib").startswith(_FAST_COMPILE_JAXLIB):
+            return
+    except Exception:  # no metadata: leave XLA as it is
+        return
+    env["XLA_FLAGS"] = f"{flags} {_FAST_COMPILE_FLAG}".strip()
+
+
 _configure_jax()
+_configure_xla()
 
 #: Each public name and the module that defines it.
 _EXPORTS = {
