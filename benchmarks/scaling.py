@@ -31,6 +31,8 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import shlex
+import sys
 import time
 from pathlib import Path
 
@@ -101,12 +103,16 @@ def table(rows):
     return "\n".join(lines)
 
 
-def plot(rows, elements, path):
+def plot(results, path):
+    """Time per step, memory and compile time against N from a results file alone (the
+    documentation site renders it from its copy in docs/data/)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    rows = results["rows"]
+    elements = list(dict.fromkeys(x["element"] for x in rows))
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     styles = {"dense": "o-", "sparse": "s-", "refactor": "^--"}
     keys = ("step_ms", "memory_bytes", "compile_s")
@@ -132,7 +138,8 @@ def plot(rows, elements, path):
     axes[0].legend(fontsize=7)
     fig.suptitle("TLISMNI step vs mesh size: dense LU of eq. 5 vs banded range-space")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main(argv=None):
@@ -186,12 +193,14 @@ def main(argv=None):
 
     OUT.mkdir(exist_ok=True)
     meta = dict(machine=platform.processor() or platform.machine(), cpus=jax.device_count(),
-                device=str(jax.devices()[0]), jax=jax.__version__, steps=args.steps)  # fmt: skip
+                device=str(jax.devices()[0]), jax=jax.__version__, steps=args.steps,
+                command=shlex.join(["python", "benchmarks/scaling.py",
+                                    *(sys.argv[1:] if argv is None else argv)]))  # fmt: skip
     for x in rows:
         x.pop("q_end")
-    (OUT / f"{args.name}.json").write_text(json.dumps(dict(meta=meta, rows=rows, summary=summary),
-                                                 indent=1))  # fmt: skip
-    plot(rows, args.elements, OUT / f"{args.name}.png")
+    results = dict(meta=meta, rows=rows, summary=summary)
+    (OUT / f"{args.name}.json").write_text(json.dumps(results, indent=1))
+    plot(results, OUT / f"{args.name}.png")
     print(f"\nwrote {OUT / args.name}.json and {OUT / args.name}.png")
 
 

@@ -13,7 +13,9 @@ the step size is a traced argument and each strategy compiles once; E is traced 
 Recorded per cell: converged (every step), mean outer iterations per step, and the energy
 error max|E(t) − E(0)| over the run relative to m g L/2 (the energy the release exchanges).
 Prints the table of the largest convergent dt per E, writes benchmarks/results/
-stability.{json,png} (heat maps of the iterations, failed cells blank).
+stability.{json,png} (heat maps of the iterations, failed cells blank) and stability_map.png
+(the largest convergent dt against E). `plot` and `plot_map` draw from the JSON alone: the
+documentation site renders them from its copy in docs/data/.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import shlex
+import sys
 import time
 from pathlib import Path
 
@@ -99,38 +103,99 @@ def main():
         for strategy in args.strategies:
             line = f"{iname:10s} {strategy:16s}"
             for E in young:
-                cells = sorted((r for r in rows if r["integrator"] == iname and
-                                r["strategy"] == strategy and r["E"] == E),
-                               key=lambda r: r["dt"])  # fmt: skip
-                best = None
-                for r in cells:
-                    if not r["converged"]:
-                        break
-                    best = r["dt"]
+                best = largest_dt(rows, iname, strategy, E)
                 table[f"{iname}/{strategy}/{E:g}"] = best
                 line += f"{best:>9.0e}" if best else f"{'-':>9s}"
             print(line)
 
     OUT.mkdir(exist_ok=True)
     meta = dict(machine=f"{platform.machine()} {platform.processor()}", steps=steps,
-                element=args.element, elements=args.elements)  # fmt: skip
-    (OUT / f"{args.name}.json").write_text(
-        json.dumps(dict(meta=meta, rows=rows, largest_dt=table), indent=1))
-    _plot(rows, young, dts, args.strategies, OUT / f"{args.name}.png", steps)
-    print(f"wrote {OUT / (args.name + '.json')} and .png")
+                element=args.element, elements=args.elements,
+                command=shlex.join(["python", "benchmarks/stability.py", *sys.argv[1:]]))
+    results = dict(meta=meta, rows=rows, largest_dt=table)
+    (OUT / f"{args.name}.json").write_text(json.dumps(results, indent=1))
+    plot(results, OUT / f"{args.name}.png")
+    plot_map(results, OUT / f"{args.name}_map.png")
+    print(f"wrote {OUT / (args.name + '.json')}, .png and _map.png")
 
 
-def _plot(rows, young, dts, strategies, path, steps):
+def largest_dt(rows, integrator, strategy, E):
+    """The largest dt of the grid up to which every step size converges at modulus E (None if
+    the smallest fails)."""
+    cells = sorted((r for r in rows if r["integrator"] == integrator and
+                    r["strategy"] == strategy and r["E"] == E), key=lambda r: r["dt"])  # fmt: skip
+    best = None
+    for r in cells:
+        if not r["converged"]:
+            break
+        best = r["dt"]
+    return best
+
+
+def _grid(results):
+    """(moduli, step sizes, integrators, strategies) of a results file, in the run's order."""
+    rows = results["rows"]
+    young = sorted({r["E"] for r in rows})
+    dts = sorted({r["dt"] for r in rows})
+    integrators = list(dict.fromkeys(r["integrator"] for r in rows))
+    strategies = list(dict.fromkeys(r["strategy"] for r in rows))
+    return young, dts, integrators, strategies
+
+
+def plot_map(results, path):
+    """The stability map: the largest convergent dt against E, one line per outer loop, one
+    panel per integrator (the figure the Solvers page shows)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(len(INTEGRATORS), len(strategies),
-                             figsize=(3.2 * len(strategies), 2.9 * len(INTEGRATORS)),
+    rows = results["rows"]
+    young, dts, integrators, strategies = _grid(results)
+    fig, axes = plt.subplots(1, len(integrators), figsize=(4.6 * len(integrators), 4.0),
+                             sharey=True, squeeze=False)  # fmt: skip
+    colors = dict(zip(strategies, plt.get_cmap("tab10").colors, strict=False))
+    titles = {"newmark": "Newmark (trapezoidal)", "hht": "HHT α = −0.1"}
+    for ax, iname in zip(axes[0], integrators, strict=True):
+        for k, strategy in enumerate(strategies):
+            best = [largest_dt(rows, iname, strategy, E) for E in young]
+            ax.loglog(young, [np.nan if b is None else b for b in best], "osD^v"[k % 5] + "-",
+                      color=colors[strategy], markersize=5, lw=1.4,
+                      label=strategy.replace("_", " "))  # fmt: skip
+        fp = [largest_dt(rows, iname, "fixed_point", E) for E in young]
+        if fp and fp[0]:  # the fixed point's limit βh²ω²_max < 1, with ω_max ∝ √E
+            ax.loglog(young, fp[0] * np.sqrt(young[0] / np.asarray(young)), "k:", lw=1,
+                      label="∝ 1/√E")  # fmt: skip
+        ax.set_ylim(min(dts) / 2, max(dts) * 2)
+        ax.set_xlabel("Young's modulus E (N/m²)")
+        ax.set_title(titles.get(iname, iname), fontsize=10)
+        ax.grid(True, which="major", alpha=0.3)
+    axes[0, 0].set_ylabel("largest convergent dt (s)")
+    axes[0, -1].legend(fontsize=8)
+    m = results.get("meta", {})
+    fig.suptitle(f"Flexible pendulum, {m.get('elements', '')} {m.get('element', '')} elements: "
+                 f"every dt of the grid ({min(dts):.0e}–{max(dts):.0e} s) up to this one "
+                 f"converges for {m.get('steps', '')} steps", fontsize=9)  # fmt: skip
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot(results, path):
+    """Heat maps of the mean outer iterations per (E, dt) cell, one per integrator and outer
+    loop; failed cells blank."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = results["rows"]
+    young, dts, integrators, strategies = _grid(results)
+    fig, axes = plt.subplots(len(integrators), len(strategies),
+                             figsize=(3.2 * len(strategies), 2.9 * len(integrators)),
                              sharex=True, sharey=True, squeeze=False)  # fmt: skip
     im = None
-    for i, iname in enumerate(INTEGRATORS):
+    for i, iname in enumerate(integrators):
         for j, strategy in enumerate(strategies):
             grid = np.full((len(young), len(dts)), np.nan)
             for r in rows:
@@ -142,13 +207,15 @@ def _plot(rows, young, dts, strategies, path, steps):
             ax.set_title(f"{iname}, {strategy}", fontsize=9)
             ax.set_xticks(range(len(dts)), [f"{d:.0e}" for d in dts], rotation=60, fontsize=7)
             ax.set_yticks(range(len(young)), [f"{E:.0e}" for E in young], fontsize=7)
-            if i == len(INTEGRATORS) - 1:
+            if i == len(integrators) - 1:
                 ax.set_xlabel("dt (s)")
             if j == 0:
                 ax.set_ylabel("E (N/m²)")
     fig.colorbar(im, ax=axes, label="outer iterations per step (blank: failed)")
+    steps = results.get("meta", {}).get("steps", "")
     fig.suptitle(f"Outer-loop convergence, flexible pendulum, {steps} steps", fontsize=10)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
 
 
 if __name__ == "__main__":

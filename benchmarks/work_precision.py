@@ -34,6 +34,8 @@ import argparse
 import json
 import os
 import platform
+import shlex
+import sys
 import time
 from pathlib import Path
 
@@ -302,20 +304,25 @@ def main(argv=None):
 
     OUT.mkdir(exist_ok=True)
     meta = dict(machine=platform.machine(), device=str(jax.devices()[0]), jax=jax.__version__,
-                cpu_count=os.cpu_count(), load_average_1_5_15=os.getloadavg())
-    (OUT / "work_precision.json").write_text(json.dumps(dict(meta=meta, rows=rows,
-                                                             summary=summary, levels=LEVELS,
-                                                             matched=matched), indent=1))
-    plot(rows, args.scenes, OUT / "work_precision.png")
+                cpu_count=os.cpu_count(), load_average_1_5_15=os.getloadavg(),
+                command=shlex.join(["python", "benchmarks/work_precision.py",
+                                    *(sys.argv[1:] if argv is None else argv)]))  # fmt: skip
+    results = dict(meta=meta, rows=rows, summary=summary, levels=LEVELS, matched=matched)
+    (OUT / "work_precision.json").write_text(json.dumps(results, indent=1))
+    plot(results, OUT / "work_precision.png")
     print(f"\nwrote {OUT / 'work_precision.json'} and {OUT / 'work_precision.png'}")
 
 
-def plot(rows, scenes, path):
+def plot(results, path):
+    """Error against run time and against force evaluations, per scene, from a results file
+    alone."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    rows = results["rows"]
+    scenes = list(dict.fromkeys(r["scene"] for r in rows))
     fig, axes = plt.subplots(len(scenes), 2, figsize=(12, 4.5 * len(scenes)), squeeze=False)
     for i, scene in enumerate(scenes):
         labels = sorted({r["method"] for r in rows if r["scene"] == scene})
@@ -333,6 +340,7 @@ def plot(rows, scenes, path):
         axes[i][0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -69,6 +69,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -465,22 +466,28 @@ def main(argv=None):
                 load_average=os.getloadavg(), device=str(jax.devices()[0]), jax=jax.__version__,
                 mujoco=getattr(mujoco_pendulum.mujoco, "__version__", None),
                 exudyn=getattr(exudyn_models.exu, "__version__", None), quick=args.quick,
-                repeat=REPEAT, budget_s=BUDGET_S, wall_s=time.perf_counter() - t_start)
+                repeat=REPEAT, budget_s=BUDGET_S, wall_s=time.perf_counter() - t_start,
+                command=shlex.join(["python", "benchmarks/peers/run.py",
+                                    *(sys.argv[1:] if argv is None else argv)]))  # fmt: skip
     OUT.mkdir(exist_ok=True)
-    (OUT / "peers.json").write_text(json.dumps(dict(meta=meta, rows=rows, matched=tables,
-                                                    per_step=steps, xla_overheads=overheads,
-                                                    notes=notes), indent=1))  # fmt: skip
-    plot(rows, args.scenes, OUT / "peers.png")
+    results = dict(meta=meta, rows=rows, matched=tables, per_step=steps,
+                   xla_overheads=overheads, notes=notes)  # fmt: skip
+    (OUT / "peers.json").write_text(json.dumps(results, indent=1))
+    plot(results, OUT / "peers.png")
     print(f"\nwrote {OUT / 'peers.json'} and {OUT / 'peers.png'} "
           f"({time.perf_counter() - t_start:.0f} s)")
 
 
-def plot(rows, scenes, path):
+def plot(results, path):
+    """Error against run time of every code's methods, per scene, from a results file alone
+    (the documentation site renders it from its copy in docs/data/)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    rows = results["rows"]
+    scenes = list(dict.fromkeys(r["scene"] for r in rows))
     style = {"ours": "o-", "MuJoCo": "s--", "Exudyn": "^:"}
     colors = plt.get_cmap("tab20").colors
     fig, axes = plt.subplots(1, len(scenes), figsize=(8 * len(scenes), 6), squeeze=False)
@@ -499,6 +506,7 @@ def plot(rows, scenes, path):
         ax.legend(fontsize=6, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
