@@ -56,9 +56,37 @@ def pytest_unconfigure(config):
         shutil.rmtree(own, ignore_errors=True)
 
 
-MAP_BUDGET = 20_000
-"""Release compiled programs once the process holds more memory maps than this: a third of
-Linux's default cap (vm.max_map_count = 65530), leaving room for the next module."""
+LONGEST_FIRST = (
+    "test_notebooks.py", "test_ancf.py", "test_sweep.py", "test_joints_forces.py",
+    "test_driver.py", "test_gradients.py", "test_modified_newton.py", "test_diffrax_baseline.py",
+    "test_cli.py", "test_adams.py", "test_solver.py", "test_banded.py",
+    "test_hard_configurations.py", "test_transforms.py", "test_rigid_pendulum.py",
+    "test_patterns.py",
+)
+"""The modules that take longest (over 25 s each in the 2-worker suite), longest first; the
+others follow in their collection order. `--dist loadfile` gives each worker one module at a
+time from this order (`--no-loadscope-reorder` in pyproject.toml: by default xdist orders the
+modules by their number of tests, which put two of the longest, with few tests, last, where
+one worker ran them while the other idled); longest first, the short modules fill the end."""
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Order the modules `LONGEST_FIRST` (a stable sort: the tests within a module keep their
+    order)."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
+def _map_budget():
+    """Release compiled programs once the process holds more memory maps than this, leaving
+    room below Linux's default cap (vm.max_map_count = 65530) for the next module: 35 000
+    with XLA:CPU's elemental fusion emitter (the package's default,
+    `--xla_cpu_use_fusion_emitters=false`), whose programs map a fraction of what the fusion
+    emitters' do (the largest module, tests/test_ancf.py, maps ~10 000); a third of the cap
+    with the fusion emitters. A release costs seconds (the collection of the freed programs),
+    and the next modules compile again what they would have shared."""
+    elemental = "xla_cpu_use_fusion_emitters=false" in os.environ.get("XLA_FLAGS", "")
+    return 35_000 if elemental else 20_000
 
 
 def _memory_maps():
@@ -73,15 +101,16 @@ def _memory_maps():
 def _release_compiled_programs():
     """Free the compiled programs after a test module when the process nears the cap on
     memory maps. XLA's CPU backend maps each executable's code into memory in many pieces
-    (measured: ~600 memory maps per compiled `simulate`, ~4000 per gradient program), and Linux
+    (with the fusion emitters: ~600 memory maps per compiled `simulate`, ~4000 per gradient
+    program; with the elemental emitter ~500 per gradient program), and Linux
     caps a process at vm.max_map_count = 65530 maps. An xdist worker that ran many modules
     reached it: XLA then aborted while compiling (SIGABRT) or segfaulted while loading
     an executable. `jax.clear_caches()` returns the maps.
-    Releasing only past `MAP_BUDGET` keeps programs (and the small ones compiled for eager
+    Releasing only past `_map_budget()` keeps programs (and the small ones compiled for eager
     operations) shared between modules until then."""
     yield
     maps = _memory_maps()
-    if maps is None or maps > MAP_BUDGET:
+    if maps is None or maps > _map_budget():
         jax.clear_caches()
         gc.collect()
 

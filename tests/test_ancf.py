@@ -299,7 +299,12 @@ def _element_hessians_and_autodiff(mesh, e, e0_el, l):
     return K, D, jax.hessian(energy)(x), jax.hessian(dissipation)(jnp.zeros(size, e.dtype))
 
 
-@pytest.mark.parametrize("kind,remedy", [(k, None) for k in KINDS] + [("planar_beam", "full")])
+# The 3-D beam (continuum, two energy terms) and the planar cable (axial and bending) run in CI;
+# the other elements' strains enter the same generic form (slow variants).
+@pytest.mark.parametrize("kind,remedy", [
+    ("beam", None), ("planar_cable", None),
+    *(pytest.param(k, r, marks=pytest.mark.slow)
+      for k, r in (("cable", None), ("planar_beam", None), ("planar_beam", "full")))])  # fmt: skip
 def test_element_hessians_equal_the_autodiff_hessian_of_the_energy(kind, remedy):
     """The Newton matrix's element stiffness Σ_g c_g B_gᵀ(∂²W/∂u²)B_g (point coordinates
     u = B_g e, `_element_hessians`) and damping matrix equal `jax.hessian` of the element
@@ -328,7 +333,9 @@ def test_element_hessians_equal_the_autodiff_hessian_of_the_energy(kind, remedy)
 
 @pytest.mark.parametrize("kind,remedy,cholesky", [
     ("beam", None, False),  # 3-D continuum, two energy terms (the centreline remedy)
-    ("cable", None, False), ("planar_cable", None, False)])  # fmt: skip
+    # the 3-D cable's point maps are the planar cable's in one more direction (slow variant)
+    pytest.param("cable", None, False, marks=pytest.mark.slow),
+    ("planar_cable", None, False)])  # fmt: skip
 def test_point_maps_give_the_element_by_element_forces_and_matrix(kind, remedy, cholesky):
     """`Model.precompute` changes how a small mesh's strains are evaluated (every point's
     coordinates at once, u = u₀ + G (q − q_ref): `ANCFMesh.precompute`), not what. At a random
@@ -461,7 +468,11 @@ STATIC_CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(STATIC_CASES))
+# CI runs the cable (Euler–Bernoulli, exact) and the paper's configuration (3-D beam, ν = 0.3,
+# centreline remedy, against Timoshenko); the planar beam and ν = 0 are the slow variants.
+@pytest.mark.parametrize("case", [
+    pytest.param(c, marks=pytest.mark.slow) if c in ("planar_beam", "beam_nu0") else c
+    for c in STATIC_CASES])  # fmt: skip
 def test_cantilever_tip_deflection(case):
     """Static tip deflection of the cantilever (L = 0.4, 0.02 × 0.02, E = 2e11, P = 1 N) by
     `static_equilibrium` against Euler–Bernoulli PL³/(3EI) and Timoshenko PL³/(3EI) +
@@ -624,6 +635,41 @@ def test_pendulum_constraints_hold(pendulum):
         assert float(np.max(r)) <= 1e-12, level
 
 
+@eqx.filter_jit
+def _joint_midpoint_tip(model, q):
+    """The area ratio at the joint (ξ = 0), the signed mid-point deflection (normal +y) and
+    the tip position at each saved q (one program)."""
+    return (tj.area_ratio(model, q, xi=0.0),
+            tj.midpoint_deflection(model, q, normal=(0.0, 1.0, 0.0)),
+            tj.beam_position(model, q, 1.0))  # fmt: skip
+
+
+def test_pendulum_early_free_fall(pendulum):
+    """The flexible example of `tlismni paper` (whose 6- and 8-element runs are slow tests
+    of tests/test_cli.py) on the 4-element beam, over the first 20 ms (saved every 1 ms):
+    - Mid-point deflection: just after release the beam away from the joint is in free fall,
+      end B at g and the chord's mid-point at g/2, so the material mid-point leaves the chord
+      at g/2: δ ≈ g t²/4 = 0.98 mm at 20 ms (a quarter of the first bending period is 56 ms).
+      Measured 1.11 mm (ratio 1.13; 1.10 with 8 elements); the band ±50 % catches a wrong
+      sign, a wrong unit or a wrong material point.
+    - Area ratio at the joint (Nanson): exactly 1 at release. The joint section carries a
+      reaction of the order of the bar's weight m g = 12 N over A = 4e-4 m², σ ≲ 3e4 Pa, strains
+      ≲ σ/E = 1.5e-3, so with ν = 0.3 the area changes by ≲ 1e-3; measured 1 − 6.6e-6 at
+      20 ms (the section modes swing it to 1 + 8e-6 in between). It must move (≥ 1e-6).
+    - The tip stays at the bar's length from the joint: the chord shortens by ~(8/3)δ²/L ≈
+      8e-6 m from bending (measured |r_tip| − L = −2.9e-6 m); it falls (−z) in the x–z plane."""
+    model, sol, _ = pendulum
+    ts = np.asarray(sol.ts)
+    k = int(np.argmin(np.abs(ts - 0.02)))
+    ar, delta, tip = (np.asarray(x)[: k + 1] for x in _joint_midpoint_tip(model, sol.q))
+    ratio = delta[-1] / (G * ts[k] ** 2 / 4)
+    assert 0.5 < ratio < 1.5, ratio
+    assert abs(ar[0] - 1) < 1e-12
+    assert 1 - 1e-3 < ar.min() < 1 - 1e-6 and ar.max() < 1 + 1e-3, (ar.min(), ar.max())
+    assert abs(np.linalg.norm(tip[-1]) - 0.4) < 4e-5
+    assert tip[-1, 2] < 0 and np.max(np.abs(tip[:, 1])) < 1e-12
+
+
 def test_pendulum_damping_dissipates(pendulum, pendulum_damped):
     """Kelvin–Voigt damping (c = 2e-5 s, 200 steps): the total energy never increases between
     saved steps (beyond round-off, 1e-15 J; measured: it falls at every one), and the loss
@@ -650,37 +696,54 @@ def test_zero_damping_is_no_damping(pendulum, pendulum_zero_damping):
 
 # ---- 6. Cholesky coordinates ---------------------------------------------------------------------
 
+# The 4-element pendulum in Cholesky coordinates against its untransformed run of the same solver,
+# step and save interval, over the first 0.02 s (200 steps): the planar cable against the
+# mesh-convergence run (default solver, saved every 50 steps), and, as the slow variant, the 3-D
+# beam (the paper's element, whose Cholesky program costs ~3x the cable's to compile) against the
+# `pendulum` run (PEND_SOLVER, saved every 10 steps).
+CHOLESKY_KINDS = ["planar_cable", pytest.param("beam", marks=pytest.mark.slow)]
 
-@pytest.fixture(scope="module")
-def pendulum_cholesky():
-    return _pendulum_run(SHORT_T1, cholesky=True)
+
+@pytest.fixture(scope="module", params=CHOLESKY_KINDS)
+def cholesky_pair(request):
+    """(kind, (model, sol, energies) untransformed, the same in Cholesky coordinates, saved
+    states compared)."""
+    kind = request.param
+    if kind == "beam":
+        return kind, request.getfixturevalue("pendulum"), \
+            _pendulum_run(SHORT_T1, cholesky=True), SHORT_SAVED  # fmt: skip
+    model, sol = request.getfixturevalue("planar_cable_convergence")[PEND_N]
+    model_c, sol_c = _cable_run(kind, PEND_N, CONV_DT, SHORT_T1, CONV_EVERY, cholesky=True)
+    energies = lambda m, s: jax.tree.map(np.asarray, tj.energies(m, s))  # noqa: E731
+    return kind, (model, sol, energies(model, sol)), (model_c, sol_c, energies(model_c, sol_c)), \
+        sol_c.q.shape[0]  # fmt: skip
 
 
-def test_cholesky_run_matches_physical_run(pendulum, pendulum_cholesky):
+def test_cholesky_run_matches_physical_run(cholesky_pair):
     """The same pendulum in Cholesky coordinates p = (Lᵀ⊗I)e (a linear change of variables:
     the same DAE), mapped back by `model.physical`: q agrees with the untransformed run to
-    1e-8 of max|q| over 200 steps (the outer-loop tolerance 1e-10 on q̈ sets the floor;
-    measured 4.3e-10; q̇ 1.3e-6, the same difference carried by the section modes at
-    ω ≈ 1.2e4 rad/s). The total energy agrees to 1e-8 J (measured 1.5e-12 J); the constraint
-    residuals stay within the inner tolerance 1e-12 (measured 9.0e-13 at position level, now
+    1e-8 of max|q| over 200 steps (the outer-loop tolerance on q̈ sets the floor; measured
+    1.1e-10 for the planar cable at the default 1e-8, 4.3e-10 for the 3-D beam at 1e-10, whose
+    q̇ differs by 1.3e-6, the difference carried by the section modes at ω ≈ 1.2e4 rad/s). The
+    total energy agrees to 1e-8 J (measured 5.6e-13 J and 1.5e-12 J); the constraint residuals
+    stay within the inner tolerance 1e-12 (measured 9.8e-13 and 9.0e-13 at position level, now
     met by Newton iterations: the pivot is a combination of all Cholesky coordinates)."""
-    _, sol, en = pendulum
-    model_c, sol_c, en_c = pendulum_cholesky
+    _, (_, sol, en), (model_c, sol_c, en_c), saved = cholesky_pair
     q_phys = np.asarray(jax.vmap(model_c.physical)(sol_c.q))
-    q = np.asarray(sol.q)[:SHORT_SAVED]
+    q = np.asarray(sol.q)[:saved]
     assert np.max(np.abs(q_phys - q)) < 1e-8 * np.max(np.abs(q))
-    np.testing.assert_allclose(en_c["total"], en["total"][:SHORT_SAVED], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(en_c["total"], en["total"][:saved], rtol=0, atol=1e-8)
     for level, r in tj.constraint_residuals(model_c, sol_c).items():
         assert float(np.max(r)) <= 1e-12, level
 
 
-def test_cholesky_mass_matrix_and_storage(pendulum, pendulum_cholesky):
+def test_cholesky_mass_matrix_and_storage(cholesky_pair):
     """In Cholesky coordinates M = I exactly, L Lᵀ is the scalar mass matrix, and the eq.-5
-    matrix [[M, C_qᵀ], [C_q, 0]] of the pendulum has fewer nonzeros: measured 240 (M 234,
-    C_q 3) physical against 120 (M 60, C_q 30: the pivot's position now depends on the
-    Cholesky coordinates of the nodes through L⁻ᵀ) for 60 coordinates."""
-    model, _, _ = pendulum
-    model_c, _, _ = pendulum_cholesky
+    matrix [[M, C_qᵀ], [C_q, 0]] of the pendulum has fewer nonzeros: measured 104 (M 100,
+    C_q 2) physical against 60 (M 20, C_q 20) for the planar cable's 20 coordinates, and 240
+    (M 234, C_q 3) against 120 (M 60, C_q 30) for the 3-D beam's 60: the pivot's position now
+    depends on the Cholesky coordinates of the nodes through L⁻ᵀ."""
+    _, (model, _, _), (model_c, _, _), _ = cholesky_pair
     n = model_c.n_coordinates
     np.testing.assert_array_equal(np.asarray(_mass_matrix(model_c)), np.eye(n))
     mesh = model_c.meshes[0]
@@ -895,28 +958,39 @@ def test_invalid_material_traced_under_jit(tiny_pendulum):
 
 # ---- 9. mesh convergence -------------------------------------------------------------------------
 
-CONV_T1 = 0.1
+CONV_T1, CONV_DT, CONV_EVERY = 0.1, 1e-4, 50
 
 
-def _tip_history(kind, n, dt, t1, every, dtype=None):
-    model = tj.scenes.flexible_pendulum(n_elements=n, element=kind, dtype=dtype)
-    sol = tj.simulate(model, tj.TLISMNI(), 0.0, t1, dt, saveat=tj.SaveAt(steps=every))
+def _cable_run(kind, n, dt, t1, every, dtype=None, cholesky=False):
+    """(model, sol): the `n`-element pendulum of `kind`, default solver, saved every `every`
+    steps."""
+    model = tj.scenes.flexible_pendulum(n_elements=n, element=kind, dtype=dtype,
+                                        cholesky=cholesky)  # fmt: skip
+    return model, tj.simulate(model, tj.TLISMNI(), 0.0, t1, dt, saveat=tj.SaveAt(steps=every))
+
+
+def _tip(kind, model, sol):
+    """(ts, physical tip positions) of a `_cable_run`."""
     idx = model.meshes[0].index.array[-1, : _dim(kind)]
     return np.asarray(sol.ts), np.asarray(jax.vmap(model.physical)(sol.q))[:, idx]
 
 
+def _tip_history(kind, n, dt, t1, every, dtype=None):
+    return _tip(kind, *_cable_run(kind, n, dt, t1, every, dtype))
+
+
 @pytest.fixture(scope="module")
 def planar_cable_convergence():
-    """Tip trajectories of the planar cable pendulum at 2, 4, 8 elements, dt = 1e-4 (h ω_max
+    """(model, sol) of the planar cable pendulum at 2, 4, 8 elements, dt = 1e-4 (h ω_max
     = 0.97 at 8 elements, ω_max = 9.7e3 rad/s), saved every 5e-3 s."""
-    return {n: _tip_history("planar_cable", n, 1e-4, CONV_T1, 50) for n in (2, 4, 8)}
+    return {n: _cable_run("planar_cable", n, CONV_DT, CONV_T1, CONV_EVERY) for n in (2, 4, 8)}
 
 
 def test_mesh_convergence_planar_cable(planar_cable_convergence):
     """The tip position's distance to the 8-element solution (max over the saved times of
     0.1 s) falls with the mesh: measured 4.7e-4 m with 2 elements, 5.6e-5 m with 4 (ratio
     0.12, about h³); bound: at least the O(h²) factor 1/4."""
-    tips = {n: tip for n, (_, tip) in planar_cable_convergence.items()}
+    tips = {n: _tip("planar_cable", *run)[1] for n, run in planar_cable_convergence.items()}
     e2 = np.max(np.linalg.norm(tips[2] - tips[8], axis=1))
     e4 = np.max(np.linalg.norm(tips[4] - tips[8], axis=1))
     assert e4 < 0.25 * e2, (e2, e4)
@@ -946,8 +1020,8 @@ def test_float32_pendulum(planar_cable_convergence):
     99 (from t = 9.9e-3 s) the default solver's outer loop stalls, its increments stuck above
     the float32 tolerance floor (10 ulps) because q̈ carries ~1e-4 relative round-off from the
     stiff elastic forces (rtol = atol = 1e-4 runs through)."""
-    ts64, tip64 = planar_cable_convergence[4]
-    ts, tip = _tip_history("planar_cable", 4, 1e-4, 5e-3, 50, dtype=jnp.float32)
+    ts64, tip64 = _tip("planar_cable", *planar_cable_convergence[4])
+    ts, tip = _tip_history("planar_cable", 4, CONV_DT, 5e-3, CONV_EVERY, dtype=jnp.float32)
     assert tip.dtype == np.float32
     np.testing.assert_allclose(ts[-1], ts64[1], rtol=1e-6)
     assert np.all(np.isfinite(tip))

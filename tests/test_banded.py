@@ -1,9 +1,15 @@
 """The banded Cholesky kernel and the range-space eq.-5 solver against dense LAPACK
 (reference: `jnp.linalg.cholesky` / `jnp.linalg.solve`; agreement to round-off, ≤ 1e-12
-relative for these well-conditioned matrices)."""
+relative for these well-conditioned matrices).
+
+The kernels and their references run inside one `jax.jit` per test (as the drivers run
+them): called eagerly, every operation of a kernel would compile on its own."""
 
 from __future__ import annotations
 
+import functools
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,17 +29,21 @@ def random_spd_band(n, b, seed=0):
     return jnp.asarray(A)
 
 
+@functools.partial(jax.jit, static_argnums=1)
+def _factor_and_solves(A, b, r):
+    L = banded.cholesky(banded.to_band(A, b))
+    return (L, banded.to_band(jnp.linalg.cholesky(A), b), banded.solve(L, r),
+            jnp.linalg.solve(A, r), banded.solve(L, r[:, 0]), jnp.linalg.solve(A, r[:, 0]))
+
+
 @pytest.mark.parametrize("n, b", [(1, 0), (5, 0), (6, 1), (17, 3), (40, 7)])
 def test_factor_and_solve_match_dense(n, b):
     A = random_spd_band(n, b)
-    L = banded.cholesky(banded.to_band(A, b))
-    np.testing.assert_allclose(L, banded.to_band(jnp.linalg.cholesky(A), b), rtol=1e-12,
-                               atol=1e-13)  # fmt: skip
     r = jnp.asarray(np.random.default_rng(1).standard_normal((n, 3)))
-    np.testing.assert_allclose(banded.solve(L, r), jnp.linalg.solve(A, r), rtol=1e-11,
-                               atol=1e-12)  # fmt: skip
-    np.testing.assert_allclose(banded.solve(L, r[:, 0]), jnp.linalg.solve(A, r[:, 0]),
-                               rtol=1e-11, atol=1e-12)  # fmt: skip
+    L, L_ref, x, x_ref, x0, x0_ref = _factor_and_solves(A, b, r)
+    np.testing.assert_allclose(L, L_ref, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(x, x_ref, rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(x0, x0_ref, rtol=1e-11, atol=1e-12)
 
 
 def test_mesh_mass_matrix_factor_and_vmap_and_grad():
@@ -41,17 +51,23 @@ def test_mesh_mass_matrix_factor_and_vmap_and_grad():
     the dense one, vmaps over right-hand sides and differentiates like it."""
     mesh = tj.scenes.flexible_pendulum(n_elements=6, element="planar_cable").meshes[0]
     m = mesh.mass_scalar()
-    band = banded.to_band(m, 3)
     np.testing.assert_allclose(m, m.T, atol=0)
-    r = jnp.linspace(-1.0, 1.0, m.shape[0])
-    solve = jax.jit(lambda band, r: banded.solve(banded.cholesky(band), r))
-    np.testing.assert_allclose(solve(band, r), jnp.linalg.solve(m, r), rtol=1e-10)
-    R = jnp.stack([r, r**2, jnp.cos(r)])
-    np.testing.assert_allclose(jax.vmap(solve, in_axes=(None, 0))(band, R),
-                               jnp.linalg.solve(m, R.T).T, rtol=1e-10)  # fmt: skip
-    g = jax.grad(lambda s: jnp.sum(solve(s * band, r) ** 2))(1.0)
-    g_dense = jax.grad(lambda s: jnp.sum(jnp.linalg.solve(s * m, r) ** 2))(1.0)
-    np.testing.assert_allclose(g, g_dense, rtol=1e-10)
+    r = np.linspace(-1.0, 1.0, m.shape[0])
+    R = np.stack([r, r**2, np.cos(r)])
+
+    @jax.jit
+    def banded_and_dense(m, r, R):
+        band = banded.to_band(m, 3)
+        solve = lambda band, r: banded.solve(banded.cholesky(band), r)  # noqa: E731
+        return (
+            (solve(band, r), jnp.linalg.solve(m, r)),
+            (jax.vmap(solve, in_axes=(None, 0))(band, R), jnp.linalg.solve(m, R.T).T),
+            (jax.grad(lambda s: jnp.sum(solve(s * band, r) ** 2))(1.0),
+             jax.grad(lambda s: jnp.sum(jnp.linalg.solve(s * m, r) ** 2))(1.0)),
+        )  # fmt: skip
+
+    for ours, dense in banded_and_dense(m, r, R):  # solve, vmap over right-hand sides, grad
+        np.testing.assert_allclose(ours, dense, rtol=1e-10)
 
 
 def test_range_space_solve_matches_dense_augmented():
@@ -60,13 +76,20 @@ def test_range_space_solve_matches_dense_augmented():
     rng = np.random.default_rng(2)
     Cq = jnp.asarray(rng.standard_normal((m, n)))
     rq, rc = jnp.asarray(rng.standard_normal(n)), jnp.asarray(rng.standard_normal(m))
-    L = banded.cholesky(banded.to_band(A, 2))
-    x, mu = range_space.solve_augmented(lambda B: banded.solve(L, B), Cq, rq, rc)
-    x_ref, mu_ref = tj._linalg.dense.solve_augmented(A, Cq, rq, rc)
+
+    @jax.jit
+    def solves(A, Cq, rq, rc):
+        L = banded.cholesky(banded.to_band(A, 2))
+        mass_solve = lambda B: banded.solve(L, B)  # noqa: E731
+        return (range_space.solve_augmented(mass_solve, Cq, rq, rc),
+                tj._linalg.dense.solve_augmented(A, Cq, rq, rc),
+                range_space.solve_augmented(mass_solve, Cq[:0], rq, rc[:0]),
+                jnp.linalg.solve(A, rq))  # fmt: skip
+
+    (x, mu), (x_ref, mu_ref), (x0, mu0), x0_ref = solves(A, Cq, rq, rc)
     np.testing.assert_allclose(x, x_ref, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(mu, mu_ref, rtol=1e-10, atol=1e-12)
-    x0, mu0 = range_space.solve_augmented(lambda B: banded.solve(L, B), Cq[:0], rq, rc[:0])
-    np.testing.assert_allclose(x0, jnp.linalg.solve(A, rq), rtol=1e-10)
+    np.testing.assert_allclose(x0, x0_ref, rtol=1e-10)
     assert mu0.shape == (0,)
 
 
@@ -111,16 +134,23 @@ def test_triangular_halves_and_band_storage_match_dense():
     """`solve_lower`/`solve_upper` are L⁻¹ and L⁻ᵀ, `matmul_upper` is Lᵀ, `from_band`
     inverts `to_band` — against dense triangular algebra, to round-off."""
     A = random_spd_band(23, 3, seed=4)
-    L = banded.cholesky(banded.to_band(A, 3))
-    Ld = banded.from_band(L)
-    np.testing.assert_allclose(Ld @ Ld.T, A, rtol=0, atol=1e-13 * float(jnp.max(A)))
-    np.testing.assert_array_equal(banded.to_band(Ld, 3), L)
     r = jnp.asarray(np.random.default_rng(5).standard_normal((23, 2)))
-    np.testing.assert_allclose(banded.solve_lower(L, r), jnp.linalg.solve(Ld, r), rtol=1e-12)
-    np.testing.assert_allclose(banded.solve_upper(L, r), jnp.linalg.solve(Ld.T, r), rtol=1e-12)
-    np.testing.assert_allclose(banded.matmul_upper(L, r), Ld.T @ r, rtol=1e-13)
-    np.testing.assert_allclose(banded.solve_upper(L, banded.matmul_upper(L, r[:, 0])), r[:, 0],
-                               rtol=1e-12)  # fmt: skip
+
+    @jax.jit
+    def halves(A, r):
+        L = banded.cholesky(banded.to_band(A, 3))
+        Ld = banded.from_band(L)
+        return L, Ld, banded.to_band(Ld, 3), (
+            (banded.solve_lower(L, r), jnp.linalg.solve(Ld, r), 1e-12),
+            (banded.solve_upper(L, r), jnp.linalg.solve(Ld.T, r), 1e-12),
+            (banded.matmul_upper(L, r), Ld.T @ r, 1e-13),
+            (banded.solve_upper(L, banded.matmul_upper(L, r[:, 0])), r[:, 0], 1e-12))
+
+    L, Ld, L_again, pairs = halves(A, r)
+    np.testing.assert_allclose(Ld @ Ld.T, A, rtol=0, atol=1e-13 * float(jnp.max(A)))
+    np.testing.assert_array_equal(L_again, L)
+    for ours, ref, rtol in pairs:
+        np.testing.assert_allclose(ours, ref, rtol=float(rtol))
 
 
 def test_reverse_mode_constraint_jacobian_equals_forward_mode():
@@ -153,6 +183,9 @@ def test_auto_is_sparse_and_explicit_choices_are_kept():
     assert tj.TLISMNI(linear_solver=tj.RangeSpace()).linear_solver_for(small) == tj.RangeSpace()
 
 
+# Slow: two programs for an option's equivalence; the default (factor once) runs in every
+# sparse-path test, and test_factor_is_the_inverse_up_to_dense_max... checks the factor's form.
+@pytest.mark.slow
 def test_factor_once_gives_the_numbers_of_refactoring():
     """`reuse_factorization` (the default) factors the mesh mass matrix at init and carries
     the factor in the state; refactoring in every solve gives the same trajectory (the same
@@ -169,15 +202,23 @@ def test_factor_once_gives_the_numbers_of_refactoring():
 
 @pytest.mark.parametrize("n, b", [(8, 3), (64, 3), (65, 3)])
 def test_factor_is_the_inverse_up_to_dense_max_and_the_band_factor_above(n, b):
-    """`banded.factor` + `solve_factored`: the dense inverse for ≤ DENSE_MAX rows, the band
-    factor above; both solve as LAPACK's dense solve, to round-off (the test matrices'
-    condition number is ~3)."""
+    """`banded.factor` + `solve_factored`: the dense inverse for ≤ DENSE_MAX rows, the
+    chunked factor above; both solve as LAPACK's dense solve, to round-off (the test
+    matrices' condition number is ~3)."""
     A = random_spd_band(n, b, seed=n)
-    F = banded.factor(banded.to_band(A, b))
-    assert F.shape == ((n, n) if n <= banded.DENSE_MAX else (n, b + 1))
     r = jnp.asarray(np.random.default_rng(2).standard_normal((n, 3)))
-    np.testing.assert_allclose(banded.solve_factored(F, r), jnp.linalg.solve(A, r), rtol=1e-12,
-                               atol=1e-13)  # fmt: skip
+
+    @jax.jit
+    def factored_and_dense(A, r):
+        F = banded.factor(banded.to_band(A, b))
+        return F, banded.solve_factored(F, r), jnp.linalg.solve(A, r)
+
+    F, x, x_ref = factored_and_dense(A, r)
+    if n <= banded.DENSE_MAX:
+        assert F.shape == (n, n)
+    else:
+        assert isinstance(F, banded.BlockFactor) and F.n == n
+    np.testing.assert_allclose(x, x_ref, rtol=1e-12, atol=1e-13)
 
 
 def test_dense_inverse_of_an_ancf_mass_matrix_solves_as_back_substitution():
@@ -187,8 +228,13 @@ def test_dense_inverse_of_an_ancf_mass_matrix_solves_as_back_substitution():
     1e-14 — the inverse loses nothing measurable."""
     m = tj.scenes.flexible_pendulum(n_elements=8, element="planar_cable").meshes[0]
     r = jnp.asarray(np.random.default_rng(3).standard_normal((m.n_scalar, 3)))
-    x_inv = banded.solve_factored(banded.factor(m.mass_band()), r)
-    x_band = banded.solve(banded.cholesky(m.mass_band()), r)
+
+    @eqx.filter_jit
+    def inverse_and_band(m, r):
+        return (banded.solve_factored(banded.factor(m.mass_band()), r),
+                banded.solve(banded.cholesky(m.mass_band()), r))  # fmt: skip
+
+    x_inv, x_band = inverse_and_band(m, r)
     np.testing.assert_allclose(x_inv, x_band, rtol=0, atol=1e-14 * float(jnp.max(jnp.abs(x_band))))
 
 
@@ -228,6 +274,10 @@ def test_no_n_by_n_array_in_a_sparse_step_of_a_256_element_beam():
     assert (n, n) in big_shapes(tj.Dense())
 
 
+# Slow: two gradient programs. The sparse path, the default, is held to finite differences in
+# CI by tests/test_gradients.py; the dense path's forward run by
+# test_sparse_path_shifts_euler_parameter_blocks above.
+@pytest.mark.slow
 def test_gradient_through_the_sparse_path_equals_the_dense_one():
     """Reverse mode through sparse-path steps (implicit differentiation of the loops, then the
     banded scans and the factor computed at init) gives the dense path's gradient with

@@ -7,6 +7,12 @@ every 1 ms; about a third of the first bending period 2π/28 rad/s ≈ 0.22 s). 
 also runs the explicit Adams baseline (`tj.Adams()` under a `diffrax.PIDController`, rtol =
 atol = 3e-7): on the rigid pendulum with the partition chosen afresh every step, on the
 8-element beam.
+
+CI runs the command end to end with its rigid example only (`paper_rigid`: three programs of
+the 7-coordinate pendulum); the full run, whose flexible example compiles four programs of
+the 6- and 8-element beams, is the slow variant (`paper`). The flexible example's physics
+runs in CI on the 4-element beam of tests/test_ancf.py (energy, constraints, the joint's area
+ratio, the mid-point deflection and the tip in early free fall).
 """
 
 import contextlib
@@ -23,6 +29,7 @@ jax.config.update("jax_enable_x64", True)
 
 import tlismni_jax as tj  # noqa: E402
 from tlismni_jax import cli  # noqa: E402
+from tlismni_jax import paper as paper_examples  # noqa: E402
 from tlismni_jax._records import jsonable  # noqa: E402
 from tlismni_jax.paper import ADAMS_TOL, FLEX_DT_MAX, PaperConfig, flexible, rigid  # noqa: E402
 from tlismni_jax.paper.report import print_summary  # noqa: E402
@@ -36,19 +43,37 @@ FLEX_FIGURES = ["fig4_area_ratio.png", "fig5_area_ratio_methods.png", "fig6_midp
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.fixture(scope="module")
-def paper(tmp_path_factory):
-    out = tmp_path_factory.mktemp("paper")
+def _run_paper(out, examples=None):
+    """`tlismni paper` into `out`, with only the named examples when `examples` is given:
+    (out, results.json, stdout)."""
     buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
+    with contextlib.redirect_stdout(buf), pytest.MonkeyPatch.context() as mp:
+        if examples is not None:
+            every = paper_examples._examples
+            mp.setattr(paper_examples, "_examples",
+                       lambda: [(name, fn) for name, fn in every() if name in examples])
         code = cli.main(["paper", "--out", str(out), "--t1", str(T1), "--dt", str(DT),
                          "--flex-t1", str(FLEX_T1), "--flex-dt", str(FLEX_DT)])  # fmt: skip
     assert code == 0
     return out, json.loads((out / "results.json").read_text(encoding="utf-8")), buf.getvalue()
 
 
-def test_paper_writes_figures_and_results(paper):
-    out, results, _ = paper
+@pytest.fixture(scope="module")
+def paper_rigid(tmp_path_factory):
+    out, results, text = _run_paper(tmp_path_factory.mktemp("paper_rigid"), ["rigid_pendulum"])
+    assert list(results["examples"]) == ["rigid_pendulum"]
+    return out, results, text
+
+
+@pytest.fixture(scope="module")
+def paper(tmp_path_factory):
+    out, results, text = _run_paper(tmp_path_factory.mktemp("paper"))
+    assert list(results["examples"]) == ["rigid_pendulum", "flexible_pendulum"]
+    return out, results, text
+
+
+def test_paper_writes_figures_and_results(paper_rigid):
+    out, results, _ = paper_rigid
     for name in ("fig2_cg_vertical.png", "fig3_energy_balance.png"):
         data = (out / name).read_bytes()
         assert data[:8] == PNG_MAGIC and len(data) > 10_000, name
@@ -61,8 +86,9 @@ def test_paper_writes_figures_and_results(paper):
 
 
 @pytest.mark.parametrize("method", ["newmark", "hht_alpha_-0.1"])
-def test_paper_accuracy(paper, method):
-    m = paper[1]["examples"]["rigid_pendulum"]["methods"][method]
+def test_paper_accuracy(paper_rigid, method):
+    sec = paper_rigid[1]["examples"]["rigid_pendulum"]
+    m = sec["methods"][method]
     assert "error" not in m
     assert m["n_steps"] == round(T1 / DT)
     # Period: both integrators are second order and lengthen the period. For the trapezoidal
@@ -76,9 +102,7 @@ def test_paper_accuracy(paper, method):
     # slow O(h²)-small dissipation for HHT (1.3e-4).
     assert m["energy_error_rel_mgL2"] < 5e-4
     assert m["energy_error_max_J"] == pytest.approx(
-        m["energy_error_rel_mgL2"] * paper[1]["examples"]["rigid_pendulum"]["parameters"][
-            "m_g_L_over_2_J"]
-    )
+        m["energy_error_rel_mgL2"] * sec["parameters"]["m_g_L_over_2_J"])
     # Constraints hold to the inner tolerance (1e-12) and round-off at all three levels.
     res = m["constraint_residual_max"]
     assert res["position"] < 1e-11 and res["velocity"] < 1e-11 and res["acceleration"] < 1e-11
@@ -93,10 +117,10 @@ def test_paper_accuracy(paper, method):
     assert m["cg_z_max_deviation_from_reference_m"] < 3e-4
 
 
-def test_paper_adams_rigid(paper):
+def test_paper_adams_rigid(paper_rigid):
     """The explicit Adams baseline on the 3-D pendulum (Fig. 2's triangles): adaptive,
     rtol = atol = 3e-7, the partition chosen afresh every step."""
-    sec = paper[1]["examples"]["rigid_pendulum"]
+    sec = paper_rigid[1]["examples"]["rigid_pendulum"]
     m, newmark = sec["methods"]["adams"], sec["methods"]["newmark"]
     assert "error" not in m
     # CG height against the plane 1-DOF ODE (scipy at 1e-12): measured 3.6e-6 m over 1.4 s
@@ -125,13 +149,14 @@ def test_paper_adams_rigid(paper):
     assert m["compile_time_s"] >= 0 and m["run_time_s"] > 0
 
 
-def test_paper_prints_summary(paper):
-    text = paper[2]
+def test_paper_prints_summary(paper_rigid):
+    text = paper_rigid[2]
     assert "rigid_pendulum" in text and "Newmark" in text and "HHT" in text
     assert "T err" in text and "results.json" in text
     assert "explicit Adams PECE, tol 3e-07" in text and "evals" in text and "z err" in text
 
 
+@pytest.mark.slow
 def test_paper_flexible_writes_figures_and_results(paper):
     out, results, _ = paper
     for name in FLEX_FIGURES:
@@ -171,6 +196,7 @@ def test_paper_flexible_writes_figures_and_results(paper):
                                                   "fig7_midpoint_deflection.png"]  # fmt: skip
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("run", FLEX_RUNS)
 def test_paper_flexible_physics(paper, run):
     sec = paper[1]["examples"]["flexible_pendulum"]
@@ -222,6 +248,7 @@ def test_paper_flexible_physics(paper, run):
     assert m["compile_time_s"] >= 0 and m["run_time_s"] > 0
 
 
+@pytest.mark.slow
 def test_paper_flexible_meshes_and_methods_agree(paper):
     runs = paper[1]["examples"]["flexible_pendulum"]["runs"]
     nm, hht, nm6 = runs["beam8_newmark"], runs["beam8_hht_alpha_-0.1"], runs["beam6_newmark"]
@@ -239,6 +266,7 @@ def test_paper_flexible_meshes_and_methods_agree(paper):
     assert hht["energy_error_max_J"] > nm["energy_error_max_J"]
 
 
+@pytest.mark.slow
 def test_paper_flexible_adams(paper):
     """The explicit Adams baseline on the 8-element beam (Figs. 5 and 7's triangles)."""
     sec = paper[1]["examples"]["flexible_pendulum"]
@@ -272,6 +300,7 @@ def test_paper_flexible_adams(paper):
     assert m["compile_time_s"] >= 0 and m["run_time_s"] > 0
 
 
+@pytest.mark.slow
 def test_paper_flexible_prints_summary(paper):
     text = paper[2]
     assert "== flexible_pendulum" in text and "hω_max" in text and "|δ|max mm" in text
@@ -281,12 +310,12 @@ def test_paper_flexible_prints_summary(paper):
     assert "beam8_adams − beam8_newmark: tip" in text
 
 
-def test_paper_flexible_warns_and_records_failures(paper, tmp_path, capsys, monkeypatch):
-    # After the `paper` fixture the scenes' compilations are cached in this process. A
-    # pretended ω_max = 2e4 rad/s puts h·ω_max at 2 (h = 1e-4 s): estimated outer-loop rates
-    # (1+α)β(hω)² of 1.0 (Newmark) and 0.9·0.3025·4 = 1.089 (HHT α = −0.1), above the warning
-    # threshold; every simulation then fails and each run records its error, like the rigid
-    # example, and no figure is drawn.
+def test_paper_flexible_warns_and_records_failures(tmp_path, capsys, monkeypatch):
+    # The simulations and the frequency analysis are stubbed out: this runs the example's
+    # bookkeeping only (and builds its two models). A pretended ω_max = 2e4 rad/s puts h·ω_max
+    # at 2 (h = 1e-4 s): estimated outer-loop rates (1+α)β(hω)² of 1.0 (Newmark) and
+    # 0.9·0.3025·4 = 1.089 (HHT α = −0.1), above the warning threshold; every simulation then
+    # fails and each run records its error, like the rigid example, and no figure is drawn.
     def failing(*a, **k):
         raise tj.SimulationError(tj.RESULTS.outer_max_iterations, 7, 7e-4)
 

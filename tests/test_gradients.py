@@ -6,8 +6,10 @@ truncation error O(ε²) and solver noise O(δ/ε) with δ ≈ 1e-13 relative: a
 ≲ 1e-8, well inside the issue's bound of 1e-6 relative. Forward (jacfwd) and reverse (grad)
 mode evaluate the same linear map, so they agree to round-off (bound 1e-10).
 
-One compiled loss per scene carries every parameter under test in one vector, so the suite
-compiles each of value and grad once. Forward mode (jacfwd) is the slow variant: its program
+One compiled loss per scene carries every parameter under test in one vector, and one program
+gives its value and gradient (`value_and_grad`): the finite differences evaluate its value, so
+each scene compiles once (a separate forward program would cost another compilation for runs
+that take a fraction of a second). Forward mode (jacfwd) is the slow variant: its program
 costs as much to compile as the gradient's (~55 s on the 2-core test machine), and reverse
 mode is the transpose of the same custom JVP rules, which the finite differences check.
 """
@@ -75,7 +77,8 @@ def rigid_loss(p, solver=TIGHT, checkpoints=None):
 
 @pytest.fixture(scope="module")
 def rigid():
-    return jax.jit(rigid_loss), jax.jit(jax.grad(rigid_loss))
+    value_and_grad = jax.jit(jax.value_and_grad(rigid_loss))
+    return (lambda p: value_and_grad(p)[0]), (lambda p: value_and_grad(p)[1])
 
 
 def test_rigid_pendulum_gradients_match_finite_differences(rigid):
@@ -122,8 +125,9 @@ def flexible_loss(model, t1=0.05, dt=2.5e-4, solver=TIGHT):
 def check_leaves(loss, model, leaves):
     """`eqx.filter_grad` of a function of the Model itself against central differences of
     the named mesh leaves (perturbed with `eqx.tree_at`)."""
-    g = eqx.filter_jit(eqx.filter_grad(loss))(model)
-    f = eqx.filter_jit(loss)
+    value_and_grad = eqx.filter_jit(eqx.filter_value_and_grad(loss))
+    g = value_and_grad(model)[1]
+    f = lambda m: value_and_grad(m)[0]  # noqa: E731
     for name in leaves:
         get = lambda m, name=name: getattr(m.meshes[0], name)  # noqa: E731
         x = get(model)

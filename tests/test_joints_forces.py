@@ -1288,6 +1288,9 @@ def test_rotational_spring_3d_past_pi(wrap_model):
     assert V == pytest.approx(0.5 * WRAP_ANGLE**2, rel=1e-12)
 
 
+# The slow variant of test_angle_drive_3d_past_pi, which holds the drive's wrap-free residual
+# at 3.5 rad without a run (this one compiles and runs a model of its own for 400 steps).
+@pytest.mark.slow
 def test_angle_drive_3d_turns_a_crank_many_times():
     """The angle drive is written as sin(θ − f(t)) = 0, so a crank can be driven through any
     number of turns: θ = 2.5 t to t = 4 s is 1.6 turns; the bar's Euler parameters then equal

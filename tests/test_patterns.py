@@ -62,11 +62,18 @@ def test_patterns_contain_numerical_nonzeros(name):
 def test_mesh_mass_pattern_is_banded_and_linear_in_elements():
     """M = m ⊗ I: each of the d directions couples the 2·slots nodal unknowns of an element,
     shared nodes overlapping — (n_el·(2s)² − (n_el − 1)·s²)·d entries."""
+    def free_cable(n_el, cholesky=False):
+        # M's pattern is the mesh's: unconstrained and unprojected (nothing to compile)
+        b = tj.ModelBuilder(dim=3)
+        b.add_beam("cable", element="cable", n_elements=n_el, length=0.4, width=0.02,
+                   height=0.02, density=7800.0, young=2e7, cholesky=cholesky)  # fmt: skip
+        return b.build(project=False)
+
     for n_el in (2, 9):
-        model = tj.scenes.flexible_pendulum(n_elements=n_el, element="cable")
         s, d = 2, 3
-        assert patterns.mass_pattern(model).nnz == (n_el * (2 * s) ** 2 - (n_el - 1) * s**2) * d
-    chol = tj.scenes.flexible_pendulum(n_elements=2, element="cable", cholesky=True)
+        assert patterns.mass_pattern(free_cable(n_el)).nnz == \
+            (n_el * (2 * s) ** 2 - (n_el - 1) * s**2) * d  # fmt: skip
+    chol = free_cable(2, cholesky=True)
     assert patterns.mass_pattern(chol).nnz == chol.n_coordinates
 
 

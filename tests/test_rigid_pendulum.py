@@ -75,7 +75,8 @@ def test_partition_switches_with_the_euler_parameters(long_run):
     assert 18 <= n_switch <= 22
 
 
-@pytest.mark.parametrize("alpha", [-0.1, -0.3])
+# α = −0.1 (the paper's) in CI; α = −0.3, another program of the same test, is the slow variant.
+@pytest.mark.parametrize("alpha", [-0.1, pytest.param(-0.3, marks=pytest.mark.slow)])
 def test_hht_dissipates_monotonically(model, alpha):
     """HHT-α with α < 0: the period-averaged total energy decreases strictly from period to
     period (averaging removes the O(h²) oscillation within a period), and more strongly for

@@ -120,22 +120,26 @@ def test_closed_form_rigid_mass_blocks():
 
     M, X = shifted_and_solved(model, q, B)
     np.testing.assert_allclose(M @ X, B, rtol=0, atol=1e-14 * np.linalg.cond(M))
+
+    @eqx.filter_jit  # one program (eagerly, each operation would compile on its own)
+    def shift_parts(model, q):
+        return (model.bodies.mass_blocks(q), model.bodies.mass_traces(q),
+                kin.constraint_jacobian(model, q, 0.0), model.bodies.normalization_gradients(q))
+
     # the shift's closed forms: tr M_b from the autodiff mass block, ∇c_b the row of C_q
-    blocks = model.bodies.mass_blocks(q)
-    np.testing.assert_allclose(model.bodies.mass_traces(q), np.trace(blocks[0])[None],
-                               rtol=1e-14)  # fmt: skip
-    Cq = kin.constraint_jacobian(model, q, 0.0)
-    np.testing.assert_array_equal(model.bodies.normalization_gradients(q)[0], Cq[0])
+    blocks, traces, Cq, gradients = shift_parts(model, q)
+    np.testing.assert_allclose(traces, np.trace(blocks[0])[None], rtol=1e-14)
+    np.testing.assert_array_equal(gradients[0], Cq[0])
 
     b = tj.ModelBuilder(dim=2)
     link = b.add_box("link", size=(0.3, 0.02), density=2700.0, position=(0.15, 0.0))
     b.add_revolute(b.ground, link, point=(0.0, 0.0))
     planar = b.build()
     B = jnp.asarray(np.random.default_rng(3).standard_normal((3, 2)))
-    M, X = eqx.filter_jit(lambda m, B: (m.mass_matrix(m.q0), m.mass_solve(m.q0, B)))(planar, B)
+    M, X, traces = eqx.filter_jit(lambda m, B: (m.mass_matrix(m.q0), m.mass_solve(m.q0, B),
+                                                 m.bodies.mass_traces(m.q0)))(planar, B)
     np.testing.assert_allclose(M @ X, B, atol=1e-14)
-    np.testing.assert_allclose(planar.bodies.mass_traces(planar.q0), np.trace(M)[None],
-                               rtol=1e-14)  # fmt: skip
+    np.testing.assert_allclose(traces, np.trace(M)[None], rtol=1e-14)
 
 
 @pytest.mark.parametrize("element", [

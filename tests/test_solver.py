@@ -35,21 +35,27 @@ def test_converged_step_satisfies_eq8(model, stepped):
     solver, s0, step = stepped
     s1, stats = step(s0)
     assert stats.result == tj.RESULTS.successful
-    h, t = 1e-2, float(s1.t)
-    M = model.mass_matrix(s1.q)
-    Cq = kin.constraint_jacobian(model, s1.q, t)
-    Q = model.generalized_forces(t, s1.q, s1.qd)
-    eq1 = M @ s1.qdd + Cq.T @ s1.lam - Q
-    assert float(jnp.max(jnp.abs(eq1))) < 1e-9  # outer tolerance 1e-12 × |Q| ~ 12 N
-    assert float(jnp.max(jnp.abs(model.constraints(s1.q, t)))) < 1e-12
-    assert float(jnp.max(jnp.abs(kin.velocity_residual(model, s1.q, s1.qd, t)))) < 1e-12
-    acc = kin.acceleration_residual(model, s1.q, s1.qd, s1.qdd, t)
-    assert float(jnp.max(jnp.abs(acc))) < 1e-11
-    i = s1.ind
-    qd_i = s0.qd[i] + h * 0.5 * (s0.qdd[i] + s1.qdd[i])
-    q_i = s0.q[i] + h * s0.qd[i] + h**2 / 4 * (s0.qdd[i] + s1.qdd[i])
-    np.testing.assert_allclose(s1.qd[i], qd_i, atol=1e-12)
-    np.testing.assert_allclose(s1.q[i], q_i, atol=1e-14)
+    h = 1e-2
+
+    @eqx.filter_jit  # one program for the residuals (eagerly, each operation compiles)
+    def residuals(model, s):
+        t = s.t
+        M = model.mass_matrix(s.q)
+        Cq = kin.constraint_jacobian(model, s.q, t)
+        Q = model.generalized_forces(t, s.q, s.qd)
+        return (M @ s.qdd + Cq.T @ s.lam - Q, model.constraints(s.q, t),
+                kin.velocity_residual(model, s.q, s.qd, t),
+                kin.acceleration_residual(model, s.q, s.qd, s.qdd, t))  # fmt: skip
+
+    eq1, pos, vel, acc = (np.max(np.abs(np.asarray(r))) for r in residuals(model, s1))
+    assert eq1 < 1e-9  # outer tolerance 1e-12 × |Q| ~ 12 N
+    assert pos < 1e-12 and vel < 1e-12 and acc < 1e-11
+    a, b = (jax.tree.map(np.asarray, s) for s in (s0, s1))  # NumPy: no eager compilations
+    i = b.ind
+    qd_i = a.qd[i] + h * 0.5 * (a.qdd[i] + b.qdd[i])
+    q_i = a.q[i] + h * a.qd[i] + h**2 / 4 * (a.qdd[i] + b.qdd[i])
+    np.testing.assert_allclose(b.qd[i], qd_i, atol=1e-12)
+    np.testing.assert_allclose(b.q[i], q_i, atol=1e-14)
 
 
 def test_step_is_pure(stepped):
