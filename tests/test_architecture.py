@@ -178,24 +178,28 @@ def test_every_public_name_resolves():
 
 @pytest.mark.parametrize("setting", ["default", "off", "own"])
 def test_the_persistent_compilation_cache(setting, tmp_path):
-    """On by default in the user's cache directory; `TLISMNI_JAX_CACHE=0` turns it off; a
-    `JAX_COMPILATION_CACHE_DIR` of the user's own is kept."""
+    """On by default in the user's cache directory, for programs of any compile time (JAX's
+    default keeps only those over 1 s); `TLISMNI_JAX_CACHE=0` turns it off; a
+    `JAX_COMPILATION_CACHE_DIR` of the user's own is kept, with JAX's defaults."""
     import os
     import subprocess
     import sys
 
     env = {k: v for k, v in os.environ.items()
-           if k not in ("JAX_COMPILATION_CACHE_DIR", "TLISMNI_JAX_CACHE")}  # fmt: skip
+           if k not in ("JAX_COMPILATION_CACHE_DIR", "TLISMNI_JAX_CACHE",
+                        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")}  # fmt: skip
     env["XDG_CACHE_HOME"] = str(tmp_path)
-    expected = str(tmp_path / "tlismni_jax" / "xla")
+    expected = (str(tmp_path / "tlismni_jax" / "xla"), "0.0")
     if setting == "off":
-        env["TLISMNI_JAX_CACHE"], expected = "0", "None"
+        env["TLISMNI_JAX_CACHE"], expected = "0", ("None", "1.0")
     elif setting == "own":
-        env["JAX_COMPILATION_CACHE_DIR"] = expected = str(tmp_path / "mine")
-    code = "import tlismni_jax, jax; print(jax.config.jax_compilation_cache_dir)"
+        env["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path / "mine")
+        expected = (env["JAX_COMPILATION_CACHE_DIR"], "1.0")
+    code = ("import tlismni_jax, jax; print(jax.config.jax_compilation_cache_dir); "
+            "print(jax.config.jax_persistent_cache_min_compile_time_secs)")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], env=env, check=True,
-                         capture_output=True, text=True).stdout.strip()  # fmt: skip
-    assert out == expected
+                         capture_output=True, text=True).stdout.split()  # fmt: skip
+    assert tuple(out) == expected
 
 
 @pytest.mark.parametrize("setting", ["default", "off", "started", "own"])

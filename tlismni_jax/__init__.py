@@ -46,11 +46,16 @@ def _configure_jax():
             base = env.get("XDG_CACHE_HOME") or _os.path.join(_os.path.expanduser("~"), ".cache")
             cache = _os.path.join(base, "tlismni_jax", "xla")
         settings["jax_compilation_cache_dir"] = cache
+        # Every program, not only those that took over 1 s to compile (JAX's default): a
+        # model's build and first simulate also compile ~20 small programs, which load from
+        # disk in a fraction of the time they take to compile.
+        if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in env:
+            settings["jax_persistent_cache_min_compile_time_secs"] = 0.0
     for name, value in settings.items():
         if jax is not None:
             jax.config.update(name, value)
         else:
-            env[name.upper()] = "1" if value is True else value
+            env[name.upper()] = "1" if value is True else str(value)
 
 
 #: XLA:CPU emits fusions with its older elemental emitter instead of the MLIR fusion
