@@ -29,7 +29,7 @@ assembled where the solve needs it:
 - sparse path: block diagonal in the blocks of `Model.mass_solve` — each mesh's element
   tangent stiffness and damping matrices by autodiff of the energy densities at the
   quadrature points (`ANCFMesh._element_hessians`), scattered into the mesh's band
-  (`ANCFMesh.newton_band`) and factored by the banded Cholesky kernel
+  (`ANCFMesh.newton_band`) and factored in chunks (`banded.factor`)
   (a mesh of at most `DENSE_BLOCK_MAX` coordinates by LAPACK's dense Cholesky instead; see
   there); the rigid bodies' blocks keep M_b. Couplings between blocks (joints' curvature,
   springs between bodies) enter only through K̃ρ: a quasi-Newton iteration whose
@@ -41,6 +41,8 @@ The 3-D bodies' Euler-parameter blocks are shifted by their normalization rows a
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import equinox as eqx
 import jax
@@ -69,11 +71,12 @@ class NewtonMatrix(eqx.Module):
 
     Dense path: `lu`, `piv` of the n × n matrix. Sparse path: `bodies` (the shifted body
     blocks, or None) and `bands` (per mesh, the Cholesky factor of M + K̃ in its physical
-    nodal coordinates: in band storage, or dense and lower for a mesh of at most
+    nodal coordinates: chunked, `banded.factor`, or dense and lower for a mesh of at most
     `DENSE_BLOCK_MAX` coordinates); `stiffness` (per mesh, its dense K̃ block where
     `_block_applied`, else None). `operator`: modified Newton's whole correction r ↦ Δ_i as
     an (n − m) × (n − m) matrix where `with_operator` formed it (the matrix then holds it
-    alone), else None.
+    alone), else None. `constrained`: where `with_operator` kept it for a constant C_q,
+    ((M + K̃)⁻¹C_qᵀ, the Schur complement C_q(M + K̃)⁻¹C_qᵀ), else None.
     """
 
     lu: jax.Array | None = None
@@ -82,6 +85,7 @@ class NewtonMatrix(eqx.Module):
     bands: tuple = ()
     stiffness: tuple = ()
     operator: jax.Array | None = None
+    constrained: tuple | None = None
 
 
 def _reaction_force(model, t, lam, internal=None):
@@ -178,7 +182,7 @@ def assemble(model, linear_solver, t, q, qd, lam, Cq, c_k, c_d, consts=None) -> 
             bands.append(jsl.cho_factor(K + mc["dense_mass"], lower=True)[0])
             stiffness.append(K if _block_applied(m) else None)
             continue
-        bands.append(banded.cholesky(m.newton_band(q[idx], qd[idx], c_k, c_d, constants=mc)))
+        bands.append(banded.factor(m.newton_band(q[idx], qd[idx], c_k, c_d, constants=mc)))
         stiffness.append(None)
     return NewtonMatrix(bodies=bodies, bands=tuple(bands), stiffness=tuple(stiffness))
 
@@ -198,7 +202,7 @@ def _solve_matrix(model, nm: NewtonMatrix, B):
         if m.cholesky:  # stored p = (Lᵀ⊗I)e: (M+K̃)_p⁻¹ = (Lᵀ⊗I)(M+K̃)_e⁻¹(L⊗I)
             Lm = m.cholesky_factor()
             Bm = _matmul_lower(Lm, Bm.reshape(m.n_scalar, d * r)).reshape(-1, r)
-        Xm = jsl.cho_solve((L, True), Bm) if _dense_block(m) else banded.solve(L, Bm)
+        Xm = jsl.cho_solve((L, True), Bm) if _dense_block(m) else banded.solve_factored(L, Bm)
         if m.cholesky:
             Xm = banded.matmul_upper(Lm, Xm.reshape(m.n_scalar, d * r)).reshape(-1, r)
         X = X.at[idx].set(Xm)
@@ -284,12 +288,17 @@ def _operator_applies(model) -> bool:
 
 def with_operator(model, nm: NewtonMatrix, q, Cq, dep, ind, consts=None) -> NewtonMatrix:
     """`nm` with `operator` = the matrix of r ↦ `kept_correction` where `_operator_applies`
-    (else `nm` as it is): the correction is then one matrix–vector product. Made once per
+    (else `nm`, with `constrained` for a constant C_q on the sparse path): the correction is
+    then one matrix–vector product. Made once per
     kept matrix as matrix operations: M B for B = ρ(I) (n × (n − m); from `consts` when
     given, C_q being constant), the solves with n − m + m right-hand sides, the m × m Schur
     complement."""
     if not _operator_applies(model):
-        return nm
+        if nm.lu is not None or not Cq.shape[0] or not model.constant_constraint_jacobian:
+            return nm
+        # C_q constant: a kept correction then needs one solve, not 1 + m.
+        Y = _solve_matrix(model, nm, Cq.T)
+        return dataclasses.replace(nm, constrained=(Y, Cq @ Y))
     n_ind, m = ind.shape[0], Cq.shape[0]
     if consts is not None and "MB" in consts:
         MB = consts["MB"]
@@ -324,6 +333,10 @@ def kept_correction(model, nm: NewtonMatrix, t, q, qd, lam, Cq, dep, ind, r, c_k
     rhs = _mass_times(model, q, rho)
     if nm.lu is None:
         rhs = rhs - _other_stiffness(model, t, q, qd, lam, c_k, c_d, rho)
+    if nm.constrained is not None:
+        Y, S = nm.constrained
+        x = _solve_matrix(model, nm, rhs[:, None])[:, 0]
+        return (x - Y @ small.solve(S, Cq @ x))[ind]
     x, _ = range_space.solve_augmented(lambda B: _solve_matrix(model, nm, B), Cq, rhs,
                                        jnp.zeros(Cq.shape[0], r.dtype))  # fmt: skip
     return x[ind]

@@ -11,10 +11,19 @@ outside the matrix, k > i, must be zero). The loops are `lax.scan`s over rows ca
 window of the last b rows, so everything here is jit-able, vmap-able and differentiable
 (forward and reverse mode, through the scans). The substitutions' scans are unrolled
 (`UNROLL`): each trip of a loop is a few XLA:CPU thunks.
+
+`factor` / `solve_factored` (the mass matrix's and the Newton matrix's solves) factor a large
+band in chunks of `_chunk(b)` rows instead (`BlockFactor`): the band is block tridiagonal in
+chunks of s ≥ 2b rows, so the factorization is a scan over chunks (one s × s Cholesky per
+trip) and a solve is a batched product with the chunks' inverse diagonal blocks plus a scan
+over chunks that carries only the b unknowns coupling one chunk to the next — n / s
+sequential trips of b × b work, where a scan over rows makes n trips.
 """
 
 from __future__ import annotations
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
@@ -26,19 +35,127 @@ from .._thresholds import BAND_UNROLL_ALL_MAX as UNROLL_ALL_MAX
 
 
 def factor(band):
-    """What `solve_factored` needs to solve with the SPD band matrix `band`: its band
-    Cholesky factor, or for at most `DENSE_MAX` rows its dense inverse."""
+    """What `solve_factored` needs to solve with the SPD band matrix `band`: its chunked
+    factor (`factor_blocked`), or for at most `DENSE_MAX` rows its dense inverse."""
     if band.shape[0] > DENSE_MAX:
-        return cholesky(band)
+        return factor_blocked(band)
     A = to_dense(band)
     return jsl.cho_solve(jsl.cho_factor(A, lower=True), jnp.eye(A.shape[0], dtype=A.dtype))
 
 
 def solve_factored(F, rhs):
     """Solve A x = rhs with F = `factor(A's band)`; rhs (n,) or (n, r)."""
-    if F.shape[0] > DENSE_MAX:
-        return solve(F, rhs)
+    if isinstance(F, BlockFactor):
+        return solve_blocked(F, rhs)
     return F @ rhs
+
+
+# ---- chunked factorization -------------------------------------------------------------------
+
+
+class BlockFactor(eqx.Module):
+    """A band matrix's Cholesky factor L in chunks of s rows (P chunks, the last padded with
+    identity rows): `inv` the inverse diagonal blocks L_jj⁻¹ (P, s, s); `lower` L_jj⁻¹ L_j,j−1
+    restricted to the columns it reads, the last b of chunk j − 1 (P, s, b); `upper` L_jj⁻ᵀ
+    L_j+1,jᵀ restricted to the first b of chunk j + 1 (P, s, b). `n`: the matrix's rows."""
+
+    inv: jax.Array
+    lower: jax.Array
+    upper: jax.Array
+    n: int = eqx.field(static=True)
+
+
+def _chunk(b: int) -> int:
+    """Rows per chunk for half-bandwidth b: at least 2b, so that only the first b rows of a
+    chunk couple to the previous one and only its last b to the next; 16 or more, where a
+    trip's fixed cost stops dominating (measured on the planar cable, b = 3 and 7)."""
+    return max(16, 2 * b)
+
+
+def _chunk_indices(n: int, b: int, s: int):
+    """Static gathers from band storage: for each chunk j, its diagonal block's lower half
+    (offsets `kd` where `md`) and its block left of the diagonal (`ke` where `me`)."""
+    P = -(-n // s)
+    j = np.arange(P)[:, None, None]
+    a = np.arange(s)[None, :, None]
+    c = np.arange(s)[None, None, :]
+    rows = np.broadcast_to(j * s + a, (P, s, s))
+    kd, ke = a - c, a + s - c
+    md = np.broadcast_to((kd >= 0) & (kd <= b), rows.shape)
+    me = np.broadcast_to((ke <= b) & (j >= 1), rows.shape)
+    return P, rows, np.where(md, kd, 0), md, np.where(me, ke, 0), me
+
+
+def chunks(band, s: int):
+    """The chunks' diagonal blocks D (P, s, s) and blocks left of the diagonal E (P, s, s) of
+    the symmetric band matrix, padded to P·s rows with identity rows."""
+    n, w = band.shape
+    P, rows, kd, md, ke, me = _chunk_indices(n, w - 1, s)
+    pad = jnp.zeros((P * s - n, w), band.dtype).at[:, 0].set(1.0)
+    bp = jnp.concatenate([band, pad])
+    lower = jnp.where(md, bp[rows, kd], 0.0)
+    return lower + jnp.swapaxes(jnp.tril(lower, -1), 1, 2), jnp.where(me, bp[rows, ke], 0.0)
+
+
+def factor_blocked(band, s: int | None = None) -> BlockFactor:
+    """The block Cholesky factorization of an SPD band matrix, chunk by chunk:
+    L_j,j−1 = E_j L_j−1,j−1⁻ᵀ, L_jj = chol(D_j − L_j,j−1 L_j,j−1ᵀ). E_j is nonzero only in
+    its first b rows and last b columns, and so is L_j,j−1 (the band has no fill), so a trip
+    reads the last b × b corner of the previous L_jj and updates the first b × b of D_j."""
+    n, w = band.shape
+    b = w - 1
+    s = _chunk(b) if s is None else s
+    if b == 0 or s < 2 * b:
+        raise ValueError(f"factor_blocked needs 1 <= b and s >= 2b; got b = {b}, s = {s}.")
+    D, E = chunks(band, s)
+    corner = E[:, :b, s - b :]
+
+    def trip(tail, x):
+        Dj, Ej = x
+        C = lax.linalg.triangular_solve(tail, Ej, left_side=False, lower=True,
+                                        transpose_a=True)  # Ej tail⁻ᵀ  # fmt: skip
+        L = lax.linalg.cholesky(Dj.at[:b, :b].add(-C @ C.T), symmetrize_input=False)
+        return L[s - b :, s - b :], (L, C)
+
+    _, (L, C) = lax.scan(trip, jnp.eye(b, dtype=band.dtype), (D, corner))
+    eye = jnp.broadcast_to(jnp.eye(s, dtype=band.dtype), L.shape)
+    inv = lax.linalg.triangular_solve(L, eye, left_side=True, lower=True)
+    lower = inv[:, :, :b] @ C
+    C_next = jnp.concatenate([C[1:], jnp.zeros_like(C[:1])])
+    upper = jnp.swapaxes(inv, 1, 2)[:, :, s - b :] @ jnp.swapaxes(C_next, 1, 2)
+    return BlockFactor(inv, lower, upper, n)
+
+
+def solve_blocked(F: BlockFactor, rhs):
+    """Solve A x = rhs with F = `factor_blocked(A's band)`; rhs (n,) or (n, r). Forward:
+    z_j = L_jj⁻¹ r_j for every chunk at once; the last b rows t_j of y_j = z_j − W_j t_j−1
+    by a scan over chunks; then y for every chunk at once. Backward likewise, in reverse,
+    on the first b rows."""
+    P, s, _ = F.inv.shape
+    b = F.lower.shape[-1]
+    vector = rhs.ndim == 1
+    r = rhs[:, None] if vector else rhs
+    k = r.shape[1]
+    r = jnp.concatenate([r, jnp.zeros((P * s - F.n, k), r.dtype)]).reshape(P, s, k)
+    zero = jnp.zeros((b, k), r.dtype)
+
+    def carry(T, z, reverse):
+        def trip(t, x):
+            Tj, zj = x
+            t = zj - Tj @ t
+            return t, t
+
+        _, t = lax.scan(trip, zero, (T, z), reverse=reverse)
+        if reverse:
+            return jnp.concatenate([t[1:], zero[None]])
+        return jnp.concatenate([zero[None], t[:-1]])
+
+    z = F.inv @ r
+    y = z - F.lower @ carry(F.lower[:, s - b :], z[:, s - b :], False)
+    v = jnp.swapaxes(F.inv, 1, 2) @ y
+    x = v - F.upper @ carry(F.upper[:, :b], v[:, :b], True)
+    x = x.reshape(P * s, k)[: F.n]
+    return x[:, 0] if vector else x
 
 
 def _unroll(n):
@@ -63,6 +180,27 @@ def to_dense(band):
     lo, off = np.maximum(i, j), np.abs(i - j)
     inside = off < w
     return jnp.where(inside, band[lo, np.where(inside, off, 0)], 0.0)
+
+
+def chain_band(A, node_size: int):
+    """The lower band (half-bandwidth 2·node_size − 1) of the matrix assembled from the
+    element matrices A (elements, 2·node_size, 2·node_size) of a chain, element e joining
+    nodes e and e + 1: each node's diagonal block and the block left of it as sums of
+    shifted slices, then one gather at static indices (no scatter: XLA:CPU runs a
+    scatter-add one update at a time)."""
+    k = node_size
+    zero = jnp.zeros_like(A[:1, :k, :k])
+    diag = jnp.concatenate([A[:, :k, :k], zero]) + jnp.concatenate([zero, A[:, k:, k:]])
+    left = jnp.concatenate([zero, A[:, k:, :k]])
+    blocks = jnp.concatenate([diag, left], axis=2)  # (nodes, k, 2k)
+    a = np.arange(k)[:, None]
+    o = np.arange(2 * k)[None, :]
+    # row a of a node, offset o: its own block's column a − o, or the left one's 2k + a − o
+    col = np.where(o <= a, a - o, 2 * k + a - o)
+    inside = o <= k + a
+    rows = np.broadcast_to(a, col.shape)
+    band = jnp.where(inside, blocks[:, rows, np.where(inside, col, 0)], 0.0)
+    return band.reshape(-1, 2 * k)
 
 
 def from_band(band):

@@ -755,6 +755,8 @@ class ANCFMesh(eqx.Module):
             A = A + constants["mass"]
         # Element coordinates → mesh coordinates: node-major, slot, direction.
         conn = self.connectivity.array
+        if np.array_equal(conn, np.arange(conn.shape[0])[:, None] + np.arange(2)):
+            return banded.chain_band(A, k * d)  # a chain: no scatter
         gidx = self._element_dofs()
         rows = np.broadcast_to(gidx[:, :, None], (conn.shape[0], size, size))
         offsets = rows - gidx[:, None, :]

@@ -12,6 +12,7 @@ from jax import lax
 from ..._misc import rarely
 from ..._system import kinematics as kin
 from .. import newton as matrix
+from ..steps import inf_norm
 from .base import AbstractOuterLoop, Carry, OuterProblem
 from .newton import check_jacobian, newton_update, run_structured, structured_matrix
 
@@ -46,6 +47,10 @@ class ModifiedNewton(AbstractOuterLoop):
     - `ck_change`: the matrix from the last step is kept while c_K = (1+α)βh² changed by at
       most this fraction (an adaptive step size); default 0.25. A relative change δ of c_K
       contracts the stiff modes by only δ.
+    - `keep_below`: the matrix is kept, however slow the contraction, while the residual
+      is within this factor of the tolerance: there it is at or near its round-off floor
+      (which on a fine stiff mesh lies above the tolerance), where a fresh matrix gains
+      nothing and the stall test ends the step. Default 10.
     - `stall_factor`: see [`AbstractOuterLoop`][]; default 1e4.
     """
 
@@ -53,6 +58,7 @@ class ModifiedNewton(AbstractOuterLoop):
     contraction: float = eqx.field(default=0.05, static=True)
     first_contraction: float = eqx.field(default=0.3, static=True)
     ck_change: float = eqx.field(default=0.25, static=True)
+    keep_below: float = eqx.field(default=10.0, static=True)
     stall_factor: float = eqx.field(default=1e4, static=True)
 
     def __check_init__(self):
@@ -61,6 +67,8 @@ class ModifiedNewton(AbstractOuterLoop):
             if not (0 < getattr(self, name) < 1):
                 raise ValueError(f"ModifiedNewton needs 0 < {name} < 1; "
                                  f"got {getattr(self, name)!r}.")  # fmt: skip
+        if not self.keep_below >= 0:
+            raise ValueError(f"ModifiedNewton needs keep_below >= 0; got {self.keep_below!r}.")
 
     @property
     def _keeps_matrix(self) -> bool:
@@ -92,18 +100,23 @@ class ModifiedNewton(AbstractOuterLoop):
             """The correction with the kept matrix unless the iteration has stopped
             contracting (a stiff system amplifies the matrix's error by βh²ω²_max), then
             refreshed at the current iterate. Its correction solves for Mρ − K̃_oρ, whose
-            contraction is the staleness alone."""
+            contraction is the staleness alone. The contraction is measured on ‖G(a) − a‖∞
+            itself: the relative test value saturates at 1/rtol while the residual is as
+            large as q̈, which the step's first residuals are on a stiff mesh."""
+            nm, res_prev = c.aux
+            r = c.qdd[p.ind] - c.a
+            res = inf_norm(r)
             # (c.k == 2: the step's first correction, from q̈_n, has just been tested)
             theta = jnp.where(c.k == 2, self.first_contraction, self.contraction)
-            slow = (c.k >= 2) & ~(c.err <= theta * c.err_prev)
+            slow = (c.k >= 2) & ~(res <= theta * res_prev) & ~(c.err <= self.keep_below)
             nm = lax.cond(slow, lambda: structured_matrix(p, c, consts, operator=True),
-                          lambda: c.aux)  # fmt: skip
-            r = c.qdd[p.ind] - c.a
+                          lambda: nm)  # fmt: skip
             step = matrix.kept_correction(p.model, nm, p.t1, c.q, c.qd, c.lam, c.Cq, p.dep,
                                           p.ind, r, p.c_k, p.c_d)  # fmt: skip
-            return c.a + step, nm
+            return c.a + step, (nm, res)
 
-        return run_structured(p, advance, self._first_matrix(p, consts))
+        inf = jnp.array(jnp.inf, p.state.q.dtype)
+        return run_structured(p, advance, (self._first_matrix(p, consts), inf))
 
     def _first_matrix(self, p: OuterProblem, consts):
         """The matrix the step starts with: kept from the last step (`State.kept`) unless it
@@ -141,4 +154,4 @@ class ModifiedNewton(AbstractOuterLoop):
         """Structured: the matrix the step ended with and the c_K it was made for."""
         if not (state.kept and self._keeps_matrix):
             return state.kept
-        return c.aux, lax.stop_gradient(solver.integrator.newton_coefficients(h)[0])
+        return c.aux[0], lax.stop_gradient(solver.integrator.newton_coefficients(h)[0])
