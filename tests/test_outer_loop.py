@@ -101,7 +101,7 @@ def test_failure_names_the_loop_its_residual_step_and_time(cable):
     np.testing.assert_array_equal(sol.q[-1], sol.q[0])
     message = r"diverged.*outer loop: last increment .*\(step 0,"
     with pytest.raises(tj.SimulationError, match=message) as e:
-        tj.simulate(cable, tj.TLISMNI(), 0.0, STEPS * dt, dt)
+        tj.simulate(cable, tj.TLISMNI(outer=tj.FixedPoint()), 0.0, STEPS * dt, dt)
     assert e.value.step == 0 and e.value.residual > 1
 
 

@@ -138,7 +138,7 @@ def test_outer_fixed_point_limit_is_reported(h_omega, converges):
     body = b.add_body("m", mass=1.0, inertia=1.0, position=(0.1, 0.0))
     b.add_prismatic(b.ground, body, (0.0, 0.0), (1.0, 0.0))
     b.add_spring_damper(b.ground, body, (-1.0, 0.0), (0.1, 0.0), stiffness=k, rest_length=1.0)
-    sol = tj.simulate(b.build(), tj.TLISMNI(), 0.0, 0.05, h, throw=False)
+    sol = tj.simulate(b.build(), tj.TLISMNI(outer=tj.FixedPoint()), 0.0, 0.05, h, throw=False)
     if converges:
         assert sol.result == tj.RESULTS.successful
     else:

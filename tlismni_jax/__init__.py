@@ -126,6 +126,7 @@ _EXPORTS = {
     "AbstractOuterLoop": "._integrator.outer",
     "Anderson": "._integrator.outer",
     "FixedPoint": "._integrator.outer",
+    "FixedPointOrNewton": "._integrator.outer",
     "ModifiedNewton": "._integrator.outer",
     "Newton": "._integrator.outer",
     "AbstractPartitionPolicy": "._integrator.partition",
@@ -215,6 +216,7 @@ if TYPE_CHECKING:
     from ._integrator.outer import AbstractOuterLoop as AbstractOuterLoop
     from ._integrator.outer import Anderson as Anderson
     from ._integrator.outer import FixedPoint as FixedPoint
+    from ._integrator.outer import FixedPointOrNewton as FixedPointOrNewton
     from ._integrator.outer import ModifiedNewton as ModifiedNewton
     from ._integrator.outer import Newton as Newton
     from ._integrator.partition import AbstractPartitionPolicy as AbstractPartitionPolicy

@@ -28,7 +28,12 @@ from ._integrator.tlismni import TLISMNI, default_solver
 from ._misc import is_concrete
 from ._model.model import Model
 from ._saveat import SaveAt
-from ._simulate import check_model_and_solver, check_real_scalar, run_fixed_step
+from ._simulate import (
+    check_model_and_solver,
+    check_real_scalar,
+    run_fixed_step,
+    with_outer_stats,
+)
 
 CALL = "simulate(model, solver, t0, t1, dt0)"
 
@@ -206,10 +211,24 @@ def simulate(
         return sol if rows is None else _rows(sol, rows)
     ts = _save_times(saveat, t0, t1, constant=False)
     keep = None if saveat.t1 or float(t1) in ts else np.arange(len(ts))  # it saves t1 too
+    solver, choice = _adaptive_outer(model, solver, controller, t0, t1, dt0, q0, qd0)
     sol = run_adaptive(model, solver, t0, t1, rtol=controller.rtol, atol=controller.atol,
                        ts=ts if keep is None else np.append(ts, float(t1)), dt0=dt0,
                        dt_min=controller.dtmin, max_steps=steps_cap, **init)
+    sol = with_outer_stats(sol, choice)
     return sol if keep is None else _rows(sol, keep)
+
+
+def _adaptive_outer(model, solver, controller, t0, t1, dt0, q0, qd0):
+    """The outer strategy of an error-controlled run (`TLISMNI.choose_outer`), judged at the
+    largest step the controller may take where it sets one (`dtmax`), else at the first
+    (`dt0`, default (t1 − t0)/100 as `run_adaptive` takes it): a step grown past the fixed
+    point's limit fails and is rejected, which shrinks it. The initial state is made only
+    when the choice needs an estimate (`init` is compiled once, shared with the run)."""
+    dt = controller.dtmax if controller.dtmax is not None else dt0
+    if dt is None and is_concrete(t0, t1):
+        dt = (float(t1) - float(t0)) / 100
+    return solver.choose_outer(model, dt, lambda: solver.init(model, t0, q0, qd0)[0])
 
 
 def _rows(sol, rows):

@@ -8,6 +8,7 @@ clear error (`throw=True`) or is returned with the partial solution (`throw=Fals
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -19,6 +20,7 @@ from jax import lax
 from ._integrator.initial import check_init_result
 from ._integrator.initial import init_compiled as initial_state
 from ._integrator.newmark import AbstractNewmarkFamily
+from ._integrator.outer.auto import strategy_name
 from ._integrator.tlismni import TLISMNI, State, StepStats, default_solver
 from ._misc import is_concrete
 from ._model.model import Model
@@ -435,13 +437,26 @@ def run_fixed_step(
     model = check_values(model, q0, qd0)
     state0, result = initial_state(model, solver, t0, q0, qd0)
     state0 = check_init_result(result, state0)
+    solver, choice = solver.choose_outer(model, dt, state0)
     if progress and is_concrete(model, state0):
         sol = _integrate_with_progress(model, solver, state0, dt, last_dt, n_steps, saveat)
     else:
         sol = integrate(model, solver, state0, dt, last_dt, n_steps, saveat, checkpoint)
+    sol = with_outer_stats(sol, choice)
     if throw:
         return raise_if_failed(sol, sol.failed_step, sol.t_final, sol.failure_residual)
     return sol
+
+
+def with_outer_stats(sol, choice):
+    """`sol` with the run's outer-loop choice in its stats: `outer_contraction` (the
+    estimate ρ, NaN where none was made) and, for a run outside JAX transformations,
+    `outer_strategy` (the strategy's name, `strategy_name`: a string, which no
+    transformation could return)."""
+    stats = dict(sol.stats, outer_contraction=choice.contraction)
+    if is_concrete(sol.stats):
+        stats["outer_strategy"] = strategy_name(choice.strategy)
+    return dataclasses.replace(sol, stats=stats)
 
 
 def raise_if_failed(sol, step, t, residual=None):

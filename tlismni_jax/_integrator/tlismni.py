@@ -41,7 +41,8 @@ from .._results import RESULTS
 from . import initial, partition
 from .linear_solver import AbstractLinearSolver, Auto
 from .newmark import AbstractNewmarkFamily, Newmark
-from .outer import AbstractOuterLoop, FixedPoint
+from .outer import AbstractOuterLoop, FixedPointOrNewton
+from .outer.auto import OuterChoice
 from .outer.base import converged, outer_loop
 from .state import State as State
 from .state import StepStats as StepStats
@@ -80,10 +81,16 @@ class TLISMNI(eqx.Module):
       block by block, then the m × m Schur complement) or [`Auto`][] (default: the range
       space for every model, alone or in a batch).
     - `outer`: the outer loop on the accelerations (eq. 8 in the independent ones, a;
-      `_integrator/outer/`): [`FixedPoint`][] (default, the paper's), [`Anderson`][]
-      (`depth`), [`Newton`][] (`jacobian="structured"` or `"iteration"`) or
-      [`ModifiedNewton`][] (the matrix kept across iterations and steps). Each holds its
-      own options, `stall_factor` among them.
+      `_integrator/outer/`): [`FixedPointOrNewton`][] (default: the paper's fixed point
+      where its contraction estimate βh²ω²_max (with damping) is at most 0.25 at the
+      run's initial state and step, and on models without meshes or force elements;
+      [`Newton`][] otherwise (with `jacobian="iteration"` where the stiffness is in force
+      elements, which the structured matrix leaves out), and on traced models by the
+      model's structure; the choice is static, made once per run (`choose_outer`), and
+      reported in `Solution.stats`), [`FixedPoint`][] (the paper's), [`Anderson`][] (`depth`),
+      [`Newton`][] (`jacobian="structured"` or `"iteration"`) or [`ModifiedNewton`][]
+      (the matrix kept across iterations and steps). Each holds its own options,
+      `stall_factor` among them.
     - `reuse_factorization`: on the sparse path, factor the (constant) mesh mass matrices
       once at `init` and reuse the factors in every solve (`State.factors`); False
       refactors in every solve (slower, the same numbers; for measuring the saving).
@@ -102,7 +109,7 @@ class TLISMNI(eqx.Module):
     repartition: partition.AbstractPartitionPolicy = partition.EveryStep()
     rank_tol: float = eqx.field(default=1e-9, static=True)
     linear_solver: AbstractLinearSolver = Auto()
-    outer: AbstractOuterLoop = FixedPoint()
+    outer: AbstractOuterLoop = FixedPointOrNewton()
     reuse_factorization: bool = eqx.field(default=True, static=True)
 
     def __check_init__(self):
@@ -116,8 +123,9 @@ class TLISMNI(eqx.Module):
             raise ValueError("TLISMNI(repartition=...) must be a partition policy: EveryStep(), "
                              f"OnIllConditioning(ratio) or Fixed(); got {self.repartition!r}.")
         if not isinstance(self.outer, AbstractOuterLoop):
-            raise ValueError("TLISMNI(outer=...) must be an outer-loop strategy: FixedPoint(), "
-                             "Anderson(depth), Newton(jacobian) or ModifiedNewton(); "
+            raise ValueError("TLISMNI(outer=...) must be an outer-loop strategy: "
+                             "FixedPointOrNewton(), FixedPoint(), Anderson(depth), "
+                             "Newton(jacobian) or ModifiedNewton(); "
                              f"got {self.outer!r}.")  # fmt: skip
         if not isinstance(self.linear_solver, AbstractLinearSolver):
             raise ValueError("TLISMNI(linear_solver=...) must be Auto(), Dense() or RangeSpace(); "
@@ -135,11 +143,25 @@ class TLISMNI(eqx.Module):
             return self
         return dataclasses.replace(self, linear_solver=self.linear_solver_for(model))
 
+    def choose_outer(self, model, dt, state) -> tuple[TLISMNI, OuterChoice]:
+        """This solver with its outer strategy chosen for a run of `model` at step `dt` from
+        `state` (a `State`, or a function that makes one, called only if the choice needs
+        it), and the choice ([`FixedPointOrNewton`][]'s rule; any other strategy is kept
+        as it is). The drivers call it once per run, before compiling."""
+        if not isinstance(self.outer, FixedPointOrNewton):
+            return self, OuterChoice(self.outer, float("nan"), "explicit")
+        choice = self.outer.choose(self, model, state, dt)
+        return _with_outer(self, choice.strategy), choice
+
     # ---- one step -----------------------------------------------------------------------------
     def step(self, model, state: State, dt) -> tuple[State, StepStats]:
         """Advance `state` by `dt`. Pure: the same inputs give the same outputs, and a
         converged result satisfies eq. 8 to the tolerances. Differentiable in the model, the
-        state and `dt` (forward and reverse mode) by implicit differentiation of eq. 8."""
+        state and `dt` (forward and reverse mode) by implicit differentiation of eq. 8.
+        [`FixedPointOrNewton`][] not yet chosen by `choose_outer` takes its structural
+        rule (`FixedPointOrNewton.structural`) here."""
+        if isinstance(self.outer, FixedPointOrNewton):
+            return _with_outer(self, self.outer.structural(model)).step(model, state, dt)
         h = jnp.asarray(dt, state.q.dtype)
         # Step 1 (the partition is a discrete choice: no derivative flows through it).
         dep, ind, rcond_ref, repartitioned = partition.at_step(self.repartition, model, state, h)
@@ -171,6 +193,8 @@ class TLISMNI(eqx.Module):
         (c_K = 0, so the first step makes the matrix for its step size). Other strategies
         keep nothing: `state` as it is. A state without `kept` still steps (modified Newton
         then makes its matrix at the start of every step)."""
+        if isinstance(self.outer, FixedPointOrNewton):
+            return _with_outer(self, self.outer.structural(model)).prepare(model, state)
         return self.outer.prepare(self, model, state)
 
     # ---- consistent initial conditions --------------------------------------------------------
@@ -219,6 +243,20 @@ def _solver_for_init(integrator, inner_tol, rank_tol, linear_solver, reuse_facto
     return TLISMNI(integrator=Newmark() if integrator is None else integrator,
                    inner_tol=inner_tol, rank_tol=rank_tol, linear_solver=linear_solver,
                    reuse_factorization=reuse_factorization)  # fmt: skip
+
+
+def _with_outer(solver: TLISMNI, outer) -> TLISMNI:
+    """`solver` with `outer`, cached (building an equinox Module costs ~0.3 ms, paid on every
+    run otherwise)."""
+    try:
+        return _with_outer_cached(solver, outer)
+    except TypeError:  # an unhashable field: not cached
+        return dataclasses.replace(solver, outer=outer)
+
+
+@functools.lru_cache(maxsize=64)
+def _with_outer_cached(solver, outer):
+    return dataclasses.replace(solver, outer=outer)
 
 
 @functools.cache
