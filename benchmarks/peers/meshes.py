@@ -16,13 +16,13 @@ at node 0, released horizontal) and N Exudyn `ObjectANCFCable2D` elements on the
   1e-8), and at relative tolerance 1e-6.
 
 Each code is checked against its own converged solution at the same step (ours: Newton at
-rtol = atol = 1e-10, down to its round-off floor; Exudyn: full Newton at tolerance 1e-12):
-the tip position after 20 steps, in metres. The runs are interleaved, R rounds of [every
-configuration], best round counts, both codes pinned to one core (`os.sched_setaffinity`,
-before JAX starts its threads). On a shared machine the absolute times drift; the ratios of
-one round are what compare. `ratio`: our faster default-tolerance configuration over
-Exudyn's default, the best round's, beside issue 30's targets; `fastest`: each code's
-fastest configuration (either tolerance) against the other's.
+rtol = atol = 1e-10, down to its round-off floor; Exudyn: full Newton at the tightest of
+1e-12, 1e-11, 1e-10 it reaches): the tip position after 20 steps, in metres. The runs are
+interleaved, R rounds of [every configuration], best round counts, both codes pinned to one
+core (`os.sched_setaffinity`, before JAX starts its threads). On a shared machine the
+absolute times drift; the ratios of one round are what compare. `ratio`: our faster default-
+tolerance configuration over Exudyn's default, the best round's, beside issue 30's targets;
+`fastest`: each code's fastest configuration (either tolerance) against the other's.
 
 The profile (skip with --no-profile) times our step's pieces in isolation at each size, each
 jitted alone, best of 20: the force evaluation, the Newton band's assembly, its factorization,
@@ -91,8 +91,8 @@ def exudyn_run(n_el, tol=None, reference=False):
     s.linearSolver.solverType = exu.LinearSolverType.EigenSparse
     if tol is not None:
         ti.newton.relativeTolerance = tol
-    if reference:  # the converged solution: full Newton, tight tolerances
-        ti.newton.relativeTolerance = ti.newton.absoluteTolerance = 1e-12
+    if reference:  # the converged solution: full Newton, tolerance `reference`
+        ti.newton.relativeTolerance = ti.newton.absoluteTolerance = reference
         ti.newton.useModifiedNewton = False
     s.solution.file.write = False
     s.solution.sensors.writePeriod = DT
@@ -113,7 +113,12 @@ def measure(n_el, rounds):
     # (the accelerations' round-off floor grows as N⁴: accepted as a stall, within 1e7 × 1e-10)
     ref = tip(model, ours(model, outer=tj.Newton(stall_factor=1e7), rtol=1e-10, atol=1e-10,
                           max_outer_iterations=100)())  # fmt: skip
-    ex_ref = exudyn_run(n_el, reference=True)()[1]
+    for tol in (1e-12, 1e-11, 1e-10):  # the tightest Exudyn's Newton reaches at this size
+        try:
+            ex_ref = exudyn_run(n_el, reference=tol)()[1]
+            break
+        except exudyn_models.exu.SolverError:
+            continue
     fns, first, errors, iters = {}, {}, {}, {}
     for label, kw in OURS.items():
         fns[label] = ours(model, **kw)
