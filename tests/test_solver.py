@@ -155,7 +155,7 @@ def test_for_init_gives_the_same_initial_state():
     q0 = model.q0 + 1e-3 * jnp.arange(model.n_coordinates)
     solver = tj.TLISMNI(tj.HHT(alpha=-0.1), rtol=1e-11, atol=1e-11, outer=tj.Newton())
     view = solver.for_init()
-    assert view == tj.TLISMNI().for_init() and view.outer == tj.FixedPoint()
+    assert view == tj.TLISMNI().for_init() and view.outer == tj.FixedPointOrNewton()
     full, r_full = eqx.filter_jit(solver.init)(model, 0.0, q0)
     shared, r_shared = view.init(model, 0.0, q0)
     assert r_full == r_shared == tj.RESULTS.successful

@@ -137,11 +137,15 @@ class TLISMNI(eqx.Module):
         return self.linear_solver.resolve(model)
 
     def for_batch(self, model) -> TLISMNI:
-        """This solver with [`Auto`][] resolved (`linear_solver_for(model)`): what
-        [`sweep`][] runs each member with."""
-        if not isinstance(self.linear_solver, Auto):
-            return self
-        return dataclasses.replace(self, linear_solver=self.linear_solver_for(model))
+        """This solver with [`Auto`][] resolved (`linear_solver_for(model)`) and
+        [`FixedPointOrNewton`][] by its structural rule (a batch's members are traced):
+        what [`sweep`][] runs each member with."""
+        solver = self
+        if isinstance(self.outer, FixedPointOrNewton):
+            solver = _with_outer(self, self.outer.structural(model))
+        if not isinstance(solver.linear_solver, Auto):
+            return solver
+        return dataclasses.replace(solver, linear_solver=solver.linear_solver_for(model))
 
     def choose_outer(self, model, dt, state) -> tuple[TLISMNI, OuterChoice]:
         """This solver with its outer strategy chosen for a run of `model` at step `dt` from
