@@ -21,6 +21,7 @@ from .._thresholds import ASCENDING_BY_MASK_MAX
 from . import small
 
 
+@jax.jit  # traced once per shape: initialization calls it three times
 def full_pivot_partition(Cq):
     """Partition the columns of C_q (m × n, m ≤ n) by Gaussian elimination with full pivoting.
 

@@ -20,9 +20,15 @@ from __future__ import annotations
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
+# The Euler-parameter maps are jitted: a constraint, force or kinetic term calls them several
+# times under the same transformations (vmap of forward mode, inside loops), and a jitted
+# function is traced once per shape and transformation, not at every call; XLA inlines it.
 
+
+@jax.jit
 def _skew(v):
     x, y, z = v[0], v[1], v[2]
     zero = jnp.zeros_like(x)
@@ -31,18 +37,21 @@ def _skew(v):
     )
 
 
+@jax.jit
 def euler_E(p):
     """E(p) = [-e, ẽ + e0 I], the map ṗ ↦ ω/2 (global frame)."""
     e0, e = p[0], p[1:]
     return jnp.concatenate([-e[:, None], _skew(e) + e0 * jnp.eye(3, dtype=p.dtype)], axis=1)
 
 
+@jax.jit
 def euler_G_bar(p):
     """Ḡ(p) = [-e, -ẽ + e0 I], the map ṗ ↦ ω̄/2 (body frame)."""
     e0, e = p[0], p[1:]
     return jnp.concatenate([-e[:, None], -_skew(e) + e0 * jnp.eye(3, dtype=p.dtype)], axis=1)
 
 
+@jax.jit
 def euler_rotation(p):
     """Rotation matrix A(p) = E Ḡᵀ = (e0² − eᵀe) I + 2eeᵀ + 2e0ẽ for any p (exactly
     orthogonal on the unit sphere |p| = 1), written entry by entry: products of 3 × 4
@@ -53,12 +62,14 @@ def euler_rotation(p):
     return d * eye + 2 * e[:, None] * e[None, :] + 2 * e0 * _skew(e)
 
 
+@jax.jit
 def euler_rotate(p, s):
     """A(p) s = (e0² − eᵀe) s + 2(eᵀs) e + 2e0 e × s, elementwise (no matrix formed)."""
     e0, e = p[0], p[1:]
     return (e0 * e0 - jnp.sum(e * e)) * s + 2 * jnp.sum(e * s) * e + 2 * e0 * _cross(e, s)
 
 
+@jax.jit
 def _cross(a, b):
     return jnp.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
                       a[0] * b[1] - a[1] * b[0]])  # fmt: skip
