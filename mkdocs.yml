@@ -10,6 +10,9 @@ watch:
   - benchmarks/README.md
   - notebooks
   - scripts/docs_hooks.py
+  - benchmarks/stability.py  # the figures' plotting functions
+  - benchmarks/scaling.py
+  - benchmarks/peers/run.py
 
 theme:
   name: material

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import shlex
 import sys
@@ -136,7 +137,9 @@ def plot(results, path):
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=7)
-    fig.suptitle("TLISMNI step vs mesh size: dense LU of eq. 5 vs banded range-space")
+    load = results.get("meta", {}).get("load_average_1_5_15")
+    fig.suptitle("TLISMNI step vs mesh size: dense LU of eq. 5 vs banded range-space"
+                 + (f" (load average {load[1]:.1f} at the end of the run)" if load else ""))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -194,6 +197,7 @@ def main(argv=None):
     OUT.mkdir(exist_ok=True)
     meta = dict(machine=platform.processor() or platform.machine(), cpus=jax.device_count(),
                 device=str(jax.devices()[0]), jax=jax.__version__, steps=args.steps,
+                load_average_1_5_15=os.getloadavg(),
                 command=shlex.join(["python", "benchmarks/scaling.py",
                                     *(sys.argv[1:] if argv is None else argv)]))  # fmt: skip
     for x in rows:

@@ -22,8 +22,8 @@ Refreshing the data (after running the benchmarks; see docs/benchmarks.md):
     python scripts/docs_hooks.py refresh stability scaling peers   # benchmarks/results/*.json
     python scripts/docs_hooks.py refresh --paper paper_results     # `tlismni paper --out ...`
 
-copies the named results into `docs/data/`, each with a `docs` record of its source file, its
-date and the commit it was copied at.
+copies the named results into `docs/data/`, each with a `docs` record of its source file, the
+date it was written and the last commit before then.
 """
 
 from __future__ import annotations
@@ -55,10 +55,16 @@ FIGURES = {
                       "Largest convergent step against Young's modulus, per outer loop"),
     "stability_iterations": ("stability.json", "benchmarks/stability.py", "plot",
                              "Outer iterations per step over the (E, dt) grid"),
+    "peers": ("peers.json", "benchmarks/peers/run.py", "plot",
+              "Error against run time: ours, MuJoCo and Exudyn"),
+    "scaling": ("scaling.json", "benchmarks/scaling.py", "plot",
+                "Time per step, memory and compile time against the number of elements"),
 }  # fmt: skip
 
 #: Section heading of benchmarks/README.md: the figures placed at the end of that section.
 README_FIGURES = {
+    "## Scaling with the mesh": ["scaling"],
+    "## Peers: MuJoCo and Exudyn": ["peers"],
     "## Stiff systems: stability map": ["stability_iterations"],
 }
 
@@ -224,10 +230,14 @@ def on_files(files, config):
 # ---- refreshing docs/data ---------------------------------------------------------------
 
 
-def _record(source, command):
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
-                            capture_output=True, text=True).stdout.strip()  # fmt: skip
-    written = _dt.datetime.fromtimestamp(source.stat().st_mtime).date().isoformat()
+def _record(source, command, commit=None):
+    """Where a results file came from: its path, the date it was written and the last commit
+    before then (the code it ran, up to uncommitted changes)."""
+    mtime = source.stat().st_mtime
+    if not commit:
+        commit = subprocess.run(["git", "rev-list", "-1", f"--before={int(mtime)}", "HEAD"],
+                                cwd=ROOT, capture_output=True, text=True).stdout.strip()[:7]
+    written = _dt.datetime.fromtimestamp(mtime).date().isoformat()
     record = dict(source=str(source.relative_to(ROOT)) if source.is_relative_to(ROOT)
                   else source.name, written=written, commit=commit)  # fmt: skip
     if command:
@@ -235,7 +245,7 @@ def _record(source, command):
     return record
 
 
-def refresh(names, paper=None, command=None):
+def refresh(names, paper=None, command=None, commit=None):
     """Copy benchmarks/results/NAME.json (and a `tlismni paper` output folder) into docs/data,
     each with its `docs` record."""
     DATA.mkdir(parents=True, exist_ok=True)
@@ -243,7 +253,7 @@ def refresh(names, paper=None, command=None):
         source = ROOT / "benchmarks" / "results" / f"{name}.json"
         results = json.loads(source.read_text(encoding="utf-8"))
         meta = results.get("meta", {})
-        results["docs"] = _record(source, command or meta.get("command"))
+        results["docs"] = _record(source, command or meta.get("command"), commit)
         (DATA / f"{name}.json").write_text(json.dumps(results, indent=1) + "\n",
                                            encoding="utf-8")  # fmt: skip
         print(f"docs/data/{name}.json <- {source}")
@@ -252,7 +262,8 @@ def refresh(names, paper=None, command=None):
         (DATA / "paper").mkdir(exist_ok=True)
         results = json.loads((paper / "results.json").read_text(encoding="utf-8"))
         results["docs"] = _record(paper / "results.json",
-                                  command or f"tlismni paper --out {paper.name}")  # fmt: skip
+                                  command or f"tlismni paper --out {paper.name}",
+                                  commit)  # fmt: skip
         (DATA / "paper" / "results.json").write_text(json.dumps(results, indent=1) + "\n",
                                                      encoding="utf-8")  # fmt: skip
         for fig in PAPER_FIGURES:
@@ -282,8 +293,10 @@ def main(argv=None):
     r.add_argument("names", nargs="*", help="benchmarks/results/NAME.json to copy")
     r.add_argument("--paper", metavar="DIR", help="a `tlismni paper --out DIR` folder")
     r.add_argument("--command", help="the command that wrote the results, if they lack it")
+    r.add_argument("--commit", help="the commit the run started at (default: the last commit "
+                   "before the results were written)")
     args = ap.parse_args(argv)
-    refresh(args.names, args.paper, args.command)
+    refresh(args.names, args.paper, args.command, args.commit)
 
 
 if __name__ == "__main__":
