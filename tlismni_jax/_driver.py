@@ -15,8 +15,9 @@ and routes the arguments, so that every run is asked for in one way.
 from __future__ import annotations
 
 import math
+import sys
+from typing import TYPE_CHECKING, Any
 
-import diffrax
 import equinox as eqx
 import numpy as np
 
@@ -35,7 +36,18 @@ from ._simulate import (
     with_outer_stats,
 )
 
+if TYPE_CHECKING:
+    import diffrax
+
 CALL = "simulate(model, solver, t0, t1, dt0)"
+
+
+def _is_diffrax(obj, *names) -> bool:
+    """`isinstance(obj, diffrax.<name>)` for one of `names`, without importing diffrax
+    (a third of a second; TLISMNI and Adams runs never need it): an instance of a diffrax
+    class exists only once diffrax has been imported."""
+    diffrax = sys.modules.get("diffrax")
+    return diffrax is not None and isinstance(obj, tuple(getattr(diffrax, n) for n in names))
 
 
 class Adams(eqx.Module):
@@ -66,28 +78,33 @@ class ODE(eqx.Module):
     - `tlismni`: as in [`Adams`][]; its `repartition` policy applies at each right-hand side.
     """
 
-    solver: diffrax.AbstractSolver = diffrax.Tsit5()
+    solver: Any
     tlismni: TLISMNI | None = None
 
-    def __check_init__(self):
+    def __init__(self, solver=None, tlismni: TLISMNI | None = None):
+        import diffrax  # here, not at import: only ODE runs need it
+
+        self.solver = diffrax.Tsit5() if solver is None else solver
+        self.tlismni = tlismni
         if not isinstance(self.solver, diffrax.AbstractSolver):
             raise ValueError(f"ODE(solver) takes a diffrax solver (e.g. diffrax.Tsit5()); got "
                              f"{type(self.solver).__name__}.")  # fmt: skip
 
 
 def _controller(solver, stepsize_controller, dt0):
-    """`(rtol, atol, dtmin)` for an error-controlled run, or None for constant steps."""
-    if stepsize_controller is None:
-        if isinstance(solver, ODE):
-            return diffrax.PIDController(rtol=1e-8, atol=1e-8)
-        stepsize_controller = diffrax.ConstantStepSize()
-    if isinstance(stepsize_controller, diffrax.ConstantStepSize):
+    """The step-size controller: None for constant steps (the default but for ODE), else
+    the `diffrax.PIDController` (its `rtol`, `atol`, `dtmin`, `dtmax`)."""
+    if stepsize_controller is None and isinstance(solver, ODE):
+        import diffrax
+
+        return diffrax.PIDController(rtol=1e-8, atol=1e-8)
+    if stepsize_controller is None or _is_diffrax(stepsize_controller, "ConstantStepSize"):
         if dt0 is None:
             raise ValueError(f"{CALL}: constant steps need dt0, the step (e.g. dt0=1e-3); or "
                              "pass stepsize_controller=diffrax.PIDController(rtol=..., "
                              "atol=...) for error-controlled steps.")  # fmt: skip
-        return stepsize_controller
-    if isinstance(stepsize_controller, diffrax.PIDController):
+        return None
+    if _is_diffrax(stepsize_controller, "PIDController"):
         return stepsize_controller
     raise ValueError(f"{CALL}: stepsize_controller must be diffrax.ConstantStepSize() or "
                      f"diffrax.PIDController(rtol=..., atol=...); got "
@@ -167,7 +184,7 @@ def simulate(
     solver = default_solver() if solver is None else solver
     if not isinstance(solver, (TLISMNI, Adams, ODE)):
         hint = ""
-        if isinstance(solver, diffrax.AbstractSolver):
+        if _is_diffrax(solver, "AbstractSolver"):
             hint = " Wrap a diffrax solver: tj.ODE(diffrax.Tsit5())."
         elif isinstance(solver, AbstractNewmarkFamily):
             hint = f" Wrap the integrator: TLISMNI(integrator={type(solver).__name__}(...))."
@@ -182,13 +199,16 @@ def simulate(
                                   or max_steps < 1):  # fmt: skip
         raise ValueError(f"max_steps must be an integer >= 1; got {max_steps!r}.")
     controller = _controller(solver, stepsize_controller, dt0)
-    constant = isinstance(controller, diffrax.ConstantStepSize)
-    progress = progress_meter is not None and not isinstance(progress_meter,
-                                                             diffrax.NoProgressMeter)
+    constant = controller is None
+    progress = progress_meter is not None and not _is_diffrax(progress_meter, "NoProgressMeter")
     steps_cap = 100_000 if max_steps is None else int(max_steps)
     init = dict(q0=q0, qd0=qd0, throw=throw)
 
     if isinstance(solver, ODE):
+        if controller is None:
+            import diffrax
+
+            controller = diffrax.ConstantStepSize()
         ts = _save_times(saveat, t0, t1, constant=False) if is_concrete(t0, t1) else None
         return run_ode(model, solver.solver, t0, t1, dt0, ts=ts,
                        stepsize_controller=controller, adjoint=adjoint, max_steps=steps_cap,
@@ -275,8 +295,8 @@ def _only_default(adjoint, progress, solver, constant):
     """Options a driver has no use for are refused, not ignored."""
     name = type(solver).__name__
     tlismni_constant = isinstance(solver, TLISMNI) and constant
-    if adjoint is not None and not (tlismni_constant and isinstance(
-            adjoint, diffrax.RecursiveCheckpointAdjoint)):  # fmt: skip
+    if adjoint is not None and not (tlismni_constant and _is_diffrax(
+            adjoint, "RecursiveCheckpointAdjoint")):  # fmt: skip
         raise ValueError(f"adjoint={type(adjoint).__name__}(...) applies to TLISMNI with "
                          "constant steps (RecursiveCheckpointAdjoint) and to ODE solvers; "
                          f"{name} with this step-size controller takes adjoint=None.")

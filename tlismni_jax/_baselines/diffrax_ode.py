@@ -34,7 +34,8 @@ dependent block at the saved times.
 
 from __future__ import annotations
 
-import diffrax
+from typing import TYPE_CHECKING
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -57,6 +58,12 @@ from .._simulate import (
 from .._solution import Solution
 from .._system import kinematics as kin
 from .reduced import complete
+
+if TYPE_CHECKING:
+    import diffrax
+
+# diffrax is imported by the functions that use it, not with this module: `simulate` routes
+# through here, and its TLISMNI and Adams runs need no diffrax (a third of a second to import).
 
 
 def _partition_at(model, tl, t, q, p0):
@@ -97,6 +104,8 @@ def _vector_field(treedef, static, tl):
 
 def _degraded_event(treedef, static, tl):
     """`Fixed`: a terminating event where the fixed block C_qd degrades (`partition`)."""
+    import diffrax
+
 
     def cond(t, y, args, **_):
         leaves, (dep0, ind0, ref0) = args
@@ -110,6 +119,8 @@ def _degraded_event(treedef, static, tl):
 @eqx.filter_jit
 def _solve(model, tl, state0, solver, t0, t1, dt0, ts, stepsize_controller, adjoint,
            max_steps: int, progress_meter):  # fmt: skip
+    import diffrax
+
     p0 = (state0.dep, state0.ind, state0.rcond_ref)
     model = model.precompute()  # outside the solver's loop (`Model.precompute`)
     dynamic, static = eqx.partition(model, eqx.is_array)
@@ -159,6 +170,8 @@ def _solve(model, tl, state0, solver, t0, t1, dt0, ts, stepsize_controller, adjo
 
 def _ours(result):
     """diffrax's result code as a [`RESULTS`][] item."""
+    import diffrax
+
     codes = [(diffrax.RESULTS.max_steps_reached, RESULTS.max_steps_reached),
              (diffrax.RESULTS.dt_min_reached, RESULTS.step_size_too_small)]  # fmt: skip
     out = RESULTS.where(result == diffrax.RESULTS.successful, RESULTS.successful,
@@ -218,6 +231,8 @@ def run_ode(
     `diffrax.diffeqsolve`, Python floats in `stepsize_controller` are compile-time constants:
     pass `rtol`/`atol` as JAX arrays to reuse one compilation across tolerances.
     """
+    import diffrax
+
     call = "simulate(model, ODE(diffrax solver), t0, t1, dt0)"
     if isinstance(model, diffrax.AbstractSolver):
         raise ValueError(f"model and solver are swapped: call {call}, the Model first, then "
