@@ -1,4 +1,4 @@
-"""The Newton matrix of the outer loop, M + c_K K + c_D D, and its solves (issue 7).
+"""The Newton matrix of the outer loop, M + c_K K + c_D D, and its solves.
 
 The paper's outer loop is the fixed point a = G(a) of the independent accelerations a = q̈_i
 (one outer iteration, steps 3–6). Newton's method on F(a) = a − G(a) needs (I − G_a)⁻¹; with
