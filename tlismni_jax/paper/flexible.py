@@ -120,7 +120,8 @@ def example_flexible_pendulum(cfg: PaperConfig) -> dict:
         model = models[n_el]
         label, integrator = methods[mkey]
         key = f"beam{n_el}_{mkey}"
-        solver = tj.TLISMNI(integrator=integrator)
+        # The paper's method: the fixed-point outer loop, whose rate is reported below.
+        solver = tj.TLISMNI(integrator=integrator, outer=tj.FixedPoint())
         h_w = cfg.flex_dt * omega_max[n_el]
         rate = (1 + integrator.alpha) * integrator.beta * h_w**2
         m = {
