@@ -1,7 +1,8 @@
 """The two-loop implicit sparse matrix numerical integration (TLISMNI) method, section 4.
 
-One step from t_n to t_{n+1} = t_n + h solves the nonlinear system of eq. 8 (see
-`../shared/paper/NOTES.md`) by two nested loops, without ever forming its Jacobian:
+One step from t_n to t_{n+1} = t_n + h solves the nonlinear system of eq. 8 (written out in
+the documentation's page on the method, `docs/method.md`) by two nested loops, without ever
+forming its Jacobian:
 
     Step 1  partition q = [q_i, q_d] by Gaussian elimination with full pivoting of C_q
             (`partition.py`: the policy says when it is re-chosen)
@@ -64,8 +65,8 @@ class TLISMNI(eqx.Module):
       within the strategy's `stall_factor` × the tolerance, or while βh²‖Δq̈‖∞ is below the
       resolution of the positions (max(inner_tol, ε‖q‖∞) over the dependent block's
       conditioning: float32 on stiff meshes, near-singular configurations), the iteration
-      has reached the round-off floor (NOTES.md) and is accepted; a monotonically growing
-      increment (divergence) never is.
+      has reached the round-off floor (`docs/solvers.md`, Tolerances) and is accepted; a
+      monotonically growing increment (divergence) never is.
     - `max_outer_iterations`: cap on the outer loop.
     - `inner_tol`: the inner Newton loop stops when ‖C(q, t)‖∞ ≤ inner_tol.
     - `max_inner_iterations`: cap on each inner loop.
