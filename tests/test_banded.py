@@ -254,9 +254,13 @@ def _shapes(jaxpr):
 
 def test_no_n_by_n_array_in_a_sparse_step_of_a_256_element_beam():
     """Issue 5's structural test: in the jaxpr of one sparse-path step (and of `init`) of a
-    256-element fully parameterized 3-D beam (n = 3084) no intermediate has n²/2 or more
-    entries. The dense path's jaxpr, traced the same way, has its n × n mass matrix — the
-    check can fail. (Tracing only: nothing is compiled or run.)"""
+    256-element fully parameterized 3-D beam (n = 3084) no intermediate is n × n: none has
+    two axes of n/2 or more, nor one of n²/2 or more (a flattened one). The dense path's
+    jaxpr, traced the same way, has its n × n mass matrix — the check can fail. The default
+    outer loop takes Newton on this traced mesh, whose element Hessians at the quadrature
+    points (n_el × 45 × 9 × 9 × 3 × 3) grow with the mesh, O(n), yet hold more entries than
+    n²/2 at this size: counting entries alone would flag them. (Tracing only: nothing is
+    compiled or run.)"""
     model = tj.scenes.flexible_pendulum(n_elements=256, element="beam")
     n = model.n_coordinates
     assert n == 3084
@@ -267,8 +271,9 @@ def test_no_n_by_n_array_in_a_sparse_step_of_a_256_element_beam():
         state = jax.eval_shape(lambda m: solver.init(m, 0.0)[0], model)
         step = jax.make_jaxpr(lambda m, s: solver.step(m, s, 1e-5))(model, state)
         shapes = set(_shapes(init.jaxpr)) | set(_shapes(step.jaxpr))
-        # (n − m) × n counts too: half of n² is far above any O(n) intermediate
-        return {s for s in shapes if np.prod(s, dtype=float) >= n * n / 2}
+        # (n − m) × n counts too
+        return {s for s in shapes
+                if sum(d >= n / 2 for d in s) >= 2 or any(d >= n * n / 2 for d in s)}
 
     assert big_shapes(tj.RangeSpace()) == set()
     assert (n, n) in big_shapes(tj.Dense())
