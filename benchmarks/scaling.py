@@ -57,7 +57,9 @@ PATHS = {
 
 def measure(element, n_el, path, steps, repeats=3):
     model = tj.scenes.flexible_pendulum(n_elements=n_el, element=element)
-    solver = tj.TLISMNI(**PATHS[path])
+    # The fixed point, the paper's outer loop, which converges at every size here (h·ω_max is
+    # held fixed): the default would take Newton for a mesh stepped under a trace.
+    solver = tj.TLISMNI(outer=tj.FixedPoint(), **PATHS[path])
     dt = DT8[element] * (8 / n_el) ** 2
     state, result = jax.jit(lambda m: solver.init(m, 0.0))(model)
     assert result == tj.RESULTS.successful, (element, n_el, result)
