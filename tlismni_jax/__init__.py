@@ -154,6 +154,8 @@ _EXPORTS = {
     "SweepSolution": "._sweep",
     "sweep": "._sweep",
     "close_workers": "._sweep_workers",
+    "initialize_distributed": "._sweep_workers",
+    "launch": "._sweep_workers",
 }
 
 __all__ = sorted([*_EXPORTS, "__version__"])
@@ -244,3 +246,5 @@ if TYPE_CHECKING:
     from ._sweep import SweepSolution as SweepSolution
     from ._sweep import sweep as sweep
     from ._sweep_workers import close_workers as close_workers
+    from ._sweep_workers import initialize_distributed as initialize_distributed
+    from ._sweep_workers import launch as launch

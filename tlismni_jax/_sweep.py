@@ -296,6 +296,7 @@ def sweep(
     devices=None,
     chunk_size: int | None = None,
     workers: int | None = None,
+    distributed: bool = False,
     throw: bool = False,
 ) -> SweepSolution:
     """Simulate a batch of B scenes that differ in parameters and/or initial state, as one
@@ -404,6 +405,12 @@ def sweep(
             raise ValueError(f"workers must be a positive integer or None; got {workers!r}.")
         if devices is not None:
             raise ValueError("workers= and devices= cannot be combined: pass one of them.")
+    if not isinstance(distributed, bool):
+        raise ValueError(f"distributed must be True or False; got {distributed!r}.")
+    if distributed and (workers is not None or devices is not None):
+        raise ValueError("distributed=True runs each process's slice on its own default device: "
+                         "it takes neither workers= nor devices= (launch one process per core "
+                         "or per accelerator instead).")  # fmt: skip
     if chunk_size is not None and not (isinstance(chunk_size, int) and chunk_size >= 1):
         raise ValueError(f"chunk_size must be a positive integer or None; got {chunk_size!r}.")
     if workers is not None and workers > 1 and B > 1:
@@ -411,6 +418,13 @@ def sweep(
         out = _sweep_workers.run(sweep, workers, B, scene, params, solver, *grid, q0, qd0,
                                  dict(saveat=saveat, fixed=fixed, chunk_size=chunk_size))
         out = SweepSolution(solution=out.solution, models=out.models, params=params)
+        return out.raise_if_failed() if throw else out
+
+    if distributed and B > 1 and jax.process_count() > 1:
+        models, sol = _sweep_workers.run_distributed(
+            sweep, B, scene, params, solver, *grid, q0, qd0,
+            dict(saveat=saveat, fixed=fixed, chunk_size=chunk_size))  # fmt: skip
+        out = SweepSolution(solution=sol, models=models, params=params)
         return out.raise_if_failed() if throw else out
 
     mesh = _resolve_devices(devices)

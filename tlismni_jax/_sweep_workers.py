@@ -21,12 +21,17 @@ from __future__ import annotations
 
 import atexit
 import concurrent.futures
+import hashlib
 import inspect
 import multiprocessing
 import os
 import pickle
+import socket
+import subprocess
 import sys
+import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -133,3 +138,145 @@ def run(sweep, workers, B, scene, params, solver, t0, t1, dt, q0, qd0, kwargs):
             "A sweep worker process died (out of memory, or killed). The pool was closed; "
             "the next call starts new workers.") from err
     return jax.tree.map(lambda *xs: jnp.asarray(np.concatenate(xs)), *parts)
+
+
+# ---- multi-controller JAX: a job of N processes, on one host or several ----------------------
+
+#: What `launch` tells each process (read by `initialize_distributed`).
+_ENV_COORDINATOR = "TLISMNI_JAX_COORDINATOR"
+_ENV_PROCESSES = "TLISMNI_JAX_NUM_PROCESSES"
+_ENV_PROCESS_ID = "TLISMNI_JAX_PROCESS_ID"
+_ENV_CORE = "TLISMNI_JAX_CORE"
+
+
+def initialize_distributed(coordinator_address: str | None = None,
+                           num_processes: int | None = None,
+                           process_id: int | None = None) -> None:  # fmt: skip
+    """Join this process to a multi-controller JAX job: `jax.distributed.initialize` with
+    these arguments, or with those `tlismni_jax.launch` put in the environment
+    (`TLISMNI_JAX_COORDINATOR`, `TLISMNI_JAX_NUM_PROCESSES`, `TLISMNI_JAX_PROCESS_ID`), or
+    with none (JAX's detection of a managed cluster: SLURM, Open MPI, Kubernetes, ...).
+    Under `launch` the process is also pinned to its own core (`TLISMNI_JAX_CORE`), so each
+    process's single-threaded XLA:CPU programs keep one core's caches.
+
+    Call it first, before anything computes with JAX (JAX refuses it afterwards). Cross-process
+    transfers on CPU go through JAX's `gloo` collectives, the default of jaxlib 0.10.2
+    (`jax_cpu_collectives_implementation`)."""
+    env = os.environ
+    coordinator_address = coordinator_address or env.get(_ENV_COORDINATOR)
+    if num_processes is None and _ENV_PROCESSES in env:
+        num_processes = int(env[_ENV_PROCESSES])
+    if process_id is None and _ENV_PROCESS_ID in env:
+        process_id = int(env[_ENV_PROCESS_ID])
+    if env.get(_ENV_CORE) and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {int(env[_ENV_CORE])})
+    jax.distributed.initialize(coordinator_address, num_processes, process_id)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def launch(argv, processes: int = 2, *, pin: bool = True, timeout: float | None = None,
+           env: dict | None = None) -> list[int]:  # fmt: skip
+    """Run `python *argv` (a script and its arguments) as a job of `processes` local
+    processes of one multi-controller JAX job: each gets the coordinator's address (a free
+    local port), the process count and its index in its environment, which
+    `tlismni_jax.initialize_distributed` reads; with `pin` (default) and at least as many cores as
+    processes, process k is pinned to the k-th core this process may use. Returns the exit
+    codes, in process order, once all have exited. When one exits with an error (or at
+    `timeout` seconds) the others are terminated, since they would wait for it in a
+    collective forever; a `RuntimeError` then names the process that failed."""
+    if not (isinstance(processes, int) and not isinstance(processes, bool) and processes >= 1):
+        raise ValueError(f"launch needs processes >= 1 (an integer); got {processes!r}.")
+    argv = [argv] if isinstance(argv, str | os.PathLike) else list(argv)
+    if not argv:
+        raise ValueError("launch needs a script to run: launch(['script.py', 'arg', ...]).")
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    address = f"127.0.0.1:{_free_port()}"
+    procs = []
+    for k in range(processes):
+        child = dict(os.environ, **(env or {}))
+        child.update({_ENV_COORDINATOR: address, _ENV_PROCESSES: str(processes),
+                      _ENV_PROCESS_ID: str(k)})  # fmt: skip
+        if pin and processes <= len(cores):
+            child[_ENV_CORE] = str(cores[k])
+        else:
+            child.pop(_ENV_CORE, None)
+        procs.append(subprocess.Popen([sys.executable, *map(str, argv)], env=child))
+    deadline = None if timeout is None else time.monotonic() + timeout
+    failed = None
+    try:
+        while any(p.poll() is None for p in procs):
+            codes = [p.poll() for p in procs]
+            failed = next((k for k, c in enumerate(codes) if c not in (None, 0)), None)
+            if failed is not None:
+                break
+            if deadline is not None and time.monotonic() > deadline:
+                failed = "timeout"
+                break
+            time.sleep(0.05)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    codes = [p.returncode for p in procs]
+    if failed == "timeout":
+        raise RuntimeError(f"launch: the job of {processes} processes ran past its timeout of "
+                           f"{timeout} s and was terminated (exit codes {codes}).")
+    if failed is None:
+        failed = next((k for k, c in enumerate(codes) if c != 0), None)
+    if failed is not None:
+        raise RuntimeError(f"launch: process {failed} of {processes} exited with status "
+                           f"{codes[failed]}; the others were stopped (exit codes {codes}).")
+    return codes
+
+
+def _digest(arrays) -> np.ndarray:
+    """A sweep's inputs as 4 uint32 words (BLAKE2b): what every process must agree on."""
+    h = hashlib.blake2b(digest_size=16)
+    for a in arrays:
+        h.update(repr(a).encode() if isinstance(a, str) else np.ascontiguousarray(a).tobytes())
+    return np.frombuffer(h.digest(), np.uint32).copy()
+
+
+def run_distributed(sweep, B, scene, params, solver, t0, t1, dt, q0, qd0, kwargs):
+    """`sweep` of the batch of `B` members over the processes of a multi-controller job:
+    process k sweeps the k-th of `jax.process_count()` equal slices (the batch padded with
+    copies of its last member) on its own devices, and every process receives the whole
+    batch (`multihost_utils.process_allgather`), padding stripped. A `SweepSolution` of
+    process-local JAX arrays, as from one process."""
+    from jax.experimental import multihost_utils
+
+    n, k = jax.process_count(), jax.process_index()
+    host = lambda v: None if v is None else np.asarray(v)  # noqa: E731
+    params, q0, qd0 = {key: np.asarray(v) for key, v in params.items()}, host(q0), host(qd0)
+    fixed = kwargs.get("fixed") or {}
+    inputs = [str(B), repr(sorted(params)), repr(sorted(fixed)), repr((t0, t1, dt)),
+              *params.values(), *(v for v in (q0, qd0) if v is not None)]  # fmt: skip
+    digests = multihost_utils.process_allgather(_digest(inputs))
+    if not np.all(digests == digests[:1]):
+        differ = sorted(int(i) for i in np.nonzero(np.any(digests != digests[0], axis=1))[0])
+        raise ValueError(
+            f"sweep(distributed=True): processes {differ} were given other inputs than process "
+            "0 (batch size, params, fixed keywords, q0/qd0 or time grid). Every process of the "
+            "job must call sweep with the same inputs: each runs its slice of them.")
+    size = -(-B // n)
+    pad = lambda v: np.concatenate([v, np.repeat(v[-1:], n * size - B, axis=0)])  # noqa: E731
+    part = lambda v: pad(v)[k * size:(k + 1) * size]  # noqa: E731
+    batched = lambda v: v is not None and v.ndim == 2  # noqa: E731 -- q0/qd0 of (B, n)
+    local = sweep(scene, {key: part(v) for key, v in params.items()}, solver, t0, t1, dt,
+                  **dict(kwargs, q0=part(q0) if batched(q0) else q0,
+                         qd0=part(qd0) if batched(qd0) else qd0))  # fmt: skip
+    dynamic, static = eqx.partition((local.models, local.solution), eqx.is_array)
+    gathered = multihost_utils.process_allgather(jax.device_get(dynamic), tiled=True)
+    gathered = jax.tree.map(lambda x: jnp.asarray(x[:B]), gathered)
+    return eqx.combine(gathered, static)
