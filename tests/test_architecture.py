@@ -19,7 +19,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1] / "tlismni_jax"
 
 #: Bottom to top; a module may import its own layer and those below it.
 LAYERS = [
-    ("foundation", ["_misc", "_results", "_thresholds", "_version"]),
+    ("foundation", ["_misc", "_programs", "_results", "_thresholds", "_version"]),
     ("numerical kernels", ["_linalg"]),
     ("model", ["_model"]),
     ("system", ["_system"]),

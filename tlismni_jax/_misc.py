@@ -37,6 +37,10 @@ class Index:
     def __len__(self):
         return len(self.array)
 
+    def __program_key__(self):
+        """What a compiled program depends on (`_programs`; the hash is salted per process)."""
+        return self.array
+
     def __repr__(self):
         return f"Index({self.array.tolist()})"
 

@@ -24,6 +24,7 @@ from ._integrator.outer.auto import strategy_name
 from ._integrator.tlismni import TLISMNI, State, StepStats, default_solver
 from ._misc import is_concrete
 from ._model.model import Model
+from ._programs import program
 from ._results import RESULTS
 from ._saveat import SaveAt
 from ._solution import Solution, per_step_stats
@@ -340,7 +341,7 @@ def _cut_host(x, m):
     return x[:m]
 
 
-@eqx.filter_jit
+@program
 def integrate_program(model, solver, state0, dt, last_dt, n_steps, k: int, n_chunks: int,
                       save_t0: bool, checkpoint: int | None):  # fmt: skip
     """`n_chunks` chunks of `k` steps, a snapshot after each; the steps from `n_steps` on
@@ -373,7 +374,7 @@ def integrate_program(model, solver, state0, dt, last_dt, n_steps, k: int, n_chu
                     failure_residual=carry.residual)  # fmt: skip
 
 
-@eqx.filter_jit
+@program
 def prepared_state(model, solver, state):
     """`solver.prepare`, compiled (a chunked run prepares its state once, before the chunks),
     with the model as `integrate` sees it (`Model.precompute`)."""

@@ -16,6 +16,7 @@ from jax import lax
 
 from .._linalg import dense
 from .._misc import is_concrete
+from .._programs import program
 from .._results import RESULTS
 from .._system import kinematics as kin
 from . import implicit, partition
@@ -73,7 +74,9 @@ def init_compiled(model, solver, t0, q0, qd0) -> tuple[State, RESULTS]:
     return _init_compiled(model, solver.for_init(), t0, q0, qd0)
 
 
-@eqx.filter_jit
+# It runs once per simulation: compiled without LLVM's optimizations, in less than half the
+# time, for a run time of milliseconds either way.
+@program(compiler_options={"xla_backend_optimization_level": 0})
 def _init_compiled(model, solver, t0, q0, qd0):
     return solver.init(model, t0, q0, qd0)
 

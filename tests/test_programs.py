@@ -1,0 +1,127 @@
+"""Compiled programs kept across processes (`tlismni_jax._programs`): the key stands for
+what the program depends on, a new process runs a stored executable without tracing, and
+what the key cannot stand for takes `eqx.filter_jit`'s path."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tlismni_jax as tj
+from tlismni_jax import _programs
+from tlismni_jax._integrator import initial
+
+
+def _key(*args):
+    return _programs._key("test", "", args)
+
+
+def _pendulum(k=None, **kw):
+    """The seed's pendulum; with `k`, pushed by a user's function (closing over k)."""
+    if k is None:
+        return tj.scenes.rigid_pendulum(**kw)
+    b = tj.ModelBuilder()
+    bar = b.add_body("bar", mass=1.0, inertia=np.diag([0.1, 0.1, 0.01]), position=(0, 0, -0.5))
+    b.add_spherical(b.ground, bar, point=(0, 0, 0))
+    with warnings.catch_warnings():  # a fresh lambda per build, on purpose
+        warnings.simplefilter("ignore", tj.RecompileWarning)
+        b.add_force(bar, lambda t, q, qd, p: jnp.array([k, 0.0, 0.0]))
+    return b.build(project=False)
+
+
+def test_the_key_stands_for_structure_not_values():
+    """Rebuilt with other parameter values: one key. Another shape, another static value
+    (the integrator), another dtype: another key. A user's function: no key at all."""
+    solver = tj.TLISMNI()
+    base = _key(_pendulum(), solver)
+    assert _key(_pendulum(density=7000.0, initial_angle=0.3), tj.TLISMNI()) == base
+    assert _key(_pendulum(), tj.TLISMNI(integrator=tj.HHT(alpha=-0.1))) != base
+    x = jnp.ones(3)
+    assert _key(x) != _key(x.astype(jnp.float32)) and _key(x) != _key(jnp.ones(4))
+    assert _key(np.float64(1.0)) != _key(np.float64(2.0))  # NumPy scalars: static values
+    with pytest.raises(_programs._Untrusted):
+        _key(_pendulum(k=1.0), solver)
+    with pytest.raises(_programs._Untrusted):
+        jax.vmap(lambda v: _key(v))(jnp.ones((2, 3)))
+
+
+def test_a_rebuilt_model_runs_the_same_executable(tmp_path, monkeypatch):
+    """Two builds with other values trace the program once; a user's function (no key)
+    takes `eqx.filter_jit` and still gives its own answer."""
+    monkeypatch.setattr(_programs, "_directory", lambda: None)  # memory only
+    traced = eqx.debug.assert_max_traces(initial._init_compiled.__wrapped__, max_traces=1)
+    prog = _programs.Program(traced)
+    solver = tj.TLISMNI().for_init()
+    a = prog(_pendulum(), solver, 0.0, None, None)[0]
+    b = prog(_pendulum(initial_angle=0.3), solver, 0.0, None, None)[0]
+    assert eqx.debug.get_num_traces(traced) == 1
+    assert float(a.q[2]) != float(b.q[2])
+    pushed = _programs.Program(initial._init_compiled.__wrapped__)
+    s1 = pushed(_pendulum(k=1.0), solver, 0.0, None, None)[0]
+    s2 = pushed(_pendulum(k=2.0), solver, 0.0, None, None)[0]
+    assert not pushed._memory and float(s2.qdd[0]) > float(s1.qdd[0])
+
+
+_CHILD = """
+import json, sys
+import numpy as np
+import tlismni_jax as tj
+from tlismni_jax._integrator import initial
+if sys.argv[1] == "load":  # tracing now would fail
+    def untraceable(*args):
+        raise AssertionError("traced: the stored executable was not used")
+    initial._init_compiled.__wrapped__ = untraceable
+state = tj.make_consistent(tj.scenes.rigid_pendulum(), return_state=True)[1]
+print("RESULT", json.dumps(np.asarray(state.qdd).tolist()))
+"""
+
+
+def _child(mode, cache):
+    env = dict(os.environ, TLISMNI_JAX_CACHE=str(cache))
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    proc = subprocess.run([sys.executable, "-c", _CHILD, mode], env=env, capture_output=True,
+                          text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT "):])
+
+
+def test_a_new_process_runs_the_stored_executable(tmp_path):
+    """The consistent initial state (the init program) in a fresh process, then in another
+    whose program cannot be traced: it runs the stored executable, with the same bits."""
+    first = _child("compile", tmp_path)
+    assert list((tmp_path / "tlismni_programs").glob("*.bin"))
+    assert _child("load", tmp_path) == first
+
+
+def test_damaged_files_and_callbacks(tmp_path, monkeypatch):
+    """A damaged file is removed and the program compiled again; a program with a host
+    callback is kept in memory only (its executable refers to this process)."""
+    monkeypatch.setattr(_programs, "_directory", lambda: tmp_path / "tlismni_programs")
+
+    def double(x):
+        return 2 * x
+
+    def noisy(x):
+        jax.debug.callback(lambda v: None, x)
+        return 3 * x
+
+    x = jnp.arange(3.0)
+    prog = _programs.Program(double)
+    np.testing.assert_array_equal(prog(x), 2 * x)
+    (path,) = (tmp_path / "tlismni_programs").glob("*.bin")
+    path.write_bytes(b"damaged")
+    fresh = _programs.Program(double)
+    np.testing.assert_array_equal(fresh(x), 2 * x)
+    assert path.read_bytes() != b"damaged"  # compiled again, stored again
+    np.testing.assert_array_equal(_programs.Program(noisy)(x), 3 * x)
+    assert len(list((tmp_path / "tlismni_programs").glob("*.bin"))) == 1

@@ -1,0 +1,352 @@
+"""Compiled programs kept across processes: `program`, an `eqx.filter_jit` whose executable a
+new process loads from disk without tracing or lowering anything.
+
+JAX's persistent compilation cache saves the XLA compile, but a new process still traces
+and lowers a program before it can look the program up, and for a simulation's time loop
+that is most of a warm first result. Here the lookup key is computed from the inputs alone:
+
+- the program (module and name), its `jax.jit` options, and the environment that shapes
+  what it compiles to (the package's source, the versions of Python, JAX, jaxlib, equinox,
+  lineax and NumPy, every `jax.config` value, `XLA_FLAGS`, the devices, the CPU);
+- every input's structure, with its static values: pytree node types, static fields
+  (NumPy data hashed by value), and the dtype, shape and weak type of each array.
+
+A key can stand for a program only where everything the program depends on is in it, so
+the cache is used only when every function and class among the static inputs is this
+package's own or a library's, whose code the key covers (the source hash and the versions):
+a function from anywhere else (a user's force, a lambda) could change without its name
+changing, and its inputs take the plain `eqx.filter_jit` path, as do traced inputs.
+
+Executables are stored in `tlismni_programs/` inside JAX's compilation cache directory,
+so the package's cache settings (`TLISMNI_JAX_CACHE`, `JAX_COMPILATION_CACHE_DIR`) govern
+both; without a cache directory they are kept in memory only. A file that fails to load is
+deleted and the program compiled again. Programs with host callbacks are never written
+(their executables refer to functions of the process that compiled them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+import hashlib
+import io
+import os
+import pickle
+import platform
+import re
+import sys
+import types
+from pathlib import Path
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import numpy as np
+
+#: Bumped when the file format or the key's composition changes.
+_FORMAT = 1
+#: Bytes kept in the directory; the least recently used files beyond this are removed.
+MAX_BYTES = 512 * 2**20
+#: Top-level modules whose functions and classes may appear in a key (by name).
+_TRUSTED = frozenset({"tlismni_jax", "jax", "jaxlib", "equinox", "lineax", "optimistix",
+                      "numpy", "builtins", "math", "operator"})  # fmt: skip
+_SCALARS = (type(None), bool, int, float, complex, str, bytes)
+_DISTRIBUTIONS = ("jax", "jaxlib", "equinox", "lineax", "numpy")
+
+
+class _Untrusted(Exception):
+    """An input the key cannot stand for (see the module docstring)."""
+
+
+def _array_text(a, by_value: bool) -> str:
+    if isinstance(a, jax.core.Tracer):
+        raise _Untrusted("traced")
+    if by_value or isinstance(a, np.generic):
+        v = np.ascontiguousarray(np.asarray(a))
+        return f"v{v.dtype.str}{v.shape}{hashlib.sha256(v.tobytes()).hexdigest()}"
+    return f"a{np.dtype(a.dtype).str}{tuple(a.shape)}{bool(getattr(a, 'weak_type', False))}"
+
+
+def _trusted_name(obj) -> str:
+    module = getattr(obj, "__module__", None) or ""
+    if module.split(".")[0] not in _TRUSTED:
+        raise _Untrusted(f"{module}.{getattr(obj, '__qualname__', obj)}")
+    return f"{module}.{getattr(obj, '__qualname__', getattr(obj, '__name__', ''))}"
+
+
+def _describe(x, out: list, by_value: bool, path: frozenset):
+    """Append to `out` a text for `x` that determines the program `x` is traced into:
+    arrays by aval (by value where `by_value`: static fields, closures), everything else by
+    type and value. Raises `_Untrusted` for what it cannot vouch for."""
+    t = type(x)
+    if t in _SCALARS:
+        out.append(f"{t.__name__}:{x!r}")
+        return
+    if isinstance(x, (jax.Array, np.ndarray, np.generic)):
+        out.append(_array_text(x, by_value))
+        return
+    if id(x) in path or len(path) > 64:
+        raise _Untrusted("a cycle")
+    path = path | {id(x)}
+    if t in (tuple, list, frozenset, set):
+        items = sorted(x, key=repr) if t in (frozenset, set) else x
+        out.append(f"{t.__name__}[{len(x)}")
+        for y in items:
+            _describe(y, out, by_value, path)
+        out.append("]")
+    elif t is dict:
+        out.append(f"dict[{len(x)}")
+        for k in sorted(x, key=repr):
+            _describe(k, out, True, path)
+            _describe(x[k], out, by_value, path)
+        out.append("]")
+    elif isinstance(x, type):
+        out.append("class:" + _trusted_name(x))
+    elif isinstance(x, enum.Enum):
+        out.append(f"enum:{_trusted_name(t)}.{x.name}")
+    elif isinstance(x, types.FunctionType):
+        out.append("function:" + _trusted_name(x))
+        _describe((x.__defaults__, x.__kwdefaults__), out, True, path)
+        for cell in x.__closure__ or ():
+            try:
+                _describe(cell.cell_contents, out, True, path)
+            except ValueError:  # an empty cell
+                out.append("empty")
+    elif isinstance(x, types.MethodType):
+        out.append("method")
+        _describe(x.__func__, out, by_value, path)
+        _describe(x.__self__, out, by_value, path)
+    elif isinstance(x, functools.partial):
+        out.append("partial")
+        _describe((x.func, x.args, x.keywords), out, True, path)
+    elif isinstance(x, (types.BuiltinFunctionType, np.ufunc)):
+        out.append("builtin:" + _trusted_name(x))
+    elif dataclasses.is_dataclass(x):  # equinox Modules among them
+        out.append("dataclass:" + _trusted_name(t))
+        for f in dataclasses.fields(x):
+            out.append(f.name)
+            _describe(getattr(x, f.name, _Missing), out, by_value or f.metadata.get("static",
+                      False), path)  # fmt: skip
+    elif hasattr(x, "__wrapped__"):  # jax.jit, functools.wraps
+        out.append("wrapped:" + _trusted_name(t))
+        _describe(x.__wrapped__, out, by_value, path)
+    elif t.__module__.split(".")[0] == "tlismni_jax" and hasattr(x, "__program_key__"):
+        out.append("object:" + _trusted_name(t))  # e.g. `Index`
+        _describe(x.__program_key__(), out, True, path)
+    else:
+        raise _Untrusted(f"an object of {t.__module__}.{t.__qualname__}")
+
+
+class _Missing:
+    """Stands for a dataclass field not set on an instance."""
+
+
+@functools.cache
+def _environment() -> str:
+    """What shapes a compiled program besides its inputs (see the module docstring)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    h = hashlib.sha256(f"format {_FORMAT}\n{sys.version}\n".encode())
+    for name in _DISTRIBUTIONS:
+        try:
+            h.update(f"{name} {version(name)}\n".encode())
+        except PackageNotFoundError:
+            h.update(f"{name} none\n".encode())
+    root = Path(__file__).resolve().parent
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    h.update(os.environ.get("XLA_FLAGS", "").encode())
+    h.update(platform.machine().encode())
+    try:
+        with open("/proc/cpuinfo") as f:  # the instruction set the executable may use
+            h.update(next((line for line in f if line.startswith("flags")), "").encode())
+    except OSError:
+        pass
+    return h.hexdigest()
+
+
+def _key(name: str, options: str, args) -> str:
+    config = repr(sorted((k, repr(v)) for k, v in jax.config.values.items()))
+    devices = jax.devices()
+    d = devices[0]
+    backend = f"{d.platform} {d.device_kind} {len(devices)} {d.client.platform_version}"
+    out = [name, options, config, backend, _environment()]
+    _describe(args, out, False, frozenset())
+    return hashlib.sha256("\x00".join(out).encode()).hexdigest()
+
+
+def _directory() -> Path | None:
+    base = jax.config.jax_compilation_cache_dir
+    return Path(base) / "tlismni_programs" if base else None
+
+
+def _flat_out_structure(out):
+    """The output split as `filter_jit` returns it: (array leaves' treedef, the rest)."""
+    dynamic, static = eqx.partition(out, eqx.is_array)
+    return jax.tree.structure(dynamic), static
+
+
+class _Entry(NamedTuple):
+    compiled: object  # a `jax.stages.Compiled` of the flat program
+    out_def: object
+    out_static: object
+
+    def __call__(self, leaves):
+        out = self.compiled(*leaves)
+        return eqx.combine(jax.tree.unflatten(self.out_def, out), self.out_static)
+
+
+class _Memory(dict):
+    """A program's executables in this process, emptied by `jax.clear_caches()` as JAX's own
+    are (which returns their memory maps: see tests/conftest.py)."""
+
+    def __init__(self):
+        super().__init__()
+        try:
+            from jax._src import util
+
+            util.register_cache(self, "tlismni_jax._programs")
+        except (ImportError, AttributeError):  # a JAX without the registry: never emptied
+            pass
+
+    def __hash__(self):  # a key of JAX's registry (a WeakKeyDictionary): by identity
+        return id(self)
+
+    def __eq__(self, other):
+        return self is other
+
+    def cache_clear(self):
+        self.clear()
+
+    def cache_info(self):
+        return f"{len(self)} executables"
+
+    def cache_keys(self):
+        return list(self)
+
+
+class Program:
+    """`eqx.filter_jit(fn, **jit_options)`, whose executables are also kept by key (memory,
+    then disk) for concrete inputs the key can stand for (the module docstring)."""
+
+    def __init__(self, fn, **jit_options):
+        self.__wrapped__ = fn
+        functools.update_wrapper(self, fn)
+        self._jitted = eqx.filter_jit(fn, **jit_options)
+        self._jit_options = jit_options
+        self._name = f"{fn.__module__}.{fn.__qualname__}"
+        self._memory = _Memory()
+
+    def __call__(self, *args, **kwargs):
+        if kwargs:
+            return self._jitted(*args, **kwargs)
+        try:
+            key = _key(self._name, repr(sorted(self._jit_options.items())), args)
+        except _Untrusted:
+            return self._jitted(*args)
+        dynamic, static = eqx.partition(args, eqx.is_array)
+        leaves, in_def = jax.tree.flatten(dynamic)
+        entry = self._memory.get(key) or _load(key, len(leaves))
+        if entry is None:
+            entry = self._compile(key, leaves, in_def, static)
+        self._memory[key] = entry
+        return entry(leaves)
+
+    def _compile(self, key, leaves, in_def, static) -> _Entry:
+        structure = {}
+
+        def flat(*xs):
+            out = self.__wrapped__(*eqx.combine(jax.tree.unflatten(in_def, xs), static))
+            structure["out"] = _flat_out_structure(out)
+            return jax.tree.leaves(eqx.filter(out, eqx.is_array))
+
+        compiled = jax.jit(flat, **self._jit_options).lower(*leaves).compile()
+        out_def, out_static = structure["out"]
+        entry = _Entry(compiled, out_def, out_static)
+        _store(key, compiled, out_def, out_static)
+        return entry
+
+
+def program(fn=None, **jit_options):
+    """Decorator: `Program(fn, **jit_options)`."""
+    if fn is None:
+        return lambda f: Program(f, **jit_options)
+    return Program(fn, **jit_options)
+
+
+# ---- the directory ----------------------------------------------------------------------------
+
+
+def _store(key, compiled, out_def, out_static):
+    directory = _directory()
+    if directory is None:
+        return
+    unloaded = getattr(compiled._executable, "_unloaded_executable", None)
+    if unloaded is None or getattr(unloaded, "host_callbacks", None):
+        return
+    # A new process resolves a custom call only if its library is loaded: LAPACK's is
+    # (`_load`); any other (a host callback) makes the program memory only.
+    targets = set(re.findall(r'custom_call_target="([^"]+)"', compiled.as_text()))
+    if any(not t.startswith("lapack_") for t in targets):
+        return
+    from jax.experimental import serialize_executable
+
+    try:
+        payload, _, _ = serialize_executable.serialize(compiled)
+        # The output's structure, as an instance with placeholder leaves: treedefs of
+        # equinox Modules do not pickle, the Modules themselves do.
+        skeleton = jax.tree.unflatten(out_def, [0] * out_def.num_leaves)
+        data = pickle.dumps((_FORMAT, payload, skeleton, out_static))
+    except Exception:  # noqa: BLE001 - not serializable: memory only
+        return
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        path = directory / f"{key}.bin"
+        tmp = directory / f".{key}.{os.getpid()}.tmp"
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+        _prune(directory)
+    except OSError:  # a read-only or full disk: memory only
+        return
+
+
+def _load(key, n_in) -> _Entry | None:
+    directory = _directory()
+    path = None if directory is None else directory / f"{key}.bin"
+    if path is None or not path.exists():
+        return None
+    from jax._src.lax import linalg
+    from jax.experimental import serialize_executable
+
+    try:
+        linalg.initialize_lapack()  # what lowering a LAPACK call does first (`_store`)
+        fmt, payload, skeleton, out_static = pickle.load(io.BytesIO(path.read_bytes()))
+        if fmt != _FORMAT:
+            raise ValueError("format")
+        out_def = jax.tree.structure(skeleton)
+        in_tree = jax.tree.structure(((0,) * n_in, {}))
+        flat_out = jax.tree.structure([0] * out_def.num_leaves)
+        compiled = serialize_executable.deserialize_and_load(payload, in_tree, flat_out)
+        os.utime(path)  # recently used (`_prune`)
+        return _Entry(compiled, out_def, out_static)
+    except Exception:  # noqa: BLE001 - a damaged or stale file: compile again
+        path.unlink(missing_ok=True)
+        return None
+
+
+def _prune(directory: Path):
+    files = []
+    for path in directory.glob("*.bin"):
+        try:
+            st = path.stat()
+        except OSError:  # removed by another process meanwhile
+            continue
+        files.append((st.st_mtime, st.st_size, path))
+    total = sum(size for _, size, _ in files)
+    for _, size, path in sorted(files):
+        if total <= MAX_BYTES:
+            break
+        path.unlink(missing_ok=True)
+        total -= size
