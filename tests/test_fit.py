@@ -3,6 +3,7 @@
 `tj.fit` itself runs in `tests/test_cli.py` (E of the cable pendulum from noisy tip data) and
 in `notebooks/04_parameter_identification.ipynb` (E and the damping time)."""
 
+import dataclasses
 import math
 
 import jax
@@ -189,3 +190,21 @@ def test_fit_rejects_other_optimistix_solvers_and_strangers():
     assert _fit._kind(optax.adam(1e-3)) == "optax" and _fit._kind(None) == "lbfgs"
     assert _fit._kind(optx.LevenbergMarquardt(1e-8, 1e-8)) == "least_squares"
     assert _fit._kind(optx.BFGS(1e-8, 1e-8)) == "minimise"
+
+
+def test_fit_resolves_the_default_outer_loop_by_structure():
+    # The fit's one program serves every parameter value it tries, so the default takes its
+    # structural rule (Newton for a mesh), which FitResult names; another strategy is kept.
+    # The model's structure is traced only (nothing compiled).
+    import equinox as eqx
+
+    import tlismni_jax as tj
+
+    cable = eqx.filter_eval_shape(lambda: tj.scenes.flexible_pendulum(n_elements=2,
+                                                                      element="planar_cable"))
+    assert _fit._outer_for_fit(tj.TLISMNI(), cable).outer == tj.Newton()
+    rigid = eqx.filter_eval_shape(tj.scenes.rigid_pendulum)
+    assert _fit._outer_for_fit(tj.TLISMNI(), rigid).outer == tj.FixedPoint()
+    mine = tj.TLISMNI(outer=tj.FixedPoint())
+    assert _fit._outer_for_fit(mine, cable) is mine
+    assert "outer_strategy" in {f.name for f in dataclasses.fields(tj.FitResult)}

@@ -68,6 +68,16 @@ def test_members_equal_single_runs(swept):
         assert int(member.failed_step) == int(single.failed_step)
 
 
+def test_outer_choice_in_the_stats(swept):
+    """The rigid pendulum (no mesh, no force element) takes the fixed point without an
+    estimate; the stats say so, for the batch and for each member (as `simulate`'s)."""
+    assert swept.stats["outer_strategy"] == "FixedPoint"
+    assert swept.stats["outer_contraction"].shape == (len(ANGLES),)
+    assert np.all(np.isnan(swept.stats["outer_contraction"]))
+    member = swept.member(0).stats
+    assert member["outer_strategy"] == "FixedPoint" and np.isnan(member["outer_contraction"])
+
+
 def test_chunked_batch_equals_one_vmap(swept):
     """`chunk_size=2` runs the 4 members as a `lax.map` over two vmapped chunks of 2 (the
     failing member in the second): each member's arithmetic is unchanged, so the results
@@ -178,11 +188,86 @@ def test_workers_equal_one_process(swept):
         assert f"member {FAILING} (initial_angle=0.4, g=1e+07)" in split.summary()
         np.testing.assert_array_equal(split.models.gravity, swept.models.gravity)
         assert isinstance(split.q, jax.Array) and split.params.keys() == params.keys()
+        assert split.stats["outer_strategy"] == "FixedPoint"  # chosen once, for the batch
         with pytest.raises(tj.SweepError, match=f"member {FAILING}"):
             tj.sweep(tj.scenes.rigid_pendulum, params, None, 0.0, T1, DT, workers=2,
                      throw=True)  # the same workers and programs: no new compile
     finally:
         tj.close_workers()
+
+
+_DISTRIBUTED = """\
+import sys
+import numpy as np
+import tlismni_jax as tj
+tj.initialize_distributed()  # from what tj.launch puts in the environment
+import jax
+k = jax.process_index()
+params = {{"initial_angle": np.array({angles}), "g": np.array({g})}}
+try:  # process 1 given other angles: both processes refuse, before compiling
+    tj.sweep(tj.scenes.rigid_pendulum, {{"initial_angle": params["initial_angle"] + k}}, None,
+             0.0, {t1}, {dt}, distributed=True)
+    sys.exit("no error")
+except ValueError as err:
+    assert "processes [1] were given other inputs" in str(err), err
+sol = tj.sweep(tj.scenes.rigid_pendulum, params, None, 0.0, {t1}, {dt}, distributed=True)
+three = tj.sweep(tj.scenes.rigid_pendulum, {{k: v[:3] for k, v in params.items()}}, None, 0.0,
+                 {t1}, {dt}, distributed=True)  # slices of 2 (one padded): the same program
+np.savez(sys.argv[1] + f"{{k}}.npz", **{{n: np.asarray(getattr(sol, n)) for n in {fields}}},
+         **{{"three_" + n: np.asarray(getattr(three, n)) for n in {fields}}},
+         result=np.asarray(sol.result._value), failed_step=np.asarray(sol.failed_step),
+         gravity=np.asarray(sol.models.gravity), count=jax.process_count(),
+         summary=sol.summary())
+"""
+
+
+def test_distributed_over_two_processes_equals_one_process(swept, tmp_path):
+    """`distributed=True` in a job of 2 processes (`tj.launch`, one core each): each sweeps
+    half of the batch and every process receives all of it, equal to the one-process sweep
+    to a few ulp (each member's arithmetic is that of a vmapped batch of 2, as with
+    `workers=2`; measured bitwise), the failing member reported at its own index. B = 3 is
+    padded to 2 slices of 2 and stripped. Inputs that differ between processes are refused
+    on every process."""
+    script = tmp_path / "job.py"
+    script.write_text(_DISTRIBUTED.format(angles=ANGLES.tolist(), g=G.tolist(), t1=T1, dt=DT,
+                                          fields=FIELDS))  # fmt: skip
+    assert tj.launch([script, tmp_path / "out"], 2, timeout=600) == [0, 0]
+    for k in range(2):
+        data = np.load(tmp_path / f"out{k}.npz", allow_pickle=False)
+        assert int(data["count"]) == 2
+        for n in FIELDS:
+            assert_ulps(data[n], getattr(swept, n), n)
+            assert_ulps(data["three_" + n], getattr(swept, n)[:3], n)
+        np.testing.assert_array_equal(data["result"], np.asarray(swept.result._value))
+        np.testing.assert_array_equal(data["failed_step"], swept.failed_step)
+        np.testing.assert_array_equal(data["gravity"], swept.models.gravity)
+        assert f"member {FAILING} (initial_angle=0.4, g=1e+07)" in str(data["summary"])
+
+
+def test_distributed_in_one_process_is_the_plain_sweep(swept):
+    """Outside a multi-controller job (one process) `distributed=True` sweeps the whole
+    batch here: the same program, the same numbers."""
+    params = {"initial_angle": ANGLES, "g": G}
+    same = tj.sweep(tj.scenes.rigid_pendulum, params, None, 0.0, T1, DT, distributed=True)
+    for k in FIELDS:
+        np.testing.assert_array_equal(getattr(same, k), getattr(swept, k), err_msg=k)
+
+
+_EXIT = "import os, sys, time\nk = int(os.environ['TLISMNI_JAX_PROCESS_ID'])\n"
+
+
+def test_launch_stops_the_job_when_a_process_fails(tmp_path):
+    """A process that fails would leave the others waiting in a collective: `launch` stops
+    them and names it; a job past its timeout is stopped too (no JAX in these scripts)."""
+    script = tmp_path / "fail.py"
+    script.write_text(_EXIT + "sys.exit(3) if k == 1 else time.sleep(300)\n")
+    with pytest.raises(RuntimeError, match="process 1 of 2 exited with status 3"):
+        tj.launch(script, 2)
+    script.write_text(_EXIT + "time.sleep(300)\n")
+    with pytest.raises(RuntimeError, match="timeout of 0.5 s"):
+        tj.launch(script, 2, timeout=0.5)
+    with pytest.raises(ValueError, match="processes >= 1"):
+        tj.launch(script, 0)
 
 
 # ---- input errors (traced only, nothing compiled) ----------------------------------------------
@@ -202,6 +287,8 @@ def test_workers_equal_one_process(swept):
         (dict(params={"g": np.ones(2)}, chunk_size=0), "chunk_size must be"),
         (dict(params={"g": np.ones(2)}, workers=0), "workers must be"),
         (dict(params={"g": np.ones(2)}, workers=2, devices="all"), "cannot be combined"),
+        (dict(params={"g": np.ones(2)}, distributed=1), "distributed must be True or False"),
+        (dict(params={"g": np.ones(2)}, distributed=True, workers=2), "neither workers="),
     ],
 )
 def test_bad_input(kwargs, match):
@@ -236,9 +323,11 @@ def test_batch_of_initial_states_equals_single_runs():
 def test_a_mesh_sweeps_on_the_sparse_path():
     """`linear_solver=tj.Auto()` runs a batch of meshes on the sparse path (`TLISMNI.for_batch`,
     as a single run does): a 2-element planar cable (n = 12) swept over E equals single
-    runs with `solver.for_batch(model)` to round-off (1e-12 on O(0.1) m coordinates), and
-    the sparse and dense single runs agree to the outer tolerance's effect (the two
-    factorizations differ in round-off, amplified by the 1e-8 outer loop)."""
+    runs to round-off (1e-12 on O(0.1) m coordinates), and the sparse and dense single runs
+    agree to the outer tolerance's effect (the two factorizations differ in round-off,
+    amplified by the 1e-8 outer loop). The batch's outer loop is the one the single run of
+    its stiffer member takes: the fixed point, its estimate ρ = 0.22 ≤ 0.25 (member 0: 0.11;
+    `tests/test_sweep_choice.py`)."""
     solver = tj.TLISMNI()
     fixed = {"n_elements": 2, "element": "planar_cable"}
     sol = tj.sweep(tj.scenes.flexible_pendulum, {"young": np.array([2e7, 4e7])}, solver,
@@ -247,7 +336,11 @@ def test_a_mesh_sweeps_on_the_sparse_path():
     assert solver.linear_solver_for(model) == tj.RangeSpace()
     assert solver.for_batch(model).linear_solver == tj.RangeSpace()
     assert tj.TLISMNI(linear_solver=tj.Dense()).for_batch(model).linear_solver == tj.Dense()
-    single = tj.simulate(model, solver.for_batch(model), 0.0, 2e-3, 2.5e-4)
+    single = tj.simulate(model, solver, 0.0, 2e-3, 2.5e-4)
+    assert sol.stats["outer_strategy"] == single.stats["outer_strategy"] == "FixedPoint"
+    assert sol.member(1).stats["outer_strategy"] == "FixedPoint"
+    np.testing.assert_allclose(sol.stats["outer_contraction"][1],
+                               single.stats["outer_contraction"], rtol=1e-12)
     np.testing.assert_allclose(sol.member(1).q, single.q, rtol=0, atol=1e-12)
     dense = tj.simulate(model, tj.TLISMNI(linear_solver=tj.Dense()), 0.0, 2e-3, 2.5e-4)
     np.testing.assert_allclose(dense.q, single.q, rtol=0, atol=1e-10)

@@ -12,6 +12,7 @@ scale whatever its units (E ~ 10⁷ N/m² beside a damping time ~ 10⁻³ s).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -22,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._integrator.outer.auto import FixedPointOrNewton, strategy_name
 from ._integrator.tlismni import TLISMNI, default_solver
 from ._results import RESULTS
 from ._saveat import SaveAt
@@ -47,6 +49,8 @@ class FitResult:
     - `compile_time`, `run_time`: seconds (run time excludes compilation).
     - `prediction`, `initial_prediction`: the observation predicted at `params` and at
       `initial`, shaped like the data.
+    - `outer_strategy`: the outer loop every simulation of the fit ran (its name, as
+      `Solution.stats["outer_strategy"]`; see `fit`'s `solver`).
     """
 
     params: dict
@@ -62,6 +66,7 @@ class FitResult:
     prediction: np.ndarray = field(repr=False)
     initial_prediction: np.ndarray = field(repr=False)
     evaluations: int | None = None
+    outer_strategy: str | None = None
 
 
 def _sampling(ts, dt):
@@ -110,7 +115,15 @@ def fit(
       `lambda m, sol: tlismni_jax.beam_position(m, sol, xi=1.0)` (the tip trajectory).
     - `dt`: the time step.
     - `fixed`: other keyword arguments of `scene`, held fixed.
-    - `solver`: default `TLISMNI()`.
+    - `solver`: default `TLISMNI()`. Its default outer loop, [`FixedPointOrNewton`][], takes
+      its structural rule here (Newton for a model with meshes, the fixed point for rigid
+      bodies without force elements): the fit compiles one program for every parameter value
+      it will try, and a contraction estimate at the starting guess would not hold where
+      the fit goes (ρ grows in proportion to the stiffness it identifies: a fixed point
+      chosen at E₀ with ρ₀ = 0.25 diverges from 4E₀, and the line search would back off from
+      a stiffer truth as from a failed simulation).
+      `FitResult.outer_strategy` names the strategy; pass `outer=tj.FixedPoint()` to
+      choose it yourself.
     - `optimizer`: None (default): L-BFGS, optax's `scale_by_lbfgs` direction with a
       backtracking line search driven from Python (`_lbfgs`: one compiled program for the
       loss and its gradient). Or any optax `GradientTransformation`, updated once per
@@ -167,9 +180,13 @@ def fit(
                 out[n] = theta0[n] + (abs(theta0[n]) or 1.0) * u[n]
         return out
 
+    ran = []  # the outer strategy, named while the simulation is traced
+
     def predict(u):
         model = scene(**fixed, **to_params(u))
-        sol = simulate(model, solver, t0, t1, dt, saveat=SaveAt(steps=every), throw=False,
+        run = _outer_for_fit(solver, model)
+        ran.append(strategy_name(run.outer))
+        sol = simulate(model, run, t0, t1, dt, saveat=SaveAt(steps=every), throw=False,
                        checkpoint=checkpoint)  # fmt: skip
         pred = jnp.asarray(observe(model, sol))
         if pred.shape != y.shape:
@@ -254,7 +271,16 @@ def fit(
         iterations=it, converged=converged, message=message, compile_time=compile_time,
         run_time=run_time, prediction=np.asarray(pred),
         initial_prediction=np.asarray(initial_prediction), evaluations=evaluations,
+        outer_strategy=ran[-1] if ran else None,
     )  # fmt: skip
+
+
+def _outer_for_fit(solver, model):
+    """`solver` with [`FixedPointOrNewton`][] resolved by its structural rule (what a traced
+    `simulate` takes), so that the fit can name it."""
+    if not isinstance(solver.outer, FixedPointOrNewton):
+        return solver
+    return dataclasses.replace(solver, outer=solver.outer.structural(model))
 
 
 def _kind(optimizer):

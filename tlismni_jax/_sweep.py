@@ -11,6 +11,8 @@ converged, and `lax.cond` becomes `select` (both branches are evaluated).
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 from collections.abc import Callable, Mapping
 
 import equinox as eqx
@@ -21,6 +23,12 @@ from jax import lax
 from jaxtyping import Array, Bool
 
 from . import _sweep_workers
+from ._integrator.outer.auto import (
+    FixedPointOrNewton,
+    OuterChoice,
+    strategy_name,
+    traced_contraction,
+)
 from ._integrator.tlismni import TLISMNI, default_solver
 from ._misc import is_concrete
 from ._model.model import Model
@@ -99,7 +107,7 @@ class SweepSolution(eqx.Module):
     def member(self, i: int) -> Solution:
         """Member `i`'s [`Solution`][] (what `simulate(..., throw=False)` returns for it)."""
         i = self._index(i)
-        return jax.tree.map(lambda x: x[i], self.solution)
+        return jax.tree.map(lambda x: x[i] if hasattr(x, "shape") else x, self.solution)
 
     def member_model(self, i: int) -> Model:
         """Member `i`'s `Model` (as its scene built it)."""
@@ -273,6 +281,127 @@ def _sweep_program(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, param
     return sharded(shared_dyn, params, q0, qd0)
 
 
+# ---- the outer loop, chosen on the concrete batch ---------------------------------------------
+
+#: The structure of a scene's model (for the choice's rule: meshes, force elements), by scene,
+#: fixed keywords and swept shapes: found by tracing the scene once (`jax.eval_shape`).
+_STRUCTURES: collections.OrderedDict = collections.OrderedDict()
+
+
+def _structure(scene, fixed, params):
+    if isinstance(scene, Model):
+        return scene
+    key = (scene, repr(sorted(fixed.items())),
+           tuple((k, v.shape[1:], str(v.dtype)) for k, v in sorted(params.items())))
+    try:
+        hit = _STRUCTURES.get(key)
+    except TypeError:  # an unhashable scene
+        key, hit = None, None
+    if hit is None:
+        one = {k: jax.ShapeDtypeStruct(v.shape[1:], v.dtype) for k, v in params.items()}
+        hit = eqx.filter_eval_shape(lambda p: scene(**fixed, **p), one)
+        if key is not None:
+            _STRUCTURES[key] = hit
+            while len(_STRUCTURES) > 32:
+                _STRUCTURES.popitem(last=False)
+    return hit
+
+
+def _contractions(scene, fixed, solver, t0, params, q0, qd0, c_k, c_d, iterations, rest):
+    """Every member's contraction estimate ρ at its consistent initial state (and, with
+    `rest`, ρ without the meshes' elastic forces), vmapped: `(B,)` arrays, NaN for a member
+    whose initialization fails. It runs once per sweep, in milliseconds: compiled at XLA's
+    lowest optimization level, as the single run's estimate is."""
+    dynamic, static = eqx.partition((scene, fixed, solver), eqx.is_array)
+    leaves, treedef = jax.tree.flatten(static)
+    dtype = jnp.result_type(float)
+    args = (dynamic, float(t0), params, q0, qd0, jnp.asarray(c_k, dtype), jnp.asarray(c_d, dtype))
+    try:
+        key = _Static(treedef, tuple(leaves))
+        hash(key)
+    except TypeError:  # an unhashable static leaf: compiled by equinox's filter instead
+        return eqx.filter_jit(_member_contractions)(static, iterations, rest, *args)
+    return _compiled_contractions(key, iterations, rest, *args)
+
+
+class _Static:
+    """The static part of (scene, fixed, solver) as a hashable key for `jax.jit`."""
+
+    def __init__(self, treedef, leaves):
+        self.treedef, self.leaves = treedef, leaves
+
+    def __hash__(self):
+        return hash((self.treedef, self.leaves))
+
+    def __eq__(self, other):
+        return (isinstance(other, _Static) and self.treedef == other.treedef
+                and self.leaves == other.leaves)  # fmt: skip
+
+    def tree(self):
+        return jax.tree.unflatten(self.treedef, self.leaves)
+
+
+def _member_contractions(static, iterations, rest, dynamic, t0, params, q0, qd0, c_k, c_d):
+    static = static.tree() if isinstance(static, _Static) else static
+    scene, fixed, solver = eqx.combine(dynamic, static)
+    q_axis = None if q0 is None or q0.ndim == 1 else 0
+    qd_axis = None if qd0 is None or qd0.ndim == 1 else 0
+
+    def one(p, a, b):
+        model = scene(**fixed, **p) if not isinstance(scene, Model) else scene
+        model = check_values(model, a, b)
+        state, result = solver.for_batch(model).init(model, t0, a, b)
+        ok = result == RESULTS.successful
+        rho = lambda elastic: jnp.where(ok, traced_contraction(  # noqa: E731
+            solver, model, state, c_k, c_d, iterations, elastic), jnp.nan)
+        return rho(True), (rho(False) if rest else jnp.zeros((), c_k.dtype))
+
+    return jax.vmap(one, in_axes=(0, q_axis, qd_axis))(params, q0, qd0)
+
+
+_compiled_contractions = jax.jit(_member_contractions, static_argnums=(0, 1, 2, 4),
+                                 compiler_options={"xla_backend_optimization_level": 0})
+
+
+def _choose_outer(scene, fixed, solver, t0, dt, params, q0, qd0, B):
+    """`solver` with [`FixedPointOrNewton`][] resolved for the whole batch, the choice, and
+    each member's estimate (`(B,)`, NaN where none was made): the rule of
+    `FixedPointOrNewton.choose` applied to the largest estimate over the members (so the
+    fixed point is taken only where every member contracts safely). Any other strategy is
+    kept; a traced batch takes the structural rule (as `simulate` under a transformation)."""
+    outer = solver.outer
+    nan = np.full(B, np.nan)
+    if not isinstance(outer, FixedPointOrNewton):
+        return solver, OuterChoice(outer, float("nan"), "explicit"), nan
+    model = _structure(scene, fixed, params)
+    if not outer.needs_estimate(model):
+        choice = OuterChoice(outer.fixed_point, float("nan"), "rigid")
+    elif not is_concrete(scene, params, q0, qd0):
+        choice = OuterChoice(outer.structural(model), float("nan"), "traced")
+    else:
+        c_k, c_d = (float(c) for c in solver.integrator.newton_coefficients(float(dt)))
+        rest = bool(model.meshes) and bool(model.forces)
+        rhos, rests = _contractions(scene, fixed, solver, t0, params, q0, qd0, c_k, c_d,
+                                    outer.iterations, rest)  # fmt: skip
+        nan = np.asarray(rhos)
+        finite = nan[np.isfinite(nan)]
+        rho = float(finite.max()) if finite.size else float("nan")
+        rest_max = lambda: float(np.nanmax(np.asarray(rests)))  # noqa: E731
+        choice = OuterChoice(outer.decide(model, rho, rest_max), rho, "estimate")
+    return dataclasses.replace(solver, outer=choice.strategy), choice, nan
+
+
+def _with_choice(out: SweepSolution, choice, rhos) -> SweepSolution:
+    """The choice in the stats, as `simulate` reports it: `outer_contraction` (each member's
+    estimate, `(B,)`) and, for a concrete batch, `outer_strategy` (the strategy's name)."""
+    stats = dict(out.solution.stats, outer_contraction=jnp.asarray(rhos))
+    if is_concrete(out.solution.stats):
+        stats["outer_strategy"] = strategy_name(choice.strategy)
+    else:
+        stats.pop("outer_strategy", None)
+    return dataclasses.replace(out, solution=dataclasses.replace(out.solution, stats=stats))
+
+
 def _pad(x, pad):
     """Append `pad` copies of the last member (a valid model, unlike zeros)."""
     return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
@@ -331,14 +460,11 @@ def sweep(
       devices: the rigid pendulum from B = 320, the 8-element cable from B = 16; every
       thread idle, so no error is raised), although it doubles the throughput of one
       unchunked vmap where it completes (rigid pendulum, B = 256); to use a CPU's cores,
-      pass `workers=` instead. Several hosts: start
-      every process with
-      `jax.distributed.initialize(coordinator_address, num_processes, process_id)` (or
-      without arguments on a managed cluster), then call `sweep(..., devices="all")` with
-      the same inputs on every process: `jax.devices()` then lists every host's devices and
-      each host runs its slice of the batch. The outputs are global arrays; gather them onto
-      every host with `jax.experimental.multihost_utils.process_allgather(sol)` before
-      `np.asarray` or `sol.member(i)`.
+      pass `workers=` or run a job of processes with `distributed=True` instead. In a
+      multi-controller job (`jax.distributed`), `"all"` lists every process's devices and
+      the outputs are global arrays: gather them with
+      `jax.experimental.multihost_utils.process_allgather(sol, tiled=True)` before
+      `np.asarray` or `sol.member(i)`; `distributed=True` does that for you.
     - `chunk_size`: how many members run vmapped together; a larger batch (per device) runs
       as a `lax.map` over chunks of this size (the results are the same). `None`
       (default): `CPU_CHUNK_SIZE` = 64 on CPU devices, where a chunk whose working set fits
@@ -347,20 +473,39 @@ def sweep(
     - `workers`: `None` (default): one process. An integer N ≥ 2: the batch is split into N
       contiguous slices, each swept in its own worker process, and joined back in order
       (the same results as one process, to round-off). On a CPU this is how a sweep uses
-      N cores: one XLA:CPU program runs a multibody step's small operations on one core,
-      and the in-process alternatives (`devices=` over split CPU devices, threads) hang
-      with jaxlib 0.10.2. The workers are started on the first call ("spawn": each imports
-      JAX and this package, a few seconds) and kept for later calls, each with its own
-      compiled programs; `tlismni_jax.close_workers()` stops them. The scene and solver
-      travel by pickle, so `scene` must be importable: a function of a module (e.g.
-      `tj.scenes.flexible_pendulum`), not a lambda or a function defined in a notebook; a
-      script that uses workers needs the `if __name__ == "__main__":` guard, as every
-      program using `multiprocessing` does. Not combined with `devices=`.
+      N cores of one machine from one ordinary script: one XLA:CPU program runs a multibody
+      step's small operations on one core, and the in-process alternatives (`devices=` over
+      split CPU devices, threads) hang with jaxlib 0.10.2. The workers are started on the
+      first call ("spawn": each imports JAX and this package, a few seconds) and kept for
+      later calls, each with its own compiled programs; `tlismni_jax.close_workers()` stops
+      them. The scene and solver travel by pickle, so `scene` must be importable: a
+      function of a module (e.g. `tj.scenes.flexible_pendulum`), not a lambda or a
+      function defined in a notebook; a script that uses workers needs the
+      `if __name__ == "__main__":` guard, as every program using `multiprocessing` does.
+      Not combined with `devices=` or `distributed=`.
+    - `distributed`: `False` (default). `True`: this call is one process's part of a
+      multi-controller JAX job (`jax.distributed`; N processes on one host or several,
+      every one calling `sweep` with the same inputs). Process k sweeps the k-th of N equal
+      slices of the batch on its default device (B padded with copies of the last member),
+      and every process receives the whole batch, joined in order
+      (`multihost_utils.process_allgather`; the same results as one process, to round-off).
+      Inputs that differ between processes are a `ValueError` on every process. Start the
+      job with `tlismni_jax.launch(["script.py", ...], processes=N)` (N local processes,
+      one core each), or on a cluster by its own launcher (SLURM, MPI); the script calls
+      `tlismni_jax.initialize_distributed()` before it computes anything. With one process
+      (the script run plainly) the whole batch runs here. CPU processes exchange data
+      through JAX's `gloo` collectives. Not combined with `workers=` or `devices=`.
     - `throw`: `False` (default): return every member, failed ones marked (`sol.succeeded`,
       `sol.summary()`, `sol.raise_if_failed()`). `True`: raise [`SweepError`][] listing the
       failed members (the whole solution is attached to it).
 
-    **Returns:** a [`SweepSolution`][].
+    **Returns:** a [`SweepSolution`][]. Its `stats` report the outer loop as `simulate`'s
+    do: [`FixedPointOrNewton`][] (the default) is resolved before the batch is traced, by
+    the contraction estimate on every member (one vmapped program, milliseconds once
+    compiled) and its rule applied to the largest (the fixed point only where every member
+    contracts safely): `outer_strategy` (the strategy's name) and `outer_contraction` (each
+    member's estimate, `(B,)`, NaN where none was made: a model without meshes and force
+    elements, or another strategy asked for).
 
     Invalid values (a NaN parameter) are a `ValueError` naming the members; non-physical
     ones (a negative density) fail the compiled checks of `simulate` for the whole batch.
@@ -413,20 +558,25 @@ def sweep(
                          "or per accelerator instead).")  # fmt: skip
     if chunk_size is not None and not (isinstance(chunk_size, int) and chunk_size >= 1):
         raise ValueError(f"chunk_size must be a positive integer or None; got {chunk_size!r}.")
+    solver, choice, rhos = _choose_outer(scene, fixed, solver, t0, dt, params, q0, qd0, B)
+    kwargs = dict(saveat=saveat, fixed=fixed, chunk_size=chunk_size)
     if workers is not None and workers > 1 and B > 1:
         _sweep_workers.check_picklable(scene, solver)
-        out = _sweep_workers.run(sweep, workers, B, scene, params, solver, *grid, q0, qd0,
-                                 dict(saveat=saveat, fixed=fixed, chunk_size=chunk_size))
-        out = SweepSolution(solution=out.solution, models=out.models, params=params)
-        return out.raise_if_failed() if throw else out
+        out = _sweep_workers.run(sweep, workers, B, scene, params, solver, *grid, q0, qd0, kwargs)
+        models, sol = out.models, out.solution
+    elif distributed and B > 1 and jax.process_count() > 1:
+        models, sol = _sweep_workers.run_distributed(sweep, B, scene, params, solver, *grid, q0,
+                                                     qd0, kwargs)  # fmt: skip
+    else:
+        models, sol = _sweep_here(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat,
+                                  params, q0, qd0, devices, chunk_size, B)  # fmt: skip
+    out = _with_choice(SweepSolution(solution=sol, models=models, params=params), choice, rhos)
+    return out.raise_if_failed() if throw else out
 
-    if distributed and B > 1 and jax.process_count() > 1:
-        models, sol = _sweep_workers.run_distributed(
-            sweep, B, scene, params, solver, *grid, q0, qd0,
-            dict(saveat=saveat, fixed=fixed, chunk_size=chunk_size))  # fmt: skip
-        out = SweepSolution(solution=sol, models=models, params=params)
-        return out.raise_if_failed() if throw else out
 
+def _sweep_here(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, params, q0, qd0,
+                devices, chunk_size, B):  # fmt: skip
+    """The batch in this process: on its default device, or sharded over `devices`."""
     mesh = _resolve_devices(devices)
     pad = 0 if mesh is None else -B % mesh.devices.size
     padded = lambda v: v if v is None or v.ndim == 1 else _pad(v, pad)  # noqa: E731
@@ -439,5 +589,4 @@ def sweep(
                                  run_params, run_q0, run_qd0, mesh, chunk_size)  # fmt: skip
     if pad:
         models, sol = jax.tree.map(lambda x: x[:B], (models, sol))
-    out = SweepSolution(solution=sol, models=models, params=params)
-    return out.raise_if_failed() if throw else out
+    return models, sol

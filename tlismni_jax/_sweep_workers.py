@@ -137,7 +137,9 @@ def run(sweep, workers, B, scene, params, solver, t0, t1, dt, q0, qd0, kwargs):
         raise RuntimeError(
             "A sweep worker process died (out of memory, or killed). The pool was closed; "
             "the next call starts new workers.") from err
-    return jax.tree.map(lambda *xs: jnp.asarray(np.concatenate(xs)), *parts)
+    # (a slice's stats name its outer strategy, a string: the caller reports the batch's)
+    join = lambda *xs: jnp.asarray(np.concatenate(xs)) if np.ndim(xs[0]) else xs[0]  # noqa: E731
+    return jax.tree.map(join, *parts)
 
 
 # ---- multi-controller JAX: a job of N processes, on one host or several ----------------------

@@ -58,9 +58,11 @@ class FixedPointOrNewton(AbstractOuterLoop):
       (`_integrator/newton.py`), so it contracts no better than the fixed point on what
       the force elements add. That part's estimate (the meshes' elastic forces left out) is
       then made too, and above the threshold `exact_newton` is taken;
-    - a traced model or step (inside `jax.grad`, `jax.vmap`, [`sweep`][], `fit`): no value
-      to estimate from: `newton` for a model with meshes, `exact_newton` for one with force
-      elements and no mesh. A bare `TLISMNI.step` applies the same structural rule.
+    - a traced model or step (inside `jax.grad`, `jax.vmap`, `fit`): no value to estimate
+      from: `newton` for a model with meshes, `exact_newton` for one with force elements and
+      no mesh. A bare `TLISMNI.step` applies the same structural rule. [`sweep`][] makes the
+      choice before it traces: the estimate on every member (one vmapped program), the rule
+      applied to the largest, so that one static strategy suits the whole batch.
 
     The choice is reported in `Solution.stats`: `outer_strategy` (the class name; runs
     outside transformations) and `outer_contraction` (ρ, NaN where not estimated).
@@ -132,16 +134,20 @@ class FixedPointOrNewton(AbstractOuterLoop):
         if not is_concrete(state):
             return traced
         rho = _remembered_estimate(solver, model, state, dt, self.iterations)
+        rest = lambda: _remembered_estimate(solver, model, state, dt, self.iterations, False)  # noqa: E731
+        return OuterChoice(self.decide(model, rho, rest), rho, "estimate")
+
+    def decide(self, model, rho: float, rest) -> AbstractOuterLoop:
+        """The strategy for the estimate `rho` (the largest over a batch), `rest()` giving the
+        estimate without the meshes' elastic forces (asked for only for a model with both
+        meshes and force elements above the threshold). A NaN estimate takes Newton."""
         if rho <= self.threshold:
-            chosen = self.fixed_point
-        elif not model.forces:
-            chosen = self.newton
-        elif not model.meshes:
-            chosen = self.exact_newton
-        else:  # (also a NaN estimate)
-            rest = _remembered_estimate(solver, model, state, dt, self.iterations, False)
-            chosen = self.newton if rest <= self.threshold else self.exact_newton
-        return OuterChoice(chosen, rho, "estimate")
+            return self.fixed_point
+        if not model.forces:
+            return self.newton
+        if not model.meshes:
+            return self.exact_newton
+        return self.newton if rest() <= self.threshold else self.exact_newton
 
     def run(self, problem: OuterProblem) -> Carry:
         """Reached only by a step whose solver was not resolved (`TLISMNI.step` resolves it):
@@ -224,6 +230,21 @@ def _spectral_radius(static, iterations, internal, dynamic, t, q, qd, lam, facto
 
     v = v0 / jnp.linalg.norm(v0)
     return lax.fori_loop(0, iterations, body, (v, jnp.zeros((), q.dtype)))[1]
+
+
+def traced_contraction(solver, model, state, c_k, c_d, iterations: int = 20,
+                       elastic: bool = True):  # fmt: skip
+    """`contraction_estimate` as a traced JAX scalar, for a model and state under a
+    transformation (`jax.vmap` over a sweep's members); `c_k`, `c_d` the step's
+    `newton_coefficients`."""
+    dtype = state.q.dtype
+    v0 = jnp.asarray(np.random.default_rng(0).standard_normal(state.q.shape[0]), dtype)
+    dynamic, static = eqx.partition(model, eqx.is_array)
+    factors = state.factors if state.factors else None
+    internal = None if elastic else (False,) * len(model.meshes)
+    return _spectral_radius(static, iterations, internal, dynamic, state.t, state.q, state.qd,
+                            state.lam, factors, v0, jnp.asarray(c_k, dtype),
+                            jnp.asarray(c_d, dtype))  # fmt: skip
 
 
 _power_iteration = jax.jit(_spectral_radius, static_argnums=(0, 1, 2),
