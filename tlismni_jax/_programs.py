@@ -235,11 +235,16 @@ class Program:
         self.__wrapped__ = fn
         functools.update_wrapper(self, fn)
         self._jitted = eqx.filter_jit(fn, **jit_options)
+        # Under a transformation the program is inlined into the caller's, whose compiler
+        # options apply (JAX refuses options on a nested jit).
+        self._traced = eqx.filter_jit(fn)
         self._jit_options = jit_options
         self._name = f"{fn.__module__}.{fn.__qualname__}"
         self._memory = _Memory()
 
     def __call__(self, *args, **kwargs):
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs))):
+            return self._traced(*args, **kwargs)
         if kwargs:
             return self._jitted(*args, **kwargs)
         try:
