@@ -5,7 +5,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.special
 
 from .._model.builder import ModelBuilder
 
@@ -73,4 +72,6 @@ def rigid_pendulum_period(length=0.4, height=0.02, g=9.81, amplitude=np.pi / 2):
     amplitude from the vertical (π/2 for a release from the horizontal)."""
     d = length / 2
     io_over_m = (length**2 + height**2) / 12 + d**2
+    import scipy.special  # here: importing SciPy's special functions takes ~0.2 s
+
     return 4 * np.sqrt(io_over_m / (g * d)) * scipy.special.ellipk(np.sin(amplitude / 2) ** 2)

@@ -22,6 +22,7 @@ import numpy as np
 from jax import lax
 
 from ..._misc import is_concrete
+from ..._programs import Program
 from .base import AbstractOuterLoop, Carry, OuterProblem
 from .fixed_point import FixedPoint
 from .newton import Newton
@@ -247,7 +248,7 @@ def traced_contraction(solver, model, state, c_k, c_d, iterations: int = 20,
                             jnp.asarray(c_d, dtype))  # fmt: skip
 
 
-_power_iteration = jax.jit(_spectral_radius, static_argnums=(0, 1, 2),
+_power_iteration = Program(_spectral_radius,
                            compiler_options={"xla_backend_optimization_level": 0})
 
 
