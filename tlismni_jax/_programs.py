@@ -34,7 +34,6 @@ import io
 import os
 import pickle
 import platform
-import re
 import sys
 import types
 from pathlib import Path
@@ -288,13 +287,9 @@ def _store(key, compiled, out_def, out_static):
     directory = _directory()
     if directory is None:
         return
+    # Host callbacks (`jax.debug.callback`, `pure_callback`) point into this process.
     unloaded = getattr(compiled._executable, "_unloaded_executable", None)
     if unloaded is None or getattr(unloaded, "host_callbacks", None):
-        return
-    # A new process resolves a custom call only if its library is loaded: LAPACK's is
-    # (`_load`); any other (a host callback) makes the program memory only.
-    targets = set(re.findall(r'custom_call_target="([^"]+)"', compiled.as_text()))
-    if any(not t.startswith("lapack_") for t in targets):
         return
     from jax.experimental import serialize_executable
 
@@ -326,7 +321,9 @@ def _load(key, n_in) -> _Entry | None:
     from jax.experimental import serialize_executable
 
     try:
-        linalg.initialize_lapack()  # what lowering a LAPACK call does first (`_store`)
+        # The executable's LAPACK calls resolve only once JAX has loaded LAPACK's kernels,
+        # which it does when it lowers a LAPACK call; this process may have lowered none.
+        linalg.initialize_lapack()
         fmt, payload, skeleton, out_static = pickle.load(io.BytesIO(path.read_bytes()))
         if fmt != _FORMAT:
             raise ValueError("format")
