@@ -141,6 +141,20 @@ class _Missing:
     """Stands for a dataclass field not set on an instance."""
 
 
+def _source_hash() -> str:
+    h = hashlib.sha256()
+    root = Path(__file__).resolve().parent
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+#: The package's source, read when the package's modules are imported (their code is what
+#: this process runs, even if the files change later).
+_SOURCE = _source_hash()
+
+
 @functools.cache
 def _environment() -> str:
     """What shapes a compiled program besides its inputs (see the module docstring)."""
@@ -152,10 +166,7 @@ def _environment() -> str:
             h.update(f"{name} {version(name)}\n".encode())
         except PackageNotFoundError:
             h.update(f"{name} none\n".encode())
-    root = Path(__file__).resolve().parent
-    for path in sorted(root.rglob("*.py")):
-        h.update(str(path.relative_to(root)).encode())
-        h.update(path.read_bytes())
+    h.update(_SOURCE.encode())
     h.update(os.environ.get("XLA_FLAGS", "").encode())
     h.update(platform.machine().encode())
     try:
