@@ -15,7 +15,8 @@ A key can stand for a program only where everything the program depends on is in
 the cache is used only when every function and class among the static inputs is this
 package's own or a library's, whose code the key covers (the source hash and the versions):
 a function from anywhere else (a user's force, a lambda) could change without its name
-changing, and its inputs take the plain `eqx.filter_jit` path, as do traced inputs.
+changing, and its inputs take the plain `eqx.filter_jit` path, as do traced inputs and
+runs with several devices (where the inputs' placement decides where a program runs).
 
 Executables are stored in `tlismni_programs/` inside JAX's compilation cache directory,
 so the package's cache settings (`TLISMNI_JAX_CACHE`, `JAX_COMPILATION_CACHE_DIR`) govern
@@ -179,9 +180,8 @@ def _environment() -> str:
 
 def _key(name: str, options: str, args) -> str:
     config = repr(sorted((k, repr(v)) for k, v in jax.config.values.items()))
-    devices = jax.devices()
-    d = devices[0]
-    backend = f"{d.platform} {d.device_kind} {len(devices)} {d.client.platform_version}"
+    d = jax.devices()[0]
+    backend = f"{d.platform} {d.device_kind} {d.client.platform_version}"
     out = [name, options, config, backend, _environment()]
     _describe(args, out, False, frozenset())
     return hashlib.sha256("\x00".join(out).encode()).hexdigest()
@@ -255,7 +255,9 @@ class Program:
     def __call__(self, *args, **kwargs):
         if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs))):
             return self._traced(*args, **kwargs)
-        if kwargs:
+        # One device: an executable is bound to the devices it was compiled for, and with
+        # several the inputs' placement decides where `jax.jit` runs.
+        if kwargs or jax.device_count() != 1:
             return self._jitted(*args, **kwargs)
         try:
             key = _key(self._name, repr(sorted(self._jit_options.items())), args)
