@@ -12,13 +12,15 @@ This script is the driver (it computes nothing itself); it starts
   joined by `tj.initialize_distributed`), which wait for commands on their standard input.
   Process 0 also runs the one-process sweep (the whole batch on core 0, the others idle).
 
-Each repeat times, one after the other: the pool, the job and the one-process sweep, each
-on the same batch (B members over the initial angle, only the final state saved). The first
+Each repeat times, one after the other: the pool, the job, the job's processes sweeping
+their halves without exchanging anything (`local`: the compute alone, so `distributed −
+local` is what the job's checks and gathering cost) and the one-process sweep, each on the
+same batch (B members over the initial angle, only the final state saved). The first
 call of each is its compile (and, for the pool, its workers' start); the best of the later
-calls is its run time. The job's time is process 0's, from a barrier before the call to the
-gathered result on every process. Both multi-process ways deliver the whole batch to the
-caller: the pool through pipes to the driver, the job by `process_allgather` to every
-process.
+calls is its run time. The job's times are process 0's, from a barrier before the call to a
+barrier after it (the slowest process's time). Both multi-process ways deliver the whole
+batch to the caller: the pool through pipes to the driver, the job by `process_allgather`
+to every process.
 
 Scenes: `rigid`, the seed's 3-D rigid pendulum over 0.5 s at h = 1 ms (the issue's batch);
 `cable`, the 8-element planar cable pendulum (E = 2e7) over 2 ms at h = 2e-5.
@@ -54,8 +56,12 @@ def _free_port():
         return s.getsockname()[1]
 
 
-def _call(tj, cfg, batch, **kw):
+def _call(tj, cfg, batch, part=None, **kw):
     params = {"initial_angle": np.linspace(0.0, 0.5, batch)}
+    if part is not None:  # the k-th of n slices, as distributed=True cuts them
+        k, n = part
+        size = -(-batch // n)
+        params = {"initial_angle": params["initial_angle"][k * size:(k + 1) * size]}
     return tj.sweep(getattr(tj.scenes, cfg["scene"]), params, None, 0.0, cfg["t1"], cfg["dt"],
                     fixed=cfg["fixed"], saveat=tj.SaveAt(steps=False), **kw)  # fmt: skip
 
@@ -77,20 +83,24 @@ def job(args):
             break
         multihost_utils.sync_global_devices(mode)
         start = time.perf_counter()
+        sol = None
         if mode == "distributed":
             sol = _call(tj, cfg, args.batch, distributed=True)
+        elif mode == "local":  # each process its half, nothing exchanged: the compute alone
+            half = _call(tj, cfg, args.batch, part=(k, jax.process_count()))
+            np.asarray(half.q)
         elif k == 0:
             sol = _call(tj, cfg, args.batch)
-        else:
-            sol = None
         if sol is not None:
             q = np.asarray(sol.q)
-            elapsed = time.perf_counter() - start
-            ok = int(np.sum(np.asarray(sol.succeeded)))
-            if k == 0:
-                print(json.dumps({"t": elapsed, "ok": ok, "q_end": q[:, -1, :2].tolist()}),
-                      flush=True)
-        multihost_utils.sync_global_devices(mode + "-done")
+        multihost_utils.sync_global_devices(mode + "-done")  # the time of the slowest
+        elapsed = time.perf_counter() - start
+        if k == 0:
+            out = {"t": elapsed, "ok": args.batch, "q_end": None}
+            if sol is not None:
+                out.update(ok=int(np.sum(np.asarray(sol.succeeded))),
+                           q_end=q[:, -1, :2].tolist())
+            print(json.dumps(out), flush=True)
 
 
 def main(args):
@@ -138,14 +148,15 @@ def main(args):
         return {"t": time.perf_counter() - t, "ok": int(np.sum(np.asarray(sol.succeeded))),
                 "q_end": q[:, -1, :2].tolist()}  # fmt: skip
 
-    times = {"pool": [], "distributed": [], "single": []}
+    times = {"pool": [], "distributed": [], "local": [], "single": []}
     ends = {}
     try:
         for rep in range(args.repeats + 1):
             for mode in times:
                 out = run_pool() if mode == "pool" else run_job(mode)
                 times[mode].append(out["t"])
-                ends[mode] = np.asarray(out["q_end"])
+                if out["q_end"] is not None:
+                    ends[mode] = np.asarray(out["q_end"])
                 assert out["ok"] == args.batch, (mode, out["ok"])
             print(f"repeat {rep}: " + ", ".join(f"{m} {v[-1]:.3f} s" for m, v in times.items()),
                   flush=True)

@@ -221,13 +221,66 @@ np.savez(sys.argv[1] + f"{{k}}.npz", **{{n: np.asarray(getattr(sol, n)) for n in
 """
 
 
-def test_distributed_over_two_processes_equals_one_process(swept, tmp_path):
-    """`distributed=True` in a job of 2 processes (`tj.launch`, one core each): each sweeps
-    half of the batch and every process receives all of it, equal to the one-process sweep
-    to a few ulp (each member's arithmetic is that of a vmapped batch of 2, as with
-    `workers=2`; measured bitwise), the failing member reported at its own index. B = 3 is
-    padded to 2 slices of 2 and stripped. Inputs that differ between processes are refused
-    on every process."""
+_FALLING = """\
+import sys
+import numpy as np
+import tlismni_jax as tj
+tj.initialize_distributed()
+import jax
+
+
+def falling(g=9.81, vx=0.0):
+    b = tj.ModelBuilder(dim=2, gravity=(0.0, -g))
+    b.add_body("b", mass=1.0, inertia=1.0, position=(0.0, 0.0), velocity=(vx, 0.0))
+    return b.build()
+
+
+if __name__ == "__main__":
+    params = {"g": np.array([9.81, 1.0, 3.0]), "vx": np.array([0.0, 1.0, 2.0])}
+    try:  # process 1 given other values: both processes refuse, before compiling
+        tj.sweep(falling, {"g": params["g"] + jax.process_index()}, distributed=True)
+        sys.exit("no error")
+    except ValueError as err:
+        assert "processes [1] were given other inputs" in str(err), err
+    sol = tj.sweep(falling, params, None, 0.0, 0.1, 1e-2, distributed=True)
+    np.savez(sys.argv[1] + f"{jax.process_index()}.npz", ts=sol.ts, q=sol.q, qd=sol.qd,
+             count=jax.process_count(), strategy=sol.stats["outer_strategy"])
+"""
+
+
+def test_distributed_over_two_processes_equals_one_process(tmp_path):
+    """`distributed=True` in a job of 2 processes (`tj.launch`, one core each), on a body in
+    free fall (no constraints: a small program, compiled in seconds): B = 3 is cut into 2
+    slices of 2 (the second padded), each process sweeps its own, and every process
+    receives the whole batch, equal to the one-process sweep (each member's arithmetic is
+    that of a vmapped batch; measured bitwise: 1e-15 of O(1) values) and to the exact
+    motion, which the trapezoidal rule reproduces under a constant force (x = vₓt,
+    y = −gt²/2; 1e-15). Inputs that differ between processes are refused on every process."""
+    script = tmp_path / "falling.py"
+    script.write_text(_FALLING)
+    assert tj.launch([script, tmp_path / "out"], 2, timeout=600) == [0, 0]
+    namespace = {}
+    exec(compile(_FALLING.split("if __name__")[0].replace("tj.initialize_distributed()", ""),
+                 "falling", "exec"), namespace)  # the same scene function, here
+    g, vx = np.array([9.81, 1.0, 3.0]), np.array([0.0, 1.0, 2.0])
+    here = tj.sweep(namespace["falling"], {"g": g, "vx": vx}, None, 0.0, 0.1, 1e-2)
+    t = np.asarray(here.ts[0])
+    for k in range(2):
+        data = np.load(tmp_path / f"out{k}.npz", allow_pickle=False)
+        assert int(data["count"]) == 2 and str(data["strategy"]) == "FixedPoint"
+        for n in ("ts", "q", "qd"):
+            np.testing.assert_allclose(data[n], getattr(here, n), rtol=0, atol=1e-15, err_msg=n)
+        np.testing.assert_allclose(data["q"][:, :, 0], vx[:, None] * t, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(data["q"][:, :, 1], -0.5 * g[:, None] * t**2, rtol=0,
+                                   atol=1e-15)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_distributed_rigid_pendulums_equal_one_process(swept, tmp_path):
+    """The module's batch (with its failing member) over 2 processes: equal to the
+    one-process sweep to a few ulp (each member's arithmetic is that of a vmapped batch of
+    2, as with `workers=2`; measured bitwise), the failing member reported at its own index
+    on every process. B = 3 is padded to 2 slices of 2 and stripped."""
     script = tmp_path / "job.py"
     script.write_text(_DISTRIBUTED.format(angles=ANGLES.tolist(), g=G.tolist(), t1=T1, dt=DT,
                                           fields=FIELDS))  # fmt: skip

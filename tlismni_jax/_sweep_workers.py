@@ -279,6 +279,15 @@ def run_distributed(sweep, B, scene, params, solver, t0, t1, dt, q0, qd0, kwargs
                   **dict(kwargs, q0=part(q0) if batched(q0) else q0,
                          qd0=part(qd0) if batched(qd0) else qd0))  # fmt: skip
     dynamic, static = eqx.partition((local.models, local.solution), eqx.is_array)
-    gathered = multihost_utils.process_allgather(jax.device_get(dynamic), tiled=True)
-    gathered = jax.tree.map(lambda x: jnp.asarray(x[:B]), gathered)
-    return eqx.combine(gathered, static)
+    leaves, treedef = jax.tree.flatten(jax.device_get(dynamic))
+    # One collective for the whole tree (hundreds of leaves): every leaf's bytes in one
+    # buffer, of the same size on every process (equal slices).
+    packed = np.concatenate([np.ascontiguousarray(x).reshape(-1).view(np.uint8) for x in leaves])
+    rows = multihost_utils.process_allgather(packed)  # (n, bytes)
+    out, offset = [], 0
+    for x in leaves:
+        end = offset + x.nbytes
+        parts = [r[offset:end].view(x.dtype).reshape(x.shape) for r in rows]
+        out.append(jnp.asarray(np.concatenate(parts)[:B]))
+        offset = end
+    return eqx.combine(jax.tree.unflatten(treedef, out), static)
