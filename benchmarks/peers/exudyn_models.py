@@ -105,8 +105,10 @@ def cable(n_elements=8, young=2e7, reduced_integration=False):
 MODELS = {"rigid_2d": (rigid_2d, 2.0), "rigid_3d": (rigid_3d, 2.0), "cable": (cable, 1.0)}
 
 
-def settings(t1, h, *, rho_inf=1.0, newton_tol=1e-10):
-    """Exudyn simulation settings: fixed step h, no output files."""
+def settings(t1, h, *, rho_inf=1.0, newton_tol=1e-10, defaults=False):
+    """Exudyn simulation settings: fixed step h, no output files; `defaults`: Exudyn's own
+    spectral radius and Newton tolerances (ρ∞ = 0.9, relative 1e-8, absolute 1e-10) instead
+    of `rho_inf`, `newton_tol`."""
     s = exu.SimulationSettings()
     ti = s.timeIntegration
     ti.startTime, ti.endTime = 0.0, t1
@@ -114,11 +116,12 @@ def settings(t1, h, *, rho_inf=1.0, newton_tol=1e-10):
     ti.verboseMode = 0
     ti.adaptiveStep = False  # no step reduction on a Newton failure: a failure fails
     ti.automaticStepSize = False
-    ti.generalizedAlpha.spectralRadius = rho_inf
-    # Newton's stopping test (relative to the initial residual, and absolute); Exudyn's
-    # default 1e-8 is swept around by the caller, since it bounds the reachable error.
-    ti.newton.relativeTolerance = newton_tol
-    ti.newton.absoluteTolerance = newton_tol
+    if not defaults:
+        ti.generalizedAlpha.spectralRadius = rho_inf
+        # Newton's stopping test (relative to the initial residual, and absolute); Exudyn's
+        # default 1e-8 is swept around by the caller, since it bounds the reachable error.
+        ti.newton.relativeTolerance = newton_tol
+        ti.newton.absoluteTolerance = newton_tol
     s.solution.file.write = False
     s.solution.sensors.writePeriod = SAVE_DT
     s.show.statistics = False
@@ -131,17 +134,18 @@ SOLVERS = {"generalized_alpha": "GeneralizedAlpha", "RK44": "RK44"}
 
 
 def solve(model, h, *, solver="generalized_alpha", rho_inf=1.0, newton_tol=1e-10,
-          repeat=3, budget_s=float("inf"), **model_kw):
+          defaults=False, repeat=3, budget_s=float("inf"), **model_kw):
     """Build, assemble and solve `model` ("rigid_2d", "rigid_3d", "cable"); returns a dict with
     `y` (samples every 0.01 s from t = 0, (S, 2)), `run_s` (best of `repeat` solves, fewer
     once they have taken `budget_s`),
-    `assemble_s`, `steps` and `newton_iterations` (where Exudyn reports them)."""
+    `assemble_s`, `steps` and `newton_iterations` (where Exudyn reports them). `defaults`:
+    Exudyn's default spectral radius and Newton tolerances (`settings`)."""
     build, t1 = MODELS[model]
     t = time.perf_counter()
     SC, mbs, sensor, cols = build(**model_kw)
     mbs.Assemble()
     assemble_s = time.perf_counter() - t
-    s = settings(t1, h, rho_inf=rho_inf, newton_tol=newton_tol)
+    s = settings(t1, h, rho_inf=rho_inf, newton_tol=newton_tol, defaults=defaults)
     kind = getattr(exu.DynamicSolverType, SOLVERS[solver])
     best, spent, y = np.inf, 0.0, None
     for _ in range(repeat):
@@ -152,8 +156,9 @@ def solve(model, h, *, solver="generalized_alpha", rho_inf=1.0, newton_tol=1e-10
             ok = False
         run_s = time.perf_counter() - t
         if not ok:
+            tol = "default" if defaults else f"{newton_tol:g}"
             raise RuntimeError(f"Exudyn {solver} failed at h = {h:g} (Newton tolerance "
-                               f"{newton_tol:g})")  # fmt: skip
+                               f"{tol})")  # fmt: skip
         data = np.asarray(mbs.GetSensorStoredData(sensor))
         if y is not None and not np.array_equal(y, data[:, cols]):
             raise RuntimeError("Exudyn: a repeated solve gave a different solution")

@@ -1,13 +1,29 @@
-"""Peers: the seed's pendulums in MuJoCo and Exudyn, timed beside ours at matched accuracy.
+"""Peers: the seed's scenes in MuJoCo and Exudyn, timed beside ours at matched accuracy.
 
     pip install .[peers]            # mujoco, exudyn
-    python benchmarks/peers/run.py [--quick] [--scenes rigid cable] [--all]
+    python benchmarks/peers/run.py [--quick] [--tables meshes rigid3d batch] [--no-pin]
+    python benchmarks/peers/run.py --scenes rigid cable [--quick] [--all]   # work-precision
 
-A peer that is not installed is skipped (with a message); without either, only our methods
-run. Prints tables and writes benchmarks/results/peers.{json,png} (error against run time).
+**Issue 30's tables** (the default): every code pinned to one core, runs interleaved, best
+round after warm-up, ratios beside the targets:
+- `meshes`: the planar cable, 16–1024 elements, per step, ours against Exudyn
+  (`meshes.py`, run as its own process with `--no-profile`; its table is read from
+  benchmarks/results/meshes.json);
+- `rigid3d`: the seed's 3-D rigid pendulum `tj.scenes.rigid_pendulum()` at matched accuracy
+  1e-3 … 1e-9 m: TLISMNI / Exudyn generalized-α (its defaults, and tuned), TLISMNI / MuJoCo
+  RK4, the best driver of ours / MuJoCo RK4, per-step costs (`rigid3d.py`);
+- `batch`: 256 of those pendulums over 0.5 s on one core, `tj.sweep` against MuJoCo's
+  `rollout` at matched accuracy (`rigid3d.py`).
+Writes benchmarks/results/rigid3d.{json,png} (and meshes.{json,png}).
 
-**Rigid pendulum** (the seed's steel bar 0.4 × 0.02 × 0.02 m, ρ = 7800 kg/m³, pinned at the
-centre of an end face, released from rest horizontal, g = 9.81, 2 s). Error: the max over
+**Work-precision** (`--scenes`): the older sweep below, on the planar twin of the rigid
+pendulum (an extra scene: the claims above are made on the seed's 3-D one) and on the
+8-element cable. A peer that is not installed is skipped (with a message); without either,
+only our methods run. Prints tables and writes benchmarks/results/peers.{json,png}.
+
+**Rigid pendulum, planar twin** (an extra scene; the seed's steel bar 0.4 × 0.02 × 0.02 m,
+ρ = 7800 kg/m³, pinned at the centre of an end face, released from rest horizontal,
+g = 9.81, 2 s). Error: the max over
 the trajectory, every 0.01 s, of the CG position error (m), against our reference (explicit
 Adams at rtol = atol = 1e-12; `reference` in benchmarks/work_precision.py). The exact motion
 is the same for every code (a rigid body with the box's exact inertia), so all are measured
@@ -70,11 +86,16 @@ import json
 import os
 import platform
 import shlex
+import subprocess
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
+if "--no-pin" not in sys.argv and hasattr(os, "sched_setaffinity"):
+    # one core for every code, before JAX starts its threads (which inherit the mask)
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+
+import numpy as np  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE), str(HERE.parent)]
@@ -408,12 +429,75 @@ def call_overhead(quick):
 # ---- main ------------------------------------------------------------------------------------
 
 
+def meshes_table(quick):
+    """Issue 30's large-mesh table: `meshes.py` in its own process (it pins itself to the
+    core this one runs on), its rows read back from meshes.json."""
+    cmd = [sys.executable, str(HERE / "meshes.py"), "--no-profile"] + (["--quick"] * quick)
+    print("\n== large meshes: " + shlex.join(["python", *cmd[1:]]), flush=True)
+    subprocess.run(cmd, check=True)
+    return json.loads((OUT / "meshes.json").read_text())["rows"]
+
+
+def print_meshes(rows):
+    print("\nlarge meshes: planar cable, 20 steps at dt 1e-4, µs per step, ours (the faster of "
+          "Newton and modified Newton at the default tolerances) / Exudyn (its defaults)")
+    print("| elements | ours | Exudyn | ratio | each code's fastest | target |\n"
+          "|---|---|---|---|---|---|")
+    for r in rows:
+        us = r["us_per_step"]
+        ours_us = min(v for k, v in us.items() if not k.startswith("Exudyn") and "1e-6" not in k)
+        ok = " ✓" if r["target"] and r["ratio"] <= r["target"] else ""
+        target = "—" if r["target"] is None else f"≤ {r['target']:g}"
+        print(f"| {r['n_elements']} | {ours_us:.0f} | {us['Exudyn default']:.0f} | "
+              f"{r['ratio']:.2f}{ok} | {r['ratio_fastest']:.2f} | {target} |")
+
+
+def issue30(args):
+    import rigid3d
+
+    t0 = time.perf_counter()
+    rounds = 2 if args.quick else 5
+    results = {}
+    if "meshes" in args.tables:
+        results["meshes"] = meshes_table(args.quick)
+    if "rigid3d" in args.tables:
+        results["rigid"] = rigid3d.rigid(args.quick, rounds)
+    if "batch" in args.tables:
+        results["batch"] = rigid3d.batch(args.quick, rounds)
+    # all tables together at the end
+    if "meshes" in results:
+        print_meshes(results["meshes"])
+    if "rigid" in results:
+        rigid3d.print_rigid(results["rigid"])
+    if "batch" in results:
+        rigid3d.print_batch(results["batch"])
+    results["meta"] = dict(date=time.strftime("%Y-%m-%d"), machine=platform.machine(),
+                           cpus=os.cpu_count(), affinity=sorted(os.sched_getaffinity(0)),
+                           jax=jax.__version__, load=os.getloadavg(), rounds=rounds,
+                           quick=args.quick, wall_s=time.perf_counter() - t0,
+                           command=shlex.join(["python", "benchmarks/peers/run.py",
+                                               *sys.argv[1:]]))  # fmt: skip
+    OUT.mkdir(exist_ok=True)
+    if "rigid" in results or "batch" in results:
+        (OUT / "rigid3d.json").write_text(json.dumps(
+            {k: v for k, v in results.items() if k != "meshes"}, indent=1))
+        rigid3d.plot(results, OUT / "rigid3d.png")
+        print(f"\nwrote {OUT / 'rigid3d.json'} and {OUT / 'rigid3d.png'}")
+    print(f"({time.perf_counter() - t0:.0f} s)")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="short sweeps (a smoke test)")
-    ap.add_argument("--scenes", nargs="+", default=["rigid", "cable"], choices=["rigid", "cable"])
+    ap.add_argument("--quick", action="store_true", help="short sweeps (a couple of minutes)")
+    ap.add_argument("--tables", nargs="+", default=["meshes", "rigid3d", "batch"],
+                    choices=["meshes", "rigid3d", "batch"], help="issue 30's tables")
+    ap.add_argument("--scenes", nargs="+", default=None, choices=["rigid", "cable"],
+                    help="the work-precision sweep instead (rigid: the planar twin)")
     ap.add_argument("--all", action="store_true", help="also our methods in SKIP")
+    ap.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU")
     args = ap.parse_args(argv)
+    if args.scenes is None:
+        return issue30(args)
     t_start = time.perf_counter()
     rows, tables, notes = [], {}, {}
     for scene in args.scenes:

@@ -102,8 +102,10 @@ def dependent_block_rcond(B):
     """min |u_kk| / max |u_kk| of the partially pivoted LU of B (m × m): ≈ 0 when singular."""
     if B.shape[0] == 0:
         return jnp.ones((), B.dtype)
-    lu, _ = jax.scipy.linalg.lu_factor(B)
-    d = jnp.abs(jnp.diag(lu))
+    if B.shape[0] <= small.UNROLL_MAX:  # made at every step: written out, no LAPACK call
+        d = small.lu_diagonal(B)
+    else:
+        d = jnp.abs(jnp.diag(jax.scipy.linalg.lu_factor(B)[0]))
     return jnp.min(d) / jnp.maximum(jnp.max(d), jnp.finfo(B.dtype).tiny)
 
 

@@ -118,3 +118,34 @@ def solve(A, b):
             X[i][c] = s / rows[i][i]
     X = jnp.stack([jnp.stack(x) for x in X])
     return X[:, 0] if vector else X
+
+
+def lu_diagonal(A):
+    """|u_kk| of the LU factorization with partial pivoting of A (n × n, n ≤ `UNROLL_MAX`),
+    pivoted as LAPACK's getrf (the first largest |a_ik|, i ≥ k, swapped with row k), written
+    out on scalars."""
+    n = A.shape[0]
+    rows = [[A[i, j] for j in range(n)] for i in range(n)]
+    diag = []
+    for k in range(n):
+        # the pivot row p: the first largest |a_ik| (a strict comparison keeps the first)
+        p, best = jnp.array(k), jnp.abs(rows[k][k])
+        for i in range(k + 1, n):
+            take = jnp.abs(rows[i][k]) > best
+            p, best = jnp.where(take, i, p), jnp.where(take, jnp.abs(rows[i][k]), best)
+        top = list(rows[k][k:])
+        for i in range(k + 1, n):  # swap rows k and p
+            at = p == i
+            top = [jnp.where(at, x, y) for x, y in zip(rows[i][k:], top, strict=True)]
+            rows[i] = rows[i][:k] + [jnp.where(at, y, x)
+                                     for x, y in zip(rows[i][k:], rows[k][k:], strict=True)]
+        rows[k] = rows[k][:k] + top
+        diag.append(jnp.abs(top[0]))
+        # a zero pivot (the column is zero from row k down) eliminates nothing, as getrf
+        pivot = jnp.where(top[0] == 0, jnp.ones_like(top[0]), top[0])
+        for i in range(k + 1, n):
+            f = rows[i][k] / pivot
+            rows[i] = rows[i][: k + 1] + [x - f * y for x, y in
+                                          zip(rows[i][k + 1:], top[1:], strict=True)]
+    return jnp.stack(diag)
+
