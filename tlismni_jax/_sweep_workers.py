@@ -1,5 +1,5 @@
-"""`sweep(..., workers=N)`: the batch split into N contiguous slices, each run by
-`sweep` in its own worker process.
+"""Sweeps over several processes, two ways: the worker pool of `sweep(..., workers=N)` and
+the multi-controller JAX job of `sweep(..., distributed=True)`.
 
 Why processes. XLA:CPU runs a program's operations one after the other on the calling
 thread when they are as small as a multibody step's, so one sweep uses one core. The ways
@@ -9,12 +9,27 @@ executions from several Python threads both hang in XLA:CPU's runtime (see
 `benchmarks/sweep.py`), and independent `while` loops in one program run one after the
 other. Separate processes share nothing, so nothing hangs, and each has a core.
 
-The pools (`concurrent.futures.ProcessPoolExecutor`, "spawn" start method: forking a process
-that runs JAX's threads is unsafe) are kept between calls, one per worker count, so a worker
-compiles a sweep program once and later calls with the same shapes reuse it, as in one
-process. Each worker starts with the caller's JAX settings (`_SETTINGS`); the environment
-(`XLA_FLAGS`, `JAX_COMPILATION_CACHE_DIR`, ...) is inherited, and each worker is pinned to
-a core of its own where there are enough. `close_workers()` (also run at exit) stops them.
+The job (`distributed=True`, `launch`, `initialize_distributed`) is JAX's own runtime: a
+coordination service, and `gloo` collectives between CPU processes. Every process runs the
+user's script, sweeps its slice of the batch and receives the whole batch in one
+`process_allgather`. It spans hosts, is what a cluster's launcher starts (SLURM, MPI), and
+sends nothing by pickle: each process builds its own scene, lambdas included.
+
+The pool (`workers=N`) stays for the caller that is one process: a script run plainly, a
+session, the command line. `jax.distributed.initialize` must precede every JAX computation,
+so a process that already runs JAX cannot join a job, and a job needs a launcher that
+starts the script N times. For the compute itself the two are the same: each process runs
+the one-process sweep of its slice, and the exchange costs tens of milliseconds either way
+(`benchmarks/scale_out.py`: 256 rigid pendulums over 500 steps on 2 cores, interleaved,
+best of 8 warm calls: pool 0.38 s, job 0.43 s, the job's halves alone 0.39 s, one process
+0.67 s; first calls, compilation included, 85 s and 7 + 74 s to start the job, on a loaded
+machine). The pools (`concurrent.futures.ProcessPoolExecutor`, "spawn" start method:
+forking a process that runs JAX's threads is unsafe) are kept between calls, one per
+worker count, so a worker compiles a sweep program once and later calls with the same
+shapes reuse it, as in one process. Each worker starts with the caller's JAX settings
+(`_SETTINGS`); the environment (`XLA_FLAGS`, `JAX_COMPILATION_CACHE_DIR`, ...) is
+inherited, and each worker is pinned to a core of its own where there are enough.
+`close_workers()` (also run at exit) stops them.
 """
 
 from __future__ import annotations

@@ -44,7 +44,8 @@ class FixedPointOrNewton(AbstractOuterLoop):
     below 1, [`Newton`][] elsewhere, chosen once per run before it compiles (a static
     choice: each strategy is its own program).
 
-    The rule, applied by `TLISMNI.choose_outer` (which [`simulate`][] and [`fit`][] call):
+    The rule, applied by `TLISMNI.choose_outer` (which [`simulate`][] calls; [`sweep`][]
+    applies it to its batch, and [`fit`][] takes the structural rule below):
 
     - a model without flexible meshes and force elements: the fixed point, with no estimate.
       Its only stiffness is that of its motion (gravity through the joint reactions, the
