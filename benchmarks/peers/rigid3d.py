@@ -108,7 +108,7 @@ def ours_configs(model, quick):
     fn_end() the final state alone (for the time, as MuJoCo's is timed: the same steps
     without sampling)."""
     out = []
-    dts = [1e-2, 5e-3, 2.5e-3, 2e-3, 1.25e-3, 1e-3, 5e-4, 2.5e-4, 1.25e-4, 6.25e-5]
+    dts = [1e-2 / 2**k for k in range(8)]  # 1e-2 … 7.8e-5: 1e-3 … 1e-7 m
     if quick:
         dts = [1e-2, 2e-3, 5e-4]
     solver = tj.TLISMNI()
@@ -128,7 +128,7 @@ def ours_configs(model, quick):
 
         out.append(("TLISMNI", "TLISMNI() public call", dt, public,
                     lambda public=public: public(every=None)))  # fmt: skip
-        if not quick:  # (one compilation per step size)
+        if not quick and dt in (1e-2, 2.5e-3, 6.25e-4):  # (compilations per step size)
             out.append(("TLISMNI", "TLISMNI() jitted call", dt,
                         lambda dt=dt, every=every: tl_jit(model, dt, every),
                         lambda dt=dt: tl_jit(model, dt, None)))  # fmt: skip
@@ -151,7 +151,7 @@ def ours_configs(model, quick):
         out.append(("ours", "Adams adaptive, jitted call", tol,
                     lambda tol=tol: adams_adaptive(model, jnp.asarray(tol), True),
                     lambda tol=tol: adams_adaptive(model, jnp.asarray(tol), False)))  # fmt: skip
-    for dt in ([1e-2, 5e-3, 2.5e-3, 2e-3, 1e-3, 5e-4] if not quick else []):
+    for dt in ([5e-3, 1.25e-3] if not quick else []):  # (two compilations each: ~40 s)
         out.append(("ours", "Adams order 4 fixed, jitted call", dt,
                     lambda dt=dt: adams_fixed(model, dt, True),
                     lambda dt=dt: adams_fixed(model, dt, False)))  # fmt: skip
@@ -513,7 +513,7 @@ def batch(quick, rounds):
     else:
         ref, what = _adams_batch(angles), "our Adams, order 4, dt 2.5e-4"
     print(f"batch: reference ({what}) in {time.perf_counter() - t:.1f} s", flush=True)
-    dts_ours = [1e-2, 5e-3, 2.5e-3, 1e-3, 5e-4] if not quick else [2.5e-3]
+    dts_ours = [1e-2, 5e-3, 2.5e-3, 1e-3] if not quick else [5e-3]
     dts_mj = [5e-2, 2.5e-2, 1e-2, 5e-3, 2.5e-3] if not quick else [5e-2, 2.5e-2, 1e-2]
     cfgs = [("tj.sweep TLISMNI()", dt, _sweep_batch(dt, angles)) for dt in dts_ours]
     if mujoco_pendulum.available():

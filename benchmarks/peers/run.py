@@ -2,6 +2,7 @@
 
     pip install .[peers]            # mujoco, exudyn
     python benchmarks/peers/run.py [--quick] [--tables meshes rigid3d batch] [--no-pin]
+    (--quick: short sweeps, 2 rounds, rigid3d and batch unless --tables says otherwise)
     python benchmarks/peers/run.py --scenes rigid cable [--quick] [--all]   # work-precision
 
 **Issue 30's tables** (the default): every code pinned to one core, runs interleaved, best
@@ -489,13 +490,16 @@ def issue30(args):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="short sweeps (a couple of minutes)")
-    ap.add_argument("--tables", nargs="+", default=["meshes", "rigid3d", "batch"],
-                    choices=["meshes", "rigid3d", "batch"], help="issue 30's tables")
+    ap.add_argument("--tables", nargs="+", default=None, choices=["meshes", "rigid3d", "batch"],
+                    help="issue 30's tables (default: all three; with --quick rigid3d and "
+                    "batch: meshes.py --quick compiles for minutes)")
     ap.add_argument("--scenes", nargs="+", default=None, choices=["rigid", "cable"],
                     help="the work-precision sweep instead (rigid: the planar twin)")
     ap.add_argument("--all", action="store_true", help="also our methods in SKIP")
     ap.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU")
     args = ap.parse_args(argv)
+    if args.tables is None:
+        args.tables = ["rigid3d", "batch"] if args.quick else ["meshes", "rigid3d", "batch"]
     if args.scenes is None:
         return issue30(args)
     t_start = time.perf_counter()
