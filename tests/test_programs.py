@@ -54,6 +54,19 @@ def test_the_key_stands_for_structure_not_values():
         jax.vmap(lambda v: _key(v))(jnp.ones((2, 3)))
 
 
+def test_the_key_follows_a_constant_set_at_run_time(monkeypatch):
+    """A threshold set at run time (here the Newton path's dense-block size, imported from
+    `_thresholds`) changes what a trace compiles, so it changes the key."""
+    from tlismni_jax._integrator import newton
+
+    x = jnp.ones(3)
+    before = _key(x)
+    monkeypatch.setattr(newton, "DENSE_BLOCK_MAX", 0)
+    assert _key(x) != before
+    monkeypatch.undo()
+    assert _key(x) == before
+
+
 def test_a_rebuilt_model_runs_the_same_executable(tmp_path, monkeypatch):
     """Two builds with other values trace the program once; a user's function (no key)
     takes `eqx.filter_jit` and still gives its own answer."""

@@ -6,8 +6,9 @@ and lowers a program before it can look the program up, and for a simulation's t
 that is most of a warm first result. Here the lookup key is computed from the inputs alone:
 
 - the program (module and name), its `jax.jit` options, and the environment that shapes
-  what it compiles to (the package's source, the versions of Python, JAX, jaxlib, equinox,
-  lineax and NumPy, every `jax.config` value, `XLA_FLAGS`, the devices, the CPU);
+  what it compiles to (the package's source and the current values of its module-level
+  constants, the versions of Python, JAX, jaxlib, equinox, lineax and NumPy, every
+  `jax.config` value, `XLA_FLAGS`, the devices, the CPU);
 - every input's structure, with its static values: pytree node types, static fields
   (NumPy data hashed by value), and the dtype, shape and weak type of each array.
 
@@ -27,6 +28,7 @@ deleted and the program compiled again. Programs with host callbacks are never w
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import enum
 import functools
@@ -35,6 +37,7 @@ import io
 import os
 import pickle
 import platform
+import re
 import sys
 import types
 from pathlib import Path
@@ -142,18 +145,56 @@ class _Missing:
     """Stands for a dataclass field not set on an instance."""
 
 
-def _source_hash() -> str:
+_CONSTANT = re.compile(r"^(_?[A-Z][A-Z0-9_]*)(?:: [^=]+)? = (.+)$", re.MULTILINE)
+
+
+def _read_source():
+    """The package source's hash, and its module-level constants with their values in the
+    source (`_constants`): {(module, name): value} for those written as a literal."""
     h = hashlib.sha256()
+    constants = {}
     root = Path(__file__).resolve().parent
     for path in sorted(root.rglob("*.py")):
+        text = path.read_bytes()
         h.update(str(path.relative_to(root)).encode())
-        h.update(path.read_bytes())
-    return h.hexdigest()
+        h.update(text)
+        parts = path.relative_to(root).with_suffix("").parts
+        module = ".".join(("tlismni_jax", *parts[: -1 if parts[-1] == "__init__" else None]))
+        for name, value in _CONSTANT.findall(text.decode("utf-8", "replace")):
+            text = value.split("  #")[0].strip()  # (a comment after the value)
+            if (module, text) in constants:  # another constant's name
+                constants[module, name] = constants[module, text]
+                continue
+            try:
+                constants[module, name] = ast.literal_eval(text)
+            except (ValueError, SyntaxError):  # not a literal: its code is in the hash
+                pass
+    return h.hexdigest(), constants
 
 
 #: The package's source, read when the package's modules are imported (their code is what
 #: this process runs, even if the files change later).
-_SOURCE = _source_hash()
+_SOURCE, _SOURCE_CONSTANTS = _read_source()
+_BY_NAME = {}
+for (_, _name), _value in _SOURCE_CONSTANTS.items():  # names with one value everywhere
+    _BY_NAME[_name] = _value if _BY_NAME.get(_name, _value) == _value else _Missing
+
+
+def _constants() -> str:
+    """The package's module-level constants whose values differ from the source's (a
+    threshold set at run time, e.g. by a test's monkeypatch, changes what a trace compiles
+    without changing the source)."""
+    out = []
+    for module, loaded in list(sys.modules.items()):
+        if module.split(".")[0] != "tlismni_jax" or loaded is None:
+            continue
+        for name, value in vars(loaded).items():
+            # its own constant, or one imported from another module under the same name
+            source = _SOURCE_CONSTANTS.get((module, name), _BY_NAME.get(name, value))
+            if (name.isupper() and type(value) in _SCALARS and source is not _Missing
+                    and value != source):
+                out.append(f"{module}.{name}={value!r}")
+    return "\n".join(sorted(out))
 
 
 @functools.cache
@@ -182,7 +223,7 @@ def _key(name: str, options: str, args) -> str:
     config = repr(sorted((k, repr(v)) for k, v in jax.config.values.items()))
     d = jax.devices()[0]
     backend = f"{d.platform} {d.device_kind} {d.client.platform_version}"
-    out = [name, options, config, backend, _environment()]
+    out = [name, options, config, backend, _environment(), _constants()]
     _describe(args, out, False, frozenset())
     return hashlib.sha256("\x00".join(out).encode()).hexdigest()
 
