@@ -321,6 +321,47 @@ def test_launch_stops_the_job_when_a_process_fails(tmp_path):
         tj.launch(script, 2, timeout=0.5)
     with pytest.raises(ValueError, match="processes >= 1"):
         tj.launch(script, 0)
+    with pytest.raises(ValueError, match="needs coordinator_address"):
+        tj.launch(script, 1, num_processes=2, first_process_id=1)
+    with pytest.raises(ValueError, match="do not fit a job of num_processes = 2"):
+        tj.launch(script, 2, num_processes=2, first_process_id=1, coordinator_address="h:1")
+
+
+_HOSTS = """\
+import sys
+import numpy as np
+import tlismni_jax as tj
+tj.initialize_distributed()
+import jax
+from jax.experimental import multihost_utils
+ids = multihost_utils.process_allgather(np.int32(jax.process_index()))
+sys.exit(0 if ids.tolist() == [0, 1] and jax.process_count() == 2 else 1)
+"""
+
+
+def test_launch_over_two_hosts(tmp_path):
+    """Two `launch` calls of one process each, as on two hosts: one job of 2 processes
+    through the shared coordinator address, each with its own index."""
+    import socket
+    import threading
+
+    script = tmp_path / "hosts.py"
+    script.write_text(_HOSTS)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        address = f"127.0.0.1:{s.getsockname()[1]}"
+    codes = {}
+
+    def host(k):
+        codes[k] = tj.launch(script, 1, pin=False, timeout=300, coordinator_address=address,
+                             num_processes=2, first_process_id=k)  # fmt: skip
+
+    threads = [threading.Thread(target=host, args=(k,)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert codes == {0: [0], 1: [0]}
 
 
 # ---- input errors (traced only, nothing compiled) ----------------------------------------------

@@ -491,8 +491,11 @@ def sweep(
       (`multihost_utils.process_allgather`; the same results as one process, to round-off).
       Inputs that differ between processes are a `ValueError` on every process. Start the
       job with `tlismni_jax.launch(["script.py", ...], processes=N)` (N local processes,
-      one core each), or on a cluster by its own launcher (SLURM, MPI); the script calls
-      `tlismni_jax.initialize_distributed()` before it computes anything. With one process
+      one core each; on several hosts, one `launch` per host with a shared
+      `coordinator_address`), or on a cluster by its own launcher (SLURM, MPI); the script
+      calls `tlismni_jax.initialize_distributed()` before it computes anything. The job
+      and `workers=` run equally fast (`benchmarks/scale_out.py`); the job is for several
+      hosts and launched scripts, the pool for a caller that is one process. With one process
       (the script run plainly) the whole batch runs here. CPU processes exchange data
       through JAX's `gloo` collectives. Not combined with `workers=` or `devices=`.
     - `throw`: `False` (default): return every member, failed ones marked (`sol.succeeded`,

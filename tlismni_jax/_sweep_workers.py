@@ -20,10 +20,12 @@ session, the command line. `jax.distributed.initialize` must precede every JAX c
 so a process that already runs JAX cannot join a job, and a job needs a launcher that
 starts the script N times. For the compute itself the two are the same: each process runs
 the one-process sweep of its slice, and the exchange costs tens of milliseconds either way
-(`benchmarks/scale_out.py`: 256 rigid pendulums over 500 steps on 2 cores, interleaved,
-best of 8 warm calls: pool 0.38 s, job 0.43 s, the job's halves alone 0.39 s, one process
-0.67 s; first calls, compilation included, 85 s and 7 + 74 s to start the job, on a loaded
-machine). The pools (`concurrent.futures.ProcessPoolExecutor`, "spawn" start method:
+(`benchmarks/scale_out.py`: 256 rigid pendulums over 500 steps on 2 cores, the three ways
+interleaved, 8 warm calls each, twice, on a machine shared with other jobs: best pool
+0.82 and 0.87 s, job 0.84 and 0.84 s, the job's halves without exchange 0.81 and 0.78 s;
+the job's time over the pool's in the same repeat, median 0.98 and 1.02, range 0.71–1.17;
+first calls, compilation included, 75–121 s for both, the job's start 5–7 s before it).
+The pools (`concurrent.futures.ProcessPoolExecutor`, "spawn" start method:
 forking a process that runs JAX's threads is unsafe) are kept between calls, one per
 worker count, so a worker compiles a sweep program once and later calls with the same
 shapes reuse it, as in one process. Each worker starts with the caller's JAX settings
@@ -197,27 +199,42 @@ def _free_port() -> int:
 
 
 def launch(argv, processes: int = 2, *, pin: bool = True, timeout: float | None = None,
-           env: dict | None = None) -> list[int]:  # fmt: skip
-    """Run `python *argv` (a script and its arguments) as a job of `processes` local
-    processes of one multi-controller JAX job: each gets the coordinator's address (a free
-    local port), the process count and its index in its environment, which
-    `tlismni_jax.initialize_distributed` reads; with `pin` (default) and at least as many cores as
-    processes, process k is pinned to the k-th core this process may use. Returns the exit
-    codes, in process order, once all have exited. When one exits with an error (or at
-    `timeout` seconds) the others are terminated, since they would wait for it in a
-    collective forever; a `RuntimeError` then names the process that failed."""
+           env: dict | None = None, coordinator_address: str | None = None,
+           num_processes: int | None = None, first_process_id: int = 0) -> list[int]:  # fmt: skip
+    """Run `python *argv` (a script and its arguments) as `processes` local processes of one
+    multi-controller JAX job: each gets the coordinator's address, the job's process count
+    and its own index in its environment, which `tlismni_jax.initialize_distributed` reads;
+    with `pin` (default) and at least as many cores as processes, process k is pinned to the
+    k-th core this process may use. Returns the exit codes, in process order, once all have
+    exited. When one exits with an error (or at `timeout` seconds) the others are stopped,
+    since they would wait for it in a collective forever; a `RuntimeError` then names the
+    process that failed.
+
+    One host: the defaults (a free local port; the job is these processes). Several hosts
+    without a cluster manager: on each, `launch` with the same `coordinator_address`
+    (`"host0:port"`, a free port of the host that runs process 0), `num_processes` the
+    job's total, and `first_process_id` this host's first index (0 on host 0, then
+    `processes`, ...)."""
     if not (isinstance(processes, int) and not isinstance(processes, bool) and processes >= 1):
         raise ValueError(f"launch needs processes >= 1 (an integer); got {processes!r}.")
+    total = processes if num_processes is None else num_processes
+    if not (isinstance(first_process_id, int) and first_process_id >= 0
+            and first_process_id + processes <= total):  # fmt: skip
+        raise ValueError(f"launch: processes {first_process_id}..{first_process_id + processes - 1}"
+                         f" do not fit a job of num_processes = {total}.")  # fmt: skip
+    if coordinator_address is None and (first_process_id or total != processes):
+        raise ValueError("launch: a job over several hosts needs coordinator_address="
+                         "'host0:port', the same on every host.")  # fmt: skip
     argv = [argv] if isinstance(argv, str | os.PathLike) else list(argv)
     if not argv:
         raise ValueError("launch needs a script to run: launch(['script.py', 'arg', ...]).")
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-    address = f"127.0.0.1:{_free_port()}"
+    address = coordinator_address or f"127.0.0.1:{_free_port()}"
     procs = []
     for k in range(processes):
         child = dict(os.environ, **(env or {}))
-        child.update({_ENV_COORDINATOR: address, _ENV_PROCESSES: str(processes),
-                      _ENV_PROCESS_ID: str(k)})  # fmt: skip
+        child.update({_ENV_COORDINATOR: address, _ENV_PROCESSES: str(total),
+                      _ENV_PROCESS_ID: str(first_process_id + k)})  # fmt: skip
         if pin and processes <= len(cores):
             child[_ENV_CORE] = str(cores[k])
         else:
@@ -239,9 +256,9 @@ def launch(argv, processes: int = 2, *, pin: bool = True, timeout: float | None 
         for p in procs:
             if p.poll() is None:
                 p.terminate()
-        for p in procs:
+        for p in procs:  # (JAX's distributed runtime may hold SIGTERM as a preemption notice)
             try:
-                p.wait(timeout=10)
+                p.wait(timeout=3)
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
@@ -252,8 +269,9 @@ def launch(argv, processes: int = 2, *, pin: bool = True, timeout: float | None 
     if failed is None:
         failed = next((k for k, c in enumerate(codes) if c != 0), None)
     if failed is not None:
-        raise RuntimeError(f"launch: process {failed} of {processes} exited with status "
-                           f"{codes[failed]}; the others were stopped (exit codes {codes}).")
+        raise RuntimeError(f"launch: process {first_process_id + failed} of {total} exited with "
+                           f"status {codes[failed]}; the others here were stopped (exit codes "
+                           f"{codes}).")  # fmt: skip
     return codes
 
 
