@@ -430,12 +430,16 @@ def call_overhead(quick):
 # ---- main ------------------------------------------------------------------------------------
 
 
-def meshes_table(quick):
+def meshes_table(quick, sizes=None):
     """Issue 30's large-mesh table: `meshes.py` in its own process (it pins itself to the
-    core this one runs on), its rows read back from meshes.json."""
+    core this one runs on), its rows read back from meshes.json; None if it failed."""
     cmd = [sys.executable, str(HERE / "meshes.py"), "--no-profile"] + (["--quick"] * quick)
+    if sizes:
+        cmd += ["--sizes", *map(str, sizes)]
     print("\n== large meshes: " + shlex.join(["python", *cmd[1:]]), flush=True)
-    subprocess.run(cmd, check=True)
+    if subprocess.run(cmd).returncode != 0:
+        print("meshes.py failed (above): its table is left out", flush=True)
+        return None
     return json.loads((OUT / "meshes.json").read_text())["rows"]
 
 
@@ -460,13 +464,13 @@ def issue30(args):
     rounds = 2 if args.quick else 5
     results = {}
     if "meshes" in args.tables:
-        results["meshes"] = meshes_table(args.quick)
+        results["meshes"] = meshes_table(args.quick, args.mesh_sizes)
     if "rigid3d" in args.tables:
         results["rigid"] = rigid3d.rigid(args.quick, rounds)
     if "batch" in args.tables:
         results["batch"] = rigid3d.batch(args.quick, rounds)
     # all tables together at the end
-    if "meshes" in results:
+    if results.get("meshes"):
         print_meshes(results["meshes"])
     if "rigid" in results:
         rigid3d.print_rigid(results["rigid"])
@@ -493,6 +497,8 @@ def main(argv=None):
     ap.add_argument("--tables", nargs="+", default=None, choices=["meshes", "rigid3d", "batch"],
                     help="issue 30's tables (default: all three; with --quick rigid3d and "
                     "batch: meshes.py --quick compiles for minutes)")
+    ap.add_argument("--mesh-sizes", nargs="+", type=int, default=None,
+                    help="meshes.py's --sizes (default: its own)")
     ap.add_argument("--scenes", nargs="+", default=None, choices=["rigid", "cable"],
                     help="the work-precision sweep instead (rigid: the planar twin)")
     ap.add_argument("--all", action="store_true", help="also our methods in SKIP")
