@@ -20,11 +20,11 @@ session, the command line. `jax.distributed.initialize` must precede every JAX c
 so a process that already runs JAX cannot join a job, and a job needs a launcher that
 starts the script N times. For the compute itself the two are the same: each process runs
 the one-process sweep of its slice, and the exchange costs tens of milliseconds either way
-(`benchmarks/scale_out.py`: 256 rigid pendulums over 500 steps on 2 cores, the three ways
-interleaved, 8 warm calls each, twice, on a machine shared with other jobs: best pool
-0.82 and 0.87 s, job 0.84 and 0.84 s, the job's halves without exchange 0.81 and 0.78 s;
-the job's time over the pool's in the same repeat, median 0.98 and 1.02, range 0.71–1.17;
-first calls, compilation included, 75–121 s for both, the job's start 5–7 s before it).
+(`benchmarks/scale_out.py`: 256 rigid pendulums over 500 steps on 2 cores, the ways
+interleaved, 8 warm calls each, three runs: best pool 0.81–0.87 s, job 0.83–0.84 s, the
+job's halves without exchange 0.77–0.81 s; the job's time over the pool's in the same
+repeat, median 0.98–1.02, range 0.71–1.17; first calls, compilation included, 29–121 s
+for both, the job's start 3–7 s before its first). So neither replaces the other.
 The pools (`concurrent.futures.ProcessPoolExecutor`, "spawn" start method:
 forking a process that runs JAX's threads is unsafe) are kept between calls, one per
 worker count, so a worker compiles a sweep program once and later calls with the same
