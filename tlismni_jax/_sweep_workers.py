@@ -21,10 +21,10 @@ so a process that already runs JAX cannot join a job, and a job needs a launcher
 starts the script N times. For the compute itself the two are the same: each process runs
 the one-process sweep of its slice, and the exchange costs tens of milliseconds either way
 (`benchmarks/scale_out.py`: 256 rigid pendulums over 500 steps on 2 cores, the ways
-interleaved, 8 warm calls each, three runs: best pool 0.81–0.87 s, job 0.83–0.84 s, the
-job's halves without exchange 0.77–0.81 s; the job's time over the pool's in the same
-repeat, median 0.98–1.02, range 0.71–1.17; first calls, compilation included, 29–121 s
-for both, the job's start 3–7 s before its first). So neither replaces the other.
+interleaved, 8 warm calls each, four runs: best pool 0.78–0.87 s, job 0.80–0.84 s, the
+job's halves without exchange 0.74–0.81 s; the job's time over the pool's in the same
+repeat, median 0.98–1.03, range 0.71–1.17; first calls, compilation included, 29–121 s
+for both, the job's start 2–7 s before its first). So neither replaces the other.
 The pools (`concurrent.futures.ProcessPoolExecutor`, "spawn" start method:
 forking a process that runs JAX's threads is unsafe) are kept between calls, one per
 worker count, so a worker compiles a sweep program once and later calls with the same
