@@ -27,8 +27,10 @@ each peer's own converged solution to that distance).
 - MuJoCo: RK4 over a sweep of dt (the table's peer), and its default integrator (Euler) and
   implicitfast; the C stepping alone (one `mj_step(nstep=all)` call).
 - Exudyn: generalized-α at its default settings (ρ∞ = 0.9, modified Newton, relative
-  tolerance 1e-8, absolute 1e-10) and tuned (ρ∞ = 1 and 0.9 at Newton tolerance 1e-10);
-  `SolveDynamic` timed without the assembly. "Exudyn best" is the faster at each level.
+  tolerance 1e-8, absolute 1e-10) and tuned (ρ∞ = 1 and 0.9 at Newton tolerance 1e-10),
+  all at fixed steps (its step reduction after a failed Newton solve off, so that a failure
+  fails); `SolveDynamic` timed without the assembly. "Exudyn best" is the fastest of the
+  three at each level.
 
 **Timing**: ours are timed by the same call saving only the final state, where it takes the
 same steps to the same final state (checked; the error comes from the call saving every
