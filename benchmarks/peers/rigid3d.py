@@ -515,8 +515,8 @@ def batch(quick, rounds):
     else:
         ref, what = _adams_batch(angles), "our Adams, order 4, dt 2.5e-4"
     print(f"batch: reference ({what}) in {time.perf_counter() - t:.1f} s", flush=True)
-    dts_ours = [1e-2, 5e-3, 2.5e-3, 1e-3] if not quick else [5e-3]
-    dts_mj = [5e-2, 2.5e-2, 1e-2, 5e-3, 2.5e-3] if not quick else [5e-2, 2.5e-2, 1e-2]
+    dts_ours = [2.5e-2, 1e-2, 5e-3, 2.5e-3, 1e-3, 5e-4] if not quick else [5e-3]
+    dts_mj = [1e-1, 5e-2, 2.5e-2, 1e-2, 5e-3, 2.5e-3] if not quick else [5e-2, 2.5e-2, 1e-2]
     cfgs = [("tj.sweep TLISMNI()", dt, _sweep_batch(dt, angles)) for dt in dts_ours]
     if mujoco_pendulum.available():
         cfgs += [("MuJoCo rollout RK4", dt, _mujoco_batch(dt, angles)) for dt in dts_mj]
