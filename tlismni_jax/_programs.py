@@ -278,6 +278,20 @@ class _Memory(dict):
         return list(self)
 
 
+class _CacheHits:
+    """Counts the loads from JAX's persistent compilation cache (`jax.monitoring`)."""
+
+    count = 0
+
+    @classmethod
+    def listen(cls, event, **_):
+        if event == "/jax/compilation_cache/cache_hits":
+            cls.count += 1
+
+
+jax.monitoring.register_event_listener(_CacheHits.listen)
+
+
 class Program:
     """`eqx.filter_jit(fn, **jit_options)`, whose executables are also kept by key (memory,
     then disk) for concrete inputs the key can stand for (the module docstring)."""
@@ -320,10 +334,16 @@ class Program:
             structure["out"] = _flat_out_structure(out)
             return jax.tree.leaves(eqx.filter(out, eqx.is_array))
 
+        # Named by the key, so that JAX's persistent cache holds this program under its
+        # own entry: an executable that JAX loaded from there cannot be serialized again
+        # (XLA:CPU then drops its kernels), so one is kept in memory only (`_store`).
+        flat.__name__ = flat.__qualname__ = f"{self.__wrapped__.__name__}_{key[:16]}"
+        hits = _CacheHits.count
         compiled = jax.jit(flat, **self._jit_options).lower(*leaves).compile()
         out_def, out_static = structure["out"]
         entry = _Entry(compiled, out_def, out_static)
-        _store(key, compiled, out_def, out_static)
+        if _CacheHits.count == hits:
+            _store(key, compiled, out_def, out_static)
         return entry
 
 
