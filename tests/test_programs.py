@@ -117,8 +117,10 @@ def test_a_new_process_runs_the_stored_executable(tmp_path):
 
 
 def test_damaged_files_and_callbacks(tmp_path, monkeypatch):
-    """A damaged file is removed and the program compiled again; a program with a host
-    callback is kept in memory only (its executable refers to this process)."""
+    """A damaged file is removed and the program compiled again (or loaded from JAX's own
+    cache, and then kept in memory only: an executable JAX loaded cannot be serialized
+    again); a program with a host callback is kept in memory only (its executable refers
+    to this process)."""
     monkeypatch.setattr(_programs, "_directory", lambda: tmp_path / "tlismni_programs")
 
     def double(x):
@@ -135,6 +137,7 @@ def test_damaged_files_and_callbacks(tmp_path, monkeypatch):
     path.write_bytes(b"damaged")
     fresh = _programs.Program(double)
     np.testing.assert_array_equal(fresh(x), 2 * x)
-    assert path.read_bytes() != b"damaged"  # compiled again, stored again
+    assert not path.exists() or path.read_bytes() != b"damaged"
+    before = set((tmp_path / "tlismni_programs").glob("*.bin"))
     np.testing.assert_array_equal(_programs.Program(noisy)(x), 3 * x)
-    assert len(list((tmp_path / "tlismni_programs").glob("*.bin"))) == 1
+    assert set((tmp_path / "tlismni_programs").glob("*.bin")) == before
