@@ -40,6 +40,7 @@ import platform
 import re
 import sys
 import types
+import weakref
 from pathlib import Path
 from typing import NamedTuple
 
@@ -125,12 +126,19 @@ def _describe(x, out: list, by_value: bool, path: frozenset):
         _describe((x.func, x.args, x.keywords), out, True, path)
     elif isinstance(x, (types.BuiltinFunctionType, np.ufunc)):
         out.append("builtin:" + _trusted_name(x))
-    elif dataclasses.is_dataclass(x):  # equinox Modules among them
-        out.append("dataclass:" + _trusted_name(t))
-        for f in dataclasses.fields(x):
-            out.append(f.name)
-            _describe(getattr(x, f.name, _Missing), out, by_value or f.metadata.get("static",
-                      False), path)  # fmt: skip
+    elif isinstance(x, eqx.Module):  # immutable: described once (`_MODULES`)
+        hit = _MODULES.get((id(x), by_value))
+        if hit is not None and hit[0]() is x:
+            out.extend(hit[1])
+            return
+        mine = []
+        _describe_fields(x, mine, by_value, path)
+        _MODULES[id(x), by_value] = (weakref.ref(x), mine)
+        while len(_MODULES) > _MODULES_SIZE:
+            _MODULES.pop(next(iter(_MODULES)))
+        out.extend(mine)
+    elif dataclasses.is_dataclass(x):
+        _describe_fields(x, out, by_value, path)
     elif hasattr(x, "__wrapped__"):  # jax.jit, functools.wraps
         out.append("wrapped:" + _trusted_name(t))
         _describe(x.__wrapped__, out, by_value, path)
@@ -139,6 +147,20 @@ def _describe(x, out: list, by_value: bool, path: frozenset):
         _describe(x.__program_key__(), out, True, path)
     else:
         raise _Untrusted(f"an object of {t.__module__}.{t.__qualname__}")
+
+
+def _describe_fields(x, out, by_value, path):
+    out.append("dataclass:" + _trusted_name(type(x)))
+    for f in dataclasses.fields(x):
+        out.append(f.name)
+        static = by_value or f.metadata.get("static", False)
+        _describe(getattr(x, f.name, _Missing), out, static, path)
+
+
+#: Descriptions of the equinox Modules seen lately, by identity (a weak reference checks
+#: that the id is not a later object's): a model is described once, not at every call.
+_MODULES: dict = {}
+_MODULES_SIZE = 256
 
 
 class _Missing:
@@ -180,20 +202,27 @@ for (_, _name), _value in _SOURCE_CONSTANTS.items():  # names with one value eve
     _BY_NAME[_name] = _value if _BY_NAME.get(_name, _value) == _value else _Missing
 
 
+_WATCHED: list = []  # (module, name, source value) for the loaded modules (`_constants`)
+_WATCHED_FOR = [0]  # len(sys.modules) when _WATCHED was made
+
+
 def _constants() -> str:
     """The package's module-level constants whose values differ from the source's (a
     threshold set at run time, e.g. by a test's monkeypatch, changes what a trace compiles
     without changing the source)."""
-    out = []
-    for module, loaded in list(sys.modules.items()):
-        if module.split(".")[0] != "tlismni_jax" or loaded is None:
-            continue
-        for name, value in vars(loaded).items():
-            # its own constant, or one imported from another module under the same name
-            source = _SOURCE_CONSTANTS.get((module, name), _BY_NAME.get(name, value))
-            if (name.isupper() and type(value) in _SCALARS and source is not _Missing
-                    and value != source):
-                out.append(f"{module}.{name}={value!r}")
+    if _WATCHED_FOR[0] != len(sys.modules):  # modules loaded since: watch theirs too
+        _WATCHED.clear()
+        for module, loaded in list(sys.modules.items()):
+            if module.split(".")[0] != "tlismni_jax" or loaded is None:
+                continue
+            for name, value in vars(loaded).items():
+                # its own constant, or one imported from another module under that name
+                source = _SOURCE_CONSTANTS.get((module, name), _BY_NAME.get(name, _Missing))
+                if name.isupper() and type(value) in _SCALARS and source is not _Missing:
+                    _WATCHED.append((loaded, name, source))
+        _WATCHED_FOR[0] = len(sys.modules)
+    out = [f"{m.__name__}.{name}={getattr(m, name)!r}" for m, name, source in _WATCHED
+           if getattr(m, name, source) != source]  # fmt: skip
     return "\n".join(sorted(out))
 
 
@@ -219,8 +248,18 @@ def _environment() -> str:
     return h.hexdigest()
 
 
+_CONFIG: list = [None, ""]  # (the values last seen, their text)
+
+
+def _config() -> str:
+    values = tuple(jax.config.values.items())
+    if values != _CONFIG[0]:
+        _CONFIG[:] = [values, repr(sorted((k, repr(v)) for k, v in values))]
+    return _CONFIG[1]
+
+
 def _key(name: str, options: str, args) -> str:
-    config = repr(sorted((k, repr(v)) for k, v in jax.config.values.items()))
+    config = _config()
     d = jax.devices()[0]
     backend = f"{d.platform} {d.device_kind} {d.client.platform_version}"
     out = [name, options, config, backend, _environment(), _constants()]
@@ -318,11 +357,12 @@ class Program:
             key = _key(self._name, repr(sorted(self._jit_options.items())), args)
         except _Untrusted:
             return self._jitted(*args)
-        dynamic, static = eqx.partition(args, eqx.is_array)
-        leaves, in_def = jax.tree.flatten(dynamic)
+        # (the array leaves in the order of `eqx.partition`'s dynamic half)
+        leaves = [x for x in jax.tree.leaves(args) if eqx.is_array(x)]
         entry = self._memory.get(key) or _load(key, len(leaves))
         if entry is None:
-            entry = self._compile(key, leaves, in_def, static)
+            dynamic, static = eqx.partition(args, eqx.is_array)
+            entry = self._compile(key, leaves, jax.tree.structure(dynamic), static)
         self._memory[key] = entry
         return entry(leaves)
 
