@@ -139,8 +139,8 @@ class TLISMNI(eqx.Module):
 
     def for_batch(self, model) -> TLISMNI:
         """This solver with [`Auto`][] resolved (`linear_solver_for(model)`) and
-        [`FixedPointOrNewton`][] by its structural rule (a batch's members are traced):
-        what [`sweep`][] runs each member with."""
+        [`FixedPointOrNewton`][] by its structural rule (for a batch traced without a
+        prior choice: [`sweep`][] resolves it on the concrete batch first)."""
         solver = self
         if isinstance(self.outer, FixedPointOrNewton):
             solver = _with_outer(self, self.outer.structural(model))
