@@ -113,11 +113,12 @@ def measure(n_el, rounds):
     # (the accelerations' round-off floor grows as N⁴: accepted as a stall, within 1e7 × 1e-10)
     ref = tip(model, ours(model, outer=tj.Newton(stall_factor=1e7), rtol=1e-10, atol=1e-10,
                           max_outer_iterations=100)())  # fmt: skip
-    for tol in (1e-12, 1e-11, 1e-10):  # the tightest Exudyn's Newton reaches at this size
+    ex_ref = None  # none if Exudyn's full Newton converges at none of these tolerances
+    for tol in (1e-12, 1e-11, 1e-10, 1e-9, 1e-8):  # the tightest it reaches at this size
         try:
             ex_ref = exudyn_run(n_el, reference=tol)()[1]
             break
-        except exudyn_models.exu.SolverError:
+        except (exudyn_models.exu.SolverError, RuntimeError):
             continue
     fns, first, errors, iters = {}, {}, {}, {}
     for label, kw in OURS.items():
@@ -129,7 +130,8 @@ def measure(n_el, rounds):
         iters[label] = float(sol.stats["num_outer_iterations"]) / STEPS
     ex = {"Exudyn default": exudyn_run(n_el), "Exudyn 1e-6": exudyn_run(n_el, tol=1e-6)}
     for label, fn in ex.items():
-        errors[label] = float(np.linalg.norm(fn()[1] - ex_ref))
+        tip_ex = fn()[1]
+        errors[label] = np.nan if ex_ref is None else float(np.linalg.norm(tip_ex - ex_ref))
     times = {k: [] for k in (*fns, *ex)}
     for _ in range(rounds):
         for label, fn in fns.items():
