@@ -34,8 +34,9 @@ def run(model, outer, dt, **kw):
 def test_newton_solves_the_same_steps_in_fewer_iterations(cable):
     """Every strategy solves the same eq. 8: trajectories agree to the outer tolerance. The
     structured matrix takes 2 iterations per step, tested on the residual G(a) − a (3 on the
-    increments of the outputs; measured), against 5–7 for the fixed point;
-    Anderson 5.7 against 5.8."""
+    increments of the outputs; measured), against 5 for the fixed point started from the
+    extrapolated accelerations (`steps.start_accelerations`; 5–7 from q̈_n); Anderson no
+    more than the fixed point."""
     fixed = run(cable, tj.FixedPoint(), 2.5e-4)
     assert fixed.result == tj.RESULTS.successful
     runs = {
@@ -46,7 +47,7 @@ def test_newton_solves_the_same_steps_in_fewer_iterations(cable):
         assert sol.result == tj.RESULTS.successful, name
         np.testing.assert_allclose(sol.q, fixed.q, rtol=0, atol=1e-10, err_msg=name)
     mean = lambda s: float(jnp.mean(s.outer_iterations))  # noqa: E731
-    assert mean(runs["newton dense"]) < 0.4 * mean(fixed)
+    assert mean(runs["newton dense"]) <= 2.0 and mean(fixed) >= 2.5 * mean(runs["newton dense"])
     assert mean(runs["anderson"]) <= mean(fixed)
 
 

@@ -5,6 +5,10 @@ release from the horizontal is T = 4 √(I_O/(m g d)) K(sin²(π/4)), I_O = m(L�
 d = L/2 (`scenes.rigid_pendulum_period`).
 """
 
+import dataclasses
+
+import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import fit_order, pendulum_period
@@ -90,3 +94,25 @@ def test_hht_dissipates_monotonically(model, alpha):
         means[a] = np.array([E[(ts >= i * T) & (ts < (i + 1) * T)].mean() for i in range(10)])
     assert np.all(np.diff(means[alpha]) < 0), means[alpha]
     assert np.all(means[alpha] < means[0.0])
+
+
+def test_extrapolated_start_same_solution_fewer_iterations(model):
+    """A Newmark step from a state mid-swing (after 50 steps of 2e-3), once from its carried
+    history q̈_{n−1} (the outer loop starts from 2q̈_n − q̈_{n−1}, `steps.start_accelerations`)
+    and once with the history set to q̈_n (a start from q̈_n): both solve eq. 8, so they agree
+    to the outer tolerance (1e-8 relative on q̈: βh²·1e-8·|q̈| ≈ 1e-13 m in q, here within
+    1e-12), and the extrapolated start, a step's change of q̈ closer, takes fewer
+    iterations."""
+    solver = tj.TLISMNI(outer=tj.FixedPoint())
+    dt = 2e-3
+    sol = tj.simulate(model, solver, 0.0, 50 * dt, dt, saveat=tj.SaveAt(steps=False))
+    state = sol.final_state
+    assert not np.allclose(state.history, state.qdd)  # q̈ one step back
+    step = eqx.filter_jit(lambda s: solver.step(model.precompute(), s, jnp.asarray(dt)))
+    new, stats = step(solver.prepare(model, state))
+    old, old_stats = step(solver.prepare(model, dataclasses.replace(state, history=state.qdd)))
+    assert stats.result == old_stats.result == tj.RESULTS.successful
+    np.testing.assert_allclose(new.q, old.q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(new.qdd, old.qdd, rtol=0, atol=1e-6 * float(jnp.abs(old.qdd).max()))
+    np.testing.assert_array_equal(new.history, state.qdd)
+    assert int(stats.outer_iterations) < int(old_stats.outer_iterations)

@@ -12,7 +12,8 @@ class State(eqx.Module):
     """The integrator state at one time: everything a step needs, nothing derived twice.
 
     `history` is what HHT-α carries to the next step: the eq.-5 accelerations q̄̈ at this time
-    (state-space form), or (C_qᵀλ − Q) here (the literal eq. 11).
+    (state-space form), or (C_qᵀλ − Q) here (the literal eq. 11); for Newmark, q̈ one step
+    back, from which the next step's outer loop starts (`steps.start_accelerations`).
     `dep`/`ind` are the current coordinate partition and `rcond_ref` the conditioning of the
     dependent block when the partition was chosen. `factors` is what the sparse path
     factored once at `init` and reuses in every step (`Model.mass_factors`; empty on the

@@ -180,4 +180,19 @@ def iterate(solver, model, state, h, dep, ind, qdd_k, q_prev, k) -> Iterate:
     qd = dependent_velocities(model, q, qd_pred, t1, Cq, dep, ind)
     qdd, lam, history = accelerations(model, solver.integrator, solver.linear_solver_for(model),
                                       t1, q, qd, Cq, dep, ind, state.history, state.factors)
+    if solver.integrator.alpha == 0:
+        # Newmark needs no history of its own: it carries q̈ one step back, from which the
+        # outer loop starts the next step by extrapolation (`start_accelerations`).
+        history = state.qdd
     return Iterate(q, qd, qdd, lam, history, n_inner, inner_ok, Cq)
+
+
+def start_accelerations(integrator, state):
+    """Where the outer loop starts: q̈_n for HHT; for Newmark (whose `history` is q̈ one
+    step back) the linear extrapolation 2q̈_n − q̈_{n−1}, a step's change of q̈ closer
+    (q̈_n for the first step, whose history is q̈_0). Every strategy converges to the same
+    point from either; the better start saves about half an outer iteration per step and
+    improves the Newmark prediction the first inner loop starts from."""
+    if integrator.alpha != 0:
+        return state.qdd
+    return 2 * state.qdd - state.history

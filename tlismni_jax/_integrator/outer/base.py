@@ -25,7 +25,7 @@ from ..._linalg import dense
 from ..._misc import tol_floor
 from ..._system import kinematics as kin
 from .. import implicit
-from ..steps import Iterate, inf_norm, iterate
+from ..steps import Iterate, inf_norm, iterate, start_accelerations
 
 
 class Carry(eqx.Module):
@@ -153,13 +153,15 @@ class OuterProblem:
                      finite=finite, a=a, aux=aux, Cq=it.Cq if keep_Cq else None)  # fmt: skip
 
     def initial(self, aux) -> Carry:
-        """The carry before the first iteration: the state at t_n, a = q̈_i,n."""
+        """The carry before the first iteration: the state at t_n, and the accelerations
+        the loop starts from (`steps.start_accelerations`)."""
         s = self.state
         inf = jnp.array(jnp.inf, s.q.dtype)
-        return Carry(qdd=s.qdd, lam=s.lam, q=s.q, qd=s.qd, history=s.history, k=jnp.array(0),
+        qdd = start_accelerations(self.solver.integrator, s)
+        return Carry(qdd=qdd, lam=s.lam, q=s.q, qd=s.qd, history=s.history, k=jnp.array(0),
                      n_inner=jnp.array(0), err=inf, stall_ok=jnp.array(False), err_prev=inf,
                      err_prev2=inf, inner_ok=jnp.array(True), finite=jnp.array(True),
-                     a=s.qdd[self.ind], aux=aux)  # fmt: skip
+                     a=qdd[self.ind], aux=aux)  # fmt: skip
 
     def loop(self, body, init: Carry) -> Carry:
         """`lax.while_loop` of `body` from `init` until converged, failed or capped."""
