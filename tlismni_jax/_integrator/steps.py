@@ -190,9 +190,9 @@ def iterate(solver, model, state, h, dep, ind, qdd_k, q_prev, k) -> Iterate:
 def start_accelerations(integrator, state):
     """Where the outer loop starts: q̈_n for HHT; for Newmark (whose `history` is q̈ one
     step back) the linear extrapolation 2q̈_n − q̈_{n−1}, a step's change of q̈ closer
-    (q̈_n for the first step, whose history is q̈_0). Every strategy converges to the same
-    point from either; the better start saves about half an outer iteration per step and
-    improves the Newmark prediction the first inner loop starts from."""
+    (q̈_n for the first step, whose history is q̈_0). The fixed-point strategies converge
+    to the same point from either; the better start saves about half an outer iteration per
+    step and improves the Newmark prediction the first inner loop starts from."""
     if integrator.alpha != 0:
         return state.qdd
     return 2 * state.qdd - state.history

@@ -48,7 +48,7 @@ class Anderson(AbstractOuterLoop):
             a_next, aux = self._mix(c.a, g, c.aux, c.k)
             return problem.record(c, a_next, it, problem.increment_error(it, c), aux)
 
-        return problem.loop(body, problem.initial(aux))
+        return problem.loop(body, problem.initial(aux, extrapolate=True))
 
     @staticmethod
     def _mix(a, g, hist: AndersonHistory, k):

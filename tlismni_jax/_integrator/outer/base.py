@@ -152,12 +152,14 @@ class OuterProblem:
                      err_prev=c.err, err_prev2=c.err_prev, inner_ok=it.inner_ok,
                      finite=finite, a=a, aux=aux, Cq=it.Cq if keep_Cq else None)  # fmt: skip
 
-    def initial(self, aux) -> Carry:
-        """The carry before the first iteration: the state at t_n, and the accelerations
-        the loop starts from (`steps.start_accelerations`)."""
+    def initial(self, aux, extrapolate: bool = False) -> Carry:
+        """The carry before the first iteration: the state at t_n, a = q̈_i,n; with
+        `extrapolate`, the accelerations start from `steps.start_accelerations` (the fixed
+        point's iterations fall by about a seventh on the rigid pendulum; Newton's, which
+        converge quadratically from either start, rise slightly on a stiff mesh)."""
         s = self.state
         inf = jnp.array(jnp.inf, s.q.dtype)
-        qdd = start_accelerations(self.solver.integrator, s)
+        qdd = start_accelerations(self.solver.integrator, s) if extrapolate else s.qdd
         return Carry(qdd=qdd, lam=s.lam, q=s.q, qd=s.qd, history=s.history, k=jnp.array(0),
                      n_inner=jnp.array(0), err=inf, stall_ok=jnp.array(False), err_prev=inf,
                      err_prev2=inf, inner_ok=jnp.array(True), finite=jnp.array(True),

@@ -27,4 +27,5 @@ class FixedPoint(AbstractOuterLoop):
             return problem.record(c, a_next, it, problem.increment_error(it, c), c.aux)
 
         # (an array, not None: the carry's leaves are the custom JVP's outputs)
-        return problem.loop(body, problem.initial(jnp.zeros(0, problem.state.q.dtype)))
+        return problem.loop(body, problem.initial(jnp.zeros(0, problem.state.q.dtype),
+                                                  extrapolate=True))
