@@ -336,8 +336,7 @@ class Program:
     then disk) for concrete inputs the key can stand for (the module docstring)."""
 
     def __init__(self, fn, **jit_options):
-        self.__wrapped__ = fn
-        functools.update_wrapper(self, fn)
+        functools.update_wrapper(self, fn)  # (sets `__wrapped__`, which `_compile` traces)
         self._jitted = eqx.filter_jit(fn, **jit_options)
         # Under a transformation the program is inlined into the caller's, whose compiler
         # options apply (JAX refuses options on a nested jit).
@@ -347,7 +346,8 @@ class Program:
         self._memory = _Memory()
 
     def __call__(self, *args, **kwargs):
-        if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs))):
+        flat_args = jax.tree.leaves((args, kwargs))
+        if any(isinstance(x, jax.core.Tracer) for x in flat_args):
             return self._traced(*args, **kwargs)
         # One device: an executable is bound to the devices it was compiled for, and with
         # several the inputs' placement decides where `jax.jit` runs.
@@ -358,7 +358,7 @@ class Program:
         except _Untrusted:
             return self._jitted(*args)
         # (the array leaves in the order of `eqx.partition`'s dynamic half)
-        leaves = [x for x in jax.tree.leaves(args) if eqx.is_array(x)]
+        leaves = [x for x in flat_args if eqx.is_array(x)]
         entry = self._memory.get(key) or _load(key, len(leaves))
         if entry is None:
             dynamic, static = eqx.partition(args, eqx.is_array)

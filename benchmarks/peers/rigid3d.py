@@ -80,6 +80,7 @@ HERE = Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE)]
 import exudyn_models  # noqa: E402
 import mujoco_pendulum  # noqa: E402
+from run import fastest, time_at  # noqa: E402  (matched accuracy, as the planar tables)
 
 OUT = HERE.parent / "results"
 T1, SAVE_DT = 2.0, 0.01
@@ -296,35 +297,6 @@ def run_all(configs, ref, rounds):
               + ("  (timed sampled)" if row.get("timed") == "sampled" else ""),
               flush=True)  # fmt: skip
     return rows
-
-
-def time_at(runs, level):
-    """One method's run time at error `level`: log–log interpolation between neighbouring
-    runs of its sweep (in parameter order) that bracket it, or its fastest run with error ≤
-    level; (time, how) or (None, None)."""
-    runs = sorted(runs, key=lambda r: -r["param"])
-    best = (None, None)
-    for r in runs:
-        if r["error"] <= level and (best[0] is None or r["run_s"] < best[0]):
-            best = (r["run_s"], f"{r['param']:.3g}")
-    for a, b in zip(runs, runs[1:], strict=False):
-        lo, hi = sorted((a, b), key=lambda r: r["error"])
-        if lo["error"] <= level < hi["error"] and lo["error"] > 0:
-            w = np.log(level / lo["error"]) / np.log(hi["error"] / lo["error"])
-            t = float(np.exp((1 - w) * np.log(lo["run_s"]) + w * np.log(hi["run_s"])))
-            if best[0] is None or t < best[0]:
-                best = (t, f"{a['param']:.3g}–{b['param']:.3g}")
-    return best
-
-
-def fastest(rows, level):
-    """(time, method, how) of the fastest method among `rows` at `level`."""
-    out = (None, None, None)
-    for m in dict.fromkeys(r["method"] for r in rows):
-        t, how = time_at([r for r in rows if r["method"] == m], level)
-        if t is not None and (out[0] is None or t < out[0]):
-            out = (t, m, how)
-    return out
 
 
 GROUPS = {
