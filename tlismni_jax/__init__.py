@@ -82,14 +82,25 @@ def _configure_xla():
                 return
         except (ImportError, AttributeError):
             return
-    try:
-        from importlib.metadata import version
-
-        if not version("jaxlib").startswith(_FAST_COMPILE_JAXLIB):
-            return
-    except Exception:  # no metadata: leave XLA as it is
+    if not _jaxlib_version().startswith(_FAST_COMPILE_JAXLIB):
         return
     env["XLA_FLAGS"] = f"{flags} {_FAST_COMPILE_FLAG}".strip()
+
+
+def _jaxlib_version() -> str:
+    """jaxlib's version, read from `jaxlib/version.py` without importing jaxlib (or
+    `importlib.metadata`: a tenth of a second each); "" when it cannot be read."""
+    import importlib.util
+    import re
+
+    try:
+        spec = importlib.util.find_spec("jaxlib")
+        path = _os.path.join(_os.path.dirname(spec.origin), "version.py")
+        with open(path) as f:
+            match = re.search(r'^_version(?:: str)? = "([^"]+)"', f.read(), re.MULTILINE)
+        return match.group(1) if match else ""
+    except Exception:  # noqa: BLE001 - no jaxlib or another layout: leave XLA as it is
+        return ""
 
 
 _configure_jax()

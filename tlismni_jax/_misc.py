@@ -51,6 +51,21 @@ def is_concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in leaves)
 
 
+def array_namespace(*xs):
+    """NumPy when every leaf of `xs` is concrete, `jax.numpy` under a trace. For arithmetic
+    outside compiled programs (building a model): executed op by op, each `jax.numpy`
+    operation compiles a program of its own per shape, a few hundredths of a second each
+    even when JAX's persistent cache holds it."""
+    return np if is_concrete(xs) else jnp
+
+
+def on_device(tree):
+    """`tree` with its NumPy array leaves put on the default device (`jax.device_put`, which
+    compiles nothing, where `jnp.asarray` compiles a program per dtype and shape)."""
+    return jax.tree.map(
+        lambda x: jax.device_put(x) if isinstance(x, (np.ndarray, np.generic)) else x, tree)
+
+
 def default_float():
     """float64 when JAX has x64 enabled (tlismni_jax enables it on import), else float32."""
     return jnp.result_type(float)

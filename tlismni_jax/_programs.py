@@ -47,9 +47,10 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import numpy as np
+from jax._src import config
 
 #: Bumped when the file format or the key's composition changes.
-_FORMAT = 1
+_FORMAT = 2
 #: Bytes kept in the directory; the least recently used files beyond this are removed.
 MAX_BYTES = 512 * 2**20
 #: Top-level modules whose functions and classes may appear in a key (by name).
@@ -226,17 +227,19 @@ def _constants() -> str:
     return "\n".join(sorted(out))
 
 
-@functools.cache
 def _environment() -> str:
     """What shapes a compiled program besides its inputs (see the module docstring)."""
-    from importlib.metadata import PackageNotFoundError, version
+    # The versions of the libraries imported so far (`__version__`: `importlib.metadata`
+    # takes a tenth of a second to import); one not imported has no code in any program.
+    return _environment_of(tuple(getattr(sys.modules.get(name), "__version__", None)
+                                 for name in _DISTRIBUTIONS))  # fmt: skip
 
+
+@functools.cache
+def _environment_of(versions) -> str:
     h = hashlib.sha256(f"format {_FORMAT}\n{sys.version}\n".encode())
-    for name in _DISTRIBUTIONS:
-        try:
-            h.update(f"{name} {version(name)}\n".encode())
-        except PackageNotFoundError:
-            h.update(f"{name} none\n".encode())
+    for name, version in zip(_DISTRIBUTIONS, versions):
+        h.update(f"{name} {version}\n".encode())
     h.update(_SOURCE.encode())
     h.update(os.environ.get("XLA_FLAGS", "").encode())
     h.update(platform.machine().encode())
@@ -379,7 +382,12 @@ class Program:
         # (XLA:CPU then drops its kernels), so one is kept in memory only (`_store`).
         flat.__name__ = flat.__qualname__ = f"{self.__wrapped__.__name__}_{key[:16]}"
         hits = _CacheHits.count
-        compiled = jax.jit(flat, **self._jit_options).lower(*leaves).compile()
+        # Without Python tracebacks in the instructions' locations: they are a third of a
+        # stored executable, and a new process parses all of it to load the program.
+        with config.traceback_in_locations_limit(0), \
+                config.include_full_tracebacks_in_locations(False):
+            lowered = jax.jit(flat, **self._jit_options).lower(*leaves)
+        compiled = lowered.compile()
         out_def, out_static = structure["out"]
         entry = _Entry(compiled, out_def, out_static)
         if _CacheHits.count == hits:
@@ -412,7 +420,8 @@ def _store(key, compiled, out_def, out_static):
         # The output's structure, as an instance with placeholder leaves: treedefs of
         # equinox Modules do not pickle, the Modules themselves do.
         skeleton = jax.tree.unflatten(out_def, [0] * out_def.num_leaves)
-        data = pickle.dumps((_FORMAT, payload, skeleton, out_static))
+        lapack = "lapack_" in compiled.as_text()
+        data = pickle.dumps((_FORMAT, payload, skeleton, out_static, lapack))
     except Exception:  # noqa: BLE001 - not serializable: memory only
         return
     try:
@@ -435,12 +444,14 @@ def _load(key, n_in) -> _Entry | None:
     from jax.experimental import serialize_executable
 
     try:
-        # The executable's LAPACK calls resolve only once JAX has loaded LAPACK's kernels,
-        # which it does when it lowers a LAPACK call; this process may have lowered none.
-        linalg.initialize_lapack()
-        fmt, payload, skeleton, out_static = pickle.load(io.BytesIO(path.read_bytes()))
+        fmt, payload, skeleton, out_static, lapack = pickle.load(io.BytesIO(path.read_bytes()))
         if fmt != _FORMAT:
             raise ValueError("format")
+        if lapack:
+            # LAPACK calls resolve only once JAX has loaded LAPACK's kernels (from SciPy,
+            # a few tenths of a second), which it does when it lowers one; this process
+            # may have lowered none.
+            linalg.initialize_lapack()
         out_def = jax.tree.structure(skeleton)
         in_tree = jax.tree.structure(((0,) * n_in, {}))
         flat_out = jax.tree.structure([0] * out_def.num_leaves)

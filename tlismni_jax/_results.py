@@ -2,6 +2,7 @@
 error at the top (`simulate(..., throw=True)`), or is returned with the partial solution."""
 
 import equinox as eqx
+import numpy as np
 
 
 class RESULTS(eqx.Enumeration):
@@ -62,3 +63,9 @@ class RESULTS(eqx.Enumeration):
         "The diffrax ODE solver failed (its step-size controller or nonlinear solver broke "
         "down). Loosen rtol/atol, pass a smaller dt0, or try another diffrax solver."
     )
+
+
+def succeeded(result) -> bool:
+    """Whether a concrete result code is `RESULTS.successful`, compared in NumPy (an eager
+    comparison of JAX arrays compiles a program)."""
+    return int(np.asarray(result._value)) == int(RESULTS.successful._value)

@@ -25,7 +25,7 @@ from ._integrator.tlismni import TLISMNI, State, StepStats, default_solver
 from ._misc import is_concrete
 from ._model.model import Model
 from ._programs import program
-from ._results import RESULTS
+from ._results import RESULTS, succeeded
 from ._saveat import SaveAt
 from ._solution import Solution, per_step_stats
 from ._thresholds import STEP_BUCKETS_PER_OCTAVE
@@ -318,8 +318,8 @@ def integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
         rows = -(-n_steps // k)
         n_chunks = step_bucket(rows)
     dtype = state0.q.dtype
-    sol = integrate_program(model, solver, state0, jnp.asarray(dt, dtype),
-                            jnp.asarray(last_dt, dtype), jnp.asarray(n_steps), k, n_chunks,
+    sol = integrate_program(model, solver, state0, host_array(dt, dtype),
+                            host_array(last_dt, dtype), host_array(n_steps), k, n_chunks,
                             saveat.t0, checkpoint)  # fmt: skip
     rows += 1 if saveat.t0 else 0
     if rows == sol.ts.shape[0] and n_steps == sol.outer_iterations.shape[0]:
@@ -333,11 +333,17 @@ def integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
     )  # fmt: skip
 
 
+def host_array(x, dtype=None):
+    """A JAX array of the concrete value `x`, put on the device from NumPy: `jnp.asarray`
+    of a Python or NumPy value compiles a program per dtype and shape."""
+    return jax.device_put(np.asarray(x, dtype))
+
+
 def _cut_host(x, m):
     """`x[:m]` of a concrete array, in NumPy on the CPU: an eager JAX slice compiles a
     program for each new length."""
     if all(d.platform == "cpu" for d in x.devices()):
-        return jnp.asarray(np.asarray(x)[:m])
+        return jax.device_put(np.asarray(x)[:m])
     return x[:m]
 
 
@@ -464,13 +470,12 @@ def raise_if_failed(sol, step, t, residual=None):
     """`throw=True` for every integrator: a failed run raises one `SimulationError` (naming
     `step` and the time `t` it failed at) when the solution is concrete, or is marked by
     `eqx.error_if` under jit."""
-    failed = sol.result != RESULTS.successful
     if is_concrete(sol):
-        if bool(failed):
+        if not succeeded(sol.result):
             r = None if residual is None else float(residual)
             raise SimulationError(sol.result, int(step), float(t), r)
         return sol
-    return sol.result.error_if(sol, failed)
+    return sol.result.error_if(sol, sol.result != RESULTS.successful)
 
 
 def _integrate_with_progress(model, solver, state0, dt, last_dt, n_steps, saveat, n_chunks=20):

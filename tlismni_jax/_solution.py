@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._integrator.state import State
+from ._misc import is_concrete
 from ._results import RESULTS
 
 
@@ -60,13 +63,18 @@ class Solution(eqx.Module):
     @property
     def succeeded(self) -> Bool[Array, "*B"]:
         """Whether the run reached t1 without a failure (`result == RESULTS.successful`)."""
+        if is_concrete(self.result):  # in NumPy: an eager comparison compiles a program
+            return jax.device_put(np.asarray(self.result._value) == RESULTS.successful._value)
         return self.result == RESULTS.successful
 
     @property
     def failed_step(self) -> Int[Array, "*B"]:
         """The index of the first failed step (the number of steps accepted before it), −1
         when the run succeeded."""
-        return jnp.where(self.succeeded, -1, self.stats["num_steps"])
+        steps = self.stats["num_steps"]
+        if is_concrete(self.result, steps):
+            return jax.device_put(np.where(np.asarray(self.succeeded), -1, np.asarray(steps)))
+        return jnp.where(self.succeeded, -1, steps)
 
 
 def per_step_stats(outer_iterations, inner_iterations, repartitioned, failed_step,

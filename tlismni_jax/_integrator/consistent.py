@@ -13,7 +13,7 @@ import equinox as eqx
 
 from .._misc import is_concrete
 from .._model.redundancy import redundant_constraints, remove_redundant_constraints
-from .._results import RESULTS
+from .._results import RESULTS, succeeded
 from .initial import check_init_result, init_compiled
 from .tlismni import default_solver
 
@@ -52,7 +52,7 @@ def make_consistent(model, t0=0.0, solver=None, redundant="remove", *, return_st
         result = RESULTS.rank_deficient  # more equations than coordinates: redundant
     else:
         state, result = init_compiled(model, solver, t0, None, None)
-    if concrete and result != RESULTS.successful:
+    if concrete and not succeeded(result):
         report = redundant_constraints(model, None, t0, solver.rank_tol)
         if report.redundant and not report.conflicting and redundant == "error":
             raise ValueError(f"{RESULTS[RESULTS.rank_deficient]}\nRedundant: "

@@ -201,7 +201,7 @@ def _project_newton(solver, model, q0, t0, rank_ok):
     def kkt_newton(q, w, C, Cq, H, it):
         """Phase 1: Newton on F(q, w) = [q − q0 + C_qᵀw; C] = 0."""
         A = jnp.block([[H, Cq.T], [Cq, jnp.zeros((m, m), dtype)]])
-        dz = jnp.linalg.solve(A, -jnp.concatenate([q - q0 + Cq.T @ w, C]))
+        dz = dense.solve_once(A, -jnp.concatenate([q - q0 + Cq.T @ w, C]))
         return q + dz[:n], w + dz[n:], jnp.array(1), inf_norm(dz[:n])
 
     def body(carry):

@@ -4,6 +4,8 @@
   Our own kernel because the partition is the point of it: the columns chosen as pivots are
   the dependent coordinates, the rest the independent ones; LAPACK's getrf pivots rows only.
 - `solve_augmented`: eq. 5 (and eq. 11 with HHT) by a dense LU of the augmented matrix.
+- `solve_once`: a solve that runs once per simulation (the initial projection), with no
+  LAPACK call.
 - `dependent_block_rcond`: a cheap conditioning indicator of the dependent block C_qd, used to
   decide when to re-partition.
 - `independent_rows`: the numerical rank of C_q and a maximal set of independent equations
@@ -115,6 +117,39 @@ def solve_augmented(M, Cq, rhs_q, rhs_c):
     A = jnp.block([[M, Cq.T], [Cq, jnp.zeros((m, m), M.dtype)]])
     x = small.solve(A, jnp.concatenate([rhs_q, rhs_c]))
     return x[:n], x[n:]
+
+
+def solve_once(A, b):
+    """Solve A x = b (A n × n, b (n,) or (n, r)) by Gaussian elimination with partial
+    pivoting in a `lax.fori_loop` over the columns: LAPACK's getrf's algorithm, unblocked.
+
+    For solves that run once per simulation, up to a few hundred unknowns: a program with
+    no LAPACK call is loaded by a new process without SciPy's LAPACK (a few tenths of a
+    second, `_programs`), and the loop compiles to the same few operations for any n,
+    where `small.solve` writes out n² of them. A singular A gives non-finite entries."""
+    n = A.shape[0]
+    vector = b.ndim == 1
+    B = b[:, None] if vector else b
+    dtype = jnp.result_type(A, B)
+    M = jnp.concatenate([A.astype(dtype), B.astype(dtype)], axis=1)
+    rows = jnp.arange(n)
+
+    def eliminate(k, M):
+        p = jnp.argmax(jnp.where(rows >= k, jnp.abs(M[:, k]), -1.0))
+        row_k, row_p = M[k], M[p]
+        M = M.at[k].set(row_p).at[p].set(row_k)
+        factors = jnp.where(rows > k, M[:, k] / M[k, k], 0.0)
+        return M - factors[:, None] * M[k][None, :]
+
+    M = lax.fori_loop(0, n, eliminate, M)
+    U, Y = M[:, :n], M[:, n:]
+
+    def substitute(i, X):  # rows n-1, ..., 0; the rows of X not yet solved are zero
+        k = n - 1 - i
+        return X.at[k].set((Y[k] - U[k] @ X) / U[k, k])
+
+    X = lax.fori_loop(0, n, substitute, jnp.zeros_like(Y))
+    return X[:, 0] if vector else X
 
 
 def solve_dependent(B, rhs):

@@ -39,12 +39,10 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import equinox as eqx
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .._integrator.consistent import make_consistent
-from .._misc import Index, default_float, is_concrete
+from .._misc import Index, array_namespace, default_float, is_concrete, on_device
 from . import forces as F
 from . import joints as J
 from .bodies import RigidBodies
@@ -58,19 +56,20 @@ from .builder_checks import (
 )
 from .builder_checks import MeshHandle as MeshHandle
 from .builder_checks import RecompileWarning as RecompileWarning
-from .frames import FRAMES, euler_E, euler_from_rotation
+from .frames import FRAMES, euler_from_rotation
 from .mesh_builder import MeshBuilder
 from .model import Model
 
 
 def _perp_frame(axis):
     """An orthonormal frame (u, v, w) with w along `axis` (columns)."""
-    w = axis / jnp.linalg.norm(axis)
-    helper = jnp.where(jnp.abs(w[0]) < 0.9, jnp.array([1.0, 0, 0]), jnp.array([0, 1.0, 0]))
-    u = jnp.cross(helper, w)
-    u = u / jnp.linalg.norm(u)
-    v = jnp.cross(w, u)
-    return jnp.stack([u, v, w], axis=1)
+    xp = array_namespace(axis)
+    w = axis / xp.linalg.norm(axis)
+    helper = xp.where(xp.abs(w[0]) < 0.9, xp.array([1.0, 0, 0]), xp.array([0, 1.0, 0]))
+    u = xp.cross(helper, w)
+    u = u / xp.linalg.norm(u)
+    v = xp.cross(w, u)
+    return xp.stack([u, v, w], axis=1)
 
 
 class ModelBuilder(MeshBuilder, BuilderChecks):
@@ -138,22 +137,25 @@ class ModelBuilder(MeshBuilder, BuilderChecks):
         d = self.dim
         position = self._vec(position, "position")
         if d == 3:
-            rot = jnp.eye(3, dtype=self.dtype) if orientation is None else orientation
-            rot = jnp.asarray(rot, self.dtype)
+            rot = np.eye(3, dtype=self.dtype) if orientation is None else orientation
+            rot = array_namespace(rot).asarray(rot, self.dtype)
             if rot.shape != (3, 3):
                 raise ValueError("orientation of a 3-D body is a 3×3 rotation matrix.")
             omega = self._vec(angular_velocity if angular_velocity is not None else [0, 0, 0],
                               "angular_velocity")  # fmt: skip
             q, pd = _spatial_body_coordinates(position, rot, omega)
         else:
-            phi = jnp.asarray(0.0 if orientation is None else orientation, self.dtype)
-            c, s = jnp.cos(phi), jnp.sin(phi)
-            rot = jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
-            omega = jnp.asarray(0.0 if angular_velocity is None else angular_velocity, self.dtype)
+            phi = 0.0 if orientation is None else orientation
+            phi = array_namespace(phi).asarray(phi, self.dtype)
+            xp = array_namespace(phi)
+            c, s = xp.cos(phi), xp.sin(phi)
+            rot = xp.stack([xp.stack([c, -s]), xp.stack([s, c])])
+            omega = 0.0 if angular_velocity is None else angular_velocity
+            omega = array_namespace(omega).asarray(omega, self.dtype)
             pd = omega[None]
-            q = jnp.concatenate([position, phi[None]])
+            q = array_namespace(position, phi).concatenate([position, phi[None]])
         v = self._vec(velocity if velocity is not None else [0.0] * d, "velocity")
-        qd = jnp.concatenate([v, pd])
+        qd = array_namespace(v, pd).concatenate([v, pd])
         self._bodies.append(dict(name=name, mass=mass, inertia=inertia, position=position,
                                  rotation=rot, q=q, qd=qd))  # fmt: skip
         return BodyHandle(len(self._bodies) - 1, name, self._token)
@@ -240,7 +242,8 @@ class ModelBuilder(MeshBuilder, BuilderChecks):
             rel = self._angle(body_i) - self._angle(body_j)
             if self._form("prismatic joint", "axis", axis, axis_i, axis_j) == "global":
                 a = self._axis(axis)
-                normal = jnp.stack([-a[1], a[0]]) / jnp.linalg.norm(a)
+                xp = array_namespace(a)
+                normal = xp.stack([-a[1], a[0]]) / xp.linalg.norm(a)
                 n_j, theta0 = self._pose(body_j)[1].T @ normal, rel
             else:
                 a_i, a_j = self._axis(axis_i, "axis_i"), self._axis(axis_j, "axis_j")
@@ -275,7 +278,7 @@ class ModelBuilder(MeshBuilder, BuilderChecks):
         if local:
             ai, aj = self._pose(i)[1] @ ai, self._pose(j)[1] @ aj  # global, as built
         elif is_concrete(ai, aj) and abs(float(ai @ aj)) > 1e-9 * float(
-            jnp.linalg.norm(ai) * jnp.linalg.norm(aj)
+            np.linalg.norm(ai) * np.linalg.norm(aj)
         ):
             raise ValueError("A universal joint's cross axes must be perpendicular.")
         Fi, Fj = _perp_frame(ai), _perp_frame(aj)
@@ -293,7 +296,7 @@ class ModelBuilder(MeshBuilder, BuilderChecks):
         if point is None and point_i is None and point_j is None:
             point = self._pose(i)[0]
         s_i, s_j = self._joint_points("fixed joint", body_i, body_j, point, point_i, point_j)
-        Fg = jnp.eye(3, dtype=self.dtype)
+        Fg = np.eye(3, dtype=self.dtype)
         F_i, F_j = self._local_frame(body_i, Fg), self._local_frame(body_j, Fg)
         self._add_joint(J.Fixed, "fixed", name, body_i, body_j, s_i=s_i, s_j=s_j, F_i=F_i,
                         F_j=F_j)  # fmt: skip
@@ -305,7 +308,8 @@ class ModelBuilder(MeshBuilder, BuilderChecks):
         `length` defaults to their initial distance."""
         i, j = self._check_body(body_i, "body_i"), self._check_body(body_j, "body_j")
         s_i, s_j, pi, pj = self._point_pair(i, j, point_i, point_j, local)
-        length = jnp.linalg.norm(pi - pj) if length is None else self._array(length, "length")
+        length = (array_namespace(pi, pj).linalg.norm(pi - pj) if length is None
+                  else self._array(length, "length"))  # fmt: skip
         if is_concrete(length) and not float(length) > 0:
             raise ValueError(f"A distance constraint needs length > 0; got {float(length)}.")
         self._add_joint(J.Distance, "distance", name, body_i, body_j, s_i=s_i, s_j=s_j,
@@ -385,7 +389,7 @@ class ModelBuilder(MeshBuilder, BuilderChecks):
             raise ValueError("A spring-damper needs two distinct points: its line of action "
                              "is undefined at zero length (for a torsion spring use "
                              "add_rotational_spring_damper).")  # fmt: skip
-        rest = jnp.linalg.norm(pi - pj) if rest_length is None else rest_length
+        rest = array_namespace(pi, pj).linalg.norm(pi - pj) if rest_length is None else rest_length
         check_nonnegative(stiffness=stiffness, damping=damping)
         self._add_force(F.SpringDamper, "spring", name, i=i, j=j, s_i=s_i, s_j=s_j,
                         stiffness=stiffness, damping=damping, rest=rest)  # fmt: skip
@@ -405,7 +409,7 @@ class ModelBuilder(MeshBuilder, BuilderChecks):
             if axis_i is not None or axis_j is not None:
                 raise ValueError("A planar rotational spring-damper acts about the normal of "
                                  "the plane: it takes no axis_i/axis_j.")  # fmt: skip
-            F_i = F_j = jnp.eye(3, dtype=self.dtype)
+            F_i = F_j = np.eye(3, dtype=self.dtype)
             rest_angle = rest_angle + self._angle(j) - self._angle(i)
         self._add_force(F.RotationalSpringDamper, "rotational_spring", name, i=i, j=j,
                         F_i=F_i, F_j=F_j, stiffness=stiffness, damping=damping,
@@ -420,7 +424,7 @@ class ModelBuilder(MeshBuilder, BuilderChecks):
             raise ValueError("A force on the ground does nothing; pick a moving body.")
         check_callable(fn, "fn")
         if point is None:
-            s = jnp.zeros(self.dim, self.dtype)
+            s = np.zeros(self.dim, self.dtype)
         else:
             s = self._vec(point, "point") if local else self._local_point(b, point)
         self._add_force(F.AppliedForce, "force", name, i=b, s=s, fn=fn,
@@ -455,9 +459,11 @@ class ModelBuilder(MeshBuilder, BuilderChecks):
         dt = self.dtype
         bodies = None
         if self._bodies:
+            masses = [b["mass"] for b in self._bodies]
+            inertias = [b["inertia"] for b in self._bodies]
             bodies = RigidBodies(
-                mass=jnp.stack([b["mass"] for b in self._bodies]).astype(dt),
-                inertia=jnp.stack([b["inertia"] for b in self._bodies]).astype(dt),
+                mass=array_namespace(masses).stack(masses).astype(dt),
+                inertia=array_namespace(inertias).stack(inertias).astype(dt),
                 index=Index([self._coord_index(i) for i in range(len(self._bodies))]),
                 frame=self.frame,
                 names=tuple(b["name"] for b in self._bodies),
@@ -466,12 +472,14 @@ class ModelBuilder(MeshBuilder, BuilderChecks):
         joints = tuple(self._group(cls, items, joint=True) for cls, items in _groups(self._joints))
         forces = tuple(self._group(cls, items, joint=False) for cls, items in _groups(self._forces))
         q0 = [b["q"] for b in self._bodies] + [m["e0"].reshape(-1) for m in self._meshes]
-        qd0 = [b["qd"] for b in self._bodies] + [jnp.zeros(m["e0"].size, dt) for m in self._meshes]
+        qd0 = [b["qd"] for b in self._bodies] + [np.zeros(m["e0"].size, dt) for m in self._meshes]
         model = Model(
             bodies=bodies, joints=joints, forces=forces, gravity=self.gravity,
-            q0=jnp.concatenate(q0).astype(dt), qd0=jnp.concatenate(qd0).astype(dt),
+            q0=array_namespace(q0).concatenate(q0).astype(dt),
+            qd0=array_namespace(qd0).concatenate(qd0).astype(dt),
             frame=self.frame, meshes=meshes,
         )  # fmt: skip
+        model = on_device(model)  # the values computed in NumPy (`array_namespace`)
         if any(m.cholesky for m in meshes):
             model = eqx.tree_at(lambda m: (m.q0, m.qd0), model, _stored_initial_state(model))
         if not project:
@@ -504,17 +512,18 @@ class ModelBuilder(MeshBuilder, BuilderChecks):
             if key in static:
                 kw[key] = value
             else:
-                kw[key] = jnp.stack([jnp.asarray(p[key], self.dtype) for _, p in items])
+                values = [p[key] for _, p in items]
+                xp = array_namespace(values)
+                kw[key] = xp.stack([xp.asarray(v, self.dtype) for v in values])
         return cls(**kw)
 
 
-# ---- the builder's arithmetic, compiled -------------------------------------------------------
-# A model is built from concrete values (or traced ones, under jax.vmap). Executed op by op,
-# every operation on a new shape is compiled on its own (dozens for a 3-D pendulum's
-# build); as one function, it is one compilation.
+# ---- the builder's arithmetic ------------------------------------------------------------------
+# A model is built from concrete values (or traced ones, under jax.vmap): in NumPy for concrete
+# ones (`array_namespace`), as executed op by op in JAX every operation on a new shape would
+# compile a program of its own (dozens for a 3-D pendulum's build).
 
 
-@jax.jit
 def _local_axis_frames(A_i, A_j, a_i, a_j):
     """Joint frames (u, v, w) in body axes, w along the body-local axes a_i and a_j.
 
@@ -524,53 +533,57 @@ def _local_axis_frames(A_i, A_j, a_i, a_j):
     j's frame is `_perp_frame` of its axis as built, A_j a_j, and body i's is that frame
     turned by the smallest rotation taking A_j a_j to A_i a_i. Axes that agree as built
     give the global form's frames, and a zero relative rotation there."""
+    xp = array_namespace(A_i, A_j, a_i, a_j)
     g_i, g_j = A_i @ a_i, A_j @ a_j
-    g_i, g_j = g_i / jnp.linalg.norm(g_i), g_j / jnp.linalg.norm(g_j)
+    g_i, g_j = g_i / xp.linalg.norm(g_i), g_j / xp.linalg.norm(g_j)
     F_j = _perp_frame(g_j)
     u = F_j[:, 0]
     c = g_j @ g_i
     # Rodrigues' rotation from g_j to g_i; for (nearly) opposite axes, whose smallest
     # rotation is a half turn about any normal, the half turn about u.
     turn = c > -1 + 1e-6
-    x, y, z = jnp.cross(g_j, g_i)
-    o = jnp.zeros_like(x)
-    K = jnp.stack([jnp.stack([o, -z, y]), jnp.stack([z, o, -x]), jnp.stack([-y, x, o])])
-    eye = jnp.eye(3, dtype=g_i.dtype)
-    R = jnp.where(turn, eye + K + K @ K / jnp.where(turn, 1 + c, 1.0),
-                  2 * jnp.outer(u, u) - eye)  # fmt: skip
+    x, y, z = xp.cross(g_j, g_i)
+    o = xp.zeros_like(x)
+    K = xp.stack([xp.stack([o, -z, y]), xp.stack([z, o, -x]), xp.stack([-y, x, o])])
+    eye = xp.eye(3, dtype=g_i.dtype)
+    R = xp.where(turn, eye + K + K @ K / xp.where(turn, 1 + c, 1.0),
+                  2 * xp.outer(u, u) - eye)  # fmt: skip
     u_i = R @ u
     u_i = u_i - (u_i @ g_i) * g_i  # normal to g_i to round-off (and for the half turn)
-    u_i = u_i / jnp.linalg.norm(u_i)
-    F_i = jnp.stack([u_i, jnp.cross(g_i, u_i), g_i], axis=1)
+    u_i = u_i / xp.linalg.norm(u_i)
+    F_i = xp.stack([u_i, xp.cross(g_i, u_i), g_i], axis=1)
     return A_i.T @ F_i, A_j.T @ F_j
 
 
-@jax.jit
 def _planar_local_slide(a_i, a_j, rel):
     """A planar prismatic joint's n_j (the normal of body j's axis, body axes) and θ₀ from
     body-local axes: the axes are parallel (as lines) where φ_i − φ_j = α_j − α_i mod π, α
     the axes' angles in their bodies; θ₀ is the solution nearest the initial φ_i − φ_j
     (`rel`), which it equals when the axes agree as built."""
-    n_j = jnp.stack([-a_j[1], a_j[0]]) / jnp.linalg.norm(a_j)
-    delta = jnp.arctan2(a_j[1], a_j[0]) - jnp.arctan2(a_i[1], a_i[0])
-    return n_j, delta + jnp.pi * jnp.round((rel - delta) / jnp.pi)
+    xp = array_namespace(a_i, a_j, rel)
+    n_j = xp.stack([-a_j[1], a_j[0]]) / xp.linalg.norm(a_j)
+    delta = xp.arctan2(a_j[1], a_j[0]) - xp.arctan2(a_i[1], a_i[0])
+    return n_j, delta + xp.pi * xp.round((rel - delta) / xp.pi)
 
 
-@jax.jit
 def _spatial_body_coordinates(position, rotation, omega):
-    """q = (r, p) and ṗ = ½Eᵀω of a 3-D body (ω = 2Eṗ and EEᵀ = I)."""
+    """q = (r, p) and ṗ = ½Eᵀω = ½(−e·ω, e0 ω − e × ω) of a 3-D body (ω = 2Eṗ and
+    EEᵀ = I, `frames.euler_E`)."""
+    xp = array_namespace(position, rotation, omega)
     p = euler_from_rotation(rotation)
-    return jnp.concatenate([position, p]), 0.5 * euler_E(p).T @ omega
+    e0, e = p[0], p[1:]
+    pd = 0.5 * xp.concatenate([-xp.sum(e * omega)[None], e0 * omega - xp.cross(e, omega)])
+    return xp.concatenate([position, p]), pd
 
 
-@jax.jit
 def _box_mass_properties(size, density, thickness):
     """m = ρabc, J = m/12 diag(b² + c², a² + c², a² + b²); planar: m = ρab·thickness,
     J = m(a² + b²)/12 (`thickness` 1: ρ per unit thickness)."""
+    xp = array_namespace(size, density, thickness)
     if size.shape[0] == 3:
         a, b, c = size[0], size[1], size[2]
         mass = density * a * b * c
-        return mass, mass / 12 * jnp.diag(jnp.stack([b**2 + c**2, a**2 + c**2, a**2 + b**2]))
+        return mass, mass / 12 * xp.diag(xp.stack([b**2 + c**2, a**2 + c**2, a**2 + b**2]))
     a, b = size[0], size[1]
     mass = density * a * b * thickness
     return mass, mass / 12 * (a**2 + b**2)

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._misc import is_concrete
+from .._misc import array_namespace, is_concrete
 from . import forces as F
 
 #: The ground's body index (`ModelBuilder.ground`): the fixed global frame.
@@ -72,7 +72,7 @@ class BuilderChecks:
         if not ok:
             raise ValueError(f"{what} must be a number or an array of numbers (not a string, "
                              f"a bool or None); got {x!r}.")  # fmt: skip
-        x = jnp.asarray(x, dtype=self.dtype)
+        x = array_namespace(x).asarray(x, dtype=self.dtype)
         if finite and is_concrete(x) and not np.all(np.isfinite(np.asarray(x))):
             raise ValueError(f"{what} must be finite; got {np.asarray(x)}.")
         return x
@@ -133,7 +133,7 @@ class BuilderChecks:
 
     def _angle(self, body):
         body = self._check_body(body)
-        return jnp.zeros((), self.dtype) if body == GROUND else self._bodies[body]["q"][2]
+        return np.zeros((), self.dtype) if body == GROUND else self._bodies[body]["q"][2]
 
     def _require_3d(self, kind):
         if self.dim != 3:
@@ -267,24 +267,20 @@ class BuilderChecks:
                       f"qd of shape ({n},)", args, shape)  # fmt: skip
 
 
-# ---- the points' arithmetic, compiled ---------------------------------------------------------
-# Executed op by op, every operation on a new shape is compiled on its own; as one function, it
-# is one compilation (see `builder`).
+# ---- the points' arithmetic -------------------------------------------------------------------
+# On NumPy arrays for concrete values (`_array`), on traced ones under a transformation.
 
 
-@jax.jit
 def _to_body(A, x):
     """Aᵀx: global vectors or frames into body axes."""
     return A.T @ x
 
 
-@jax.jit
 def _point_to_body(A, R, x):
     """Aᵀ(x − R): a global point in the axes of a body at R with rotation A."""
     return A.T @ (x - R)
 
 
-@jax.jit
 def _point_to_global(A, R, s):
     """R + As: a body point's global position."""
     return R + A @ s

@@ -23,6 +23,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._misc import array_namespace
+
 # The Euler-parameter maps are jitted: a constraint, force or kinetic term calls them several
 # times under the same transformations (vmap of forward mode, inside loops), and a jitted
 # function is traced once per shape and transformation, not at every call; XLA inlines it.
@@ -76,27 +78,29 @@ def _cross(a, b):
 
 
 def euler_from_rotation(A):
-    """Euler parameters of a rotation matrix (Shepperd's method, branch-free for jit)."""
-    A = jnp.asarray(A)
-    tr = jnp.trace(A)
+    """Euler parameters of a rotation matrix (Shepperd's method, branch-free for jit; in
+    NumPy for a concrete A, `array_namespace`)."""
+    xp = array_namespace(A)
+    A = xp.asarray(A)
+    tr = xp.trace(A)
     # The four candidate (squared, times 4) components; pick the largest for stability.
-    cands = jnp.stack([1 + tr, 1 + 2 * A[0, 0] - tr, 1 + 2 * A[1, 1] - tr, 1 + 2 * A[2, 2] - tr])
-    k = jnp.argmax(cands)
-    s = 2 * jnp.sqrt(jnp.maximum(cands[k], 1e-300))
-    q0 = jnp.stack(
+    cands = xp.stack([1 + tr, 1 + 2 * A[0, 0] - tr, 1 + 2 * A[1, 1] - tr, 1 + 2 * A[2, 2] - tr])
+    k = xp.argmax(cands)
+    s = 2 * xp.sqrt(xp.maximum(cands[k], 1e-300))
+    q0 = xp.stack(
         [s / 4, (A[2, 1] - A[1, 2]) / s, (A[0, 2] - A[2, 0]) / s, (A[1, 0] - A[0, 1]) / s]
     )
-    q1 = jnp.stack(
+    q1 = xp.stack(
         [(A[2, 1] - A[1, 2]) / s, s / 4, (A[0, 1] + A[1, 0]) / s, (A[0, 2] + A[2, 0]) / s]
     )
-    q2 = jnp.stack(
+    q2 = xp.stack(
         [(A[0, 2] - A[2, 0]) / s, (A[0, 1] + A[1, 0]) / s, s / 4, (A[1, 2] + A[2, 1]) / s]
     )
-    q3 = jnp.stack(
+    q3 = xp.stack(
         [(A[1, 0] - A[0, 1]) / s, (A[0, 2] + A[2, 0]) / s, (A[1, 2] + A[2, 1]) / s, s / 4]
     )
-    p = jnp.stack([q0, q1, q2, q3])[k]
-    return p * jnp.sign(jnp.where(p[0] == 0, 1.0, p[0]))
+    p = xp.stack([q0, q1, q2, q3])[k]
+    return p * xp.sign(xp.where(p[0] == 0, 1.0, p[0]))
 
 
 class AbstractFrame(eqx.Module):

@@ -3,14 +3,11 @@ and loads on their nodes, and the layout of the extended coordinates q that hold
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from .._misc import Index, is_concrete
+from .._misc import Index, array_namespace, is_concrete
 from . import forces as F
 from . import joints as J
 from .ancf import ELEMENTS, ANCFMesh
@@ -66,7 +63,7 @@ class MeshBuilder:
         if isinstance(n_elements, bool) or not isinstance(n_elements, (int, np.integer)) \
                 or n_elements < 1:  # fmt: skip
             raise ValueError(f"n_elements must be an integer >= 1; got {n_elements!r}.")
-        vals = {k: jnp.asarray(v, self.dtype) for k, v in dict(
+        vals = {k: array_namespace(v).asarray(v, self.dtype) for k, v in dict(
             length=length, width=width, height=height, density=density, young=young,
             poisson=poisson).items()}  # fmt: skip
         for k, v in vals.items():
@@ -88,7 +85,7 @@ class MeshBuilder:
                                  " use element='beam' for other sections.")  # fmt: skip
         if damping is not None:
             check_nonnegative(damping=damping)
-            damping = jnp.asarray(damping, self.dtype)
+            damping = array_namespace(damping).asarray(damping, self.dtype)
         if quadrature is None:
             quadrature = kind.default_quadrature
         quadrature = tuple(int(n) for n in quadrature)
@@ -220,34 +217,34 @@ class MeshBuilder:
         return tuple(out)
 
 
-# ---- the beams' arithmetic, compiled (one compilation each, not one per operation) ------------
+# ---- the beams' arithmetic: in NumPy for concrete values (`array_namespace`, as in `builder`) --
 
 
-@jax.jit
 def _planar_beam_frame(x):
-    x = x / jnp.linalg.norm(x)
-    return jnp.stack([x, jnp.stack([-x[1], x[0]])], axis=1)
+    xp = array_namespace(x)
+    x = x / xp.linalg.norm(x)
+    return xp.stack([x, xp.stack([-x[1], x[0]])], axis=1)
 
 
-@jax.jit
 def _spatial_beam_frame(x, y=None):
     """Columns x, y, z: the axis, the section axis y (made normal to x; default a
     horizontal one), z = x × y."""
-    x = x / jnp.linalg.norm(x)
+    xp = array_namespace(x, y)
+    x = x / xp.linalg.norm(x)
     if y is None:
-        helper = jnp.where(jnp.abs(x[2]) < 0.9, jnp.array([0.0, 0, 1]), jnp.array([1.0, 0, 0]))
-        y = jnp.cross(helper, x)
+        helper = xp.where(xp.abs(x[2]) < 0.9, xp.array([0.0, 0, 1]), xp.array([1.0, 0, 0]))
+        y = xp.cross(helper, x)
     else:
         y = y - (y @ x) * x
-    y = y / jnp.linalg.norm(y)
-    return jnp.stack([x, y, jnp.cross(x, y)], axis=1)
+    y = y / xp.linalg.norm(y)
+    return xp.stack([x, y, xp.cross(x, y)], axis=1)
 
 
-@functools.partial(jax.jit, static_argnums=(3, 4))
 def _straight_beam_nodes(start, frame, length, n_nodes, slots):
     """Nodal coordinates (n_nodes, slots, d) of a straight, undeformed beam from `start`
     along frame[:, 0]: positions, then the gradients (the frame's columns)."""
-    s = jnp.linspace(0.0, 1.0, n_nodes, dtype=start.dtype)[:, None] * length
+    xp = array_namespace(start, frame, length)
+    s = xp.linspace(0.0, 1.0, n_nodes, dtype=start.dtype)[:, None] * length
     positions = start[None, :] + s * frame[:, 0][None, :]
-    grads = jnp.broadcast_to(frame.T[: slots - 1], (n_nodes, slots - 1, start.shape[0]))
-    return jnp.concatenate([positions[:, None, :], grads], axis=1)
+    grads = xp.broadcast_to(frame.T[: slots - 1], (n_nodes, slots - 1, start.shape[0]))
+    return xp.concatenate([positions[:, None, :], grads], axis=1)

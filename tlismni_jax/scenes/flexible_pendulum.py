@@ -2,11 +2,7 @@
 
 from __future__ import annotations
 
-import functools
-
-import jax
-import jax.numpy as jnp
-
+from .._misc import array_namespace
 from .._model.ancf import ELEMENTS
 from .._model.builder import ModelBuilder
 
@@ -53,9 +49,9 @@ def flexible_pendulum(
     return b.build()
 
 
-@functools.partial(jax.jit, static_argnums=1)
 def _direction(angle, dim):
-    """The bar's axis at `angle` below the horizontal +x axis (one compiled function rather
-    than one compilation per operation)."""
-    c, s = jnp.cos(angle), jnp.sin(angle)
-    return jnp.stack([c, 0.0 * c, -s]) if dim == 3 else jnp.stack([c, -s])
+    """The bar's axis at `angle` below the horizontal +x axis (in NumPy for a concrete
+    angle: `array_namespace`)."""
+    xp = array_namespace(angle)
+    c, s = xp.cos(angle), xp.sin(angle)
+    return xp.stack([c, 0.0 * c, -s]) if dim == 3 else xp.stack([c, -s])

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._misc import array_namespace
 from .._model.builder import ModelBuilder
 
 
@@ -37,20 +37,17 @@ def rigid_pendulum(
     return b.build()
 
 
-@jax.jit
 def _bar_pose(length, width, height, initial_angle):
-    """The bar's size, centre of mass and rotation (about y: +x → (c, 0, −s)), compiled as
-    one function (op by op, each operation would compile on its own)."""
-    c, s = jnp.cos(initial_angle), jnp.sin(initial_angle)
-    rot = jnp.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-    half = 0.5 * jnp.asarray(length)
-    size = jnp.stack([jnp.asarray(length), jnp.asarray(width), jnp.asarray(height)])
-    return size, jnp.stack([half * c, 0.0 * c, 0.0 - half * s]) + 0.0, rot  # no −0.0
-
-
-@jax.jit
-def _cross(a, b):
-    return jnp.cross(a, b)
+    """The bar's size, centre of mass and rotation (about y: +x → (c, 0, −s)), in NumPy for
+    concrete values (`array_namespace`)."""
+    xp = array_namespace(length, width, height, initial_angle)
+    c, s = xp.cos(initial_angle), xp.sin(initial_angle)
+    one, zero = xp.ones_like(c), xp.zeros_like(c)
+    rot = xp.stack([xp.stack([c, zero, s]), xp.stack([zero, one, zero]),
+                    xp.stack([-s, zero, c])])  # fmt: skip
+    half = 0.5 * xp.asarray(length)
+    size = xp.stack([xp.asarray(length), xp.asarray(width), xp.asarray(height)])
+    return size, xp.stack([half * c, 0.0 * c, 0.0 - half * s]) + 0.0, rot  # no −0.0
 
 
 def _spin(omega, r):
@@ -58,8 +55,9 @@ def _spin(omega, r):
     at the origin (none: at rest, the builder's default)."""
     if omega is None:
         return {}
-    omega = jnp.asarray(omega, jnp.result_type(float))
-    return dict(velocity=_cross(omega, r), angular_velocity=omega)
+    xp = array_namespace(omega, r)
+    omega = xp.asarray(omega, jnp.result_type(float))
+    return dict(velocity=xp.cross(omega, r), angular_velocity=omega)
 
 
 def rigid_pendulum_period(length=0.4, height=0.02, g=9.81, amplitude=np.pi / 2):

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ..._misc import is_concrete
+from ..._misc import is_concrete, on_device
 from ..._programs import Program
 from .base import AbstractOuterLoop, Carry, OuterProblem
 from .fixed_point import FixedPoint
@@ -183,7 +183,7 @@ def contraction_estimate(solver, model, state, dt, iterations: int = 20,
     dynamic, static = eqx.partition(model, eqx.is_array)
     factors = state.factors if state.factors else None
     args = (dynamic, state.t, state.q, state.qd, state.lam, factors,
-            jnp.asarray(v0, dtype), jnp.asarray(c_k, dtype), jnp.asarray(c_d, dtype))
+            *on_device(tuple(np.asarray(x, dtype) for x in (v0, c_k, c_d))))
     internal = None if elastic else (False,) * len(model.meshes)
     return float(_power_iteration(static, iterations, internal, *args))
 
