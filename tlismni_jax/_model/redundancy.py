@@ -38,13 +38,12 @@ from __future__ import annotations
 import dataclasses
 import warnings
 
-import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .._linalg import dense
-from .._misc import Index
+from .._misc import Index, on_device
+from .._programs import program
 from .._results import RESULTS
 
 #: The default relative pivot below which C_q counts as rank deficient: `TLISMNI().rank_tol`,
@@ -118,15 +117,16 @@ def _full(model):
         model, constraint_rows=None)  # fmt: skip
 
 
-@eqx.filter_jit
+@program
 def _C_and_Cq(model, q, t):
-    """C and the dense C_q, by forward mode: the analysis is host-side, and runs once."""
+    """C and the dense C_q, by forward mode: the analysis is host-side, and runs once (its
+    program kept across processes, `_programs`)."""
     Cq, C = jax.jacfwd(lambda x: (model.constraints(x, t),) * 2, has_aux=True)(q)
     return C, Cq
 
 
 def _evaluate(model, q, t):
-    C, Cq = _C_and_Cq(model, jnp.asarray(q, model.dtype), jnp.asarray(t, model.dtype))
+    C, Cq = _C_and_Cq(model, *on_device((np.asarray(q, model.dtype), np.asarray(t, model.dtype))))
     return np.asarray(C, float), np.asarray(Cq, float)
 
 

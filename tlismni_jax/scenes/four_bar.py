@@ -18,8 +18,9 @@ rocker's z axis and the coupler's in-plane normal), revolute — 5 + 3 + 4 + 5 +
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
-from .._misc import is_concrete
+from .._misc import array_namespace, is_concrete
 from .._model.builder import ModelBuilder
 
 
@@ -32,30 +33,37 @@ def four_bar_configuration(a, b, c, d, theta, crank_speed=0.0, branch=1.0):
     `phi` = (φ_crank, φ_coupler, φ_rocker), their rates `omega` (from the loop-closure
     velocity equations), and the centres of mass `cg` and their velocities `vcg`
     (each of shape (3, 2): crank, coupler, rocker)."""
-    a, b, c, d, theta = (jnp.asarray(x, float) for x in (a, b, c, d, theta))
-    A = a * jnp.stack([jnp.cos(theta), jnp.sin(theta)])
-    O2 = jnp.stack([d, 0.0 * d])
+    xp = array_namespace(a, b, c, d, theta, crank_speed, branch)  # NumPy when concrete
+    a, b, c, d, theta = (xp.asarray(x, float) for x in (a, b, c, d, theta))
+    A = a * xp.stack([xp.cos(theta), xp.sin(theta)])
+    O2 = xp.stack([d, 0.0 * d])
     e = O2 - A
-    D = jnp.sqrt(e @ e)
+    D = xp.sqrt(e @ e)
     if is_concrete(D, b, c) and not abs(float(b) - float(c)) <= float(D) <= float(b + c):
         raise ValueError(f"The four-bar cannot be assembled at crank angle {float(theta):.4g}: "
                          f"the crank pin is {float(D):.4g} from the rocker pivot, outside "
                          f"[|b − c|, b + c] = [{abs(float(b - c)):.4g}, {float(b + c):.4g}].")
     along = (b**2 - c**2 + D**2) / (2 * D)
-    height = jnp.sqrt(jnp.maximum(b**2 - along**2, 0.0))
+    height = xp.sqrt(xp.maximum(b**2 - along**2, 0.0))
     u = e / D
-    B = A + along * u + branch * height * jnp.stack([-u[1], u[0]])
-    perp = lambda v: jnp.stack([-v[1], v[0]])  # noqa: E731
-    phi = jnp.stack([theta, jnp.arctan2(*(B - A)[::-1]), jnp.arctan2(*(B - O2)[::-1])])
+    B = A + along * u + branch * height * xp.stack([-u[1], u[0]])
+    perp = lambda v: xp.stack([-v[1], v[0]])  # noqa: E731
+    phi = xp.stack([theta, xp.arctan2(*(B - A)[::-1]), xp.arctan2(*(B - O2)[::-1])])
     # a θ̇ ⊥u_a + b φ̇_b ⊥u_b = c φ̇_c ⊥u_c (the loop O → A → B = O' → B, differentiated)
     vA = crank_speed * perp(A)
-    M = jnp.stack([perp(B - A), -perp(B - O2)], axis=1)
+    M = xp.stack([perp(B - A), -perp(B - O2)], axis=1)
     # (At rest the rates are zero even where M is singular — a change point — so that the
     # builder, not a NaN, reports the singular configuration.)
-    wb, wc = jnp.where(crank_speed == 0, 0.0, jnp.linalg.solve(M, -vA))
-    omega = jnp.stack([jnp.asarray(crank_speed, float), wb, wc])
-    cg = jnp.stack([A / 2, (A + B) / 2, (O2 + B) / 2])
-    vcg = jnp.stack([vA / 2, vA + wb * perp(B - A) / 2, wc * perp(B - O2) / 2])
+    if xp is jnp:
+        wb, wc = jnp.where(crank_speed == 0, 0.0, jnp.linalg.solve(M, -vA))
+    else:  # (NumPy raises where LAPACK's solve gives non-finite rates)
+        try:
+            wb, wc = np.zeros(2) if crank_speed == 0 else np.linalg.solve(M, -vA)
+        except np.linalg.LinAlgError:
+            wb, wc = np.full(2, np.nan)
+    omega = xp.stack([xp.asarray(crank_speed, float), wb, wc])
+    cg = xp.stack([A / 2, (A + B) / 2, (O2 + B) / 2])
+    vcg = xp.stack([vA / 2, vA + wb * perp(B - A) / 2, wc * perp(B - O2) / 2])
     return dict(A=A, B=B, O2=O2, phi=phi, omega=omega, cg=cg, vcg=vcg)
 
 
@@ -66,7 +74,8 @@ def _build(dim, joints, crank, coupler, rocker, ground, crank_angle, crank_speed
     cfg = four_bar_configuration(crank, coupler, rocker, ground, crank_angle, crank_speed, branch)
     lengths = (crank, coupler, rocker)
     b = ModelBuilder(dim=dim, gravity=(0.0, -g) if dim == 2 else (0.0, -g, 0.0), dtype=dtype)
-    z = jnp.zeros(1)
+    xp = array_namespace(cfg, width)
+    z = xp.zeros(1)
     bodies = []
     for name, L, phi, w, r, v in zip(("crank", "coupler", "rocker"), lengths, cfg["phi"],
                                      cfg["omega"], cfg["cg"], cfg["vcg"]):  # fmt: skip
@@ -74,19 +83,21 @@ def _build(dim, joints, crank, coupler, rocker, ground, crank_angle, crank_speed
             size, orientation, position, velocity = (L, width), phi, r, v
             omega = w
         else:
-            cs, sn = jnp.cos(phi), jnp.sin(phi)
-            orientation = jnp.array([[cs, -sn, 0.0], [sn, cs, 0.0], [0.0, 0.0, 1.0]])
-            size = jnp.stack([jnp.asarray(L, float), jnp.asarray(width, float),
-                              jnp.asarray(width, float)])  # fmt: skip
-            position, velocity = jnp.concatenate([r, z]), jnp.concatenate([v, z])
-            omega = jnp.stack([0.0, 0.0, w])
-        bodies.append(b.add_box(name, size=jnp.asarray(size, float), density=density,
+            cs, sn = xp.cos(phi), xp.sin(phi)
+            o, i = xp.zeros_like(cs), xp.ones_like(cs)
+            orientation = xp.stack([xp.stack([cs, -sn, o]), xp.stack([sn, cs, o]),
+                                    xp.stack([o, o, i])])  # fmt: skip
+            size = xp.stack([xp.asarray(L, float), xp.asarray(width, float),
+                              xp.asarray(width, float)])  # fmt: skip
+            position, velocity = xp.concatenate([r, z]), xp.concatenate([v, z])
+            omega = xp.stack([xp.zeros_like(w), xp.zeros_like(w), w])
+        bodies.append(b.add_box(name, size=xp.asarray(size, float), density=density,
                                 position=position, orientation=orientation, velocity=velocity,
                                 angular_velocity=omega))  # fmt: skip
     crank_b, coupler_b, rocker_b = bodies
-    pt = (lambda p: p) if dim == 2 else (lambda p: jnp.concatenate([p, z]))  # noqa: E731
+    pt = (lambda p: p) if dim == 2 else (lambda p: xp.concatenate([p, z]))  # noqa: E731
     axis = None if dim == 2 else (0.0, 0.0, 1.0)
-    O = jnp.zeros(2)
+    O = xp.zeros(2)
     b.add_revolute(b.ground, crank_b, pt(O), axis, name="crank_pivot")
     if joints == "revolute":
         b.add_revolute(crank_b, coupler_b, pt(cfg["A"]), axis, name="crank_coupler")
@@ -95,8 +106,8 @@ def _build(dim, joints, crank, coupler, rocker, ground, crank_angle, crank_speed
         if dim != 3:
             raise ValueError("joints='rsur' is a 3-D construction; use four_bar_3d.")
         b.add_spherical(crank_b, coupler_b, pt(cfg["A"]), name="crank_coupler")
-        u = (cfg["B"] - cfg["A"]) / jnp.linalg.norm(cfg["B"] - cfg["A"])
-        normal = jnp.stack([-u[1], u[0], 0.0])  # in the plane, ⟂ the coupler
+        u = (cfg["B"] - cfg["A"]) / xp.linalg.norm(cfg["B"] - cfg["A"])
+        normal = xp.stack([-u[1], u[0], xp.zeros_like(u[0])])  # in the plane, ⟂ the coupler
         b.add_universal(coupler_b, rocker_b, pt(cfg["B"]), axis_i=normal, axis_j=axis,
                         name="coupler_rocker")  # fmt: skip
     b.add_revolute(b.ground, rocker_b, pt(cfg["O2"]), axis, name="rocker_pivot")
