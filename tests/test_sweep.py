@@ -162,13 +162,14 @@ def test_sharded_over_two_devices_equals_unsharded(swept, tmp_path):
     assert info["batch_axis_sharded"]
     assert info["shards"] == [[2, round(T1 / DT) + 1, 7]] * 2  # two members on each device
     data = np.load(out, allow_pickle=False)
-    # Each device runs the same per-member program on its half of the batch: identical
-    # results (1e-14 would allow a different summation order in batched kernels; measured
-    # bitwise). B = 3 is padded to 4 with a copy of the last member, and stripped.
+    # Each device runs the same per-member program on its half of the batch: equal to
+    # round-off (XLA vectorizes the kernels for 2 members per device against 4: measured
+    # 2e-14 on |q̈| ≈ 18, ~5 ulp, with the models built by their own program; bitwise when
+    # they were built inside the time loop's). B = 3 is padded to 4 with a copy of the
+    # last member, and stripped.
     for k in FIELDS:
-        np.testing.assert_allclose(data[k], getattr(swept, k), rtol=0, atol=1e-14, err_msg=k)
-        np.testing.assert_allclose(data["three_" + k], getattr(swept, k)[:3], rtol=0,
-                                   atol=1e-14, err_msg=k)  # fmt: skip
+        assert_ulps(data[k], getattr(swept, k), k)
+        assert_ulps(data["three_" + k], getattr(swept, k)[:3], k)
     np.testing.assert_array_equal(data["result"], np.asarray(swept.result._value))
 
 

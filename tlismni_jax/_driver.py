@@ -22,7 +22,7 @@ import equinox as eqx
 import numpy as np
 
 from ._adaptive import run_adaptive
-from ._baselines.adams import run_adams
+from ._baselines.adams import AdaptivePlan, FixedPlan, adaptive_plan, fixed_plan, run_adams
 from ._baselines.diffrax_ode import run_ode
 from ._integrator.newmark import AbstractNewmarkFamily
 from ._integrator.tlismni import TLISMNI, default_solver
@@ -237,6 +237,21 @@ def simulate(
                        dt_min=controller.dtmin, max_steps=steps_cap, **init)
     sol = with_outer_stats(sol, choice)
     return sol if keep is None else _rows(sol, keep)
+
+
+def adams_plan(solver: Adams, saveat: SaveAt, t0, t1, dt0, stepsize_controller=None,
+               max_steps: int | None = None) -> FixedPlan | AdaptivePlan:
+    """What `simulate(model, solver, t0, t1, dt0, saveat=, stepsize_controller=)` runs for
+    an Adams solver, checked (`ValueError`) and without a model: the fixed-step grid or the
+    adaptive settings, with the save times as `simulate` gives them. For `sweep`, whose
+    members run it traced (`_baselines.adams.traced_run`)."""
+    controller = _controller(solver, stepsize_controller, dt0)
+    steps_cap = 100_000 if max_steps is None else int(max_steps)
+    if controller is None:
+        return fixed_plan(t0, t1, dt0, _grid_times(saveat, t0, t1, dt0), solver.order,
+                          steps_cap)  # fmt: skip
+    return adaptive_plan(t0, t1, dt0, _save_times(saveat, t0, t1, constant=False),
+                         controller.rtol, controller.atol, solver.max_order, steps_cap)
 
 
 def _adaptive_outer(model, solver, controller, t0, t1, dt0, q0, qd0):

@@ -216,6 +216,55 @@ def check_values(model, q0=None, qd0=None):
     return model
 
 
+def value_check_code(model, q0=None, qd0=None) -> tuple[jax.Array, tuple[str, ...]]:
+    """`check_values`'s value checks as data, for a compiled program without host
+    callbacks (`eqx.error_if` is one; JAX's persistent cache never stores such a program):
+    `(code, messages)`, `code` an int32 array, 0 when every check passes, else `i + 1` for
+    the first failed check, whose text is `messages[i]` (a static tuple: a non-finite leaf,
+    named, then the masses' and materials' checks). The caller turns a nonzero code into
+    its error. Shapes of q0/q̇0 are checked as in `check_values` (a `ValueError`)."""
+    if not isinstance(model, Model):
+        raise ValueError("model must be a tlismni_jax.Model (from ModelBuilder.build() or a "
+                         f"scene such as tj.scenes.rigid_pendulum()); got "
+                         f"{type(model).__name__}.")  # fmt: skip
+    n = model.n_coordinates
+    for name, v in (("q0", q0), ("qd0", qd0)):
+        if v is not None and jnp.shape(v) != (n,):
+            raise ValueError(f"{name} must have shape ({n},); got {jnp.shape(v)}.")
+    tests, messages = [], []
+    for name, x in _leaf_names({"model": model, "q0": q0, "qd0": qd0}):
+        tests.append(jnp.all(jnp.isfinite(x)))
+        messages.append(f"{name} contains NaN or Inf; all parameters and the initial state "
+                        "must be finite.")  # fmt: skip
+    bodies = model.bodies
+    if bodies is not None:
+        J = jnp.asarray(bodies.inertia)
+        if J.ndim == 1:
+            inertia_ok = jnp.all(J > 0)
+        else:
+            Js = 0.5 * (J + jnp.swapaxes(J, -1, -2))
+            # (eigvalsh of a non-finite matrix is not asked: that leaf's test comes first)
+            Js = jnp.where(jnp.isfinite(Js), Js, 0.0)
+            inertia_ok = (jnp.allclose(J, jnp.swapaxes(J, -1, -2))
+                          & jnp.all(jnp.linalg.eigvalsh(Js) > 0))  # fmt: skip
+        tests += [jnp.all(jnp.asarray(bodies.mass) > 0), inertia_ok]
+        messages += ["Body masses must be positive.",
+                     "Body inertias must be symmetric positive definite."]  # fmt: skip
+    for m in model.meshes:
+        tests += [jnp.all((m.young > 0) & (m.density > 0) & (m.width > 0) & (m.height > 0)),
+                  jnp.all((m.poisson > -1) & (m.poisson < 0.5))]  # fmt: skip
+        messages += [f"Mesh {m.name!r}: E, density and the section sizes must be positive.",
+                     f"Mesh {m.name!r}: Poisson's ratio must be in (-1, 0.5)."]  # fmt: skip
+        if m.damping is not None:
+            tests.append(jnp.all(m.damping >= 0))
+            messages.append(f"Mesh {m.name!r}: damping must be >= 0.")
+    if not tests:
+        return jnp.zeros((), jnp.int32), ()
+    failed = ~jnp.stack(tests)
+    code = jnp.where(jnp.any(failed), jnp.argmax(failed) + 1, 0).astype(jnp.int32)
+    return code, tuple(messages)
+
+
 # ---- the compiled time loop -------------------------------------------------------------------
 
 

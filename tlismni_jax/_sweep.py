@@ -23,6 +23,9 @@ from jax import lax
 from jaxtyping import Array, Bool
 
 from . import _sweep_workers
+from ._baselines.adams import traced_run as adams_run
+from ._driver import ODE, Adams, adams_plan
+from ._integrator.newmark import AbstractNewmarkFamily
 from ._integrator.outer.auto import (
     FixedPointOrNewton,
     OuterChoice,
@@ -32,9 +35,10 @@ from ._integrator.outer.auto import (
 from ._integrator.tlismni import TLISMNI, default_solver
 from ._misc import is_concrete
 from ._model.model import Model
+from ._programs import program
 from ._results import RESULTS
 from ._saveat import SaveAt
-from ._simulate import check_model_and_solver, check_values, integrate, time_grid
+from ._simulate import check_model_and_solver, integrate, time_grid, value_check_code
 from ._solution import Solution
 from ._thresholds import CPU_CHUNK_SIZE
 
@@ -222,63 +226,85 @@ def _resolve_devices(devices):
 # ---- the compiled program ---------------------------------------------------------------------
 
 
-def _member(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, p, q0, qd0):
-    """One member: build, check (q0/qd0 shapes at trace time), initialize, integrate.
-    Returns (model, solution)."""
-    model = scene(**fixed, **p) if callable(scene) and not isinstance(scene, Model) else scene
-    model = check_values(model, q0, qd0)
-    solver = solver.for_batch(model)
-    state0, init_result = solver.init(model, t0, q0, qd0)
-    sol = integrate(model, solver, state0, dt, last_dt, n_steps, saveat)
+def _member(model, solver, grid, saveat, q0, qd0):
+    """One member: check (q0/qd0 shapes at trace time), initialize, integrate. Returns
+    (solution, value-check code, its messages): the values' checks are returned as a code
+    (`value_check_code`), not raised, so that the program has no host callback (JAX's
+    persistent cache stores no program with one: a new process would compile it again)."""
+    code, messages = value_check_code(model, q0, qd0)
+    if isinstance(solver, Adams):
+        tl = default_solver() if solver.tlismni is None else solver.tlismni
+        t0 = grid.t0
+        sol, init_result = adams_run(model, tl.for_batch(model), grid, q0, qd0)
+    else:
+        t0, dt, last_dt, n_steps = grid
+        solver = solver.for_batch(model)
+        state0, init_result = solver.init(model, t0, q0, qd0)
+        sol = integrate(model, solver, state0, dt, last_dt, n_steps, saveat)
     init_ok = init_result == RESULTS.successful
     nan = lambda x: jnp.where(init_ok, x, jnp.nan)  # noqa: E731
     stats = dict(sol.stats, num_steps=jnp.where(init_ok, sol.stats["num_steps"], 0))
-    return model, eqx.tree_at(
+    return eqx.tree_at(
         lambda s: (s.ts, s.q, s.qd, s.qdd, s.lam, s.result, s.t_final, s.stats),
         sol,
         (nan(sol.ts), nan(sol.q), nan(sol.qd), nan(sol.qdd), nan(sol.lam),
          RESULTS.where(init_ok, sol.result, init_result),
          jnp.where(init_ok, sol.t_final, jnp.asarray(t0, sol.t_final.dtype)), stats),
-    )  # fmt: skip
+    ), code, messages  # fmt: skip
 
 
+# The members' models, built apart from the time loop: a scene's `build()` checks its
+# consistent initial state with `eqx.error_if` when traced (`make_consistent`), a host
+# callback, so this program is compiled by every process (at XLA's lowest optimization
+# level: it runs once per sweep), and the time loop's program, free of callbacks, is loaded
+# from JAX's persistent cache.
+@eqx.filter_jit(compiler_options={"xla_backend_optimization_level": 0})
+def _build_program(scene, fixed, params):
+    """The members' models, `jax.vmap` of `scene(**fixed, **params_i)`: one batched Model."""
+    return jax.vmap(lambda p: scene(**fixed, **p))(params)
 
 
-
-@eqx.filter_jit
-def _sweep_program(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, params, q0, qd0,
-                   mesh, chunk_size):  # fmt: skip
-    """vmap of `_member` over the batched inputs (in chunks of `chunk_size` through
-    `lax.map` when the batch is larger); with `mesh`, a `shard_map` over its one axis around
-    it (each device runs the vmapped program on its slice of the batch)."""
+@program
+def _sweep_program(models, batched: bool, solver, grid, saveat, q0, qd0, mesh, chunk_size):
+    """vmap of `_member` over the batched inputs (the models where `batched`, q0/qd0 of
+    `(B, n)`), in chunks of `chunk_size` through `lax.map` when the batch is larger; with
+    `mesh`, a `shard_map` over its one axis around it (each device runs the vmapped program
+    on its slice of the batch). Returns (models `(B, ...)`, solution, value-check codes
+    `(B,)`, their messages): no host callback anywhere."""
+    m_axis = 0 if batched else None
     q_axis = None if q0 is None or q0.ndim == 1 else 0
     qd_axis = None if qd0 is None or qd0.ndim == 1 else 0
     # The unbatched array inputs travel as explicit arguments (replicated under shard_map).
-    shared_dyn, shared_static = eqx.partition((scene, fixed, solver), eqx.is_array)
+    shared_dyn, shared_static = eqx.partition(solver, eqx.is_array)
+    messages = [()]  # the value checks' texts, static (set as the member is traced)
 
-    def batch(shared_dyn, params, q0, qd0):
-        scene_, fixed_, solver_ = eqx.combine(shared_dyn, shared_static)
-        one = lambda p, a, b: _member(scene_, fixed_, solver_, t0, dt, last_dt, n_steps,  # noqa: E731
-                                      saveat, p, a, b)  # fmt: skip
-        xs = (params, q0 if q_axis == 0 else None, qd0 if qd_axis == 0 else None)
+    def batch(shared_dyn, models, q0, qd0):
+        solver_ = eqx.combine(shared_dyn, shared_static)
+
+        def one(m, a, b):
+            sol, code, messages[0] = _member(m, solver_, grid, saveat, a, b)
+            return m, sol, code
+
+        axes = (m_axis, q_axis, qd_axis)
+        xs = tuple(v if axis == 0 else None for v, axis in zip((models, q0, qd0), axes))
         members = jax.tree.leaves(xs)[0].shape[0]
         if chunk_size is None or members <= chunk_size:
-            return jax.vmap(one, in_axes=(0, q_axis, qd_axis))(params, q0, qd0)
+            return jax.vmap(one, in_axes=axes)(models, q0, qd0)
         # Chunks of `chunk_size` members, one after the other (the remainder vmapped apart).
         def chunk_member(x):
-            p, a, b = x
-            return one(p, q0 if q_axis is None else a, qd0 if qd_axis is None else b)
+            return one(*(v if axis is None else xi
+                         for v, xi, axis in zip((models, q0, qd0), x, axes)))  # fmt: skip
 
         return lax.map(chunk_member, xs, batch_size=chunk_size)
 
     if mesh is None:
-        return batch(shared_dyn, params, q0, qd0)
+        return *batch(shared_dyn, models, q0, qd0), messages[0]
     P = jax.sharding.PartitionSpec
     spec = lambda axis: P(_AXIS) if axis == 0 else P()  # noqa: E731
     sharded = jax.shard_map(batch, mesh=mesh,
-                            in_specs=(P(), P(_AXIS), spec(q_axis), spec(qd_axis)),
+                            in_specs=(P(), spec(m_axis), spec(q_axis), spec(qd_axis)),
                             out_specs=P(_AXIS), check_vma=False)  # fmt: skip
-    return sharded(shared_dyn, params, q0, qd0)
+    return *sharded(shared_dyn, models, q0, qd0), messages[0]
 
 
 # ---- the outer loop, chosen on the concrete batch ---------------------------------------------
@@ -349,9 +375,9 @@ def _member_contractions(static, iterations, rest, dynamic, t0, params, q0, qd0,
 
     def one(p, a, b):
         model = scene(**fixed, **p) if not isinstance(scene, Model) else scene
-        model = check_values(model, a, b)
+        code, _ = value_check_code(model, a, b)  # (no host callback: `_member`)
         state, result = solver.for_batch(model).init(model, t0, a, b)
-        ok = result == RESULTS.successful
+        ok = (result == RESULTS.successful) & (code == 0)
         rho = lambda elastic: jnp.where(ok, traced_contraction(  # noqa: E731
             solver, model, state, c_k, c_d, iterations, elastic), jnp.nan)
         return rho(True), (rho(False) if rest else jnp.zeros((), c_k.dtype))
@@ -369,8 +395,10 @@ def _choose_outer(scene, fixed, solver, t0, dt, params, q0, qd0, B):
     `FixedPointOrNewton.choose` applied to the largest estimate over the members (so the
     fixed point is taken only where every member contracts safely). Any other strategy is
     kept; a traced batch takes the structural rule (as `simulate` under a transformation)."""
-    outer = solver.outer
     nan = np.full(B, np.nan)
+    if isinstance(solver, Adams):
+        return solver, None, nan
+    outer = solver.outer
     if not isinstance(outer, FixedPointOrNewton):
         return solver, OuterChoice(outer, float("nan"), "explicit"), nan
     model = _structure(scene, fixed, params)
@@ -393,7 +421,10 @@ def _choose_outer(scene, fixed, solver, t0, dt, params, q0, qd0, B):
 
 def _with_choice(out: SweepSolution, choice, rhos) -> SweepSolution:
     """The choice in the stats, as `simulate` reports it: `outer_contraction` (each member's
-    estimate, `(B,)`) and, for a concrete batch, `outer_strategy` (the strategy's name)."""
+    estimate, `(B,)`) and, for a concrete batch, `outer_strategy` (the strategy's name).
+    An Adams sweep has no outer loop: nothing is added."""
+    if choice is None:
+        return out
     stats = dict(out.solution.stats, outer_contraction=jnp.asarray(rhos))
     if is_concrete(out.solution.stats):
         stats["outer_strategy"] = strategy_name(choice.strategy)
@@ -413,7 +444,7 @@ def _pad(x, pad):
 def sweep(
     scene: Callable[..., Model] | Model,
     params: Mapping | None = None,
-    solver: TLISMNI | None = None,
+    solver: TLISMNI | Adams | None = None,
     t0=0.0,
     t1=1.0,
     dt0=1e-3,
@@ -426,6 +457,7 @@ def sweep(
     chunk_size: int | None = None,
     workers: int | None = None,
     distributed: bool = False,
+    stepsize_controller=None,
     throw: bool = False,
 ) -> SweepSolution:
     """Simulate a batch of B scenes that differ in parameters and/or initial state, as one
@@ -516,8 +548,49 @@ def sweep(
     member that needs many iterations sets the pace of all; once a member has failed, its
     later steps are of zero length (and discarded) and cost next to nothing.
     """
-    check_model_and_solver("sweep(scene, params, solver, t0, t1, dt0)", scene, solver,
+    out = _sweep(scene, params, solver, t0, t1, dt0, saveat=saveat, q0=q0, qd0=qd0, fixed=fixed,
+                 devices=devices, chunk_size=chunk_size, workers=workers,
+                 distributed=distributed, stepsize_controller=stepsize_controller)
+    out = _raise_on_values(out)
+    return out.raise_if_failed() if throw else out
+
+
+_CALL = "sweep(scene, params, solver, t0, t1, dt0)"
+
+
+def _check_solver(solver, stepsize_controller):
+    """A solver `sweep` can batch: TLISMNI at constant steps, or Adams (constant steps or a
+    `PIDController`); anything else is a `ValueError` naming the fix."""
+    if solver is not None and not isinstance(solver, (TLISMNI, Adams)):
+        if isinstance(solver, ODE):
+            hint = (" tj.ODE's diffrax solvers are not batched by sweep: use tj.Adams(order=k) "
+                    "(the same reduced ODE, explicit, of order k), or jax.vmap over "
+                    "tj.simulate.")  # fmt: skip
+        elif isinstance(solver, AbstractNewmarkFamily):
+            hint = f" Wrap the integrator: TLISMNI(integrator={type(solver).__name__}(...))."
+        else:
+            hint = ""
+        raise ValueError(f"{_CALL}: solver must be tj.TLISMNI(...) (default), or tj.Adams(...) "
+                         f"for the explicit Adams predictor-corrector; got "
+                         f"{type(solver).__name__}.{hint}")  # fmt: skip
+    if isinstance(solver, Adams):
+        if solver.tlismni is not None and not isinstance(solver.tlismni, TLISMNI):
+            raise ValueError(f"Adams(tlismni=...) must be a tlismni_jax.TLISMNI; got "
+                             f"{type(solver.tlismni).__name__}.")  # fmt: skip
+    elif stepsize_controller is not None and type(stepsize_controller).__name__ != \
+            "ConstantStepSize":  # fmt: skip
+        raise ValueError(f"{_CALL}: a TLISMNI sweep runs constant steps of dt0; "
+                         f"stepsize_controller={type(stepsize_controller).__name__}(...) is for "
+                         "solver=tj.Adams(...) (error-controlled TLISMNI is not batched).")
+
+
+def _sweep(scene, params, solver, t0, t1, dt0, *, saveat, q0, qd0, fixed, devices=None,
+           chunk_size=None, workers=None, distributed=False, stepsize_controller=None):
+    """`sweep` but for its last checks (`_raise_on_values`, `throw`): what a worker process
+    or a process of a job runs for its slice (the caller reports the whole batch)."""
+    check_model_and_solver(_CALL, scene, solver if isinstance(solver, (TLISMNI, Model)) else None,
                            scene=True)  # fmt: skip
+    _check_solver(solver, stepsize_controller)
     solver = default_solver() if solver is None else solver
     if not isinstance(saveat, SaveAt):
         raise ValueError(f"saveat must be a tlismni_jax.SaveAt; got {type(saveat).__name__}.")
@@ -545,8 +618,13 @@ def sweep(
     q0 = None if q0 is None else jnp.asarray(q0)
     qd0 = None if qd0 is None else jnp.asarray(qd0)
     _check_finite([*((f"params[{k!r}]", v) for k, v in params.items()), ("q0", q0), ("qd0", qd0)])
-    grid = (t0, t1, dt0)
-    t0, dt, n_steps, last_dt = time_grid(t0, t1, dt0)
+    times = (t0, t1, dt0)
+    if isinstance(solver, Adams):
+        grid = adams_plan(solver, saveat, t0, t1, dt0, stepsize_controller)
+        t0, dt = grid.t0, None
+    else:
+        t0, dt, n_steps, last_dt = time_grid(t0, t1, dt0)
+        grid = (t0, dt, last_dt, n_steps)
 
     if workers is not None:
         if not (isinstance(workers, int) and not isinstance(workers, bool) and workers >= 1):
@@ -562,24 +640,26 @@ def sweep(
     if chunk_size is not None and not (isinstance(chunk_size, int) and chunk_size >= 1):
         raise ValueError(f"chunk_size must be a positive integer or None; got {chunk_size!r}.")
     solver, choice, rhos = _choose_outer(scene, fixed, solver, t0, dt, params, q0, qd0, B)
-    kwargs = dict(saveat=saveat, fixed=fixed, chunk_size=chunk_size)
+    kwargs = dict(saveat=saveat, fixed=fixed, chunk_size=chunk_size,
+                  stepsize_controller=stepsize_controller)
     if workers is not None and workers > 1 and B > 1:
         _sweep_workers.check_picklable(scene, solver)
-        out = _sweep_workers.run(sweep, workers, B, scene, params, solver, *grid, q0, qd0, kwargs)
+        out = _sweep_workers.run(_sweep, workers, B, scene, params, solver, *times, q0, qd0,
+                                 kwargs)  # fmt: skip
         models, sol = out.models, out.solution
     elif distributed and B > 1 and jax.process_count() > 1:
-        models, sol = _sweep_workers.run_distributed(sweep, B, scene, params, solver, *grid, q0,
-                                                     qd0, kwargs)  # fmt: skip
+        models, sol = _sweep_workers.run_distributed(_sweep, B, scene, params, solver, *times,
+                                                     q0, qd0, kwargs)  # fmt: skip
     else:
-        models, sol = _sweep_here(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat,
-                                  params, q0, qd0, devices, chunk_size, B)  # fmt: skip
-    out = _with_choice(SweepSolution(solution=sol, models=models, params=params), choice, rhos)
-    return out.raise_if_failed() if throw else out
+        models, sol = _sweep_here(scene, fixed, solver, grid, saveat, params, q0, qd0, devices,
+                                  chunk_size, B)  # fmt: skip
+    return _with_choice(SweepSolution(solution=sol, models=models, params=params), choice, rhos)
 
 
-def _sweep_here(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, params, q0, qd0,
-                devices, chunk_size, B):  # fmt: skip
-    """The batch in this process: on its default device, or sharded over `devices`."""
+def _sweep_here(scene, fixed, solver, grid, saveat, params, q0, qd0, devices, chunk_size, B):
+    """The batch in this process: on its default device, or sharded over `devices`.
+    Returns (models, solution) with the value checks' codes and messages in its stats
+    (`_VALUE_CODES`, `_VALUE_MESSAGES`)."""
     mesh = _resolve_devices(devices)
     pad = 0 if mesh is None else -B % mesh.devices.size
     padded = lambda v: v if v is None or v.ndim == 1 else _pad(v, pad)  # noqa: E731
@@ -588,8 +668,38 @@ def _sweep_here(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat, params, 
     if chunk_size is None:
         platforms = {d.platform for d in (jax.devices() if mesh is None else mesh.devices.flat)}
         chunk_size = CPU_CHUNK_SIZE if platforms == {"cpu"} else None
-    models, sol = _sweep_program(scene, fixed, solver, t0, dt, last_dt, n_steps, saveat,
-                                 run_params, run_q0, run_qd0, mesh, chunk_size)  # fmt: skip
+    batched = not isinstance(scene, Model)
+    models = _build_program(scene, fixed, run_params) if batched else scene
+    models, sol, codes, messages = _sweep_program(models, batched, solver, grid, saveat, run_q0,
+                                                  run_qd0, mesh, chunk_size)  # fmt: skip
     if pad:
-        models, sol = jax.tree.map(lambda x: x[:B], (models, sol))
-    return models, sol
+        models, sol, codes = jax.tree.map(lambda x: x[:B], (models, sol, codes))
+    stats = dict(sol.stats, **{_VALUE_CODES: codes, _VALUE_MESSAGES: messages})
+    return models, dataclasses.replace(sol, stats=stats)
+
+
+#: Where the value checks' results travel in a slice's stats (from workers and the processes
+#: of a job too) to the top of `sweep`, which removes them (`_raise_on_values`).
+_VALUE_CODES, _VALUE_MESSAGES = "_value_check", "_value_check_messages"
+
+
+def _raise_on_values(out: SweepSolution) -> SweepSolution:
+    """The value checks of every member (`value_check_code`, computed in the program): one
+    `ValueError` naming the members whose values are invalid and what is wrong; a traced
+    batch is marked by `eqx.error_if` instead (outside the sweep's program)."""
+    stats = dict(out.solution.stats)
+    codes, messages = stats.pop(_VALUE_CODES), stats.pop(_VALUE_MESSAGES)
+    out = dataclasses.replace(out, solution=dataclasses.replace(out.solution, stats=stats))
+    if not is_concrete(codes):
+        return eqx.error_if(out, jnp.any(codes != 0), "sweep: members have NaN or Inf or "
+                            "non-physical values (masses, materials) in their parameters or "
+                            "initial states.")  # fmt: skip
+    codes = np.asarray(codes)
+    bad = np.nonzero(codes)[0]
+    if bad.size:
+        lines = [f"  {out._label(int(i))}: {messages[int(codes[i]) - 1]}" for i in bad[:10]]
+        more = [f"  ... and {bad.size - 10} more"] if bad.size > 10 else []
+        raise ValueError("\n".join([f"sweep: {bad.size} of {len(codes)} member"
+                                    f"{'s' * (len(codes) != 1)} have invalid values (fix "
+                                    "them, or leave those members out):", *lines, *more]))
+    return out

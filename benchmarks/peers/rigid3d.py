@@ -44,13 +44,15 @@ sweep (or its fastest run at a smaller error); ratios > 1: ours slower.
 
 **Batch** (`--tables batch`): 256 pendulums, initial angles evenly spaced in [0, 0.5] rad
 below the horizontal, over 0.5 s, one core: `tj.sweep(rigid_pendulum, {"initial_angle": ...},
-TLISMNI())` (only the final state saved) against MuJoCo's `rollout` (RK4, one MjData: one
-thread; output arrays preallocated) over a sweep of steps each. Error: the max over the
+TLISMNI())` and with the explicit Adams PECE (`tj.Adams(order=k)`, k = 4 and 6, fixed steps
+dividing 0.5 s; the fastest order at each level counts) (only the final state saved) against
+MuJoCo's `rollout` (RK4, one MjData: one thread; output arrays preallocated) over a sweep of
+steps each. Error: the max over the
 members of the CG error at 0.5 s, against MuJoCo's RK4 at dt = 2.5e-4 on every member, the
 exact motion to round-off: the full run checks it against our explicit Adams (order 4,
 dt = 2.5e-4, vmapped) and prints the difference.
 
-Writes benchmarks/results/rigid3d.{json,png}.
+Writes benchmarks/results/rigid3d.{json,png} (`--tables batch` alone: rigid3d_batch.{json,png}).
 """
 
 from __future__ import annotations
@@ -461,18 +463,23 @@ def _mujoco_batch(dt, angles):
     return run
 
 
-def _sweep_batch(dt, angles):
+def _sweep_batch(dt, angles, solver=None):
     params = {"initial_angle": jnp.asarray(angles)}
 
     def run():
         t = time.perf_counter()
-        sol = jax.block_until_ready(tj.sweep(tj.scenes.rigid_pendulum, params, None, 0.0,
+        sol = jax.block_until_ready(tj.sweep(tj.scenes.rigid_pendulum, params, solver, 0.0,
                                              BATCH_T1, dt, saveat=tj.SaveAt(steps=False)))
         run_s = time.perf_counter() - t
         assert bool(np.all(np.asarray(sol.succeeded))), "a sweep member failed"
         return run_s, np.asarray(sol.q)[:, -1, :3]
 
     return run
+
+
+#: `tj.sweep` with the explicit Adams PECE at fixed steps: (order, steps dividing 0.5 s).
+BATCH_ADAMS = {4: [5e-2, 2.5e-2, 1.25e-2, 6.25e-3], 6: [5e-2, 2.5e-2, 1.25e-2]}
+BATCH_ADAMS_QUICK = {4: [2.5e-2]}
 
 
 def batch(quick, rounds):
@@ -490,6 +497,8 @@ def batch(quick, rounds):
     dts_ours = [2.5e-2, 1e-2, 5e-3, 2.5e-3, 1e-3, 5e-4] if not quick else [5e-3]
     dts_mj = [1e-1, 5e-2, 2.5e-2, 1e-2, 5e-3, 2.5e-3] if not quick else [5e-2, 2.5e-2, 1e-2]
     cfgs = [("tj.sweep TLISMNI()", dt, _sweep_batch(dt, angles)) for dt in dts_ours]
+    cfgs += [(f"tj.sweep Adams(order={k})", dt, _sweep_batch(dt, angles, tj.Adams(order=k)))
+             for k, dts in (BATCH_ADAMS_QUICK if quick else BATCH_ADAMS).items() for dt in dts]
     if mujoco_pendulum.available():
         cfgs += [("MuJoCo rollout RK4", dt, _mujoco_batch(dt, angles)) for dt in dts_mj]
     rows = []
@@ -511,10 +520,14 @@ def batch(quick, rounds):
               f"first call {r['compile_s']:5.2f} s more", flush=True)  # fmt: skip
     table = []
     for level in [1e-3, 1e-4, 1e-5, 1e-6, 1e-7]:
-        a = time_at([r for r in rows if r["method"].startswith("tj.sweep")], level)
+        a = time_at([r for r in rows if r["method"] == "tj.sweep TLISMNI()"], level)
+        # Adams: the fastest order at each level (`fastest`: interpolated within an order)
+        c = fastest([r for r in rows if r["method"].startswith("tj.sweep Adams")], level)
         b = time_at([r for r in rows if r["method"].startswith("MuJoCo")], level)
         table.append(dict(level=level, sweep_s=a[0], sweep_dt=a[1], rollout_s=b[0],
-                          rollout_dt=b[1], ratio=a[0] / b[0] if a[0] and b[0] else None))
+                          rollout_dt=b[1], ratio=a[0] / b[0] if a[0] and b[0] else None,
+                          adams_s=c[0], adams_method=c[1], adams_dt=c[2],
+                          adams_ratio=c[0] / b[0] if c[0] and b[0] else None))  # fmt: skip
     return dict(rows=rows, matched=table, batch=BATCH, t1=BATCH_T1, angles=BATCH_ANGLES,
                 reference=what)
 
@@ -523,13 +536,16 @@ def print_batch(res):
     print(f"\nbatch of {res['batch']} 3-D rigid pendulums over {res['t1']} s on one core: "
           f"tj.sweep / MuJoCo rollout (RK4) at matched accuracy (target ≤ {BATCH_TARGET:g})")
     fmt = lambda x, d: "—" if x is None else f"{x * 1e3:.1f} ms [dt {d}]"  # noqa: E731
-    print("| accuracy | tj.sweep | MuJoCo rollout | ratio |\n|---|---|---|---|")
+    mark = lambda r: "—" if r is None else f"{r:.2f}" + (" ✓" if r <= BATCH_TARGET else "")  # noqa: E731
+    print("| accuracy | tj.sweep TLISMNI() | tj.sweep Adams (fastest order) | MuJoCo rollout | "
+          "ratio TLISMNI | ratio Adams |\n|---|---|---|---|---|---|")
     print(f"(reference: {res['reference']})")
     for e in res["matched"]:
-        r = "—" if e["ratio"] is None else f"{e['ratio']:.2f}" + (
-            " ✓" if e["ratio"] <= BATCH_TARGET else "")
-        print(f"| {e['level']:.0e} m | {fmt(e['sweep_s'], e['sweep_dt'])} | "
-              f"{fmt(e['rollout_s'], e['rollout_dt'])} | {r} |")
+        k = "" if e.get("adams_method") is None else e["adams_method"].split("=")[1].rstrip(")")
+        adams = fmt(e.get("adams_s"), f"{e.get('adams_dt')}, order {k}")
+        print(f"| {e['level']:.0e} m | {fmt(e['sweep_s'], e['sweep_dt'])} | {adams} | "
+              f"{fmt(e['rollout_s'], e['rollout_dt'])} | {mark(e['ratio'])} | "
+              f"{mark(e.get('adams_ratio'))} |")
 
 
 # ---- main ---------------------------------------------------------------------------------------
@@ -588,9 +604,10 @@ def main(argv=None):
                            wall_s=time.perf_counter() - t0,
                            command=" ".join(["python", *sys.argv]))  # fmt: skip
     OUT.mkdir(exist_ok=True)
-    (OUT / "rigid3d.json").write_text(json.dumps(results, indent=1))
-    plot(results, OUT / "rigid3d.png")
-    print(f"wrote {OUT / 'rigid3d.json'} and {OUT / 'rigid3d.png'} "
+    name = "rigid3d" if "rigid" in args.tables else "rigid3d_batch"  # (keeps the full run's)
+    (OUT / f"{name}.json").write_text(json.dumps(results, indent=1))
+    plot(results, OUT / f"{name}.png")
+    print(f"wrote {OUT / (name + '.json')} and {OUT / (name + '.png')} "
           f"({time.perf_counter() - t0:.0f} s)")
     return results
 

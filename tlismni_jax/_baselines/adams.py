@@ -91,6 +91,7 @@ mode's `lax.while_loop` supports forward mode only. Neither is tested for gradie
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -665,37 +666,104 @@ def run_adams(
                               jnp.asarray(atol, dtype), max_order, int(max_steps),
                               ts.astype(dtype))  # fmt: skip
     else:
-        for name, v in (("t0", t0), ("t1", t1), ("dt", dt)):
-            if not is_concrete(v) or np.ndim(v) != 0 or not math.isfinite(float(v)):
-                raise ValueError(f"{name} must be a finite Python or NumPy scalar in the "
-                                 "fixed-step mode (the number of steps is static).")  # fmt: skip
-        t0f, t1f, dtf = float(t0), float(t1), float(dt)
-        if dtf <= 0:
-            raise ValueError(f"dt must be > 0; got dt={dtf}.")
-        n_steps = max(1, round((t1f - t0f) / dtf))
-        if abs(n_steps * dtf - (t1f - t0f)) > 1e-9 * (t1f - t0f):
-            raise ValueError(f"dt must divide t1 − t0 = {t1f - t0f} in the fixed-step mode; "
-                             f"use dt = (t1 − t0)/N, e.g. {(t1f - t0f) / n_steps!r}.")  # fmt: skip
-        if n_steps < order - 1:
-            raise ValueError(f"order {order} needs at least {order - 1} steps (its start-up "
-                             f"block); got {n_steps}. Reduce dt or the order.")  # fmt: skip
-        if n_steps > max_steps:
-            raise ValueError(f"{n_steps} steps exceed max_steps = {max_steps}; raise "
-                             "max_steps or increase dt.")  # fmt: skip
-        h = (t1f - t0f) / n_steps
-        if not is_concrete(ts):
-            raise ValueError("ts must be concrete in the fixed-step mode (saved by step "
-                             "index).")  # fmt: skip
-        a = np.asarray(ts, dtype=float)
-        idx = np.rint((a - t0f) / h).astype(np.int64)
-        if np.any(np.abs(t0f + idx * h - a) > 1e-9 * (t1f - t0f)):
-            raise ValueError("In the fixed-step mode ts must lie on the step grid t0 + j·dt; "
-                             "move them there, or use the adaptive mode (rtol, atol) for "
-                             "arbitrary save times.")  # fmt: skip
-        state0, result = initial_state(model, tl, t0f, q0, qd0)  # as `simulate` passes it
+        plan = fixed_plan(t0, t1, dt, ts, order, max_steps)
+        state0, result = initial_state(model, tl, plan.t0, q0, qd0)  # as `simulate` passes it
         state0 = check_init_result(result, state0)
-        ts_grid = jnp.asarray(t0f + idx * h, dtype)
-        sol = _solve_fixed(model, tl, state0, jnp.asarray(h, dtype), n_steps, order, ts_grid,
-                           jnp.asarray(idx, jnp.int32))  # fmt: skip
+        sol = _solve_fixed(model, tl, state0, jnp.asarray(plan.h, dtype), plan.n_steps, order,
+                           jnp.asarray(plan.ts, dtype), jnp.asarray(plan.idx, jnp.int32))
 
     return raise_if_failed(sol, sol.failed_step, sol.t_final) if throw else sol
+
+
+class FixedPlan(NamedTuple):
+    """The fixed-step mode's grid (`fixed_plan`): `n_steps` steps of `h` from `t0` at order
+    `order`, saving at `ts` (on the grid: step indices `idx`)."""
+
+    t0: float
+    h: float
+    n_steps: int
+    order: int
+    ts: np.ndarray
+    idx: np.ndarray
+
+
+class AdaptivePlan(NamedTuple):
+    """The adaptive mode's settings: from `t0` to `t1`, first step `h0` (None: chosen),
+    tolerances, highest order, the cap on attempts, the save times `ts`."""
+
+    t0: float
+    t1: float
+    h0: float | None
+    rtol: object
+    atol: object
+    max_order: int
+    max_steps: int
+    ts: np.ndarray
+
+
+def fixed_plan(t0, t1, dt, ts, order: int, max_steps: int) -> FixedPlan:
+    """The fixed-step mode's checks (`ValueError` naming the fix) and grid."""
+    for name, v in (("t0", t0), ("t1", t1), ("dt", dt)):
+        if not is_concrete(v) or np.ndim(v) != 0 or not math.isfinite(float(v)):
+            raise ValueError(f"{name} must be a finite Python or NumPy scalar in the "
+                             "fixed-step mode (the number of steps is static).")  # fmt: skip
+    t0f, t1f, dtf = float(t0), float(t1), float(dt)
+    if dtf <= 0:
+        raise ValueError(f"dt must be > 0; got dt={dtf}.")
+    n_steps = max(1, round((t1f - t0f) / dtf))
+    if abs(n_steps * dtf - (t1f - t0f)) > 1e-9 * (t1f - t0f):
+        raise ValueError(f"dt must divide t1 − t0 = {t1f - t0f} in the fixed-step mode; "
+                         f"use dt = (t1 − t0)/N, e.g. {(t1f - t0f) / n_steps!r}.")  # fmt: skip
+    if n_steps < order - 1:
+        raise ValueError(f"order {order} needs at least {order - 1} steps (its start-up "
+                         f"block); got {n_steps}. Reduce dt or the order.")  # fmt: skip
+    if n_steps > max_steps:
+        raise ValueError(f"{n_steps} steps exceed max_steps = {max_steps}; raise "
+                         "max_steps or increase dt.")  # fmt: skip
+    h = (t1f - t0f) / n_steps
+    if not is_concrete(ts):
+        raise ValueError("ts must be concrete in the fixed-step mode (saved by step "
+                         "index).")  # fmt: skip
+    a = np.asarray(ts, dtype=float)
+    idx = np.rint((a - t0f) / h).astype(np.int64)
+    if np.any(np.abs(t0f + idx * h - a) > 1e-9 * (t1f - t0f)):
+        raise ValueError("In the fixed-step mode ts must lie on the step grid t0 + j·dt; "
+                         "move them there, or use the adaptive mode (rtol, atol) for "
+                         "arbitrary save times.")  # fmt: skip
+    return FixedPlan(t0f, h, n_steps, _check_order("order", order), t0f + idx * h, idx)
+
+
+def adaptive_plan(t0, t1, dt, ts, rtol, atol, max_order: int, max_steps: int) -> AdaptivePlan:
+    """The adaptive mode's checks (`ValueError` naming the fix), for concrete t0, t1."""
+    _check_tolerance("rtol", rtol)
+    _check_tolerance("atol", atol)
+    if is_concrete(rtol, atol) and float(rtol) + float(atol) <= 0:
+        raise ValueError("rtol and atol must not both be zero.")
+    if dt is not None and not (is_concrete(dt) and np.ndim(dt) == 0 and float(dt) > 0):
+        raise ValueError(f"dt (the initial step) must be a scalar > 0; got {dt!r}.")
+    if not (isinstance(max_steps, (int, np.integer)) and max_steps >= 1):
+        raise ValueError(f"max_steps must be an integer >= 1; got {max_steps!r}.")
+    ts = check_save_times(t0, t1, ts)
+    return AdaptivePlan(float(t0), float(t1), None if dt is None else float(dt), rtol, atol,
+                        _check_order("max_order", max_order), int(max_steps),
+                        np.asarray(ts, float))  # fmt: skip
+
+
+def traced_run(model, tl: TLISMNI, plan: FixedPlan | AdaptivePlan, q0=None, qd0=None):
+    """One Adams run as a traced function of the model and initial state, for a member of a
+    vmapped batch (`sweep`): the initialization traced (`tl.init`, not its compiled
+    program) and its result code returned, no checks and no errors. The same arithmetic as
+    `run_adams` with `plan`. Returns `(Solution, init result)`."""
+    dtype = model.dtype
+    state0, result = tl.init(model, plan.t0, q0, qd0)
+    if isinstance(plan, FixedPlan):
+        sol = _solve_fixed(model, tl, state0, jnp.asarray(plan.h, dtype), plan.n_steps,
+                           plan.order, jnp.asarray(plan.ts, dtype),
+                           jnp.asarray(plan.idx, jnp.int32))  # fmt: skip
+    else:
+        h0 = None if plan.h0 is None else jnp.asarray(plan.h0, dtype)
+        sol = _solve_adaptive(model, tl, state0, jnp.asarray(plan.t1, dtype), h0,
+                              jnp.asarray(plan.rtol, dtype), jnp.asarray(plan.atol, dtype),
+                              plan.max_order, plan.max_steps,
+                              jnp.asarray(plan.ts, dtype))  # fmt: skip
+    return sol, result

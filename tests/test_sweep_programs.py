@@ -1,0 +1,61 @@
+"""A sweep's time loop is one program without host callbacks (issue 29): the members' value
+checks come back from it as codes, turned into one `ValueError` at the top of `sweep`, so
+the program is stored on disk and a new process loads it instead of compiling it."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+_CHILD = """
+import json, sys
+import jax
+import numpy as np
+import tlismni_jax as tj
+from tlismni_jax import _sweep
+misses = []
+jax.monitoring.register_event_listener(
+    lambda event, **_: misses.append(event) if event.endswith("cache_misses") else None)
+if sys.argv[1] == "load":  # tracing the time loop now would fail
+    def untraceable(*args):
+        raise AssertionError("traced: the stored sweep program was not used")
+    _sweep._sweep_program.__wrapped__ = untraceable
+P = {"initial_angle": np.array([0.0, 0.4]), "density": np.array([7800.0, 7800.0])}
+sw = tj.sweep(tj.scenes.rigid_pendulum, P, t1=0.003, dt0=1e-3)
+out = {"q": np.asarray(sw.q).tolist(), "ok": np.asarray(sw.succeeded).tolist()}
+P["density"][1] = -1.0  # member 1: a negative mass, found in the program, raised here
+try:
+    tj.sweep(tj.scenes.rigid_pendulum, P, t1=0.003, dt0=1e-3)
+except ValueError as err:
+    out["error"] = str(err)
+out["misses"] = len(misses)
+print("RESULT", json.dumps(out))
+"""
+
+
+def _child(mode, cache):
+    env = dict(os.environ, TLISMNI_JAX_CACHE=str(cache))
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env.pop("XLA_FLAGS", None)  # one device: the kept programs' path
+    proc = subprocess.run([sys.executable, "-c", _CHILD, mode], env=env, capture_output=True,
+                          text=True, timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT "):])
+
+
+def test_a_new_process_loads_the_sweep_program(tmp_path):
+    """A sweep in a fresh process, then in another whose time-loop program cannot be traced:
+    it runs the stored executable (no compile of it, no miss in JAX's cache), with the same
+    bits; a member with a negative density is a `ValueError` naming it, in both."""
+    first = _child("compile", tmp_path)
+    assert list((tmp_path / "tlismni_programs").glob("*.bin"))
+    second = _child("load", tmp_path)
+    assert second["misses"] == 0
+    assert second["q"] == first["q"] and first["ok"] == [True, True]
+    for out in (first, second):
+        assert "1 of 2 members have invalid values" in out["error"]
+        assert "member 1 (initial_angle=0.4, density=-1): Body masses must be positive" \
+            in out["error"]  # fmt: skip
