@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import weakref
 
 import equinox as eqx
 import jax
@@ -158,6 +159,11 @@ def _leaf_names(tree):
     return [(name(p), x) for p, x in flat if eqx.is_inexact_array(x)]
 
 
+#: Models whose concrete values passed `check_values`, by identity (a model is immutable, so
+#: one simulated again is not checked again).
+_PASSED: dict[int, weakref.ref] = {}
+
+
 def check_values(model, q0=None, qd0=None):
     """Wrong shapes of q0/q̇0 (`ValueError`); NaN/Inf in parameters or the initial state,
     and non-physical masses or materials: `ValueError` naming the leaf when the values are
@@ -201,6 +207,9 @@ def check_values(model, q0=None, qd0=None):
                            f"Mesh {m.name!r}: damping must be >= 0."))  # fmt: skip
 
     if is_concrete(tree):
+        passed = _PASSED.get(id(model)) if q0 is None and qd0 is None else None
+        if passed is not None and passed() is model:
+            return model
         for name, x in _leaf_names(tree):
             if not np.all(np.isfinite(np.asarray(x))):
                 raise ValueError(f"{name} contains NaN or Inf; all parameters and the initial "
@@ -208,6 +217,10 @@ def check_values(model, q0=None, qd0=None):
         for ok, message in checks:
             if not bool(ok(np, np.asarray)):
                 raise ValueError(message)
+        if q0 is None and qd0 is None:
+            _PASSED[id(model)] = weakref.ref(model)
+            while len(_PASSED) > 256:
+                _PASSED.pop(next(iter(_PASSED)))
         return model
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for _, x in _leaf_names(tree)]))
     model = eqx.error_if(model, ~finite, "NaN or Inf in the model parameters or initial state.")
@@ -383,9 +396,11 @@ def integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
 
 
 def host_array(x, dtype=None):
-    """A JAX array of the concrete value `x`, put on the device from NumPy: `jnp.asarray`
-    of a Python or NumPy value compiles a program per dtype and shape."""
-    return jax.device_put(np.asarray(x, dtype))
+    """The concrete value `x` as a NumPy array, for a compiled program's argument: the
+    program's call moves it to the device, where `jnp.asarray` of a Python value would
+    compile a program per dtype and shape, and `jax.device_put` costs a tenth of a
+    millisecond more per array."""
+    return np.asarray(x, dtype)
 
 
 def _cut_host(x, m):

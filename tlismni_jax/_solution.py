@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
@@ -62,18 +61,19 @@ class Solution(eqx.Module):
 
     @property
     def succeeded(self) -> Bool[Array, "*B"]:
-        """Whether the run reached t1 without a failure (`result == RESULTS.successful`)."""
-        if is_concrete(self.result):  # in NumPy: an eager comparison compiles a program
-            return jax.device_put(np.asarray(self.result._value) == RESULTS.successful._value)
+        """Whether the run reached t1 without a failure (`result == RESULTS.successful`); a
+        NumPy array for a concrete solution."""
+        if is_concrete(self.result):  # NumPy: an eager comparison compiles a program
+            return np.asarray(self.result._value) == RESULTS.successful._value
         return self.result == RESULTS.successful
 
     @property
     def failed_step(self) -> Int[Array, "*B"]:
         """The index of the first failed step (the number of steps accepted before it), −1
-        when the run succeeded."""
+        when the run succeeded; a NumPy array for a concrete solution."""
         steps = self.stats["num_steps"]
         if is_concrete(self.result, steps):
-            return jax.device_put(np.where(np.asarray(self.succeeded), -1, np.asarray(steps)))
+            return np.where(self.succeeded, -1, np.asarray(steps))
         return jnp.where(self.succeeded, -1, steps)
 
 
