@@ -71,10 +71,17 @@ def euler_rotate(p, s):
     return (e0 * e0 - jnp.sum(e * e)) * s + 2 * jnp.sum(e * s) * e + 2 * e0 * _cross(e, s)
 
 
+def _turn(v, k):
+    """(v[k], v[k+1], v[k+2]) cyclically, of a 3-vector: two slices and a concatenation."""
+    return jnp.concatenate([v[k:], v[:k]])
+
+
 @jax.jit
 def _cross(a, b):
-    return jnp.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                      a[0] * b[1] - a[1] * b[0]])  # fmt: skip
+    """a × b = a_yzx b_zxy − a_zxy b_yzx, on whole vectors: a third of the operations of the
+    product written out component by component (each component two slices and a squeeze),
+    which forward and reverse mode then repeat per use."""
+    return _turn(a, 1) * _turn(b, 2) - _turn(a, 2) * _turn(b, 1)
 
 
 def euler_from_rotation(A):
