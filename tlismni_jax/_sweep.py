@@ -1,6 +1,14 @@
 """`sweep`: a batch of simulations that differ in parameters or initial state, in one
 compiled call — `jax.vmap` of the whole of `simulate` (model construction, consistent
-initialization, the time loop), optionally sharded over several devices.
+initialization, the time loop), optionally sharded over several devices. TLISMNI at constant
+steps, or the explicit Adams predictor–corrector (fixed or adaptive steps).
+
+Two programs: the members' models (`scene` vmapped; a scene's `build()` checks its
+consistent initial state with `eqx.error_if` when traced, a host callback, so this small
+program is compiled by each process), and the time loop,
+which has no host callback — the members' value checks come back from it as codes, raised at
+the top of `sweep` — and is a kept program (`_programs.program`): a new process loads it
+from disk without tracing or compiling it.
 
 Every member runs with `throw=False`: a member that fails carries its own result code,
 failed step and time, and the others are untouched (vmap keeps converged or failed members'
@@ -255,10 +263,10 @@ def _member(model, solver, grid, saveat, q0, qd0):
 
 # The members' models, built apart from the time loop: a scene's `build()` checks its
 # consistent initial state with `eqx.error_if` when traced (`make_consistent`), a host
-# callback, so this program is compiled by every process (at XLA's lowest optimization
-# level: it runs once per sweep), and the time loop's program, free of callbacks, is loaded
-# from JAX's persistent cache.
-@eqx.filter_jit(compiler_options={"xla_backend_optimization_level": 0})
+# callback, so this program is compiled by every process, and the time loop's program, free
+# of callbacks, is loaded from disk. (XLA's lowest optimization level compiles it no faster
+# and runs it 8x slower: 24 against 2.8 ms for 256 seed pendulums.)
+@eqx.filter_jit
 def _build_program(scene, fixed, params):
     """The members' models, `jax.vmap` of `scene(**fixed, **params_i)`: one batched Model."""
     return jax.vmap(lambda p: scene(**fixed, **p))(params)
@@ -472,12 +480,23 @@ def sweep(
     - `params`: `{name: array (B, ...)}`: the swept float keywords of `scene`, one row per
       member (for a grid, flatten it: `E, a = np.meshgrid(...); {"young": E.ravel(),
       "initial_angle": a.ravel()}`).
-    - `solver`: default `TLISMNI()`, shared by all members. With
-      `linear_solver=Auto()` every model takes the sparse path of eq. 5
+    - `solver`: shared by all members. [`TLISMNI`][] (default `TLISMNI()`), at constant
+      steps of `dt0`: with `linear_solver=Auto()` every model takes the sparse path of eq. 5
       (`TLISMNI.for_batch`): it vectorizes across the batch, where the dense path's LU is
       one LAPACK call per member. A member then equals
-      `simulate(model, solver.for_batch(model), ...)` to round-off.
+      `simulate(model, solver.for_batch(model), ...)` to round-off. Or [`Adams`][], the
+      explicit predictor–corrector on the independent coordinates: `Adams(order=k)` at
+      constant steps (`dt0` must divide t1 − t0), or with `stepsize_controller=
+      diffrax.PIDController(rtol=, atol=)` the variable-order, error-controlled run (each
+      member its own steps; the batch's loop runs until its last member is done). A member
+      equals `simulate(model, solver, t0, t1, dt0, saveat=, stepsize_controller=)` to
+      round-off. Of high order, it reaches a given accuracy in far fewer steps on smooth
+      rigid-body problems (the seed's pendulum: `benchmarks/README.md`); it is explicit,
+      so a stiff mesh needs TLISMNI. Other solvers (`tj.ODE`, a bare integrator) are a
+      `ValueError`.
     - `t0`, `t1`, `dt0`, `saveat`: as in `simulate` (the same time grid for every member).
+    - `stepsize_controller`: `None` (default) or `diffrax.ConstantStepSize()`: constant
+      steps. `diffrax.PIDController(...)`: with `solver=Adams(...)` only.
     - `q0`, `qd0`: initial coordinates/velocities overriding the models': shape `(n,)`
       (shared) or `(B, n)` (one per member); made consistent per member.
     - `fixed`: other keywords of `scene`, the same for all members. Integers and strings
@@ -542,8 +561,12 @@ def sweep(
     member's estimate, `(B,)`, NaN where none was made: a model without meshes and force
     elements, or another strategy asked for).
 
-    Invalid values (a NaN parameter) are a `ValueError` naming the members; non-physical
-    ones (a negative density) fail the compiled checks of `simulate` for the whole batch.
+    Invalid values are a `ValueError` naming the members and what is wrong: a NaN swept
+    value before anything is compiled; a non-finite or non-physical value of a member's
+    model (a negative density, NaN from the scene) from the checks of `simulate`, which the
+    compiled program returns as a code per member rather than raising (a program with a
+    host callback is never stored on disk, so a new process would compile it again; this
+    one is loaded).
     Cost: every step's loops run until the slowest member of the batch has converged, so a
     member that needs many iterations sets the pace of all; once a member has failed, its
     later steps are of zero length (and discarded) and cost next to nothing.

@@ -91,7 +91,6 @@ mode's `lax.while_loop` supports forward mode only. Neither is tested for gradie
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -675,29 +674,30 @@ def run_adams(
     return raise_if_failed(sol, sol.failed_step, sol.t_final) if throw else sol
 
 
-class FixedPlan(NamedTuple):
+class FixedPlan(eqx.Module):
     """The fixed-step mode's grid (`fixed_plan`): `n_steps` steps of `h` from `t0` at order
-    `order`, saving at `ts` (on the grid: step indices `idx`)."""
+    `order`, saving at `ts` (on the grid: step indices `idx`). A Module, so that a compiled
+    program taking it is keyed by its static fields (`_programs`)."""
 
-    t0: float
-    h: float
-    n_steps: int
-    order: int
+    t0: float = eqx.field(static=True)
+    h: float = eqx.field(static=True)
+    n_steps: int = eqx.field(static=True)
+    order: int = eqx.field(static=True)
     ts: np.ndarray
     idx: np.ndarray
 
 
-class AdaptivePlan(NamedTuple):
+class AdaptivePlan(eqx.Module):
     """The adaptive mode's settings: from `t0` to `t1`, first step `h0` (None: chosen),
     tolerances, highest order, the cap on attempts, the save times `ts`."""
 
-    t0: float
-    t1: float
-    h0: float | None
+    t0: float = eqx.field(static=True)
+    t1: float = eqx.field(static=True)
+    h0: float | None = eqx.field(static=True)
     rtol: object
     atol: object
-    max_order: int
-    max_steps: int
+    max_order: int = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
     ts: np.ndarray
 
 
