@@ -146,7 +146,10 @@ def test_gradient_through_the_kept_matrix_matches_finite_differences():
     """Reverse mode through 80 modified-Newton steps (the kept matrix rides in the state,
     with no tangent; the loops differentiate implicitly at their converged points): d(tip
     y at 0.02 s)/d(E scale) against a central difference at step 1e-4, whose truncation
-    error is ~5e-10 relative (measured 5.7e-8 at step 1e-3, as h²); measured 5e-10."""
+    error is ~5e-10 relative (measured 5.7e-8 at step 1e-3, as h²); measured 5e-10. One
+    compiled program (`value_and_grad`) gives the gradient and the differences' values: a
+    separate forward program would cost a second compilation for runs of a fraction of a
+    second."""
     solver = tj.TLISMNI(outer=tj.ModifiedNewton(), rtol=1e-12, atol=1e-12)
 
     def tip_y(s):
@@ -154,7 +157,8 @@ def test_gradient_through_the_kept_matrix_matches_finite_differences():
         sol = tj.simulate(model, solver, 0.0, 80 * DT, DT, saveat=tj.SaveAt(steps=80))
         return tj.beam_position(model, sol, xi=1.0)[-1, 1]
 
-    g = float(jax.jit(jax.grad(tip_y))(1.0))
-    f = jax.jit(tip_y)
+    value_and_grad = jax.jit(jax.value_and_grad(tip_y))
+    g = float(value_and_grad(1.0)[1])
+    f = lambda s: value_and_grad(s)[0]  # noqa: E731
     fd = (float(f(1.0 + 1e-4)) - float(f(1.0 - 1e-4))) / 2e-4
     assert abs(g - fd) <= 1e-7 * abs(fd), (g, fd)
