@@ -44,7 +44,7 @@ sweep (or its fastest run at a smaller error); ratios > 1: ours slower.
 
 **Batch** (`--tables batch`): 256 pendulums, initial angles evenly spaced in [0, 0.5] rad
 below the horizontal, over 0.5 s, one core: `tj.sweep(rigid_pendulum, {"initial_angle": ...},
-TLISMNI())` and with the explicit Adams PECE (`tj.Adams(order=k)`, k = 4 and 6, fixed steps
+TLISMNI())` and with the explicit Adams PECE (`tj.Adams(order=k)`, k = 4, 5, 6, fixed steps
 dividing 0.5 s; the fastest order at each level counts) (only the final state saved) against
 MuJoCo's `rollout` (RK4, one MjData: one thread; output arrays preallocated) over a sweep of
 steps each. Error: the max over the
@@ -478,7 +478,7 @@ def _sweep_batch(dt, angles, solver=None):
 
 
 #: `tj.sweep` with the explicit Adams PECE at fixed steps: (order, steps dividing 0.5 s).
-BATCH_ADAMS = {4: [5e-2, 2.5e-2, 1.25e-2, 6.25e-3], 6: [5e-2, 2.5e-2, 1.25e-2]}
+BATCH_ADAMS = {4: [5e-2, 2.5e-2, 1.25e-2], 5: [5e-2, 2.5e-2], 6: [2.5e-2, 1.25e-2, 6.25e-3]}
 BATCH_ADAMS_QUICK = {4: [2.5e-2]}
 
 
