@@ -164,10 +164,7 @@ def _leaf_names(tree):
 _PASSED: dict[int, weakref.ref] = {}
 
 
-def check_values(model, q0=None, qd0=None):
-    """Wrong shapes of q0/q̇0 (`ValueError`); NaN/Inf in parameters or the initial state,
-    and non-physical masses or materials: `ValueError` naming the leaf when the values are
-    concrete; `eqx.error_if` checks when traced."""
+def _check_structure(model, q0, qd0):
     if not isinstance(model, Model):  # every entry point passes its model through here
         raise ValueError("model must be a tlismni_jax.Model (from ModelBuilder.build() or a "
                          "scene such as tj.scenes.rigid_pendulum()), passed first: e.g. "
@@ -177,17 +174,26 @@ def check_values(model, q0=None, qd0=None):
     for name, v in (("q0", q0), ("qd0", qd0)):
         if v is not None and jnp.shape(v) != (n,):
             raise ValueError(f"{name} must have shape ({n},); got {jnp.shape(v)}.")
-    tree = {"model": model, "q0": q0, "qd0": qd0}
-    bodies = model.bodies
-    # (predicate of an array namespace, message): NumPy on concrete values (no dispatch of
-    # eager JAX operations: this runs before every public call), jnp under a trace.
+
+
+def _value_checks(model, q0, qd0):
+    """The value checks, `(finite, ranges)`: lists of `(ok(xp, a), message)` pairs, `ok`
+    written for an array namespace `xp` (NumPy on concrete values: no eager JAX operation,
+    as this runs before every public call; jnp under a trace) and `a` its `asarray`; each
+    inexact leaf's finiteness (named), then the masses' and materials' physical ranges."""
+    leaves = _leaf_names({"model": model, "q0": q0, "qd0": qd0})
+    finite = [(lambda xp, a, x=x: xp.all(xp.isfinite(a(x))),
+               f"{name} contains NaN or Inf; all parameters and the initial state must be "
+               "finite.") for name, x in leaves]  # fmt: skip
     checks = []
+    bodies = model.bodies
     if bodies is not None:
         def inertia_ok(xp, J):
             if J.ndim == 1:
                 return xp.all(J > 0)
-            sym = xp.allclose(J, xp.swapaxes(J, -1, -2))
-            return sym & xp.all(xp.linalg.eigvalsh(0.5 * (J + xp.swapaxes(J, -1, -2))) > 0)
+            sym = 0.5 * (J + xp.swapaxes(J, -1, -2))
+            sym = xp.where(xp.isfinite(sym), sym, 0.0)  # (a non-finite leaf is named first)
+            return xp.allclose(J, xp.swapaxes(J, -1, -2)) & xp.all(xp.linalg.eigvalsh(sym) > 0)
 
         checks += [
             (lambda xp, a: xp.all(a(bodies.mass) > 0), "Body masses must be positive."),
@@ -196,25 +202,29 @@ def check_values(model, q0=None, qd0=None):
         ]  # fmt: skip
     for m in model.meshes:
         checks += [
-            (lambda xp, a, m=m: (a(m.young) > 0) & (a(m.density) > 0) & (a(m.width) > 0)
-             & (a(m.height) > 0),
+            (lambda xp, a, m=m: xp.all((a(m.young) > 0) & (a(m.density) > 0) & (a(m.width) > 0)
+                                       & (a(m.height) > 0)),
              f"Mesh {m.name!r}: E, density and the section sizes must be positive."),
-            (lambda xp, a, m=m: (a(m.poisson) > -1) & (a(m.poisson) < 0.5),
+            (lambda xp, a, m=m: xp.all((a(m.poisson) > -1) & (a(m.poisson) < 0.5)),
              f"Mesh {m.name!r}: Poisson's ratio must be in (-1, 0.5)."),
         ]  # fmt: skip
         if m.damping is not None:
-            checks.append((lambda xp, a, m=m: a(m.damping) >= 0,
+            checks.append((lambda xp, a, m=m: xp.all(a(m.damping) >= 0),
                            f"Mesh {m.name!r}: damping must be >= 0."))  # fmt: skip
+    return finite, checks
 
-    if is_concrete(tree):
+
+def check_values(model, q0=None, qd0=None):
+    """Wrong shapes of q0/q̇0 (`ValueError`); NaN/Inf in parameters or the initial state,
+    and non-physical masses or materials (`_value_checks`): `ValueError` naming the leaf
+    when the values are concrete; `eqx.error_if` checks when traced."""
+    _check_structure(model, q0, qd0)
+    if is_concrete({"model": model, "q0": q0, "qd0": qd0}):
         passed = _PASSED.get(id(model)) if q0 is None and qd0 is None else None
         if passed is not None and passed() is model:
             return model
-        for name, x in _leaf_names(tree):
-            if not np.all(np.isfinite(np.asarray(x))):
-                raise ValueError(f"{name} contains NaN or Inf; all parameters and the initial "
-                                 "state must be finite.")  # fmt: skip
-        for ok, message in checks:
+        finite, ranges = _value_checks(model, q0, qd0)
+        for ok, message in finite + ranges:
             if not bool(ok(np, np.asarray)):
                 raise ValueError(message)
         if q0 is None and qd0 is None:
@@ -222,9 +232,12 @@ def check_values(model, q0=None, qd0=None):
             while len(_PASSED) > 256:
                 _PASSED.pop(next(iter(_PASSED)))
         return model
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for _, x in _leaf_names(tree)]))
-    model = eqx.error_if(model, ~finite, "NaN or Inf in the model parameters or initial state.")
-    for ok, message in checks:
+    finite, ranges = _value_checks(model, q0, qd0)
+    if finite:
+        all_finite = jnp.all(jnp.stack([ok(jnp, jnp.asarray) for ok, _ in finite]))
+        model = eqx.error_if(model, ~all_finite,
+                             "NaN or Inf in the model parameters or initial state.")  # fmt: skip
+    for ok, message in ranges:
         model = eqx.error_if(model, ~ok(jnp, jnp.asarray), message)
     return model
 
@@ -236,46 +249,14 @@ def value_check_code(model, q0=None, qd0=None) -> tuple[jax.Array, tuple[str, ..
     the first failed check, whose text is `messages[i]` (a static tuple: a non-finite leaf,
     named, then the masses' and materials' checks). The caller turns a nonzero code into
     its error. Shapes of q0/q̇0 are checked as in `check_values` (a `ValueError`)."""
-    if not isinstance(model, Model):
-        raise ValueError("model must be a tlismni_jax.Model (from ModelBuilder.build() or a "
-                         f"scene such as tj.scenes.rigid_pendulum()); got "
-                         f"{type(model).__name__}.")  # fmt: skip
-    n = model.n_coordinates
-    for name, v in (("q0", q0), ("qd0", qd0)):
-        if v is not None and jnp.shape(v) != (n,):
-            raise ValueError(f"{name} must have shape ({n},); got {jnp.shape(v)}.")
-    tests, messages = [], []
-    for name, x in _leaf_names({"model": model, "q0": q0, "qd0": qd0}):
-        tests.append(jnp.all(jnp.isfinite(x)))
-        messages.append(f"{name} contains NaN or Inf; all parameters and the initial state "
-                        "must be finite.")  # fmt: skip
-    bodies = model.bodies
-    if bodies is not None:
-        J = jnp.asarray(bodies.inertia)
-        if J.ndim == 1:
-            inertia_ok = jnp.all(J > 0)
-        else:
-            Js = 0.5 * (J + jnp.swapaxes(J, -1, -2))
-            # (eigvalsh of a non-finite matrix is not asked: that leaf's test comes first)
-            Js = jnp.where(jnp.isfinite(Js), Js, 0.0)
-            inertia_ok = (jnp.allclose(J, jnp.swapaxes(J, -1, -2))
-                          & jnp.all(jnp.linalg.eigvalsh(Js) > 0))  # fmt: skip
-        tests += [jnp.all(jnp.asarray(bodies.mass) > 0), inertia_ok]
-        messages += ["Body masses must be positive.",
-                     "Body inertias must be symmetric positive definite."]  # fmt: skip
-    for m in model.meshes:
-        tests += [jnp.all((m.young > 0) & (m.density > 0) & (m.width > 0) & (m.height > 0)),
-                  jnp.all((m.poisson > -1) & (m.poisson < 0.5))]  # fmt: skip
-        messages += [f"Mesh {m.name!r}: E, density and the section sizes must be positive.",
-                     f"Mesh {m.name!r}: Poisson's ratio must be in (-1, 0.5)."]  # fmt: skip
-        if m.damping is not None:
-            tests.append(jnp.all(m.damping >= 0))
-            messages.append(f"Mesh {m.name!r}: damping must be >= 0.")
-    if not tests:
+    _check_structure(model, q0, qd0)
+    finite, ranges = _value_checks(model, q0, qd0)
+    checks = finite + ranges
+    if not checks:
         return jnp.zeros((), jnp.int32), ()
-    failed = ~jnp.stack(tests)
+    failed = ~jnp.stack([ok(jnp, jnp.asarray) for ok, _ in checks])
     code = jnp.where(jnp.any(failed), jnp.argmax(failed) + 1, 0).astype(jnp.int32)
-    return code, tuple(messages)
+    return code, tuple(message for _, message in checks)
 
 
 # ---- the compiled time loop -------------------------------------------------------------------
