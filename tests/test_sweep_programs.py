@@ -1,6 +1,7 @@
-"""A sweep's time loop is one program without host callbacks (issue 29): the members' value
-checks come back from it as codes, turned into one `ValueError` at the top of `sweep`, so
-the program is stored on disk and a new process loads it instead of compiling it."""
+"""A sweep's programs have no host callbacks (issue 29): the members' value checks come back
+from the time loop as codes, turned into one `ValueError` at the top of `sweep`, and each
+build's initial-state check is left to the member's own `init`; so both programs are stored
+on disk and a new process loads them instead of compiling them."""
 
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ if sys.argv[1] == "load":  # tracing the time loop now would fail
     def untraceable(*args):
         raise AssertionError("traced: the stored sweep program was not used")
     _sweep._sweep_program.__wrapped__ = untraceable
+    _sweep._build_program.__wrapped__ = untraceable
 P = {"initial_angle": np.array([0.0, 0.4]), "density": np.array([7800.0, 7800.0])}
 sw = tj.sweep(tj.scenes.rigid_pendulum, P, t1=0.003, dt0=1e-3)
 out = {"q": np.asarray(sw.q).tolist(), "ok": np.asarray(sw.succeeded).tolist()}
@@ -47,9 +49,10 @@ def _child(mode, cache):
 
 
 def test_a_new_process_loads_the_sweep_program(tmp_path):
-    """A sweep in a fresh process, then in another whose time-loop program cannot be traced:
-    it runs the stored executable (no compile of it, no miss in JAX's cache), with the same
-    bits; a member with a negative density is a `ValueError` naming it, in both."""
+    """A sweep in a fresh process, then in another whose programs (the members' models and
+    the time loop) cannot be traced: it runs the stored executables (no compile of them, no
+    miss in JAX's cache), with the same bits; a member with a negative density is a
+    `ValueError` naming it, in both."""
     first = _child("compile", tmp_path)
     assert list((tmp_path / "tlismni_programs").glob("*.bin"))
     second = _child("load", tmp_path)

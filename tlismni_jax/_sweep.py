@@ -3,12 +3,11 @@ compiled call — `jax.vmap` of the whole of `simulate` (model construction, con
 initialization, the time loop), optionally sharded over several devices. TLISMNI at constant
 steps, or the explicit Adams predictor–corrector (fixed or adaptive steps).
 
-Two programs: the members' models (`scene` vmapped; a scene's `build()` checks its
-consistent initial state with `eqx.error_if` when traced, a host callback, so this small
-program is compiled by each process), and the time loop,
-which has no host callback — the members' value checks come back from it as codes, raised at
-the top of `sweep` — and is a kept program (`_programs.program`): a new process loads it
-from disk without tracing or compiling it.
+Two programs, neither with a host callback, both kept programs (`_programs.program`: a new
+process loads them from disk without tracing or compiling them): the members' models
+(`scene` vmapped; the check of each build's consistent initial state is left to the
+member's own `init`, `deferred_init_checks`), and the time loop, whose members' value
+checks come back from it as codes, raised at the top of `sweep`.
 
 Every member runs with `throw=False`: a member that fails carries its own result code,
 failed step and time, and the others are untouched (vmap keeps converged or failed members'
@@ -33,6 +32,7 @@ from jaxtyping import Array, Bool
 from . import _sweep_workers
 from ._baselines.adams import traced_run as adams_run
 from ._driver import ODE, Adams, adams_plan
+from ._integrator.initial import deferred_init_checks
 from ._integrator.newmark import AbstractNewmarkFamily
 from ._integrator.outer.auto import (
     FixedPointOrNewton,
@@ -261,12 +261,18 @@ def _member(model, solver, grid, saveat, q0, qd0):
     ), code, messages  # fmt: skip
 
 
-# The members' models, built apart from the time loop: a scene's `build()` checks its
-# consistent initial state with `eqx.error_if` when traced (`make_consistent`), a host
-# callback, so this program is compiled by every process, and the time loop's program, free
-# of callbacks, is loaded from disk. (XLA's lowest optimization level compiles it no faster
-# and runs it 8x slower: 24 against 2.8 ms for 256 seed pendulums.)
-@eqx.filter_jit
+# The members' models, built apart from the time loop. A scene's `build()` checks its
+# consistent initial state (`make_consistent`) with `eqx.error_if` when traced, a host
+# callback; here that check is deferred to each member's own `init`, which reports a failed
+# member (`deferred_init_checks`), so this program too is loaded from disk by a new process.
+# (XLA's lowest optimization level compiles it no faster and runs it 8x slower: 24 against
+# 2.8 ms for 256 seed pendulums.)
+def _build(scene, fixed, params):
+    with deferred_init_checks():
+        return _build_program(scene, fixed, params)
+
+
+@program
 def _build_program(scene, fixed, params):
     """The members' models, `jax.vmap` of `scene(**fixed, **params_i)`: one batched Model."""
     return jax.vmap(lambda p: scene(**fixed, **p))(params)
@@ -692,7 +698,7 @@ def _sweep_here(scene, fixed, solver, grid, saveat, params, q0, qd0, devices, ch
         platforms = {d.platform for d in (jax.devices() if mesh is None else mesh.devices.flat)}
         chunk_size = CPU_CHUNK_SIZE if platforms == {"cpu"} else None
     batched = not isinstance(scene, Model)
-    models = _build_program(scene, fixed, run_params) if batched else scene
+    models = _build(scene, fixed, run_params) if batched else scene
     models, sol, codes, messages = _sweep_program(models, batched, solver, grid, saveat, run_q0,
                                                   run_qd0, mesh, chunk_size)  # fmt: skip
     if pad:

@@ -8,6 +8,9 @@ see `implicit.py`). `init_compiled` is `TLISMNI.init` as one compiled program, s
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -81,11 +84,31 @@ def _init_compiled(model, solver, t0, q0, qd0):
     return solver.init(model, t0, q0, qd0)
 
 
+#: Set by `deferred_init_checks`.
+_DEFERRED = contextvars.ContextVar("tlismni_jax_deferred_init_checks", default=False)
+
+
+@contextlib.contextmanager
+def deferred_init_checks():
+    """Within it, a traced `check_init_result` leaves a failed initialization to the caller,
+    who initializes again and reads the result code (`sweep` builds its members' models so:
+    each member's own `init` reports its failure, and the program holds no host callback,
+    which would keep it out of JAX's persistent cache)."""
+    token = _DEFERRED.set(True)
+    try:
+        yield
+    finally:
+        _DEFERRED.reset(token)
+
+
 def check_init_result(result, state):
-    """Turn an initialization failure into `ValueError` (concrete) or a runtime check."""
+    """Turn an initialization failure into `ValueError` (concrete) or a runtime check
+    (traced; none within `deferred_init_checks`)."""
     if is_concrete(result._value):
         if int(np.asarray(result._value)) != int(np.asarray(RESULTS.successful._value)):
             raise ValueError(RESULTS[result])
+        return state
+    if _DEFERRED.get():
         return state
     return result.error_if(state, result != RESULTS.successful)
 
