@@ -202,12 +202,13 @@ def test_the_persistent_compilation_cache(setting, tmp_path):
     assert tuple(out) == expected
 
 
-@pytest.mark.parametrize("setting", ["default", "off", "started", "own"])
-def test_the_fast_compile_flag(setting):
-    """XLA:CPU's elemental fusion emitter is chosen (in `XLA_FLAGS`) when the package is
-    imported before JAX's backend starts, with a jaxlib known to take the flag; not with
-    `TLISMNI_JAX_FAST_COMPILE=0`, not once the backend runs (XLA would not read it), and a
-    user's own setting is kept."""
+@pytest.mark.parametrize("setting", ["default", "off", "loops off", "started", "own"])
+def test_the_xla_flags(setting):
+    """XLA:CPU's elemental fusion emitter and the small-loop threshold are chosen (in
+    `XLA_FLAGS`) when the package is imported before JAX's backend starts, with a jaxlib
+    known to take them; each not with its variable 0 (`TLISMNI_JAX_FAST_COMPILE`,
+    `TLISMNI_JAX_SMALL_LOOPS`), neither once the backend runs (XLA would not read them),
+    and a user's own setting is kept."""
     import os
     import subprocess
     import sys
@@ -215,17 +216,25 @@ def test_the_fast_compile_flag(setting):
 
     import tlismni_jax
 
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("XLA_FLAGS", "TLISMNI_JAX_FAST_COMPILE")}  # fmt: skip
+    ours = ("XLA_FLAGS", "TLISMNI_JAX_FAST_COMPILE", "TLISMNI_JAX_SMALL_LOOPS")
+    env = {k: v for k, v in os.environ.items() if k not in ours}
     known = version("jaxlib").startswith(tlismni_jax._FAST_COMPILE_JAXLIB)
-    expected = tlismni_jax._FAST_COMPILE_FLAG if known else ""
+    fast = tlismni_jax._FAST_COMPILE_FLAG
+    loops = ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold="
+             f"{tlismni_jax.SMALL_LOOP_BYTES}")  # fmt: skip
+    expected = [fast, loops]
     code = "import tlismni_jax, os; print(os.environ.get('XLA_FLAGS', ''))"
     if setting == "off":
-        env["TLISMNI_JAX_FAST_COMPILE"], expected = "0", ""
+        env["TLISMNI_JAX_FAST_COMPILE"], expected = "0", [loops]
+    elif setting == "loops off":
+        env["TLISMNI_JAX_SMALL_LOOPS"], expected = "0", [fast]
     elif setting == "started":
-        code, expected = "import jax; jax.numpy.zeros(1); " + code, ""
+        code, expected = "import jax; jax.numpy.zeros(1); " + code, []
     elif setting == "own":
-        env["XLA_FLAGS"] = expected = "--xla_cpu_use_fusion_emitters=true"
+        env["XLA_FLAGS"] = "--xla_cpu_use_fusion_emitters=true"
+        expected = ["--xla_cpu_use_fusion_emitters=true", loops]
+    if not known:
+        expected = [f for f in expected if f not in (fast, loops)]
     out = subprocess.run([sys.executable, "-c", code], env=env, check=True,
                          capture_output=True, text=True).stdout.strip()  # fmt: skip
-    assert out == expected
+    assert out == " ".join(expected)

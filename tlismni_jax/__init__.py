@@ -10,9 +10,16 @@ Compiled programs are kept in JAX's persistent compilation cache, by default in
 earlier one compiled; ``TLISMNI_JAX_CACHE=0`` turns that off, ``TLISMNI_JAX_CACHE=DIR``
 chooses the directory, and a ``JAX_COMPILATION_CACHE_DIR`` of your own is kept.
 
-XLA:CPU compiles with its elemental fusion emitter (``--xla_cpu_use_fusion_emitters=false``
-added to ``XLA_FLAGS`` when the package is imported before JAX's backend starts): about half
-the compile time, the same run time; ``TLISMNI_JAX_FAST_COMPILE=0`` leaves XLA's default.
+Two XLA:CPU options are added to ``XLA_FLAGS`` when the package is imported before JAX's
+backend starts (jaxlib 0.10):
+
+- the elemental fusion emitter (``--xla_cpu_use_fusion_emitters=false``): about half the
+  compile time, the same run time; ``TLISMNI_JAX_FAST_COMPILE=0`` leaves XLA's default;
+- small loops compiled as one kernel each (``xla_cpu_small_while_loop_byte_threshold``,
+  through ``--xla_backend_extra_options``): a loop whose iteration touches less than
+  `SMALL_LOOP_BYTES` runs without a runtime dispatch per operation, which for a rigid
+  system's loops is most of their time; ``TLISMNI_JAX_SMALL_LOOPS=0`` leaves XLA's
+  default (1 KB).
 
 The public names load on first use (PEP 562), so that ``import tlismni_jax`` and the
 ``tlismni`` command line start without importing JAX.
@@ -64,15 +71,27 @@ def _configure_jax():
 #: releases known to take the flag (an unknown XLA flag aborts the process).
 _FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
 _FAST_COMPILE_JAXLIB = ("0.10.",)
+#: XLA:CPU runs a while loop whose iteration's estimated memory traffic is below this many
+#: bytes as one compiled kernel (`SmallWhileLoopHoistingPass`; XLA's default is 1 KB), where
+#: it otherwise dispatches each of the body's kernels from its runtime at every iteration:
+#: the rigid pendulum's step, about 400 small kernels, is dispatch-bound.
+SMALL_LOOP_BYTES = 65536
 
 
 def _configure_xla():
-    """`_FAST_COMPILE_FLAG` in `XLA_FLAGS`, which XLA reads when its CPU backend starts: so
-    only before that (first computation), unless `XLA_FLAGS` already sets it or
-    `TLISMNI_JAX_FAST_COMPILE=0`."""
+    """`_FAST_COMPILE_FLAG` and the small-loop threshold in `XLA_FLAGS`, which XLA reads
+    when its CPU backend starts: so only before that (first computation), each unless
+    `XLA_FLAGS` already sets it or its opt-out variable is 0 (see the module docstring)."""
     env = _os.environ
     flags = env.get("XLA_FLAGS", "")
-    if env.get("TLISMNI_JAX_FAST_COMPILE", "1") == "0" or "xla_cpu_use_fusion_emitters" in flags:
+    add = []
+    wanted = lambda variable, flag: env.get(variable, "1") != "0" and flag not in flags  # noqa: E731
+    if wanted("TLISMNI_JAX_FAST_COMPILE", "xla_cpu_use_fusion_emitters"):
+        add.append(_FAST_COMPILE_FLAG)
+    if wanted("TLISMNI_JAX_SMALL_LOOPS", "xla_backend_extra_options"):
+        add.append("--xla_backend_extra_options="
+                   f"xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}")
+    if not add:
         return
     if "jax" in _sys.modules:
         try:
@@ -84,7 +103,7 @@ def _configure_xla():
             return
     if not _jaxlib_version().startswith(_FAST_COMPILE_JAXLIB):
         return
-    env["XLA_FLAGS"] = f"{flags} {_FAST_COMPILE_FLAG}".strip()
+    env["XLA_FLAGS"] = " ".join([flags, *add]).strip()
 
 
 def _jaxlib_version() -> str:
