@@ -5,8 +5,14 @@ mechanisms are gathered into two models, a 3-D "zoo" and a planar one, whose sub
 share no joint or force: M is block diagonal and C_q has one block per sub-mechanism, so each
 moves as it would alone (the outer loop's convergence test is global, which only makes each
 block converge at least as tightly). Each zoo, and the seed's `rigid_pendulum` scene, is
-simulated once (module-scoped fixtures) with the default `tj.TLISMNI()` (trapezoidal
-Newmark) on the common grid h = DT = 1e-2 on [0, T1 = 1.5 s]. The zoos are built with
+simulated once (module-scoped fixtures) with `tj.TLISMNI()` (trapezoidal Newmark) on the
+common grid h = DT = 1e-2 on [0, T1 = 1.5 s]: the default solver for the planar zoo and the
+scene, and for the 3-D zoo its fixed-point outer loop (`outer=tj.FixedPoint()`). The default
+picks Newton's outer loop for the 3-D zoo (estimated contraction 0.36), whose program costs
+2.3× the fixed point's to compile and run once (95 s against 41 s of CPU on the 2-core test
+machine, 3 against 5.7 outer iterations per step); both solve eq. 8 to the same outer
+tolerance, and what they compute here is what these tests check: the joints and forces, not
+the outer loop (tests/test_outer_loop.py, tests/test_outer_choice.py). The zoos are built with
 `project=False` (their initial states are consistent by construction, except the universal
 double pendulum's velocities, which `simulate` projects); the closed forms start from sol.q[0].
 
@@ -185,8 +191,8 @@ def _post(model, sol, summary: bool):
     return out
 
 
-def _run(model, summary=False):
-    sol = tj.simulate(model, tj.TLISMNI(), 0.0, T1, DT, saveat=tj.SaveAt(steps=1))
+def _run(model, summary=False, solver=tj.TLISMNI()):
+    sol = tj.simulate(model, solver, 0.0, T1, DT, saveat=tj.SaveAt(steps=1))
     post = jax.tree.map(np.asarray, _post(model, sol, summary))
     return sol, post
 
@@ -424,7 +430,7 @@ def zoo3_model():
 @pytest.fixture(scope="module")
 def zoo3(zoo3_model):
     model, h = zoo3_model
-    sol, post = _run(model)
+    sol, post = _run(model, solver=tj.TLISMNI(outer=tj.FixedPoint()))  # see the docstring
     return SimpleNamespace(
         model=model,
         h=h,
