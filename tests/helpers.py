@@ -1,5 +1,10 @@
 """Test helpers: periods from zero crossings, convergence orders, finite-difference gradients,
-Timoshenko cantilever frequencies."""
+Timoshenko cantilever frequencies, fresh Python processes."""
+
+import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 
@@ -71,3 +76,20 @@ def timoshenko_cantilever_frequencies(young, poisson, density, length, width, he
     b = np.array(roots[:n_modes])
     assert len(b) == n_modes
     return b * np.sqrt(young * inertia / (density * area * length**4))
+
+
+def run_child(code, *args, cache=None, drop=(), timeout=600):
+    """Run `code` in a fresh Python process (`python -c code *args`), with
+    `TLISMNI_JAX_CACHE=cache` when given and without the environment variables in `drop`
+    (and without `JAX_COMPILATION_CACHE_DIR`, so that the cache is the package's); return
+    the JSON of its last line that starts with "RESULT "."""
+    env = dict(os.environ)
+    if cache is not None:
+        env["TLISMNI_JAX_CACHE"] = str(cache)
+    for name in ("JAX_COMPILATION_CACHE_DIR", *drop):
+        env.pop(name, None)
+    proc = subprocess.run([sys.executable, "-c", code, *args], env=env, capture_output=True,
+                          text=True, timeout=timeout)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT "):])

@@ -4,10 +4,6 @@ what the key cannot stand for takes `eqx.filter_jit`'s path."""
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
 import warnings
 
 import equinox as eqx
@@ -15,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import run_child
 
 import tlismni_jax as tj
 from tlismni_jax import _programs
@@ -99,13 +96,7 @@ print("RESULT", json.dumps(np.asarray(state.qdd).tolist()))
 
 
 def _child(mode, cache):
-    env = dict(os.environ, TLISMNI_JAX_CACHE=str(cache))
-    env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    proc = subprocess.run([sys.executable, "-c", _CHILD, mode], env=env, capture_output=True,
-                          text=True, timeout=300)  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
-    return json.loads(line[len("RESULT "):])
+    return run_child(_CHILD, mode, cache=cache, timeout=300)
 
 
 def test_a_new_process_runs_the_stored_executable(tmp_path):

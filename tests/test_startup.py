@@ -5,14 +5,11 @@ them)."""
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import run_child
 
 import tlismni_jax as tj
 from tlismni_jax._linalg import dense
@@ -38,7 +35,7 @@ models = [tj.scenes.rigid_pendulum(initial_angle=0.2),
 for model in models:
     sol = tj.simulate(model, tj.TLISMNI(), 0.0, 0.01, 1e-3)
     assert bool(sol.succeeded) and int(sol.failed_step) == -1
-print("NAMES " + json.dumps(names))
+print("RESULT " + json.dumps(names))
 """
 
 #: The compiled programs of a build and a simulate: the init, the time loop and the
@@ -54,11 +51,7 @@ def test_build_and_simulate_compile_no_operation_on_its_own():
     (`_misc.array_namespace`) or moves data with `jax.device_put`. (An eager `jax.numpy`
     operation would log a compile of its own, e.g. `jit(stack)`, whether or not JAX's
     persistent cache then holds it.)"""
-    proc = subprocess.run([sys.executable, "-c", _CHILD], capture_output=True, text=True,
-                          timeout=600)  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    line = next(x for x in proc.stdout.splitlines() if x.startswith("NAMES "))
-    names = json.loads(line[len("NAMES "):])
+    names = run_child(_CHILD)
     assert [n for n in names if not n.startswith(_PROGRAMS)] == []
 
 

@@ -5,10 +5,7 @@ on disk and a new process loads them instead of compiling them."""
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
+from helpers import run_child
 
 _CHILD = """
 import json, sys
@@ -38,14 +35,8 @@ print("RESULT", json.dumps(out))
 
 
 def _child(mode, cache):
-    env = dict(os.environ, TLISMNI_JAX_CACHE=str(cache))
-    env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    env.pop("XLA_FLAGS", None)  # one device: the kept programs' path
-    proc = subprocess.run([sys.executable, "-c", _CHILD, mode], env=env, capture_output=True,
-                          text=True, timeout=600)  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
-    return json.loads(line[len("RESULT "):])
+    # (without XLA_FLAGS: one device, the kept programs' path)
+    return run_child(_CHILD, mode, cache=cache, drop=("XLA_FLAGS",))
 
 
 def test_a_new_process_loads_the_sweep_program(tmp_path):
