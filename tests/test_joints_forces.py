@@ -460,6 +460,28 @@ PBOX_M = 500.0 * 0.2 * 0.1
 PBOX_I = PBOX_M / 12 * (0.2**2 + 0.1**2)
 
 
+
+# The zoo's user functions, defined once: a rebuilt zoo (tests/test_patterns.py builds them
+# again) then reuses the compiled programs, where a fresh function would compile anew.
+def _constant_torque(t, q, qd, p):
+    return p[0]
+
+
+_FOLLOWERS: dict = {}
+
+
+def _follower(i_phi):
+    """A force of body-fixed components p rotated by the angle q[i_phi] (one function per
+    index, the same object on every build)."""
+    if i_phi not in _FOLLOWERS:
+        def follower(t, q, qd, p):
+            c, s = jnp.cos(q[i_phi]), jnp.sin(q[i_phi])
+            return jnp.stack([c * p[0] - s * p[1], s * p[0] + c * p[1]])
+
+        _FOLLOWERS[i_phi] = follower
+    return _FOLLOWERS[i_phi]
+
+
 def build_zoo2():
     b = tj.ModelBuilder(dim=2, gravity=(0.0, -G))
     h = {}
@@ -506,19 +528,13 @@ def build_zoo2():
     # constant torque on a body pinned at its CG
     h["ptorque"] = b.add_box("ptorque", **PBOX, position=(0, 10), orientation=-0.4)
     b.add_revolute(b.ground, h["ptorque"], (0, 10), name="ptorque_revolute")
-    b.add_torque(h["ptorque"], lambda t, q, qd, p: p[0], params=(PTORQUE,), name="ptorque_torque")
+    b.add_torque(h["ptorque"], _constant_torque, params=(PTORQUE,), name="ptorque_torque")
     # follower force (body-fixed direction) at an offset point of a body pinned at its CG
     h["pfollow"] = b.add_box("pfollow", **PBOX, position=(0, 12))
     b.add_revolute(b.ground, h["pfollow"], (0, 12), name="pfollow_revolute")
-    i_phi = 3 * h["pfollow"] + 2
-
-    def follower(t, q, qd, p):
-        c, s = jnp.cos(q[i_phi]), jnp.sin(q[i_phi])
-        return jnp.stack([c * p[0] - s * p[1], s * p[0] + c * p[1]])
-
     b.add_force(
         h["pfollow"],
-        follower,
+        _follower(3 * h["pfollow"] + 2),
         point=np.array([0, 12]) + PFOLLOW_S,
         params=PFOLLOW_F,
         name="pfollow_force",
