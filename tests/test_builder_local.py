@@ -303,3 +303,22 @@ def test_make_consistent_returns_accelerations_and_multipliers(pendulums):
 
 def test_rank_tolerance_default_is_the_solvers():
     assert redundancy.RANK_TOL == tj.TLISMNI().rank_tol
+
+
+def test_initial_euler_parameters_and_rates_reproduce_the_pose_and_omega():
+    """The builder's closed forms (in NumPy for concrete values): p from A by Shepperd's
+    method and ṗ = ½Eᵀω. Reference: the frame's own maps, A(p) = EḠᵀ and ω = 2Eṗ, must give
+    back the rotation and the angular velocity to round-off (|ω| ≈ 4, so 1e-13)."""
+    rng = np.random.default_rng(3)
+    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    A = Q * np.sign(np.linalg.det(Q))  # a proper rotation
+    omega = rng.standard_normal(3) * 2
+    b = tj.ModelBuilder()
+    b.add_body("bar", mass=1.0, inertia=np.eye(3), position=(0.1, 0.2, 0.3), orientation=A,
+               angular_velocity=omega)  # fmt: skip
+    model = b.build(project=False)
+    frame = model.bodies.frame
+    q, qd = np.asarray(model.q0), np.asarray(model.qd0)
+    np.testing.assert_allclose(np.asarray(frame.rotation(q)), A, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(frame.angular_velocity(q, qd)), omega, atol=1e-13)
+    assert abs(q[3:] @ q[3:] - 1) < 1e-15 and abs(q[3:] @ qd[3:]) < 1e-14

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import weakref
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -64,6 +66,27 @@ def on_device(tree):
     compiles nothing, where `jnp.asarray` compiles a program per dtype and shape)."""
     return jax.tree.map(
         lambda x: jax.device_put(x) if isinstance(x, (np.ndarray, np.generic)) else x, tree)
+
+
+class IdentityMemo:
+    """Values remembered by an object's identity (and a key), for immutable objects such as
+    equinox Modules. Each entry holds a weak reference to its object, so a reused `id()` of
+    a collected object never matches; beyond `size` entries the oldest go."""
+
+    def __init__(self, size: int):
+        self._entries: dict = {}
+        self._size = size
+
+    def get(self, obj, key=()):
+        """The value put for `obj` under `key`, or None."""
+        hit = self._entries.get((id(obj), key))
+        return None if hit is None or hit[0]() is not obj else hit[1]
+
+    def put(self, obj, value, key=()):
+        self._entries[id(obj), key] = (weakref.ref(obj), value)
+        while len(self._entries) > self._size:
+            self._entries.pop(next(iter(self._entries)))
+        return value
 
 
 def default_float():

@@ -40,7 +40,6 @@ import platform
 import re
 import sys
 import types
-import weakref
 from pathlib import Path
 from typing import NamedTuple
 
@@ -48,6 +47,8 @@ import equinox as eqx
 import jax
 import numpy as np
 from jax._src import config
+
+from ._misc import IdentityMemo
 
 #: Bumped when the file format or the key's composition changes.
 _FORMAT = 2
@@ -128,15 +129,11 @@ def _describe(x, out: list, by_value: bool, path: frozenset):
     elif isinstance(x, (types.BuiltinFunctionType, np.ufunc)):
         out.append("builtin:" + _trusted_name(x))
     elif isinstance(x, eqx.Module):  # immutable: described once (`_MODULES`)
-        hit = _MODULES.get((id(x), by_value))
-        if hit is not None and hit[0]() is x:
-            out.extend(hit[1])
-            return
-        mine = []
-        _describe_fields(x, mine, by_value, path)
-        _MODULES[id(x), by_value] = (weakref.ref(x), mine)
-        while len(_MODULES) > _MODULES_SIZE:
-            _MODULES.pop(next(iter(_MODULES)))
+        mine = _MODULES.get(x, by_value)
+        if mine is None:
+            mine = []
+            _describe_fields(x, mine, by_value, path)
+            _MODULES.put(x, mine, by_value)
         out.extend(mine)
     elif dataclasses.is_dataclass(x):
         _describe_fields(x, out, by_value, path)
@@ -158,10 +155,9 @@ def _describe_fields(x, out, by_value, path):
         _describe(getattr(x, f.name, _Missing), out, static, path)
 
 
-#: Descriptions of the equinox Modules seen lately, by identity (a weak reference checks
-#: that the id is not a later object's): a model is described once, not at every call.
-_MODULES: dict = {}
-_MODULES_SIZE = 256
+#: Descriptions of the equinox Modules seen lately, by identity: a model is described once,
+#: not at every call.
+_MODULES = IdentityMemo(256)
 
 
 class _Missing:

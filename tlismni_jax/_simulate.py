@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import weakref
 
 import equinox as eqx
 import jax
@@ -23,7 +22,7 @@ from ._integrator.initial import init_compiled as initial_state
 from ._integrator.newmark import AbstractNewmarkFamily
 from ._integrator.outer.auto import strategy_name
 from ._integrator.tlismni import TLISMNI, State, StepStats, default_solver
-from ._misc import is_concrete
+from ._misc import IdentityMemo, is_concrete
 from ._model.model import Model
 from ._programs import program
 from ._results import RESULTS, succeeded
@@ -159,9 +158,9 @@ def _leaf_names(tree):
     return [(name(p), x) for p, x in flat if eqx.is_inexact_array(x)]
 
 
-#: Models whose concrete values passed `check_values`, by identity (a model is immutable, so
-#: one simulated again is not checked again).
-_PASSED: dict[int, weakref.ref] = {}
+#: Models whose concrete values passed `check_values` (a model is immutable, so one
+#: simulated again is not checked again).
+_PASSED = IdentityMemo(256)
 
 
 def _check_structure(model, q0, qd0):
@@ -220,17 +219,14 @@ def check_values(model, q0=None, qd0=None):
     when the values are concrete; `eqx.error_if` checks when traced."""
     _check_structure(model, q0, qd0)
     if is_concrete({"model": model, "q0": q0, "qd0": qd0}):
-        passed = _PASSED.get(id(model)) if q0 is None and qd0 is None else None
-        if passed is not None and passed() is model:
+        if q0 is None and qd0 is None and _PASSED.get(model):
             return model
         finite, ranges = _value_checks(model, q0, qd0)
         for ok, message in finite + ranges:
             if not bool(ok(np, np.asarray)):
                 raise ValueError(message)
         if q0 is None and qd0 is None:
-            _PASSED[id(model)] = weakref.ref(model)
-            while len(_PASSED) > 256:
-                _PASSED.pop(next(iter(_PASSED)))
+            _PASSED.put(model, True)
         return model
     finite, ranges = _value_checks(model, q0, qd0)
     if finite:
@@ -361,8 +357,10 @@ def integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
         rows = -(-n_steps // k)
         n_chunks = step_bucket(rows)
     dtype = state0.q.dtype
-    sol = integrate_program(model, solver, state0, host_array(dt, dtype),
-                            host_array(last_dt, dtype), host_array(n_steps), k, n_chunks,
+    # The time arguments as NumPy: the program's call moves them to the device, where
+    # `jnp.asarray` of a Python value would compile a program per dtype and shape.
+    sol = integrate_program(model, solver, state0, np.asarray(dt, dtype),
+                            np.asarray(last_dt, dtype), np.asarray(n_steps), k, n_chunks,
                             saveat.t0, checkpoint)  # fmt: skip
     rows += 1 if saveat.t0 else 0
     if rows == sol.ts.shape[0] and n_steps == sol.outer_iterations.shape[0]:
@@ -374,14 +372,6 @@ def integrate(model, solver, state0, dt, last_dt, n_steps: int, saveat: SaveAt,
          *(cut(x, n_steps) for x in (sol.outer_iterations, sol.inner_iterations,
                                      sol.repartitioned))),
     )  # fmt: skip
-
-
-def host_array(x, dtype=None):
-    """The concrete value `x` as a NumPy array, for a compiled program's argument: the
-    program's call moves it to the device, where `jnp.asarray` of a Python value would
-    compile a program per dtype and shape, and `jax.device_put` costs a tenth of a
-    millisecond more per array."""
-    return np.asarray(x, dtype)
 
 
 def _cut_host(x, m):

@@ -14,13 +14,12 @@ import contextvars
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import lax
 
 from .._linalg import dense
 from .._misc import is_concrete
 from .._programs import program
-from .._results import RESULTS
+from .._results import RESULTS, succeeded
 from .._system import kinematics as kin
 from . import implicit, partition
 from .state import State
@@ -105,7 +104,7 @@ def check_init_result(result, state):
     """Turn an initialization failure into `ValueError` (concrete) or a runtime check
     (traced; none within `deferred_init_checks`)."""
     if is_concrete(result._value):
-        if int(np.asarray(result._value)) != int(np.asarray(RESULTS.successful._value)):
+        if not succeeded(result):
             raise ValueError(RESULTS[result])
         return state
     if _DEFERRED.get():

@@ -42,7 +42,7 @@ import jax
 import numpy as np
 
 from .._linalg import dense
-from .._misc import Index, on_device
+from .._misc import Index
 from .._programs import program
 from .._results import RESULTS
 
@@ -126,7 +126,7 @@ def _C_and_Cq(model, q, t):
 
 
 def _evaluate(model, q, t):
-    C, Cq = _C_and_Cq(model, *on_device((np.asarray(q, model.dtype), np.asarray(t, model.dtype))))
+    C, Cq = _C_and_Cq(model, np.asarray(q, model.dtype), np.asarray(t, model.dtype))
     return np.asarray(C, float), np.asarray(Cq, float)
 
 

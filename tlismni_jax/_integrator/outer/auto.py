@@ -9,10 +9,8 @@ products of the forces and banded mass solves, no matrix formed.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import hashlib
-import weakref
 from typing import NamedTuple
 
 import equinox as eqx
@@ -21,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ..._misc import is_concrete, on_device
+from ..._misc import IdentityMemo, is_concrete
 from ..._programs import Program
 from .base import AbstractOuterLoop, Carry, OuterProblem
 from .fixed_point import FixedPoint
@@ -183,32 +181,27 @@ def contraction_estimate(solver, model, state, dt, iterations: int = 20,
     dynamic, static = eqx.partition(model, eqx.is_array)
     factors = state.factors if state.factors else None
     args = (dynamic, state.t, state.q, state.qd, state.lam, factors,
-            *on_device(tuple(np.asarray(x, dtype) for x in (v0, c_k, c_d))))
+            *(np.asarray(x, dtype) for x in (v0, c_k, c_d)))  # (NumPy: no eager programs)
     internal = None if elastic else (False,) * len(model.meshes)
     return float(_power_iteration(static, iterations, internal, *args))
 
 
-#: Estimates already made, by (model identity, initial state's contents, step, solver
+#: Estimates already made, by model identity and (initial state's contents, step, solver
 #: coefficients): a model run again (a benchmark loop, a parameter study on one model) pays
-#: the estimate's few milliseconds once. Each entry holds a weak reference to its model, so
-#: a reused id() of a collected model never matches.
-_ESTIMATES: collections.OrderedDict = collections.OrderedDict()
-_ESTIMATES_SIZE = 64
+#: the estimate's few milliseconds once.
+_ESTIMATES = IdentityMemo(64)
 
 
 def _remembered_estimate(solver, model, state, dt, iterations, elastic=True):
     digest = hashlib.blake2b(digest_size=16)
     for x in (state.t, state.q, state.qd):
         digest.update(np.asarray(x).tobytes())
-    key = (id(model), digest.digest(), float(dt), iterations, elastic,
+    key = (digest.digest(), float(dt), iterations, elastic,
            tuple(float(c) for c in solver.integrator.newton_coefficients(1.0)))
-    hit = _ESTIMATES.get(key)
-    if hit is not None and hit[0]() is model:
-        return hit[1]
-    rho = contraction_estimate(solver, model, state, dt, iterations, elastic)
-    _ESTIMATES[key] = (weakref.ref(model), rho)
-    while len(_ESTIMATES) > _ESTIMATES_SIZE:
-        _ESTIMATES.popitem(last=False)
+    rho = _ESTIMATES.get(model, key)
+    if rho is None:
+        rho = _ESTIMATES.put(model, contraction_estimate(solver, model, state, dt, iterations,
+                                                         elastic), key)  # fmt: skip
     return rho
 
 
