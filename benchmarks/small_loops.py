@@ -1,16 +1,20 @@
-"""Run time per step against XLA:CPU's small-loop threshold (`tlismni_jax.SMALL_LOOP_BYTES`).
+"""Run time per step against XLA:CPU's small-loop threshold and its library dots
+(`tlismni_jax.SMALL_LOOP_BYTES`, `tlismni_jax.LIBRARY_DOTS`).
 
-XLA:CPU compiles a while loop whose iteration touches fewer bytes than the threshold (and
-that calls no custom call such as LAPACK) into one kernel; other loops dispatch each kernel
-of their body from the runtime at every iteration. For each threshold a fresh process
-(`TLISMNI_JAX_SMALL_LOOPS=0` and the threshold in `XLA_FLAGS`, pinned to one core)
-measures, as one jitted call each (no host work of the public call): the seed's rigid
-pendulum (2 s at 1e-3, `TLISMNI()`), the 16- and 256-element planar cables (20 steps at
-1e-4, E = 2e7, Newton outer loop), and with `--sweep` 256 rigid pendulums under `tj.sweep`
-(0.5 s; `TLISMNI()` at 1e-3 and `Adams(order=4)` at 0.0125). Compile time (first call
-minus the best later one) apart. Rounds are interleaved over the thresholds.
+XLA:CPU compiles a while loop whose iteration touches fewer bytes than the threshold into
+one kernel, unless it holds a custom call (LAPACK), a YNNPACK fusion or an Eigen dot; other
+loops dispatch each kernel of their body from the runtime at every iteration. For each
+setting (a threshold, with XLA's YNNPACK dot fusions on or off) a fresh process
+(`TLISMNI_JAX_SMALL_LOOPS=0` and the setting in `XLA_FLAGS`, pinned to one core) measures,
+as one jitted call each (no host work of the public call): the seed's rigid pendulum (2 s
+at 1e-3, `TLISMNI()`), the 16-, 64- and 256-element planar cables (20 steps at 1e-4,
+E = 2e7, the Newton and the modified Newton outer loops), and with `--sweep` 256 rigid
+pendulums under `tj.sweep` (0.5 s; `TLISMNI()` at 1e-3 and `Adams(order=4)` at 0.0125).
+Compile time (first call minus the best later one) apart. Rounds are interleaved over the
+settings.
 
     python benchmarks/small_loops.py [--rounds 2] [--sweep] [--cpu 1] [--out benchmarks/results]
+                                     [--settings 65536:ynn 4000000:none ...]
 """
 
 import argparse
@@ -20,7 +24,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-THRESHOLDS = (1024, 16384, 65536, 262144, 1048576, 10**9)
+# (threshold in bytes, YNNPACK fusions: "ynn" XLA's default, "none" off)
+SETTINGS = ("1024:ynn", "65536:ynn", "65536:none", "1048576:none", "4000000:none",
+            "30000000:none")
 
 CHILD = r"""
 import json, sys, time
@@ -40,11 +46,12 @@ m = tj.scenes.rigid_pendulum()
 f = jax.jit(lambda m: tj.simulate(m, tj.TLISMNI(), 0.0, 2.0, 1e-3).q)
 run, compile_s = timed(lambda: f(m), 7)
 out["rigid"] = (1e6 * run / 2000, compile_s)
-for n in (16, 256):
+for n in (16, 64, 256):
     m = tj.scenes.flexible_pendulum(n_elements=n, element="planar_cable", young=2e7)
-    f = jax.jit(lambda m: tj.simulate(m, tj.TLISMNI(outer=tj.Newton()), 0.0, 20e-4, 1e-4).q)
-    run, compile_s = timed(lambda: f(m), 7)
-    out[f"cable {n}"] = (1e6 * run / 20, compile_s)
+    for name, outer in (("N", tj.Newton()), ("MN", tj.ModifiedNewton())):
+        f = jax.jit(lambda m: tj.simulate(m, tj.TLISMNI(outer=outer), 0.0, 20e-4, 1e-4).q)
+        run, compile_s = timed(lambda: f(m), 7)
+        out[f"cable {n} {name}"] = (1e6 * run / 20, compile_s)
 if sys.argv[1] == "sweep":
     P = {"initial_angle": np.linspace(0.0, 0.5, 256)}
     for name, solver, dt in (("sweep TLISMNI", tj.TLISMNI(), 1e-3),
@@ -55,14 +62,19 @@ if sys.argv[1] == "sweep":
 print("RESULT " + json.dumps(out))
 """
 
-UNITS = {"rigid": "µs/step", "cable 16": "µs/step", "cable 256": "µs/step",
+UNITS = {"rigid": "µs/step", **{f"cable {n} {o}": "µs/step" for n in (16, 64, 256)
+                                for o in ("N", "MN")},
          "sweep TLISMNI": "ms", "sweep Adams 4": "ms"}
 
 
-def measure(threshold, sweep, cpu):
-    env = dict(os.environ, TLISMNI_JAX_SMALL_LOOPS="0",
-               XLA_FLAGS="--xla_backend_extra_options="
-               f"xla_cpu_small_while_loop_byte_threshold={threshold}")
+def flags(setting):
+    threshold, fusions = setting.split(":")
+    out = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={threshold}"
+    return out + (" --xla_cpu_experimental_ynn_fusion_type=" if fusions == "none" else "")
+
+
+def measure(setting, sweep, cpu):
+    env = dict(os.environ, TLISMNI_JAX_SMALL_LOOPS="0", XLA_FLAGS=flags(setting))
     cmd = [sys.executable, "-c", CHILD, "sweep" if sweep else "single"]
     if cpu is not None:
         cmd = ["taskset", "-c", str(cpu), *cmd]
@@ -79,19 +91,22 @@ def main():
     ap.add_argument("--sweep", action="store_true", help="also the 256-member sweeps")
     ap.add_argument("--cpu", type=int, default=1, help="core to pin to (-1: none)")
     ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("--settings", nargs="+", default=list(SETTINGS),
+                    help="threshold:ynn or threshold:none (YNNPACK fusions off)")
     args = ap.parse_args()
+    settings = args.settings
     cpu = None if args.cpu < 0 else args.cpu
     best: dict = {}
     for _ in range(args.rounds):
-        for th in THRESHOLDS:
+        for th in settings:
             for name, (run, compile_s) in measure(th, args.sweep, cpu).items():
                 old = best.get((th, name), (float("inf"), float("inf")))
                 best[th, name] = (min(old[0], run), min(old[1], compile_s))
-    names = [n for n in UNITS if any((th, n) in best for th in THRESHOLDS)]
-    print("| threshold (bytes) | " + " | ".join(f"{n}, {UNITS[n]} (compile s)" for n in names)
+    names = [n for n in UNITS if any((th, n) in best for th in settings)]
+    print("| threshold (bytes):YNNPACK | " + " | ".join(f"{n}, {UNITS[n]} (compile s)" for n in names)
           + " |")
     print("|---|" + "---|" * len(names))
-    for th in THRESHOLDS:
+    for th in settings:
         cells = [f"{best[th, n][0]:.1f} ({best[th, n][1]:.1f})" for n in names]
         print(f"| {th} | " + " | ".join(cells) + " |")
 
@@ -105,11 +120,13 @@ def main():
     (out / "small_loops.json").write_text(json.dumps(
         {f"{th} {n}": v for (th, n), v in best.items()}, indent=1))
     fig, ax = plt.subplots(figsize=(6, 4))
+    x = range(len(settings))
     for n in names:
-        base = best[THRESHOLDS[0], n][0]
-        ax.semilogx(THRESHOLDS, [best[th, n][0] / base for th in THRESHOLDS], "o-", label=n)
-    ax.set_xlabel("xla_cpu_small_while_loop_byte_threshold (bytes)")
-    ax.set_ylabel("run time / run time at 1024")
+        base = best[settings[0], n][0]
+        ax.plot(x, [best[th, n][0] / base for th in settings], "o-", label=n)
+    ax.set_xticks(list(x), settings, rotation=30, fontsize=7)
+    ax.set_xlabel("small-loop threshold (bytes) : YNNPACK fusions")
+    ax.set_ylabel(f"run time / run time at {settings[0]}")
     ax.legend()
     fig.tight_layout()
     fig.savefig(out / "small_loops.png", dpi=120)

@@ -204,7 +204,7 @@ def test_the_persistent_compilation_cache(setting, tmp_path):
 
 @pytest.mark.parametrize("setting", ["default", "off", "loops off", "started", "own"])
 def test_the_xla_flags(setting):
-    """XLA:CPU's elemental fusion emitter and the small-loop threshold are chosen (in
+    """XLA:CPU's elemental fusion emitter and the small-loop settings are chosen (in
     `XLA_FLAGS`) when the package is imported before JAX's backend starts, with a jaxlib
     known to take them; each not with its variable 0 (`TLISMNI_JAX_FAST_COMPILE`,
     `TLISMNI_JAX_SMALL_LOOPS`), neither once the backend runs (XLA would not read them),
@@ -222,19 +222,20 @@ def test_the_xla_flags(setting):
     fast = tlismni_jax._FAST_COMPILE_FLAG
     loops = ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold="
              f"{tlismni_jax.SMALL_LOOP_BYTES}")  # fmt: skip
-    expected = [fast, loops]
+    dots = tlismni_jax._NO_LIBRARY_DOTS_FLAG
+    expected = [fast, loops, dots]
     code = "import tlismni_jax, os; print(os.environ.get('XLA_FLAGS', ''))"
     if setting == "off":
-        env["TLISMNI_JAX_FAST_COMPILE"], expected = "0", [loops]
+        env["TLISMNI_JAX_FAST_COMPILE"], expected = "0", [loops, dots]
     elif setting == "loops off":
         env["TLISMNI_JAX_SMALL_LOOPS"], expected = "0", [fast]
     elif setting == "started":
         code, expected = "import jax; jax.numpy.zeros(1); " + code, []
     elif setting == "own":
         env["XLA_FLAGS"] = "--xla_cpu_use_fusion_emitters=true"
-        expected = ["--xla_cpu_use_fusion_emitters=true", loops]
+        expected = ["--xla_cpu_use_fusion_emitters=true", loops, dots]
     if not known:
-        expected = [f for f in expected if f not in (fast, loops)]
+        expected = [f for f in expected if f not in (fast, loops, dots)]
     out = subprocess.run([sys.executable, "-c", code], env=env, check=True,
                          capture_output=True, text=True).stdout.strip()  # fmt: skip
     assert out == " ".join(expected)

@@ -221,6 +221,30 @@ def test_factor_is_the_inverse_up_to_dense_max_and_the_band_factor_above(n, b):
     np.testing.assert_allclose(x, x_ref, rtol=1e-12, atol=1e-13)
 
 
+@jax.jit
+def _cholesky_inverses(A, B):
+    from tlismni_jax._linalg import dense
+
+    return dense.cholesky_inverse(A), dense.cholesky_inverse(B)
+
+
+def test_cholesky_inverse_is_the_inverse_of_lapacks_factor():
+    """`dense.cholesky_inverse` (our LAPACK-free kernel) against NumPy's Cholesky factor
+    inverted (reference: LAPACK potrf, then inv): to round-off on a matrix of condition
+    number ~3e4 (relative 1e-10 leaves 3e4 × ε a margin of 1e2); exactly lower triangular;
+    non-finite for a matrix that is not positive definite, as the loops' checks expect."""
+    rng = np.random.default_rng(3)
+    Q, _ = np.linalg.qr(rng.standard_normal((16, 16)))
+    A = Q @ np.diag(np.logspace(0, 4.5, 16)) @ Q.T
+    indefinite = A - 2.0 * np.eye(16)  # its smallest eigenvalue is 1 - 2
+    X, Y = _cholesky_inverses(jnp.asarray(A), jnp.asarray(indefinite))
+    ref = np.linalg.inv(np.linalg.cholesky(A))
+    np.testing.assert_allclose(X, ref, rtol=1e-10, atol=1e-10 * np.abs(ref).max())
+    assert np.all(np.triu(np.asarray(X), 1) == 0)
+    np.testing.assert_allclose(X.T @ X @ A, np.eye(16), atol=1e-9)
+    assert not np.all(np.isfinite(Y))
+
+
 def test_dense_inverse_of_an_ancf_mass_matrix_solves_as_back_substitution():
     """The 8-element planar cable's scalar mass matrix (18 rows, condition number 3.2e5:
     the slope coordinates' masses scale as l²): its explicit inverse and the band

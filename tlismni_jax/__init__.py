@@ -16,10 +16,11 @@ backend starts (jaxlib 0.10):
 - the elemental fusion emitter (``--xla_cpu_use_fusion_emitters=false``): about half the
   compile time, the same run time; ``TLISMNI_JAX_FAST_COMPILE=0`` leaves XLA's default;
 - small loops compiled as one kernel each (``xla_cpu_small_while_loop_byte_threshold``,
-  through ``--xla_backend_extra_options``): a loop whose iteration touches less than
+  through ``--xla_backend_extra_options``, and XLA's YNNPACK dot fusions off,
+  ``--xla_cpu_experimental_ynn_fusion_type=``): a loop whose iteration touches less than
   `SMALL_LOOP_BYTES` runs without a runtime dispatch per operation, which for a rigid
-  system's loops is most of their time; ``TLISMNI_JAX_SMALL_LOOPS=0`` leaves XLA's
-  default (1 KB).
+  system's loops and a mesh's Newton iterations is most of their time;
+  ``TLISMNI_JAX_SMALL_LOOPS=0`` leaves XLA's defaults (1 KB, YNNPACK dots).
 
 The public names load on first use (PEP 562), so that ``import tlismni_jax`` and the
 ``tlismni`` command line start without importing JAX.
@@ -74,12 +75,19 @@ _FAST_COMPILE_JAXLIB = ("0.10.",)
 #: XLA:CPU runs a while loop whose iteration's estimated memory traffic is below this many
 #: bytes as one compiled kernel (`SmallWhileLoopHoistingPass`; XLA's default is 1 KB), where
 #: it otherwise dispatches each of the body's kernels from its runtime at every iteration:
-#: the rigid pendulum's step, about 400 small kernels, is dispatch-bound.
-SMALL_LOOP_BYTES = 65536
+#: the rigid pendulum's step, about 400 small kernels, is dispatch-bound, and so are the
+#: outer loops of the 16- and 64-element cables. Larger loops (a 256-element cable's) gain
+#: too, but the beam's Newton program then compiles in twice the time, hence this bound
+#: (`benchmarks/small_loops.py`, `benchmarks/latency.py`).
+SMALL_LOOP_BYTES = 4_000_000
+#: A loop that holds a YNNPACK fusion is never one kernel, and XLA:CPU fuses dots of the
+#: sizes the two loops use (band chunks, Newton blocks) into YNNPACK calls; without them
+#: those dots are compiled inline. Off with the threshold above, as one setting.
+_NO_LIBRARY_DOTS_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
 
 
 def _configure_xla():
-    """`_FAST_COMPILE_FLAG` and the small-loop threshold in `XLA_FLAGS`, which XLA reads
+    """`_FAST_COMPILE_FLAG` and the small-loop settings in `XLA_FLAGS`, which XLA reads
     when its CPU backend starts: so only before that (first computation), each unless
     `XLA_FLAGS` already sets it or its opt-out variable is 0 (see the module docstring)."""
     env = _os.environ
@@ -91,6 +99,8 @@ def _configure_xla():
     if wanted("TLISMNI_JAX_SMALL_LOOPS", "xla_backend_extra_options"):
         add.append("--xla_backend_extra_options="
                    f"xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}")
+    if wanted("TLISMNI_JAX_SMALL_LOOPS", "xla_cpu_experimental_ynn_fusion_type"):
+        add.append(_NO_LIBRARY_DOTS_FLAG)
     if not add:
         return
     if "jax" in _sys.modules:

@@ -19,7 +19,8 @@ POINT_MAP_MAX = DENSE_MESH_MAX
 """`ANCFMesh.precompute`: the strains from one dense point map, a (points · n_u) × n matrix."""
 
 DENSE_BLOCK_MAX = DENSE_MESH_MAX
-"""`_integrator.newton`: one LAPACK Cholesky and two triangular solves per Newton block."""
+"""`_integrator.newton`: a Newton block as the inverse of its dense Cholesky factor, solved by
+two matrix products."""
 
 OPERATOR_MAX = DENSE_MESH_MAX
 """Modified Newton forms its correction as one dense matrix (`with_operator`)."""

@@ -30,8 +30,8 @@ assembled where the solve needs it:
   tangent stiffness and damping matrices by autodiff of the energy densities at the
   quadrature points (`ANCFMesh._element_hessians`), scattered into the mesh's band
   (`ANCFMesh.newton_band`) and factored in chunks (`banded.factor`)
-  (a mesh of at most `DENSE_BLOCK_MAX` coordinates by LAPACK's dense Cholesky instead; see
-  there); the rigid bodies' blocks keep M_b. Couplings between blocks (joints' curvature,
+  (a mesh of at most `DENSE_BLOCK_MAX` coordinates as the inverse of its dense Cholesky
+  factor instead, `dense.cholesky_inverse`); the rigid bodies' blocks keep M_b. Couplings between blocks (joints' curvature,
   springs between bodies) enter only through K̃ρ: a quasi-Newton iteration whose
   contraction is set by those couplings, not by the element stiffness that limits the
   fixed point.
@@ -49,7 +49,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
-from .._linalg import banded, range_space, small
+from .._linalg import banded, dense, range_space, small
 from .._system import kinematics as kin
 from .._thresholds import DENSE_BLOCK_MAX, OPERATOR_MAX
 from .linear_solver import Dense
@@ -71,8 +71,8 @@ class NewtonMatrix(eqx.Module):
 
     Dense path: `lu`, `piv` of the n × n matrix. Sparse path: `bodies` (the shifted body
     blocks, or None) and `bands` (per mesh, the Cholesky factor of M + K̃ in its physical
-    nodal coordinates: chunked, `banded.factor`, or dense and lower for a mesh of at most
-    `DENSE_BLOCK_MAX` coordinates); `stiffness` (per mesh, its dense K̃ block where
+    nodal coordinates: chunked, `banded.factor`, or for a mesh of at most `DENSE_BLOCK_MAX`
+    coordinates the inverse L⁻¹ of its dense factor); `stiffness` (per mesh, its dense K̃ block where
     `_block_applied`, else None). `operator`: modified Newton's whole correction r ↦ Δ_i as
     an (n − m) × (n − m) matrix where `with_operator` formed it (the matrix then holds it
     alone), else None. `constrained`: where `with_operator` kept it for a constant C_q,
@@ -179,7 +179,7 @@ def assemble(model, linear_solver, t, q, qd, lam, Cq, c_k, c_d, consts=None) -> 
         idx = m.index.array.reshape(-1)
         if _dense_block(m):
             K = m.newton_dense(q[idx], c_k, c_d, constants=mc)
-            bands.append(jsl.cho_factor(K + mc["dense_mass"], lower=True)[0])
+            bands.append(dense.cholesky_inverse(K + mc["dense_mass"]))
             stiffness.append(K if _block_applied(m) else None)
             continue
         bands.append(banded.factor(m.newton_band(q[idx], qd[idx], c_k, c_d, constants=mc)))
@@ -202,7 +202,7 @@ def _solve_matrix(model, nm: NewtonMatrix, B):
         if m.cholesky:  # stored p = (Lᵀ⊗I)e: (M+K̃)_p⁻¹ = (Lᵀ⊗I)(M+K̃)_e⁻¹(L⊗I)
             Lm = m.cholesky_factor()
             Bm = _matmul_lower(Lm, Bm.reshape(m.n_scalar, d * r)).reshape(-1, r)
-        Xm = jsl.cho_solve((L, True), Bm) if _dense_block(m) else banded.solve_factored(L, Bm)
+        Xm = L.T @ (L @ Bm) if _dense_block(m) else banded.solve_factored(L, Bm)
         if m.cholesky:
             Xm = banded.matmul_upper(Lm, Xm.reshape(m.n_scalar, d * r)).reshape(-1, r)
         X = X.at[idx].set(Xm)

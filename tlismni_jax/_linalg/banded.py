@@ -25,22 +25,23 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 from jax import lax
 
 from .._thresholds import BAND_DENSE_MAX as DENSE_MAX
 from .._thresholds import BAND_UNROLL as UNROLL
 from .._thresholds import BAND_UNROLL_ALL_MAX as UNROLL_ALL_MAX
+from . import dense
 
 
 def factor(band):
     """What `solve_factored` needs to solve with the SPD band matrix `band`: its chunked
-    factor (`factor_blocked`), or for at most `DENSE_MAX` rows its dense inverse."""
+    factor (`factor_blocked`), or for at most `DENSE_MAX` rows its dense inverse. Neither
+    calls LAPACK (`dense.cholesky_inverse`)."""
     if band.shape[0] > DENSE_MAX:
         return factor_blocked(band)
-    A = to_dense(band)
-    return jsl.cho_solve(jsl.cho_factor(A, lower=True), jnp.eye(A.shape[0], dtype=A.dtype))
+    Linv = dense.cholesky_inverse(to_dense(band))
+    return Linv.T @ Linv
 
 
 def solve_factored(F, rhs):
@@ -110,16 +111,15 @@ def factor_blocked(band, s: int | None = None) -> BlockFactor:
     D, E = chunks(band, s)
     corner = E[:, :b, s - b :]
 
-    def trip(tail, x):
+    # The trip carries the inverse of the previous chunk's last b × b corner of L_jj, which
+    # is the last corner of L_jj⁻¹ (L_jj is lower triangular).
+    def trip(tail_inv, x):
         Dj, Ej = x
-        C = lax.linalg.triangular_solve(tail, Ej, left_side=False, lower=True,
-                                        transpose_a=True)  # Ej tail⁻ᵀ  # fmt: skip
-        L = lax.linalg.cholesky(Dj.at[:b, :b].add(-C @ C.T), symmetrize_input=False)
-        return L[s - b :, s - b :], (L, C)
+        C = Ej @ tail_inv.T
+        inv = dense.cholesky_inverse(Dj.at[:b, :b].add(-C @ C.T))
+        return inv[s - b :, s - b :], (inv, C)
 
-    _, (L, C) = lax.scan(trip, jnp.eye(b, dtype=band.dtype), (D, corner))
-    eye = jnp.broadcast_to(jnp.eye(s, dtype=band.dtype), L.shape)
-    inv = lax.linalg.triangular_solve(L, eye, left_side=True, lower=True)
+    _, (inv, C) = lax.scan(trip, jnp.eye(b, dtype=band.dtype), (D, corner))
     lower = inv[:, :, :b] @ C
     C_next = jnp.concatenate([C[1:], jnp.zeros_like(C[:1])])
     upper = jnp.swapaxes(inv, 1, 2)[:, :, s - b :] @ jnp.swapaxes(C_next, 1, 2)

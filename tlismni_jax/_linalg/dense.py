@@ -6,6 +6,8 @@
 - `solve_augmented`: eq. 5 (and eq. 11 with HHT) by a dense LU of the augmented matrix.
 - `solve_once`: a solve that runs once per simulation (the initial projection), with no
   LAPACK call.
+- `cholesky_inverse`: L⁻¹ of an SPD matrix's Cholesky factor, with no LAPACK call (the
+  Newton matrices' mesh blocks and band chunks).
 - `dependent_block_rcond`: a cheap conditioning indicator of the dependent block C_qd, used to
   decide when to re-partition.
 - `independent_rows`: the numerical rank of C_q and a maximal set of independent equations
@@ -150,6 +152,30 @@ def solve_once(A, b):
 
     X = lax.fori_loop(0, n, substitute, jnp.zeros_like(Y))
     return X[:, 0] if vector else X
+
+
+def cholesky_inverse(A):
+    """L⁻¹ for the Cholesky factor L (A = L Lᵀ, lower) of an SPD matrix A (s × s), by
+    symmetric elimination on [A | I] in a `lax.fori_loop` over the rows: row k divided by
+    the square root of its pivot makes the left half Lᵀ and the right half L⁻¹ (the
+    elimination's lower-triangular multiplier E has E A = Lᵀ, so E = L⁻¹).
+
+    Our own kernel, not LAPACK's potrf and trsm: XLA:CPU runs a while loop with no custom
+    call as one compiled kernel (`SMALL_LOOP_BYTES`, `tlismni_jax/__init__.py`), and a
+    LAPACK call anywhere inside the outer or the time loop keeps every operation of those
+    loops a separately dispatched kernel. The loop itself is small enough to be one
+    kernel wherever it runs. Unpivoted, as potrf: an A that is not positive definite gives
+    non-finite entries, which the loops' finiteness checks report."""
+    s = A.shape[0]
+    rows = jnp.arange(s)
+    M = jnp.concatenate([A, jnp.eye(s, dtype=A.dtype)], axis=1)
+
+    def eliminate(k, M):
+        row = M[k] / jnp.sqrt(M[k, k])
+        factors = jnp.where(rows > k, M[:, k] / M[k, k], 0.0)
+        return (M - factors[:, None] * M[k][None, :]).at[k].set(row)
+
+    return lax.fori_loop(0, s, eliminate, M)[:, s:]
 
 
 def solve_dependent(B, rhs):
