@@ -103,8 +103,8 @@ def main():
                 old = best.get((th, name), (float("inf"), float("inf")))
                 best[th, name] = (min(old[0], run), min(old[1], compile_s))
     names = [n for n in UNITS if any((th, n) in best for th in settings)]
-    print("| threshold (bytes):YNNPACK | " + " | ".join(f"{n}, {UNITS[n]} (compile s)" for n in names)
-          + " |")
+    print("| threshold (bytes):YNNPACK | "
+          + " | ".join(f"{n}, {UNITS[n]} (compile s)" for n in names) + " |")
     print("|---|" + "---|" * len(names))
     for th in settings:
         cells = [f"{best[th, n][0]:.1f} ({best[th, n][1]:.1f})" for n in names]

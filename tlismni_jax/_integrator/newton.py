@@ -31,10 +31,10 @@ assembled where the solve needs it:
   quadrature points (`ANCFMesh._element_hessians`), scattered into the mesh's band
   (`ANCFMesh.newton_band`) and factored in chunks (`banded.factor`)
   (a mesh of at most `DENSE_BLOCK_MAX` coordinates as the inverse of its dense Cholesky
-  factor instead, `dense.cholesky_inverse`); the rigid bodies' blocks keep M_b. Couplings between blocks (joints' curvature,
-  springs between bodies) enter only through K̃ρ: a quasi-Newton iteration whose
-  contraction is set by those couplings, not by the element stiffness that limits the
-  fixed point.
+  factor instead, `dense.cholesky_inverse`); the rigid bodies' blocks keep M_b. Couplings
+  between blocks (joints' curvature, springs between bodies) enter only through K̃ρ: a
+  quasi-Newton iteration whose contraction is set by those couplings, not by the element
+  stiffness that limits the fixed point.
 
 The 3-D bodies' Euler-parameter blocks are shifted by their normalization rows as in
 `Model.normalization_shift`; with a zero constraint right-hand side the solution is unchanged.
