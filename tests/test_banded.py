@@ -131,8 +131,9 @@ def test_sparse_path_shifts_euler_parameter_blocks():
 
 
 def test_triangular_halves_and_band_storage_match_dense():
-    """`solve_lower`/`solve_upper` are L⁻¹ and L⁻ᵀ, `matmul_upper` is Lᵀ, `from_band`
-    inverts `to_band` — against dense triangular algebra, to round-off."""
+    """`solve_lower`/`solve_upper` are L⁻¹ and L⁻ᵀ, `matmul_upper` is Lᵀ,
+    `matmul_symmetric` is A, `from_band` inverts `to_band` — against dense algebra, to
+    round-off."""
     A = random_spd_band(23, 3, seed=4)
     r = jnp.asarray(np.random.default_rng(5).standard_normal((23, 2)))
 
@@ -144,6 +145,8 @@ def test_triangular_halves_and_band_storage_match_dense():
             (banded.solve_lower(L, r), jnp.linalg.solve(Ld, r), 1e-12),
             (banded.solve_upper(L, r), jnp.linalg.solve(Ld.T, r), 1e-12),
             (banded.matmul_upper(L, r), Ld.T @ r, 1e-13),
+            (banded.matmul_symmetric(banded.to_band(A, 3), r), A @ r, 1e-13),
+            (banded.matmul_symmetric(banded.to_band(A, 3), r[:, 0]), A @ r[:, 0], 1e-13),
             (banded.solve_upper(L, banded.matmul_upper(L, r[:, 0])), r[:, 0], 1e-12))
 
     L, Ld, L_again, pairs = halves(A, r)

@@ -239,8 +239,9 @@ def _lift_matrix(Cq, dep, ind):
 
 def _mass_times(model, q, v):
     """M(q) v block by block, M never formed: each body's block, each mesh's constant
-    m ⊗ I_d (a dense product up to `DENSE_BLOCK_MAX` coordinates, element by element above:
-    ∂T/∂q̇ at q̇ = v, T being quadratic in q̇), the identity in Cholesky coordinates."""
+    m ⊗ I_d (a dense product up to `DENSE_BLOCK_MAX` coordinates, a band product with the
+    scalar mass band above: no scatter of element contributions), the identity in Cholesky
+    coordinates."""
     out = jnp.zeros_like(v)
     if model.bodies is not None:
         idx = model.bodies.index.array
@@ -251,8 +252,9 @@ def _mass_times(model, q, v):
             Mv = v[idx]
         elif _dense_block(m):
             Mv = m.mass_matrix().astype(v.dtype) @ v[idx]
-        else:
-            Mv = jax.grad(m.kinetic_energy, argnums=1)(q[idx], v[idx])
+        else:  # m ⊗ I_d on the rows of scalar unknowns (coordinates ordered slot-major)
+            V = v[idx].reshape(m.n_scalar, m.element.dim)
+            Mv = banded.matmul_symmetric(m.mass_band().astype(v.dtype), V).reshape(-1)
         out = out.at[idx].set(Mv)
     return out
 

@@ -308,6 +308,19 @@ def matmul_upper(L, x):
     return _diag(L, x) * x + jnp.sum(below * ahead, axis=1)
 
 
+def matmul_symmetric(band, x):
+    """A x for the symmetric matrix A in lower band storage; x (n,) or (n, r). Shifted
+    copies and sums, no loop and no scatter: (A x)_i = Σ_k A[i, i−k] x_{i−k} +
+    Σ_{k≥1} A[i+k, i] x_{i+k}."""
+    b = band.shape[1] - 1
+    col = lambda v: v.reshape(v.shape + (1,) * (x.ndim - 1))  # noqa: E731
+    out = col(band[:, 0]) * x
+    for k in range(1, b + 1):
+        behind = jnp.concatenate([jnp.zeros((k,) + x.shape[1:], x.dtype), x[:-k]])
+        out = out + col(band[:, k]) * behind + col(_shifted(band[:, k], k)) * _shifted(x, k)
+    return out
+
+
 def solve(L, rhs):
     """Solve A x = rhs with A = L Lᵀ (band factor from `cholesky`); rhs (n,) or (n, r)."""
     return solve_upper(L, solve_lower(L, rhs))
