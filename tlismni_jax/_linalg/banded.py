@@ -309,15 +309,13 @@ def matmul_upper(L, x):
 
 
 def matmul_symmetric(band, x):
-    """A x for the symmetric matrix A in lower band storage; x (n,) or (n, r). Shifted
-    copies and sums, no loop and no scatter: (A x)_i = Σ_k A[i, i−k] x_{i−k} +
-    Σ_{k≥1} A[i+k, i] x_{i+k}."""
-    b = band.shape[1] - 1
-    col = lambda v: v.reshape(v.shape + (1,) * (x.ndim - 1))  # noqa: E731
-    out = col(band[:, 0]) * x
-    for k in range(1, b + 1):
+    """A x for the symmetric matrix A in lower band storage; x (n,) or (n, r): the band's
+    upper half and diagonal (`matmul_upper`) plus its strictly lower half,
+    Σ_{k≥1} A[i, i−k] x_{i−k}, as shifted copies (no loop, no scatter)."""
+    out = matmul_upper(band, x)
+    for k in range(1, band.shape[1]):
         behind = jnp.concatenate([jnp.zeros((k,) + x.shape[1:], x.dtype), x[:-k]])
-        out = out + col(band[:, k]) * behind + col(_shifted(band[:, k], k)) * _shifted(x, k)
+        out = out + band[:, k].reshape((-1,) + (1,) * (x.ndim - 1)) * behind
     return out
 
 
