@@ -159,3 +159,22 @@ def test_sparse_newton_matrix_solves_as_the_dense_one(monkeypatch, dense_block_m
         Kv = {k: apply(m) for k, m in (("blocks", nm), ("jvp", None))}
         scale = float(np.abs(Kv["jvp"]).max())
         np.testing.assert_allclose(Kv["blocks"], Kv["jvp"], rtol=0, atol=1e-12 * scale)
+
+
+
+def test_newton_accepts_the_floor_once_its_corrections_have_converged():
+    """The 64-element cable at rtol = atol = 1e-9: the residual G(a) − a settles above the
+    tolerance (the stiff modes amplify round-off in a by up to βh²ω²_max) while the
+    corrections fall below it. A step ends at the first evaluation after a correction within
+    the tolerance whose contraction bounds the error it leaves (`residual_error`): measured
+    at most 4 evaluations per step for Newton and 6 for modified Newton, where the turn of
+    the residual alone took 5 and 9. Both solve the same steps: the positions agree to
+    round-off (an accepted a moves q by βh²·δ < 1e-16 m per step)."""
+    model = tj.scenes.flexible_pendulum(n_elements=64, element="planar_cable")
+    dt, steps = 1e-4, 10
+    runs = {name: tj.simulate(model, tj.TLISMNI(outer=outer, rtol=1e-9, atol=1e-9), 0.0,
+                              steps * dt, dt)
+            for name, outer in (("newton", tj.Newton()), ("modified", tj.ModifiedNewton()))}
+    assert int(jnp.max(runs["newton"].outer_iterations)) <= 4, runs["newton"].outer_iterations
+    assert int(jnp.max(runs["modified"].outer_iterations)) <= 6, runs["modified"].outer_iterations
+    np.testing.assert_allclose(runs["modified"].q[-1], runs["newton"].q[-1], rtol=0, atol=1e-13)

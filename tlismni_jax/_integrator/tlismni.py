@@ -65,8 +65,10 @@ class TLISMNI(eqx.Module):
       within the strategy's `stall_factor` × the tolerance, or while βh²‖Δq̈‖∞ is below the
       resolution of the positions (max(inner_tol, ε‖q‖∞) over the dependent block's
       conditioning: float32 on stiff meshes, near-singular configurations), the iteration
-      has reached the round-off floor (`docs/solvers.md`, Tolerances) and is accepted; a
-      monotonically growing increment (divergence) never is.
+      has reached the round-off floor (`docs/solvers.md`, Tolerances) and is accepted, as
+      it is (structured Newton) within `stall_factor` once a correction and the error it
+      leaves are within the tolerance; a monotonically growing increment (divergence)
+      never is.
     - `max_outer_iterations`: cap on the outer loop.
     - `inner_tol`: the inner Newton loop stops when ‖C(q, t)‖∞ ≤ inner_tol.
     - `max_inner_iterations`: cap on each inner loop.

@@ -32,9 +32,10 @@ class Carry(eqx.Module):
     """The outer loop's carry: the latest outputs of an iteration (q, q̇, q̈, λ, history),
     the iteration count `k` and inner iterations `n_inner`, the test values of the last
     three evaluations (`err`, `err_prev`, `err_prev2`, in units of the tolerance) and
-    whether a stall at `err` would be accepted (`stall_ok`), the health flags, the point
-    `a` the next iteration evaluates at, the strategy's own `aux`, and (structured Newton)
-    C_q at q."""
+    whether a stall at `err` would be accepted (`stall_ok`), (structured Newton) the size of
+    the correction that led to the point just evaluated (`correction`) and whether it shows
+    that point converged (`settled`), the health flags, the point `a` the next iteration
+    evaluates at, the strategy's own `aux`, and (structured Newton) C_q at q."""
 
     qdd: Float[Array, " n"]
     lam: Float[Array, " m"]
@@ -47,6 +48,8 @@ class Carry(eqx.Module):
     stall_ok: Bool[Array, ""]
     err_prev: Float[Array, ""]
     err_prev2: Float[Array, ""]
+    correction: Float[Array, ""]
+    settled: Bool[Array, ""]
     inner_ok: Bool[Array, ""]
     finite: Bool[Array, ""]
     a: Float[Array, " n_m"]
@@ -55,14 +58,16 @@ class Carry(eqx.Module):
 
 
 def converged(c: Carry):
-    """The outer loop's stopping test: within tolerance, or at the round-off floor — the
-    test values have stopped decreasing (a turn or a plateau, not a trend: a divergence
-    grows monotonically), while within the strategy's `stall_factor` × the tolerance or, for
-    the accelerations, within the positions' resolution (`c.stall_ok`,
-    `position_resolution`)."""
+    """The outer loop's stopping test: within tolerance, or at the round-off floor while
+    within the strategy's `stall_factor` × the tolerance or, for the accelerations, within
+    the positions' resolution (`c.stall_ok`, `position_resolution`). The floor shows as test
+    values that have stopped decreasing (a turn or a plateau, not a trend: a divergence grows
+    monotonically), or, for structured Newton, as a residual left above the tolerance after
+    the corrections themselves have converged (`c.settled`, `OuterProblem.residual_error`):
+    that one is seen an evaluation after the floor is reached, the turn two or three later."""
     turned = (c.err >= c.err_prev) & (c.err_prev <= c.err_prev2)
     stalled = (c.k >= 3) & turned & c.stall_ok
-    return (c.err <= 1) | stalled
+    return (c.err <= 1) | stalled | (c.settled & c.stall_ok)
 
 
 def position_resolution(solver, model, state, dep):
@@ -129,27 +134,45 @@ class OuterProblem:
         e_l = inf_norm(Cq.T @ (it.lam - c.lam)) / (atol + rtol * inf_norm(Cq.T @ it.lam))
         floor = self.at_floor(d_a)
         stall_ok = (((e_a <= limit) | floor) & ((e_l <= limit) | (floor & (e_l <= e_a))))
-        return jnp.maximum(e_a, e_l), stall_ok
+        return jnp.maximum(e_a, e_l), stall_ok, jnp.array(False)
 
-    def residual_error(self, it: Iterate, a):
+    def residual_error(self, it: Iterate, a, c: Carry | None = None):
         """The Newton strategies' test: the residual of F(a) = a − G(a) = 0 at the point just
         evaluated, ‖G(a) − a‖∞ ≤ atol + rtol‖q̈‖∞. (For the fixed point the residual is the
         increment, a_{k+1} − a_k.) The increment of the outputs, G(a_k) − G(a_{k−1}),
         measures the error of the previous iterate, so testing it costs one evaluation
         more: on the 8-element cable at dt = 2e-3 the residual is within the tolerance at
         the third evaluation, while the increments (of q̈ and of λ) are not until the
-        fourth."""
+        fourth.
+
+        With `c`, the carry whose point a was corrected to (structured Newton), also
+        whether a has converged by its corrections: the last one, δ = a − c.a, and the
+        error it leaves, θ/(1 − θ)‖δ‖∞ with the contraction θ = ‖δ‖∞ / (the one before),
+        both within the tolerance (the error estimate of Hairer & Wanner, *Solving ODEs II*,
+        IV.8; it holds for modified Newton's linear convergence too). On a stiff mesh the
+        residual G(a) − a amplifies a's error by up to βh²ω²_max, round-off included: on the
+        1024-element cable at dt = 1e-4 it settles at ~10 × the default tolerance, where the
+        corrections are already 1e-3 of it."""
         d_a = inf_norm(it.qdd[self.ind] - a)
-        e_a = d_a / (self.atol + self.rtol * inf_norm(it.qdd))
-        return e_a, (e_a <= self.limit) | self.at_floor(d_a)
+        tol = self.atol + self.rtol * inf_norm(it.qdd)
+        e_a = d_a / tol
+        stall_ok = (e_a <= self.limit) | self.at_floor(d_a)
+        if c is None:
+            return e_a, stall_ok, jnp.array(False)
+        step = inf_norm(a - c.a)
+        theta = step / c.correction
+        settled = (c.k >= 2) & (step <= tol) & (theta < 1) & (theta * step <= (1 - theta) * tol)
+        return e_a, stall_ok, settled, step
 
     def record(self, c: Carry, a, it: Iterate, err, aux, keep_Cq=False) -> Carry:
         """The carry after an evaluation with outputs `it` and test value `err`, whose next
         point is `a`."""
         finite = jnp.all(jnp.isfinite(it.qdd)) & jnp.all(jnp.isfinite(it.lam))
+        correction = err[3] if len(err) > 3 else c.correction
         return Carry(qdd=it.qdd, lam=it.lam, q=it.q, qd=it.qd, history=it.history, k=c.k + 1,
                      n_inner=c.n_inner + it.n_inner, err=err[0], stall_ok=err[1],
-                     err_prev=c.err, err_prev2=c.err_prev, inner_ok=it.inner_ok,
+                     err_prev=c.err, err_prev2=c.err_prev, correction=correction,
+                     settled=err[2], inner_ok=it.inner_ok,
                      finite=finite, a=a, aux=aux, Cq=it.Cq if keep_Cq else None)  # fmt: skip
 
     def initial(self, aux, extrapolate: bool = False) -> Carry:
@@ -162,8 +185,9 @@ class OuterProblem:
         qdd = start_accelerations(self.solver.integrator, s) if extrapolate else s.qdd
         return Carry(qdd=qdd, lam=s.lam, q=s.q, qd=s.qd, history=s.history, k=jnp.array(0),
                      n_inner=jnp.array(0), err=inf, stall_ok=jnp.array(False), err_prev=inf,
-                     err_prev2=inf, inner_ok=jnp.array(True), finite=jnp.array(True),
-                     a=qdd[self.ind], aux=aux)  # fmt: skip
+                     err_prev2=inf, correction=inf, settled=jnp.array(False),
+                     inner_ok=jnp.array(True), finite=jnp.array(True), a=qdd[self.ind],
+                     aux=aux)  # fmt: skip
 
     def loop(self, body, init: Carry) -> Carry:
         """`lax.while_loop` of `body` from `init` until converged, failed or capped."""

@@ -35,7 +35,7 @@ def evaluate(problem: OuterProblem, c: Carry, a) -> Carry:
     """Structured Newton: the evaluation at a and its residual test (C_q kept in the carry
     for the next correction)."""
     it = problem.G(a, c)[1]
-    return problem.record(c, a, it, problem.residual_error(it, a), c.aux, keep_Cq=True)
+    return problem.record(c, a, it, problem.residual_error(it, a, c), c.aux, keep_Cq=True)
 
 
 def run_structured(problem: OuterProblem, advance, aux0) -> Carry:
