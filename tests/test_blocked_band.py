@@ -24,41 +24,48 @@ def random_spd_band(n, b, seed=0):
     return jnp.asarray(np.tril(np.triu(A, -b), b))
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
-def _blocked_and_dense(A, b, s, r):
-    F = banded.factor_blocked(banded.to_band(A, b), s)
+@functools.partial(jax.jit, static_argnums=(1, 2, 4))
+def _blocked_and_dense(A, b, s, r, lapack=False):
+    F = banded.factor_blocked(banded.to_band(A, b), s, lapack=lapack)
     return (banded.solve_blocked(F, r), jnp.linalg.solve(A, r),
             banded.solve_blocked(F, r[:, 0]), jnp.linalg.solve(A, r[:, 0]))  # fmt: skip
 
 
-# n a multiple of the chunk and not (padding), one chunk, b = 1 … 7, s = 2b and above
-@pytest.mark.parametrize("n, b, s", [(16, 1, 16), (50, 3, 16), (47, 7, 14), (96, 7, 16),
-                                     (17, 3, 16)])  # fmt: skip
-def test_blocked_factor_solves_as_dense(n, b, s):
+# n a multiple of the chunk and not (padding), one chunk, b = 1 … 7, s = 2b and above; the
+# chunks factored by our kernel and (`lapack`, the once-per-run mass factors) by LAPACK
+@pytest.mark.parametrize("n, b, s, lapack", [(16, 1, 16, False), (50, 3, 16, False),
+                                             (47, 7, 14, False), (96, 7, 16, False),
+                                             (17, 3, 16, False), (47, 7, 14, True)])  # fmt: skip
+def test_blocked_factor_solves_as_dense(n, b, s, lapack):
     A = random_spd_band(n, b, seed=n + b)
     r = jnp.asarray(np.random.default_rng(1).standard_normal((n, 3)))
-    x, x_ref, x0, x0_ref = _blocked_and_dense(A, b, s, r)
+    x, x_ref, x0, x0_ref = _blocked_and_dense(A, b, s, r, lapack)
     np.testing.assert_allclose(x, x_ref, rtol=1e-12, atol=1e-13)
     np.testing.assert_allclose(x0, x0_ref, rtol=1e-12, atol=1e-13)
 
 
 def test_blocked_factor_vmaps_and_differentiates_as_dense():
-    """Under `vmap` over matrices (a sweep's members) and through `grad` of the matrix."""
+    """Under `vmap` over matrices (a sweep's members) and through `grad` of the matrix, with
+    the chunks factored by our kernel and by LAPACK (the mass factors' path, whose
+    derivative reaches the mesh's density)."""
     n, b = 40, 3
     As = jnp.stack([random_spd_band(n, b, seed=k) for k in range(3)])
     r = jnp.linspace(-1.0, 1.0, n)
 
     @jax.jit
     def both(As, r):
-        solve = lambda A: banded.solve_factored(banded.factor_blocked(banded.to_band(A, b)), r)  # noqa: E731
-        loss = lambda s: jnp.sum(solve(s * As[0]) ** 2)  # noqa: E731
+        out = []
+        for lapack in (False, True):
+            solve = lambda A: banded.solve_factored(  # noqa: E731
+                banded.factor_blocked(banded.to_band(A, b), lapack=lapack), r)  # noqa: B023
+            out += [jax.vmap(solve)(As), jax.grad(lambda s: jnp.sum(solve(s * As[0]) ** 2))(1.3)]  # noqa: B023
         loss_ref = lambda s: jnp.sum(jnp.linalg.solve(s * As[0], r) ** 2)  # noqa: E731
-        return (jax.vmap(solve)(As), jax.vmap(lambda A: jnp.linalg.solve(A, r))(As),
-                jax.grad(loss)(1.3), jax.grad(loss_ref)(1.3))  # fmt: skip
+        return out, jax.vmap(lambda A: jnp.linalg.solve(A, r))(As), jax.grad(loss_ref)(1.3)
 
-    X, X_ref, g, g_ref = both(As, r)
-    np.testing.assert_allclose(X, X_ref, rtol=1e-12, atol=1e-13)
-    np.testing.assert_allclose(g, g_ref, rtol=1e-10)
+    out, X_ref, g_ref = both(As, r)
+    for X, g in (out[:2], out[2:]):
+        np.testing.assert_allclose(X, X_ref, rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(g, g_ref, rtol=1e-10)
 
 
 def test_blocked_factor_needs_chunks_of_twice_the_bandwidth():

@@ -82,7 +82,7 @@ class RangeSpace(AbstractLinearSolver):
                                            separate=constant_mass_and_jacobian(model))
 
     def mass_factors(self, model, reuse: bool):
-        return model.mass_factors() if reuse else ()
+        return model.mass_factors(lapack=True) if reuse else ()
 
 
 class Auto(AbstractLinearSolver):

@@ -34,13 +34,14 @@ from .._thresholds import BAND_UNROLL_ALL_MAX as UNROLL_ALL_MAX
 from . import dense
 
 
-def factor(band):
+def factor(band, lapack: bool = False):
     """What `solve_factored` needs to solve with the SPD band matrix `band`: its chunked
     factor (`factor_blocked`), or for at most `DENSE_MAX` rows its dense inverse. Neither
-    calls LAPACK (`dense.cholesky_inverse`)."""
+    calls LAPACK (`dense.cholesky_inverse`) unless `lapack` (for a factor computed once,
+    outside every loop)."""
     if band.shape[0] > DENSE_MAX:
-        return factor_blocked(band)
-    Linv = dense.cholesky_inverse(to_dense(band))
+        return factor_blocked(band, lapack=lapack)
+    Linv = dense.cholesky_inverse(to_dense(band), lapack)
     return Linv.T @ Linv
 
 
@@ -98,11 +99,12 @@ def chunks(band, s: int):
     return lower + jnp.swapaxes(jnp.tril(lower, -1), 1, 2), jnp.where(me, bp[rows, ke], 0.0)
 
 
-def factor_blocked(band, s: int | None = None) -> BlockFactor:
+def factor_blocked(band, s: int | None = None, lapack: bool = False) -> BlockFactor:
     """The block Cholesky factorization of an SPD band matrix, chunk by chunk:
     L_j,j−1 = E_j L_j−1,j−1⁻ᵀ, L_jj = chol(D_j − L_j,j−1 L_j,j−1ᵀ). E_j is nonzero only in
     its first b rows and last b columns, and so is L_j,j−1 (the band has no fill), so a trip
-    reads the last b × b corner of the previous L_jj and updates the first b × b of D_j."""
+    reads the last b × b corner of the previous L_jj and updates the first b × b of D_j.
+    `lapack`: see `dense.cholesky_inverse`."""
     n, w = band.shape
     b = w - 1
     s = _chunk(b) if s is None else s
@@ -116,7 +118,7 @@ def factor_blocked(band, s: int | None = None) -> BlockFactor:
     def trip(tail_inv, x):
         Dj, Ej = x
         C = Ej @ tail_inv.T
-        inv = dense.cholesky_inverse(Dj.at[:b, :b].add(-C @ C.T))
+        inv = dense.cholesky_inverse(Dj.at[:b, :b].add(-C @ C.T), lapack)
         return inv[s - b :, s - b :], (inv, C)
 
     _, (inv, C) = lax.scan(trip, jnp.eye(b, dtype=band.dtype), (D, corner))

@@ -154,7 +154,7 @@ def solve_once(A, b):
     return X[:, 0] if vector else X
 
 
-def cholesky_inverse(A):
+def cholesky_inverse(A, lapack: bool = False):
     """L⁻¹ for the Cholesky factor L (A = L Lᵀ, lower) of an SPD matrix A (s × s), by
     symmetric elimination on [A | I] in a `lax.fori_loop` over the rows: row k divided by
     the square root of its pivot makes the left half Lᵀ and the right half L⁻¹ (the
@@ -165,7 +165,15 @@ def cholesky_inverse(A):
     LAPACK call anywhere inside the outer or the time loop keeps every operation of those
     loops a separately dispatched kernel. The loop itself is small enough to be one
     kernel wherever it runs. Unpivoted, as potrf: an A that is not positive definite gives
-    non-finite entries, which the loops' finiteness checks report."""
+    non-finite entries, which the loops' finiteness checks report.
+
+    `lapack`: potrf and trsm instead, for a factor computed once outside every loop (the
+    mass matrices' at `init`, a program compiled without LLVM's optimizations, where the
+    elimination loop runs as unoptimized scalar code: 1.9 of the 256-element cable's
+    3.4 ms)."""
+    if lapack:
+        eye = jnp.eye(A.shape[0], dtype=A.dtype)
+        return jax.scipy.linalg.solve_triangular(jnp.linalg.cholesky(A), eye, lower=True)
     s = A.shape[0]
     rows = jnp.arange(s)
     M = jnp.concatenate([A, jnp.eye(s, dtype=A.dtype)], axis=1)

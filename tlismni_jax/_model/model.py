@@ -222,12 +222,14 @@ class Model(eqx.Module):
         n_c = grad_c.shape[1]
         return self.bodies.mass_traces(q) / (n_c * small.inner(grad_c, grad_c)), grad_c
 
-    def mass_factors(self) -> tuple:
+    def mass_factors(self, lapack: bool = False) -> tuple:
         """What `mass_solve` factors, computed once: for each mesh `banded.factor` of its
         (constant) scalar mass matrix (the band Cholesky factor, or the dense inverse for
         a small mesh), None for a mesh in Cholesky coordinates (M = I). A pure function of
-        the model, so its derivative reaches the mesh's density and geometry."""
-        return tuple(None if m.cholesky else banded.factor(m.mass_band()) for m in self.meshes)
+        the model, so its derivative reaches the mesh's density and geometry. `lapack`:
+        for factors computed once, outside every loop (`banded.factor`)."""
+        return tuple(None if m.cholesky else banded.factor(m.mass_band(), lapack=lapack)
+                     for m in self.meshes)  # fmt: skip
 
     def mass_solve(self, q, B, factors=None, shift=None):
         """Solve M X = B (B of shape (n,) or (n, r)) block by block, never forming M: each
