@@ -41,7 +41,6 @@ import re
 import sys
 import types
 from pathlib import Path
-from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -277,14 +276,32 @@ def _flat_out_structure(out):
     return jax.tree.structure(dynamic), static
 
 
-class _Entry(NamedTuple):
-    compiled: object  # a `jax.stages.Compiled` of the flat program
-    out_def: object
-    out_static: object
+class _Entry:
+    """An executable and its output's structure: (array leaves' treedef, the rest)."""
+
+    def __init__(self, compiled, out_def, out_static):
+        self.compiled = compiled  # a `jax.stages.Compiled` of the flat program
+        self.out_def, self.out_static = out_def, out_static
+        self._merge = None  # (the whole output's treedef, its leaves, where the arrays go)
 
     def __call__(self, leaves):
         out = self.compiled(*leaves)
-        return eqx.combine(jax.tree.unflatten(self.out_def, out), self.out_static)
+        if self._merge is None:
+            whole = eqx.combine(jax.tree.unflatten(self.out_def, out), self.out_static)
+            all_leaves, treedef = jax.tree.flatten(whole)
+            where = {id(x): i for i, x in enumerate(out)}
+            slots = [(k, where[id(x)]) for k, x in enumerate(all_leaves) if id(x) in where]
+            for k, _ in slots:  # (not kept alive by the template)
+                all_leaves[k] = None
+            self._merge = treedef, all_leaves, slots
+            return whole
+        # The static leaves put back by one unflatten of the whole output: `eqx.combine`
+        # walks both halves, a tenth of a millisecond for a `Solution`.
+        treedef, all_leaves, slots = self._merge
+        merged = list(all_leaves)
+        for k, i in slots:
+            merged[k] = out[i]
+        return jax.tree.unflatten(treedef, merged)
 
 
 class _Memory(dict):

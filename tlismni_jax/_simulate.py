@@ -8,7 +8,6 @@ clear error (`throw=True`) or is returned with the partial solution (`throw=Fals
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import equinox as eqx
@@ -495,10 +494,12 @@ def with_outer_stats(sol, choice):
     estimate ρ, NaN where none was made) and, for a run outside JAX transformations,
     `outer_strategy` (the strategy's name, `strategy_name`: a string, which no
     transformation could return)."""
-    stats = dict(sol.stats, outer_contraction=choice.contraction)
+    # In place: `sol` is this run's own, just returned by its program, and rebuilding the
+    # Module would cost a tenth of a millisecond per call.
     if is_concrete(sol.stats):
-        stats["outer_strategy"] = strategy_name(choice.strategy)
-    return dataclasses.replace(sol, stats=stats)
+        sol.stats["outer_strategy"] = strategy_name(choice.strategy)
+    sol.stats["outer_contraction"] = choice.contraction
+    return sol
 
 
 def raise_if_failed(sol, step, t, residual=None):

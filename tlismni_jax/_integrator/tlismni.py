@@ -156,7 +156,10 @@ class TLISMNI(eqx.Module):
         it), and the choice ([`FixedPointOrNewton`][]'s rule; any other strategy is kept
         as it is). The drivers call it once per run, before compiling."""
         if not isinstance(self.outer, FixedPointOrNewton):
-            return self, OuterChoice(self.outer, float("nan"), "explicit")
+            try:
+                return self, _explicit_choice(self.outer)
+            except TypeError:  # an unhashable field: not cached
+                return self, _explicit_choice.__wrapped__(self.outer)
         choice = self.outer.choose(self, model, state, dt)
         return _with_outer(self, choice.strategy), choice
 
@@ -241,6 +244,13 @@ class TLISMNI(eqx.Module):
         if is_concrete(model, q0, qd0, t0):
             return initial.init_compiled(model, self, t0, q0, qd0)
         return initial.initial_state(self, model, t0, q0, qd0)
+
+
+@functools.lru_cache(maxsize=64)
+def _explicit_choice(outer) -> OuterChoice:
+    """A named strategy's choice, made once (a Module's construction costs tens of µs, per
+    call of a short run)."""
+    return OuterChoice(outer, float("nan"), "explicit")
 
 
 @functools.lru_cache(maxsize=64)
