@@ -388,7 +388,7 @@ def integrate_program(model, solver, state0, dt, last_dt, n_steps, k: int, n_chu
     are padding (`_step`)."""
     nan = jnp.array(jnp.nan, state0.q.dtype)
     model = model.precompute()  # outside the time loop (`Model.precompute`)
-    state0 = solver.prepare(model, state0)
+    state0 = solver.prepare(model, state0, dt)
     carry = _Carry(state0, RESULTS.successful, jnp.array(-1), nan, jnp.array(0))
     step = lambda c, _: _step(model, solver, state0.t, dt, last_dt, n_steps, c)  # noqa: E731
 

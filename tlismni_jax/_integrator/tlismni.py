@@ -197,15 +197,16 @@ class TLISMNI(eqx.Module):
         stats = StepStats(c.k, c.n_inner, repartitioned, result, err, res_c)
         return new_state, stats
 
-    def prepare(self, model, state: State) -> State:
+    def prepare(self, model, state: State, dt=None) -> State:
         """`state` ready for a run of steps: [`ModifiedNewton`][] (structured) keeps its
-        matrix from step to step in `State.kept`, which starts as the factored mass matrix
-        (c_K = 0, so the first step makes the matrix for its step size). Other strategies
-        keep nothing: `state` as it is. A state without `kept` still steps (modified Newton
-        then makes its matrix at the start of every step)."""
+        matrix from step to step in `State.kept`, which starts as the matrix for steps of
+        `dt` at `state` (what the first step would make), or without `dt` as the factored
+        mass matrix (c_K = 0, so the first step makes the matrix for its step size). Other
+        strategies keep nothing: `state` as it is. A state without `kept` still steps
+        (modified Newton then makes its matrix at the start of every step)."""
         if isinstance(self.outer, FixedPointOrNewton):
-            return _with_outer(self, self.outer.structural(model)).prepare(model, state)
-        return self.outer.prepare(self, model, state)
+            return _with_outer(self, self.outer.structural(model)).prepare(model, state, dt)
+        return self.outer.prepare(self, model, state, dt)
 
     # ---- consistent initial conditions --------------------------------------------------------
     def for_init(self) -> TLISMNI:

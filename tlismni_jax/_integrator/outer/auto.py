@@ -157,8 +157,8 @@ class FixedPointOrNewton(AbstractOuterLoop):
         solver = dataclasses.replace(p.solver, outer=chosen)
         return chosen.run(OuterProblem(solver, p.model, p.state, p.h, p.dep, p.ind))
 
-    def prepare(self, solver, model, state):
-        return self.structural(model).prepare(solver, model, state)
+    def prepare(self, solver, model, state, dt=None):
+        return self.structural(model).prepare(solver, model, state, dt)
 
 
 def contraction_estimate(solver, model, state, dt, iterations: int = 20,

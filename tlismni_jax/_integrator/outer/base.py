@@ -221,9 +221,9 @@ class AbstractOuterLoop(eqx.Module):
 
         **Returns:** the loop's final carry."""
 
-    def prepare(self, solver, model, state):
-        """`state` ready for a run of steps (`TLISMNI.prepare`): as it is, unless the
-        strategy keeps something from step to step in `State.kept`."""
+    def prepare(self, solver, model, state, dt=None):
+        """`state` ready for a run of steps of `dt` (`TLISMNI.prepare`): as it is, unless
+        the strategy keeps something from step to step in `State.kept`."""
         return state
 
     def kept(self, solver, c: Carry, state, h):

@@ -138,17 +138,22 @@ class ModifiedNewton(AbstractOuterLoop):
         stale = ~(jnp.abs(c_k_kept - p.c_k) <= self.ck_change * p.c_k)
         return rarely(stale, fresh, nm)
 
-    def prepare(self, solver, model, state):
-        """Structured: `State.kept` starts as the factored mass matrix (c_K = 0, so the
-        first step makes the matrix for its step size)."""
+    def prepare(self, solver, model, state, dt=None):
+        """Structured: `State.kept` starts as the matrix for steps of `dt` at `state`, the
+        one the first step would make (`_first_matrix`), so that it is made once per run;
+        without `dt`, as the factored mass matrix (c_K = 0, so the first step makes the
+        matrix for its step size)."""
         if not self._keeps_matrix or state.kept:
             return state
-        zero = jnp.zeros((), state.q.dtype)
+        if dt is None:
+            c_k = c_d = jnp.zeros((), state.q.dtype)
+        else:
+            c_k, c_d = solver.integrator.newton_coefficients(jnp.asarray(dt, state.q.dtype))
         Cq = kin.constraint_jacobian(model, state.q, state.t)
         nm = matrix.assemble(model, solver.linear_solver_for(model), state.t, state.q,
-                             state.qd, state.lam, Cq, zero, zero)  # fmt: skip
+                             state.qd, state.lam, Cq, c_k, c_d)  # fmt: skip
         nm = matrix.with_operator(model, nm, state.q, Cq, state.dep, state.ind)
-        return dataclasses.replace(state, kept=(lax.stop_gradient(nm), zero))
+        return dataclasses.replace(state, kept=lax.stop_gradient((nm, c_k)))
 
     def kept(self, solver, c: Carry, state, h):
         """Structured: the matrix the step ended with and the c_K it was made for."""
