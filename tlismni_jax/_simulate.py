@@ -485,7 +485,7 @@ def run_fixed_step(
         sol = integrate(model, solver, state0, dt, last_dt, n_steps, saveat, checkpoint)
     sol = with_outer_stats(sol, choice)
     if throw:
-        return raise_if_failed(sol, sol.failed_step, sol.t_final, sol.failure_residual)
+        return raise_if_failed(sol)
     return sol
 
 
@@ -502,12 +502,15 @@ def with_outer_stats(sol, choice):
     return sol
 
 
-def raise_if_failed(sol, step, t, residual=None):
+def raise_if_failed(sol, step=None, t=None, residual=None):
     """`throw=True` for every integrator: a failed run raises one `SimulationError` (naming
-    `step` and the time `t` it failed at) when the solution is concrete, or is marked by
-    `eqx.error_if` under jit."""
+    `step` and the time `t` it failed at; by default the solution's `failed_step`,
+    `t_final` and `failure_residual`, read only on a failure) when the solution is
+    concrete, or is marked by `eqx.error_if` under jit."""
     if is_concrete(sol):
         if not succeeded(sol.result):
+            if step is None:
+                step, t, residual = sol.failed_step, sol.t_final, sol.failure_residual
             r = None if residual is None else float(residual)
             raise SimulationError(sol.result, int(step), float(t), r)
         return sol
