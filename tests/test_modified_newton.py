@@ -162,3 +162,24 @@ def test_gradient_through_the_kept_matrix_matches_finite_differences():
     f = lambda s: value_and_grad(s)[0]  # noqa: E731
     fd = (float(f(1.0 + 1e-4)) - float(f(1.0 - 1e-4))) / 2e-4
     assert abs(g - fd) <= 1e-7 * abs(fd), (g, fd)
+
+
+def test_prepare_for_the_step_makes_the_first_steps_matrix(cable):
+    """`prepare(model, state, dt)` keeps the matrix for steps of dt at the initial state, the
+    one the first step makes from a state prepared without dt (the mass matrix, c_K = 0, is
+    then stale and replaced): c_K = βh² (trapezoidal, β = 1/4), and a step from either state
+    gives the same solution to round-off."""
+    solver = tj.TLISMNI(outer=tj.ModifiedNewton())
+    dt = 2.5e-4
+
+    @eqx.filter_jit
+    def both():
+        state, _ = solver.init(cable, 0.0)
+        prepared = (solver.prepare(cable, state, dt), solver.prepare(cable, state))
+        return [p.kept[1] for p in prepared], [solver.step(cable, p, dt)[0] for p in prepared]
+
+    (ck_dt, ck_none), (a, b) = both()
+    assert float(ck_dt) == pytest.approx(0.25 * dt**2, rel=1e-15)
+    assert float(ck_none) == 0.0
+    np.testing.assert_allclose(a.q, b.q, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(a.qdd, b.qdd, rtol=1e-12, atol=1e-12)

@@ -123,7 +123,8 @@ class OuterProblem:
         return self.beta_h2 * d_a <= self.resolution
 
     def increment_error(self, it: Iterate, c: Carry):
-        """The fixed point's test, on the increments of one iteration: (err, stall_ok). The
+        """The fixed point's test, on the increments of one iteration: (err, stall_ok, never
+        settled, the carry's correction unchanged), as `record` takes it. The
         multipliers' increment is tested as the constraint force C_qᵀΔλ it makes: near a
         singular configuration (a change point) λ is ill-determined along the vanishing
         singular direction of C_q, while C_qᵀλ stays well defined."""
@@ -134,7 +135,7 @@ class OuterProblem:
         e_l = inf_norm(Cq.T @ (it.lam - c.lam)) / (atol + rtol * inf_norm(Cq.T @ it.lam))
         floor = self.at_floor(d_a)
         stall_ok = (((e_a <= limit) | floor) & ((e_l <= limit) | (floor & (e_l <= e_a))))
-        return jnp.maximum(e_a, e_l), stall_ok, jnp.array(False)
+        return jnp.maximum(e_a, e_l), stall_ok, jnp.array(False), c.correction
 
     def residual_error(self, it: Iterate, a, c: Carry | None = None):
         """The Newton strategies' test: the residual of F(a) = a − G(a) = 0 at the point just
@@ -158,20 +159,20 @@ class OuterProblem:
         e_a = d_a / tol
         stall_ok = (e_a <= self.limit) | self.at_floor(d_a)
         if c is None:
-            return e_a, stall_ok, jnp.array(False)
+            return e_a, stall_ok, jnp.array(False), jnp.array(jnp.inf, d_a.dtype)
         step = inf_norm(a - c.a)
         theta = step / c.correction
         settled = (c.k >= 2) & (step <= tol) & (theta < 1) & (theta * step <= (1 - theta) * tol)
         return e_a, stall_ok, settled, step
 
     def record(self, c: Carry, a, it: Iterate, err, aux, keep_Cq=False) -> Carry:
-        """The carry after an evaluation with outputs `it` and test value `err`, whose next
-        point is `a`."""
+        """The carry after an evaluation with outputs `it` and test `err` (`increment_error`
+        or `residual_error`: the test value, `stall_ok`, `settled`, the correction), whose
+        next point is `a`."""
         finite = jnp.all(jnp.isfinite(it.qdd)) & jnp.all(jnp.isfinite(it.lam))
-        correction = err[3] if len(err) > 3 else c.correction
         return Carry(qdd=it.qdd, lam=it.lam, q=it.q, qd=it.qd, history=it.history, k=c.k + 1,
                      n_inner=c.n_inner + it.n_inner, err=err[0], stall_ok=err[1],
-                     err_prev=c.err, err_prev2=c.err_prev, correction=correction,
+                     err_prev=c.err, err_prev2=c.err_prev, correction=err[3],
                      settled=err[2], inner_ok=it.inner_ok,
                      finite=finite, a=a, aux=aux, Cq=it.Cq if keep_Cq else None)  # fmt: skip
 

@@ -127,10 +127,7 @@ class ModifiedNewton(AbstractOuterLoop):
         s = p.state
 
         def fresh():
-            Cq = kin.constraint_jacobian(p.model, s.q, s.t)
-            nm = matrix.assemble(p.model, p.linear_solver, s.t, s.q, s.qd, s.lam, Cq, p.c_k,
-                                 p.c_d, consts)  # fmt: skip
-            return matrix.with_operator(p.model, nm, s.q, Cq, p.dep, p.ind, consts)
+            return _matrix_at(p.model, p.linear_solver, s, p.c_k, p.c_d, p.dep, p.ind, consts)
 
         if not s.kept:
             return fresh()
@@ -149,10 +146,8 @@ class ModifiedNewton(AbstractOuterLoop):
             c_k = c_d = jnp.zeros((), state.q.dtype)
         else:
             c_k, c_d = solver.integrator.newton_coefficients(jnp.asarray(dt, state.q.dtype))
-        Cq = kin.constraint_jacobian(model, state.q, state.t)
-        nm = matrix.assemble(model, solver.linear_solver_for(model), state.t, state.q,
-                             state.qd, state.lam, Cq, c_k, c_d)  # fmt: skip
-        nm = matrix.with_operator(model, nm, state.q, Cq, state.dep, state.ind)
+        nm = _matrix_at(model, solver.linear_solver_for(model), state, c_k, c_d, state.dep,
+                        state.ind)  # fmt: skip
         return dataclasses.replace(state, kept=lax.stop_gradient((nm, c_k)))
 
     def kept(self, solver, c: Carry, state, h):
@@ -160,3 +155,12 @@ class ModifiedNewton(AbstractOuterLoop):
         if not (state.kept and self._keeps_matrix):
             return state.kept
         return c.aux[0], lax.stop_gradient(solver.integrator.newton_coefficients(h)[0])
+
+
+def _matrix_at(model, linear_solver, state, c_k, c_d, dep, ind, consts=None):
+    """Modified Newton's matrix M + c_K K + c_D D made at the converged `state` (t, q, q̇, λ),
+    with its correction operator (`newton.with_operator`)."""
+    Cq = kin.constraint_jacobian(model, state.q, state.t)
+    nm = matrix.assemble(model, linear_solver, state.t, state.q, state.qd, state.lam, Cq, c_k,
+                         c_d, consts)  # fmt: skip
+    return matrix.with_operator(model, nm, state.q, Cq, dep, ind, consts)
