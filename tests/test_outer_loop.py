@@ -178,3 +178,37 @@ def test_newton_accepts_the_floor_once_its_corrections_have_converged():
     assert int(jnp.max(runs["newton"].outer_iterations)) <= 4, runs["newton"].outer_iterations
     assert int(jnp.max(runs["modified"].outer_iterations)) <= 6, runs["modified"].outer_iterations
     np.testing.assert_allclose(runs["modified"].q[-1], runs["newton"].q[-1], rtol=0, atol=1e-13)
+
+
+def test_newton_starts_from_two_steps_back_where_the_accelerations_alternate():
+    """`steps.newton_start`: q̈_{n−1} where q̈ turned by more than 120° in the last step
+    (‖q̈_n + q̈_{n−1}‖∞ < ‖q̈_n − q̈_{n−1}‖∞/√3), else q̈_n; HHT always q̈_n."""
+    from types import SimpleNamespace
+
+    from tlismni_jax._integrator.steps import newton_start
+
+    x = jnp.array([1.0, -2.0, 3.0])
+    alternating = SimpleNamespace(qdd=x, history=-0.9 * x)
+    smooth = SimpleNamespace(qdd=x, history=0.9 * x)
+    np.testing.assert_array_equal(newton_start(tj.Newmark(), alternating), -0.9 * x)
+    np.testing.assert_array_equal(newton_start(tj.Newmark(), smooth), x)
+    np.testing.assert_array_equal(newton_start(tj.HHT(alpha=-0.1), alternating), x)
+    quarter_turn = SimpleNamespace(qdd=jnp.array([1.0, 0.0]), history=jnp.array([0.0, 1.0]))
+    np.testing.assert_array_equal(newton_start(tj.Newmark(), quarter_turn), quarter_turn.qdd)
+
+
+def test_newton_on_a_stiff_mesh_needs_fewer_evaluations_from_the_alternating_start():
+    """The 16-element cable at dt = 1e-3 (βh²ω²_max ≈ 200): the trapezoidal rule leaves its
+    stiffest modes undamped, and their accelerations (the pinned end's slope) change sign
+    from step to step. Started from q̈_n, Newton took 4 evaluations in 15 of these 20 steps
+    (measured, mean 3.7); from q̈_{n−1} (`steps.newton_start`) at most 3 after the first.
+    The start changes the path, not the solution: the tip agrees with a run at
+    rtol = atol = 1e-12 to far below the default tolerance's effect on q (βh²·1e-8 relative
+    on q̈ ≈ 1e-12 m)."""
+    model = tj.scenes.flexible_pendulum(n_elements=16, element="planar_cable")
+    dt = 1e-3
+    sol = tj.simulate(model, tj.TLISMNI(outer=tj.Newton()), 0.0, 20 * dt, dt)
+    assert int(jnp.max(sol.outer_iterations[1:])) <= 3, sol.outer_iterations
+    tight = tj.simulate(model, tj.TLISMNI(outer=tj.Newton(), rtol=1e-12, atol=1e-12), 0.0,
+                        20 * dt, dt)  # fmt: skip
+    np.testing.assert_allclose(sol.q[-1], tight.q[-1], rtol=0, atol=1e-12)

@@ -196,3 +196,21 @@ def start_accelerations(integrator, state):
     if integrator.alpha != 0:
         return state.qdd
     return 2 * state.qdd - state.history
+
+
+def newton_start(integrator, state):
+    """Where Newton's outer loop starts: q̈_n, or for Newmark q̈ one step back when the last
+    step's accelerations alternate. The trapezoidal rule keeps a mode it does not resolve
+    (ωh ≫ 2) undamped, turning its q̈ by an angle θ → π per step; on a fine stiff mesh such
+    a mode (the pinned end's slope) dominates q̈, and the residual amplifies a start's error
+    in it by βh²ω² (10⁶–10⁷ on the 1024-element cable at dt = 1e-4), which Newton then needs
+    two or three nonlinear corrections to remove. For a turn θ the errors of the two starts
+    are 2 sin(θ/2) and 2 sin θ times the mode's amplitude, so q̈_{n−1} is the closer one for
+    θ > 120°, that is where ‖q̈_n + q̈_{n−1}‖∞ < ‖q̈_n − q̈_{n−1}‖∞ / √3. Smooth motion (and a
+    resolved mesh) keeps q̈_n. HHT damps such modes and its `history` is not q̈ one step
+    back: it starts from q̈_n."""
+    if integrator.alpha != 0:
+        return state.qdd
+    now, before = state.qdd, state.history
+    turned = 3.0**0.5 * inf_norm(now + before) < inf_norm(now - before)
+    return jnp.where(turned, before, now)

@@ -25,7 +25,7 @@ from ..._linalg import dense
 from ..._misc import tol_floor
 from ..._system import kinematics as kin
 from .. import implicit
-from ..steps import Iterate, inf_norm, iterate, start_accelerations
+from ..steps import Iterate, inf_norm, iterate, newton_start, start_accelerations
 
 
 class Carry(eqx.Module):
@@ -177,13 +177,16 @@ class OuterProblem:
                      finite=finite, a=a, aux=aux, Cq=it.Cq if keep_Cq else None)  # fmt: skip
 
     def initial(self, aux, extrapolate: bool = False) -> Carry:
-        """The carry before the first iteration: the state at t_n, a = q̈_i,n; with
-        `extrapolate`, the accelerations start from `steps.start_accelerations` (the fixed
-        point's iterations fall by about a seventh on the rigid pendulum; Newton's, which
-        converge quadratically from either start, rise slightly on a stiff mesh)."""
+        """The carry before the first iteration, at the state at t_n. The accelerations
+        start from `steps.start_accelerations` with `extrapolate` (the fixed point: its
+        iterations fall by about a seventh on the rigid pendulum), else from
+        `steps.newton_start` (the Newton strategies: q̈_n, or q̈_{n−1} where a stiff mode
+        the step does not resolve alternates; on the 1024-element cable at dt = 1e-4, 6
+        evaluations per step fall to 4)."""
         s = self.state
         inf = jnp.array(jnp.inf, s.q.dtype)
-        qdd = start_accelerations(self.solver.integrator, s) if extrapolate else s.qdd
+        start = start_accelerations if extrapolate else newton_start
+        qdd = start(self.solver.integrator, s)
         return Carry(qdd=qdd, lam=s.lam, q=s.q, qd=s.qd, history=s.history, k=jnp.array(0),
                      n_inner=jnp.array(0), err=inf, stall_ok=jnp.array(False), err_prev=inf,
                      err_prev2=inf, correction=inf, settled=jnp.array(False),
