@@ -183,3 +183,21 @@ def test_prepare_for_the_step_makes_the_first_steps_matrix(cable):
     assert float(ck_none) == 0.0
     np.testing.assert_allclose(a.q, b.q, rtol=0, atol=1e-15)
     np.testing.assert_allclose(a.qdd, b.qdd, rtol=1e-12, atol=1e-12)
+
+
+def test_refresh_judges_the_contraction_over_two_corrections():
+    """`ModifiedNewton.refresh`: the step's first correction alone against
+    `first_contraction`; later the geometric mean of the last two against `contraction`.
+    The sequence is the 1024-element cable's at dt = 1e-4 with a kept matrix (residuals
+    3.8e6, 206, 68, 0.02): the slow second correction (0.33) follows a fast first one, so the
+    matrix is kept (a single-correction test refreshed it at nearly every step); two slow
+    corrections in a row (0.3, 0.3) refresh it; near the floor (`keep_below`) nothing does."""
+    mn = tj.ModifiedNewton()
+    inf = jnp.inf
+    err = 4.3e4
+    assert not mn.refresh(1, 3.8e6, inf, inf, 1e8)  # no correction yet
+    assert not mn.refresh(2, 206.0, 3.8e6, inf, err)  # first: 5e-5 ≤ 0.3
+    assert mn.refresh(2, 3.0e6, 3.8e6, inf, 1e8)  # first: 0.79 > 0.3
+    assert not mn.refresh(3, 68.0, 206.0, 3.8e6, err)  # 0.33 after 5e-5: mean 4e-3
+    assert mn.refresh(4, 9.0, 30.0, 100.0, err)  # 0.3, then 0.3
+    assert not mn.refresh(4, 9.0, 30.0, 100.0, 5.0)  # within keep_below of the tolerance

@@ -35,12 +35,14 @@ class ModifiedNewton(AbstractOuterLoop):
 
     - `jacobian`: `"structured"` (default; see [`Newton`][]) or `"iteration"` (G_a from the
       step's first iteration, kept within the step).
-    - `contraction`: the kept matrix is refreshed (at the current iterate) when a
-      correction reduced the residual by less than this factor. Default 0.05: a tighter
+    - `contraction`: the kept matrix is refreshed (at the current iterate) when the last
+      two corrections reduced the residual by less than this factor per correction (their
+      geometric mean: a kept matrix on a mesh whose unresolved modes alternate contracts
+      unevenly, a slow correction often followed by a fast one). Default 0.05: a tighter
       one refreshes too often, a much looser one (0.25) lets the matrix age over hundreds
       of steps and more than doubles the evaluations per step.
-    - `first_contraction`: the same test for a step's first correction, from the last
-      step's accelerations q̈_n: that one is limited by the nonlinearity over the step as
+    - `first_contraction`: the test for a step's first correction alone, from the last
+      step's accelerations: that one is limited by the nonlinearity over the step as
       well (a fresh matrix reduces the residual only 58× at h = 2e-3 on the 8-element
       cable, a kept one 6.5×), so refreshing after it pays only when it was far off.
       Default 0.3, looser than `contraction` for that reason.
@@ -103,20 +105,32 @@ class ModifiedNewton(AbstractOuterLoop):
             contraction is the staleness alone. The contraction is measured on ‖G(a) − a‖∞
             itself: the relative test value saturates at 1/rtol while the residual is as
             large as q̈, which the step's first residuals are on a stiff mesh."""
-            nm, res_prev = c.aux
+            nm, res_prev, res_prev2 = c.aux
             r = c.qdd[p.ind] - c.a
             res = inf_norm(r)
-            # (c.k == 2: the step's first correction, from q̈_n, has just been tested)
-            theta = jnp.where(c.k == 2, self.first_contraction, self.contraction)
-            slow = (c.k >= 2) & ~(res <= theta * res_prev) & ~(c.err <= self.keep_below)
+            slow = self.refresh(c.k, res, res_prev, res_prev2, c.err)
             nm = lax.cond(slow, lambda: structured_matrix(p, c, consts, operator=True),
                           lambda: nm)  # fmt: skip
             step = matrix.kept_correction(p.model, nm, p.t1, c.q, c.qd, c.lam, c.Cq, p.dep,
                                           p.ind, r, p.c_k, p.c_d)  # fmt: skip
-            return c.a + step, (nm, res)
+            return c.a + step, (nm, res, jnp.where(slow, jnp.inf, res_prev))
 
         inf = jnp.array(jnp.inf, p.state.q.dtype)
-        return run_structured(p, advance, (self._first_matrix(p, consts), inf))
+        return run_structured(p, advance, (self._first_matrix(p, consts), inf, inf))
+
+    def refresh(self, k, res, res_prev, res_prev2, err):
+        """Whether to refresh the kept matrix after evaluation `k` (residuals ‖G(a) − a‖∞
+        `res` now, `res_prev` and `res_prev2` one and two evaluations back, inf where none or
+        where the matrix was refreshed; `err` the test value): after the step's first
+        correction (k = 2, from the last step's accelerations) on that correction with
+        `first_contraction`, later on the last two with `contraction`. On a mesh whose
+        unresolved modes alternate, a kept matrix's slow correction is often followed by a
+        fast one (the 1024-element cable at dt = 1e-4: 0.3, then 3e-4), so the rate is
+        judged per correction over two."""
+        first = k == 2
+        rate = jnp.where(first, res / res_prev, jnp.sqrt(res / res_prev2))
+        theta = jnp.where(first, self.first_contraction, self.contraction)
+        return (k >= 2) & ~(rate <= theta) & ~(err <= self.keep_below)
 
     def _first_matrix(self, p: OuterProblem, consts):
         """The matrix the step starts with: kept from the last step (`State.kept`) unless it
