@@ -202,9 +202,9 @@ def test_newton_on_a_stiff_mesh_needs_fewer_evaluations_from_the_alternating_sta
     stiffest modes undamped, and their accelerations (the pinned end's slope) change sign
     from step to step. Started from q̈_n, Newton took 4 evaluations in 15 of these 20 steps
     (measured, mean 3.7); from q̈_{n−1} (`steps.newton_start`) at most 3 after the first.
-    The start changes the path, not the solution: the tip agrees with a run at
-    rtol = atol = 1e-12 to far below the default tolerance's effect on q (βh²·1e-8 relative
-    on q̈ ≈ 1e-12 m)."""
+    The start changes the path, not the solution: q agrees with a run at rtol = atol =
+    1e-12 to 1e-12 (measured 1.3e-14; the default tolerance on q̈, 1e-8 of |q̈| ≤ 2.5e3,
+    moves q by βh² times that, 6e-12, per step)."""
     model = tj.scenes.flexible_pendulum(n_elements=16, element="planar_cable")
     dt = 1e-3
     sol = tj.simulate(model, tj.TLISMNI(outer=tj.Newton()), 0.0, 20 * dt, dt)
