@@ -41,8 +41,8 @@ class ModifiedNewton(AbstractOuterLoop):
       unevenly, a slow correction often followed by a fast one). Default 0.05: a tighter
       one refreshes too often, a much looser one (0.25) lets the matrix age over hundreds
       of steps and more than doubles the evaluations per step.
-    - `first_contraction`: the test for a step's first correction alone, from the last
-      step's accelerations: that one is limited by the nonlinearity over the step as
+    - `first_contraction`: the test for a step's first correction alone, from the step's
+      start (`steps.newton_start`): that one is limited by the nonlinearity over the step as
       well (a fresh matrix reduces the residual only 58× at h = 2e-3 on the 8-element
       cable, a kept one 6.5×), so refreshing after it pays only when it was far off.
       Default 0.3, looser than `contraction` for that reason.
@@ -122,7 +122,7 @@ class ModifiedNewton(AbstractOuterLoop):
         """Whether to refresh the kept matrix after evaluation `k` (residuals ‖G(a) − a‖∞
         `res` now, `res_prev` and `res_prev2` one and two evaluations back, inf where none or
         where the matrix was refreshed; `err` the test value): after the step's first
-        correction (k = 2, from the last step's accelerations) on that correction with
+        correction (k = 2, from the step's start) on that correction with
         `first_contraction`, later on the last two with `contraction`. On a mesh whose
         unresolved modes alternate, a kept matrix's slow correction is often followed by a
         fast one (the 1024-element cable at dt = 1e-4: 0.3, then 3e-4), so the rate is
