@@ -71,7 +71,7 @@ def on_device(tree):
 class IdentityMemo:
     """Values remembered by an object's identity (and a key), for immutable objects such as
     equinox Modules. Each entry holds a weak reference to its object, so a reused `id()` of
-    a collected object never matches; beyond `size` entries the oldest go."""
+    a collected object never matches; beyond `size` entries the least recently used go."""
 
     def __init__(self, size: int):
         self._entries: dict = {}
@@ -79,8 +79,11 @@ class IdentityMemo:
 
     def get(self, obj, key=()):
         """The value put for `obj` under `key`, or None."""
-        hit = self._entries.get((id(obj), key))
-        return None if hit is None or hit[0]() is not obj else hit[1]
+        hit = self._entries.pop((id(obj), key), None)
+        if hit is None or hit[0]() is not obj:
+            return None
+        self._entries[id(obj), key] = hit  # (now the most recently used)
+        return hit[1]
 
     def put(self, obj, value, key=()):
         self._entries[id(obj), key] = (weakref.ref(obj), value)

@@ -362,7 +362,7 @@ class Program:
         self._memory = _Memory()
 
     def __call__(self, *args, **kwargs):
-        flat_args = jax.tree.leaves((args, kwargs))
+        flat_args = _leaves(args) + jax.tree.leaves(kwargs)
         if any(isinstance(x, jax.core.Tracer) for x in flat_args):
             return self._traced(*args, **kwargs)
         # One device: an executable is bound to the devices it was compiled for, and with
@@ -406,6 +406,25 @@ class Program:
         if _CacheHits.count == hits:
             _store(key, compiled, out_def, out_static)
         return entry
+
+
+#: The leaves of the equinox Modules seen lately, by identity (`_leaves`).
+_MODULE_LEAVES = IdentityMemo(256)
+
+
+def _leaves(args) -> list:
+    """`jax.tree.leaves(args)`, each Module's remembered: a model or a solver passed again
+    is not flattened again (tens of microseconds each, at every call)."""
+    out = []
+    for x in args:
+        if isinstance(x, eqx.Module):
+            leaves = _MODULE_LEAVES.get(x)
+            if leaves is None:
+                leaves = _MODULE_LEAVES.put(x, jax.tree.leaves(x))
+            out.extend(leaves)
+        else:
+            out.extend(jax.tree.leaves(x))
+    return out
 
 
 def program(fn=None, **jit_options):

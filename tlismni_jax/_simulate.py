@@ -217,9 +217,9 @@ def check_values(model, q0=None, qd0=None):
     and non-physical masses or materials (`_value_checks`): `ValueError` naming the leaf
     when the values are concrete; `eqx.error_if` checks when traced."""
     _check_structure(model, q0, qd0)
+    if q0 is None and qd0 is None and _PASSED.get(model):  # (concrete: a traced one is new)
+        return model
     if is_concrete({"model": model, "q0": q0, "qd0": qd0}):
-        if q0 is None and qd0 is None and _PASSED.get(model):
-            return model
         finite, ranges = _value_checks(model, q0, qd0)
         for ok, message in finite + ranges:
             if not bool(ok(np, np.asarray)):
@@ -478,7 +478,7 @@ def run_fixed_step(
     model = check_values(model, q0, qd0)
     state0, result = initial_state(model, solver, t0, q0, qd0)
     state0 = check_init_result(result, state0)
-    solver, choice = solver.choose_outer(model, dt, state0)
+    solver, choice = type(solver).choose_outer(solver, model, dt, state0)  # (`init_compiled`)
     if progress and is_concrete(model, state0):
         sol = _integrate_with_progress(model, solver, state0, dt, last_dt, n_steps, saveat)
     else:
@@ -507,7 +507,9 @@ def raise_if_failed(sol, step=None, t=None, residual=None):
     `step` and the time `t` it failed at; by default the solution's `failed_step`,
     `t_final` and `failure_residual`, read only on a failure) when the solution is
     concrete, or is marked by `eqx.error_if` under jit."""
-    if is_concrete(sol):
+    # (the fields read here, not the whole solution: flattening it costs tens of µs per call)
+    if is_concrete(sol.result, sol.stats.get("num_steps"), sol.t_final, sol.failure_residual,
+                   step, t, residual):
         if not succeeded(sol.result):
             if step is None:
                 step, t, residual = sol.failed_step, sol.t_final, sol.failure_residual

@@ -73,7 +73,9 @@ def init_compiled(model, solver, t0, q0, qd0) -> tuple[State, RESULTS]:
     to their defaults: solvers that differ only in their outer loop or tolerances (the
     scene builder's default, a tight one for a reference, HHT in state-space form) share
     one compilation per model structure."""
-    return _init_compiled(model, solver.for_init(), t0, q0, qd0)
+    # (through the class: an equinox Module's bound method is itself a Module, and making
+    # one costs a tenth of a millisecond per call)
+    return _init_compiled(model, type(solver).for_init(solver), t0, q0, qd0)
 
 
 # It runs once per simulation: compiled without LLVM's optimizations, in less than half the

@@ -160,7 +160,7 @@ class TLISMNI(eqx.Module):
                 return self, _explicit_choice(self.outer)
             except TypeError:  # an unhashable field: not cached
                 return self, _explicit_choice.__wrapped__(self.outer)
-        choice = self.outer.choose(self, model, state, dt)
+        choice = type(self.outer).choose(self.outer, self, model, state, dt)  # (`init_compiled`)
         return _with_outer(self, choice.strategy), choice
 
     # ---- one step -----------------------------------------------------------------------------
