@@ -88,12 +88,25 @@ def _describe(x, out: list, by_value: bool, path: frozenset):
     if t in _SCALARS:
         out.append(f"{t.__name__}:{x!r}")
         return
-    if isinstance(x, (jax.Array, np.ndarray, np.generic)):
+    # Modules first, by their type: `isinstance` on a Module reads its attributes through
+    # equinox's `__getattribute__`, a microsecond or two per check.
+    module = issubclass(t, eqx.Module)
+    if module:
+        mine = _MODULES.get(x, by_value)
+        if mine is not None:
+            out.extend(mine)
+            return
+    elif isinstance(x, (jax.Array, np.ndarray, np.generic)):
         out.append(_array_text(x, by_value))
         return
     if id(x) in path or len(path) > 64:
         raise _Untrusted("a cycle")
     path = path | {id(x)}
+    if module:  # immutable: described once (`_MODULES`)
+        mine = []
+        _describe_fields(x, mine, by_value, path)
+        out.extend(_MODULES.put(x, mine, by_value))
+        return
     if t in (tuple, list, frozenset, set):
         items = sorted(x, key=repr) if t in (frozenset, set) else x
         out.append(f"{t.__name__}[{len(x)}")
@@ -127,13 +140,6 @@ def _describe(x, out: list, by_value: bool, path: frozenset):
         _describe((x.func, x.args, x.keywords), out, True, path)
     elif isinstance(x, (types.BuiltinFunctionType, np.ufunc)):
         out.append("builtin:" + _trusted_name(x))
-    elif isinstance(x, eqx.Module):  # immutable: described once (`_MODULES`)
-        mine = _MODULES.get(x, by_value)
-        if mine is None:
-            mine = []
-            _describe_fields(x, mine, by_value, path)
-            _MODULES.put(x, mine, by_value)
-        out.extend(mine)
     elif dataclasses.is_dataclass(x):
         _describe_fields(x, out, by_value, path)
     elif hasattr(x, "__wrapped__"):  # jax.jit, functools.wraps
@@ -417,7 +423,7 @@ def _leaves(args) -> list:
     is not flattened again (tens of microseconds each, at every call)."""
     out = []
     for x in args:
-        if isinstance(x, eqx.Module):
+        if issubclass(type(x), eqx.Module):  # (`_describe`)
             leaves = _MODULE_LEAVES.get(x)
             if leaves is None:
                 leaves = _MODULE_LEAVES.put(x, jax.tree.leaves(x))
