@@ -83,3 +83,32 @@ def test_the_rigid_initialization_calls_no_lapack():
     solver = tj.TLISMNI()
     text = jax.jit(lambda m: solver.for_init().init(m, 0.0, None, None)).lower(model).as_text()
     assert "lapack" not in text
+
+
+@pytest.mark.parametrize("outer", [None, "modified_newton"])
+def test_a_repeated_simulate_makes_no_module(outer, monkeypatch):
+    """A public call made again builds no equinox Module on its host path: making one costs
+    tens of microseconds (an equinox Module's bound method is itself a Module, made at
+    every attribute access), and the host work of a short run on a small model is as
+    large as its steps (benchmarks/README.md, large meshes). Counted at equinox's
+    metaclass, through which every Module is made; the default solver (its outer loop
+    chosen at the call) and an explicit strategy."""
+    import equinox as eqx
+
+    model = tj.scenes.rigid_pendulum()
+    solver = tj.TLISMNI() if outer is None else tj.TLISMNI(outer=tj.ModifiedNewton())
+    saveat = tj.SaveAt(steps=False)
+    first = tj.simulate(model, solver, 0.0, 0.01, 1e-3, saveat=saveat)
+    meta = type(eqx.Module)
+    made = []
+    original = meta.__call__
+
+    def counting(cls, *args, **kwargs):
+        made.append(cls.__name__)
+        return original(cls, *args, **kwargs)
+
+    monkeypatch.setattr(meta, "__call__", counting)
+    again = tj.simulate(model, solver, 0.0, 0.01, 1e-3, saveat=saveat)
+    monkeypatch.undo()
+    assert made == []
+    np.testing.assert_array_equal(again.q, first.q)
