@@ -132,3 +132,30 @@ def test_damaged_files_and_callbacks(tmp_path, monkeypatch):
     before = set((tmp_path / "tlismni_programs").glob("*.bin"))
     np.testing.assert_array_equal(_programs.Program(noisy)(x), 3 * x)
     assert set((tmp_path / "tlismni_programs").glob("*.bin")) == before
+
+
+def test_identity_memo_remembers_by_identity_and_drops_the_least_recently_used():
+    """`IdentityMemo` (the programs' descriptions and leaves, the checked models): a value
+    is found for the same object only, never for an equal one or for a collected object whose
+    `id` came back; beyond its size the entry used longest ago goes, so a model looked up at
+    every call outlives the fresh states put after it."""
+    import gc
+
+    from tlismni_jax._misc import IdentityMemo
+
+    class Obj:
+        pass
+
+    memo = IdentityMemo(2)
+    a, b, c = Obj(), Obj(), Obj()
+    memo.put(a, "a")
+    memo.put(b, "b")
+    assert memo.get(a) == "a" and memo.get(Obj()) is None
+    memo.put(c, "c")  # a was used after b: b goes
+    assert (memo.get(a), memo.get(b), memo.get(c)) == ("a", None, "c")
+    assert memo.get(a, key=True) is None  # another key
+    ident = id(c)
+    del c
+    gc.collect()
+    reborn = [Obj() for _ in range(100)]  # (some may take the collected object's id)
+    assert all(memo.get(x) is None for x in reborn if id(x) == ident)
