@@ -154,6 +154,25 @@ def test_new_values_compile_nothing(monkeypatch):
     np.testing.assert_allclose(np.asarray(sb.ts)[-2:], [22 * 1.05e-3, 0.024], rtol=0, atol=1e-15)
 
 
+def test_a_new_start_time_compiles_nothing(monkeypatch):
+    """A run from another t0 with the same number of steps reuses the initialization and
+    the time loop: each is traced once (t0 reaches the initialization as an array, not as a
+    static float). The scene is autonomous, so the second run is the first shifted in time
+    (its steps differ by the round-off of t1 − t0)."""
+    from tlismni_jax._integrator import initial
+
+    init = eqx.debug.assert_max_traces(initial._init_compiled.__wrapped__, max_traces=1)
+    loop = eqx.debug.assert_max_traces(_simulate.integrate_program.__wrapped__, max_traces=1)
+    monkeypatch.setattr(initial, "_init_compiled", eqx.filter_jit(init))
+    monkeypatch.setattr(_simulate, "integrate_program", eqx.filter_jit(loop))
+    model = tj.scenes.rigid_pendulum()
+    a = tj.simulate(model, None, 0.0, 0.021, 1e-3)
+    b = tj.simulate(model, None, 0.5, 0.521, 1e-3)
+    assert eqx.debug.get_num_traces(init) == eqx.debug.get_num_traces(loop) == 1
+    np.testing.assert_allclose(np.asarray(b.ts), np.asarray(a.ts) + 0.5, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(b.q), np.asarray(a.q), rtol=0, atol=1e-12)
+
+
 def test_padded_steps_change_nothing():
     """Steps past the run's end pad the scan to its bucket (`_simulate.step_bucket`): a run
     of 21 steps saving every 5th (5 chunks of 5 steps: 4 of them padding) has the same saved

@@ -14,6 +14,7 @@ import contextvars
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from .._linalg import dense
@@ -73,6 +74,10 @@ def init_compiled(model, solver, t0, q0, qd0) -> tuple[State, RESULTS]:
     to their defaults: solvers that differ only in their outer loop or tolerances (the
     scene builder's default, a tight one for a reference, HHT in state-space form) share
     one compilation per model structure."""
+    # t0 as an array: a Python float would be a static value of the program, compiled anew
+    # for every start time.
+    if isinstance(t0, (int, float, np.number)):
+        t0 = np.asarray(t0, model.dtype)
     # (through the class: an equinox Module's bound method is itself a Module, and making
     # one costs a tenth of a millisecond per call)
     return _init_compiled(model, type(solver).for_init(solver), t0, q0, qd0)
